@@ -8,16 +8,16 @@ q for a fixed q_d), so its Hessian is exactly the Gauss-Newton Hessian and
 constant in w: no indefinite Lagrangian Hessian reaches the QP.
 
 * :meth:`OcpSolver.rti_step` — one warm-started step (real-time iteration);
-* :meth:`OcpSolver.solve` — full steps until the step is below ``tol``.
+* :meth:`OcpSolver.solve` — IPOPT on the same NLP to a tolerance (converged).
 
-:func:`ipopt_solver` builds the same NLP for IPOPT (the naive baseline and an
-independent check in tests).
+:func:`ipopt_solver` builds that NLP for IPOPT (also the naive baseline of the
+solver benchmark).
 """
 
 from __future__ import annotations
 
 import logging
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Any, Literal
 
 import casadi as ca
@@ -41,8 +41,9 @@ class SolverOptions:
     qp: QpBackend = "hpipm"
     #: Compile the linearisation to C (cached on disk by content hash).
     compile: bool = False
-    #: Extra options for the QP plugin (merged over the defaults below).
-    qp_options: dict[str, Any] = field(default_factory=dict)
+    #: Extra options for the QP plugin, as (name, value) pairs merged over the
+    #: defaults (a tuple, so that options can key the solver cache).
+    qp_options: tuple[tuple[str, Any], ...] = ()
 
 
 @dataclass(frozen=True)
@@ -72,6 +73,8 @@ class OcpSolver:
         self, fns: OcpFunctions, bounds: Bounds, options: SolverOptions | None = None
     ) -> None:
         self.layout = fns.layout
+        self._fns = fns
+        self._ipopt_cache: dict[tuple[float, int], ca.Function] = {}
         self.options = options or SolverOptions()
         L = self.layout
         hess = ca.hessian(fns.cost, fns.w)[0]
@@ -121,7 +124,7 @@ class OcpSolver:
             opts |= {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6}}
         elif self.options.qp == "qrqp":
             opts |= {"print_iter": False, "print_header": False}
-        opts |= self.options.qp_options
+        opts |= dict(self.options.qp_options)
         return ca.conic(
             "flycrane_qp",
             self.options.qp,
@@ -162,30 +165,48 @@ class OcpSolver:
         return out
 
     def solve(
-        self, w: FloatArray, p: FloatArray, tol: float = 1e-6, max_iter: int = 50
+        self, w: FloatArray, p: FloatArray, tol: float = 1e-8, max_iter: int = 100
     ) -> tuple[FloatArray, StepInfo]:
-        """Full SQP steps until ||Δw||∞ < tol (converged mode)."""
-        info = StepInfo(False, 0, float("inf"))
-        for it in range(1, max_iter + 1):
-            w, info = self.rti_step(w, p)
-            if not info.ok:
-                return w, StepInfo(False, it, info.step_inf_norm, info.message)
-            if info.step_inf_norm < tol:
-                return w, StepInfo(True, it, info.step_inf_norm)
-        return w, StepInfo(False, max_iter, info.step_inf_norm, "max_iter reached")
+        """Solve the NLP to ``tol`` with IPOPT, warm-started at ``w`` (converged mode).
+
+        Full Gauss-Newton steps converge only linearly here: they ignore the
+        curvature of the constraints, whose multipliers are large (the robots
+        carry the load through (4)). IPOPT uses the exact Hessian and a line
+        search, so "converged" means converged.
+        """
+        L = self.layout
+        w = np.array(w, dtype=float)
+        x0 = p[L.params["x0"]]
+        w[self._x0_idx] = x0
+        lbw, ubw = self.lbw.copy(), self.ubw.copy()
+        lbw[self._x0_idx] = x0
+        ubw[self._x0_idx] = x0
+        nlp = self._ipopt(tol, max_iter)
+        sol = nlp(x0=w, p=p, lbg=self.lbg, ubg=self.ubg, lbx=lbw, ubx=ubw)
+        stats = nlp.stats()
+        w_new = np.asarray(sol["x"]).ravel()
+        ok = bool(stats["success"]) and bool(np.all(np.isfinite(w_new)))
+        info = StepInfo(
+            ok, int(stats["iter_count"]), float(np.max(np.abs(w_new - w))), stats["return_status"]
+        )
+        return (w_new if ok else w), info
+
+    def _ipopt(self, tol: float, max_iter: int) -> ca.Function:
+        key = (tol, max_iter)
+        if key not in self._ipopt_cache:
+            self._ipopt_cache[key] = ipopt_solver(self._fns, tol, max_iter)
+        return self._ipopt_cache[key]
 
     def constraint_values(self, w: FloatArray, p: FloatArray) -> FloatArray:
         """The constraint vector g(w) (for checks and diagnostics)."""
         return np.asarray(self._lin(w, p)[2]).ravel()
 
 
-def ipopt_solver(fns: OcpFunctions, options: dict[str, Any] | None = None) -> ca.Function:
+def ipopt_solver(fns: OcpFunctions, tol: float = 1e-8, max_iter: int = 100) -> ca.Function:
     """The same NLP for IPOPT: ``solver(x0=w, p=p, lbg=…, ubg=…, lbx=…, ubx=…)``."""
     opts: dict[str, Any] = {
         "print_time": False,
-        "ipopt": {"print_level": 0, "tol": 1e-10, "acceptable_tol": 1e-8, "sb": "yes"},
+        "ipopt": {"print_level": 0, "tol": tol, "max_iter": max_iter, "sb": "yes"},
     }
-    if options:
-        opts |= options
     nlp = {"x": fns.w, "p": fns.p, "f": fns.cost, "g": fns.constraints}
     return ca.nlpsol("flycrane_ipopt", "ipopt", nlp, opts)

@@ -1,0 +1,225 @@
+"""The predictive controller around one OCP: parameters, warm start, plan read-out.
+
+:class:`Mpc` holds the load plus a subset of the robots:
+
+* :func:`local_mpc` — robot i's local problem (16): its load copy and itself,
+  load cost weight 1, ADMM terms set per iteration;
+* :func:`centralized_mpc` — the centralized problem (8): every robot, load cost
+  weight N, no ADMM terms.
+
+The expensive part (symbolic OCP, QP solver, optional C code) is built once per
+(problem size, horizon, obstacles, bounds, options) and shared.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from onboard import model
+from onboard.admm import shift_nodes
+from onboard.config import TeamConfig
+from onboard.ocp import REF_SIZE, Z_FULL, OcpLayout, build_ocp, weight_vector
+from onboard.reference import ReferenceSample
+from onboard.solver import Bounds, OcpSolver, SolverOptions, StepInfo
+
+FloatArray = NDArray[np.float64]
+
+
+_SOLVERS: dict[str, OcpSolver] = {}
+
+
+def shared_solver(layout: OcpLayout, bounds: Bounds, options: SolverOptions) -> OcpSolver:
+    """One solver per problem structure, shared by every controller that needs it."""
+    key = repr((layout, bounds, options))
+    if key not in _SOLVERS:
+        _SOLVERS[key] = OcpSolver(build_ocp(layout), bounds, options)
+    return _SOLVERS[key]
+
+
+def team_bounds(team: TeamConfig) -> Bounds:
+    c = team.controller
+    return Bounds(c.alpha_min_rad, c.alpha_max_rad, c.a_max_mps2, c.v_max_mps)
+
+
+@dataclass(frozen=True)
+class RobotMeasurement:
+    """Measured state of one robot: position, velocity, cable angle α_i."""
+
+    p: FloatArray
+    v: FloatArray
+    alpha: float
+
+
+@dataclass(frozen=True)
+class LoadMeasurement:
+    p: FloatArray
+    q: FloatArray
+
+
+class Mpc:
+    """Multiple-shooting NMPC for the load and ``robots`` (paper §III-A)."""
+
+    def __init__(
+        self,
+        team: TeamConfig,
+        robots: tuple[int, ...],
+        load_factor: float,
+        options: SolverOptions | None = None,
+    ) -> None:
+        c = team.controller
+        self.team = team
+        self.robots = robots
+        self.layout = OcpLayout(len(robots), c.horizon_steps, len(c.obstacles))
+        self.solver = shared_solver(self.layout, team_bounds(team), options or SolverOptions())
+        circles = model.team_circles(team)
+        L = self.layout
+        P = L.params
+        p = np.zeros(L.n_p)
+        p[P["circles"]] = np.concatenate([circles[i].as_vector() for i in robots])
+        p[P["alpha_d"]] = c.alpha_nominal_rad
+        wt = c.weights
+        p[P["weights"]] = weight_vector(
+            np.array(wt.p),
+            np.array(wt.q),
+            np.array(wt.v),
+            np.array(wt.omega),
+            wt.alpha,
+            wt.omega_alpha,
+            np.array(wt.u),
+            np.array(wt.p_terminal),
+            np.array(wt.q_terminal),
+            wt.alpha_terminal,
+        )
+        p[P["load_factor"]] = load_factor
+        p[P["dt"]] = c.dt_s
+        if c.obstacles:
+            p[P["obstacles"]] = np.concatenate(
+                [[*o.center_m, o.safe_distance_m] for o in c.obstacles]
+            )
+        self.p = p
+        self.w: FloatArray | None = None
+        self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
+
+    # -- inputs ---------------------------------------------------------------
+    def set_state(self, load: LoadMeasurement, robots: list[RobotMeasurement]) -> None:
+        """Measured initial state x̂ of (8); cold-starts the guess on first use."""
+        parts = [load.p, load.q]
+        for r in robots:
+            parts += [r.p, r.v, np.array([r.alpha])]
+        x0 = np.concatenate(parts).astype(float)
+        self.p[self.layout.params["x0"]] = x0
+        if self.w is None:
+            self.w = self._hover_guess(x0)
+
+    def set_reference(self, ref: ReferenceSample) -> None:
+        """Reference at nodes 0..H (H+1 samples); quaternions put in the guess's hemisphere."""
+        L = self.layout
+        n = L.horizon + 1
+        q = np.array(ref.q, dtype=float).reshape(n, 4)
+        if self.w is not None:
+            q_guess = self.w[L.states[:, 3:7]]
+            q = np.where(np.sum(q * q_guess, axis=1, keepdims=True) < 0, -q, q)
+        block = np.hstack(
+            [
+                np.reshape(ref.p, (n, 3)),
+                q,
+                np.reshape(ref.v, (n, 3)),
+                np.reshape(ref.omega, (n, 3)),
+                np.reshape(ref.a, (n, 3)),
+            ]
+        )
+        assert block.shape == (n, REF_SIZE)
+        self.p[L.params["ref"]] = block.ravel()  # node-major, as the OCP reads it
+
+    def set_admm(self, W: FloatArray, G: FloatArray) -> None:
+        """ADMM penalty of (16) in the OCP's 9-entry layout (see :mod:`onboard.admm`)."""
+        P = self.layout.params
+        self.p[P["admm_w"]] = W
+        self.p[P["admm_g"]] = np.asarray(G).reshape(-1)
+
+    # -- solving --------------------------------------------------------------
+    def step(self) -> StepInfo:
+        """One primal solve in the configured mode (RTI or converged)."""
+        c = self.team.controller
+        if c.solve_mode == "rti":
+            return self.rti()
+        return self.converge(c.converged_tol, c.converged_max_iter)
+
+    def rti(self) -> StepInfo:
+        assert self.w is not None, "set_state first"
+        w, info = self.solver.rti_step(self.w, self.p)
+        return self._accept(w, info)
+
+    def converge(self, tol: float = 1e-8, max_iter: int = 100) -> StepInfo:
+        assert self.w is not None, "set_state first"
+        w, info = self.solver.solve(self.w, self.p, tol, max_iter)
+        return self._accept(w, info)
+
+    def _accept(self, w: FloatArray, info: StepInfo) -> StepInfo:
+        if info.ok:
+            self.w = w
+        self.last_info = info
+        return info
+
+    def shift(self, dt_s: float) -> None:
+        """Warm start for the next tick: move the whole plan ``dt_s`` ahead."""
+        if self.w is None:
+            return
+        L = self.layout
+        nodes = dt_s / self.team.controller.dt_s
+        w = self.w.copy()
+        w[L.states] = shift_nodes(self.w[L.states], nodes)
+        w[L.inputs] = shift_nodes(self.w[L.inputs], nodes)
+        q = w[L.states[:, 3:7]]
+        w[L.states[:, 3:7]] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        self.w = w
+
+    # -- outputs --------------------------------------------------------------
+    def consensus_full(self) -> FloatArray:
+        """(H, 9) [p_L,h+1, v_L,h, ω_L,h] of the current plan."""
+        assert self.w is not None
+        return self.w[self.layout.consensus]
+
+    def states(self) -> FloatArray:
+        assert self.w is not None
+        return self.w[self.layout.states]
+
+    def inputs(self) -> FloatArray:
+        assert self.w is not None
+        return self.w[self.layout.inputs]
+
+    def robot_setpoint(self, k: int, t_ahead_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """(p, v, a) of the problem's k-th robot ``t_ahead_s`` into the plan.
+
+        Exact for the piecewise-constant accelerations of (1).
+        """
+        L = self.layout
+        dt = self.team.controller.dt_s
+        h = int(np.clip(np.floor(t_ahead_s / dt), 0, L.horizon - 1))
+        s = t_ahead_s - h * dt
+        ix, iu = L.robot_x(k), L.robot_u(k)
+        x, u = self.states()[h], self.inputs()[h]
+        p, v, a = x[ix : ix + 3], x[ix + 3 : ix + 6], u[iu : iu + 3]
+        return p + v * s + 0.5 * a * s * s, v + a * s, a.copy()
+
+    def _hover_guess(self, x0: FloatArray) -> FloatArray:
+        L = self.layout
+        w = np.zeros(L.n_w)
+        w[L.states] = x0
+        return w
+
+
+def local_mpc(team: TeamConfig, index: int, options: SolverOptions | None = None) -> Mpc:
+    """Robot ``index``'s local problem (16)."""
+    return Mpc(team, (index,), 1.0, options)
+
+
+def centralized_mpc(team: TeamConfig, options: SolverOptions | None = None) -> Mpc:
+    """The centralized problem (8): cost N ℓ_L + Σ ℓ_i."""
+    return Mpc(team, tuple(range(team.n_robots)), float(team.n_robots), options)
+
+
+__all__ = ["Z_FULL", "Mpc", "centralized_mpc", "local_mpc"]

@@ -1,0 +1,574 @@
+"""Team configuration: defaults, regular platform, TOML round trip, validation, graphs."""
+
+from __future__ import annotations
+
+import copy
+import dataclasses
+import math
+import re
+import tomllib
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from onboard import graph as g
+from onboard.config import (
+    TEAMS_DIR,
+    ConfigError,
+    ConsensusPart,
+    ControllerConfig,
+    GraphConfig,
+    LoadConfig,
+    Obstacle,
+    RobotConfig,
+    TeamConfig,
+    Weights,
+    circumradius,
+    dump_team_toml,
+    load_team,
+    plate_inertia,
+    regular_team,
+    regular_vertices,
+    team_from_dict,
+    team_to_dict,
+    validate_team,
+)
+from onboard.model import cable_circle
+
+# --------------------------------------------------------------------------
+# Defaults (paper §IV)
+# --------------------------------------------------------------------------
+
+
+def test_controller_defaults_are_the_papers() -> None:
+    c = ControllerConfig()
+    w = c.weights
+    assert w.p == w.q == (200.0, 200.0, 200.0)
+    assert w.v == (8.0, 8.0, 8.0)
+    assert w.omega == (0.1, 0.1, 0.1)
+    assert w.u == (1.0, 1.0, 1.0)
+    assert w.alpha == w.omega_alpha == 0.01
+    assert c.consensus == (ConsensusPart("position", 20.0), ConsensusPart("angular_velocity", 10.0))
+    assert c.alpha_min_rad == pytest.approx(math.pi / 4)
+    assert c.alpha_max_rad == pytest.approx(4 * math.pi / 6)
+    assert c.a_max_mps2 == 6.0
+    assert c.rate_hz == 30.0
+    assert c.n_z == 6
+
+
+def test_robot_and_load_defaults_are_the_papers() -> None:
+    robot = RobotConfig(attach_points_m=((0.5, 0.0, 0.0), (0.0, 0.5, 0.0)))
+    assert robot.mass_kg == 1.3
+    assert robot.cable_lengths_m == (1.1, 1.1)
+    assert LoadConfig().mass_kg == 0.338
+
+
+def test_regular_team_defaults_are_the_papers() -> None:
+    team = regular_team(3)
+    assert team.n_robots == 3
+    assert all(r.mass_kg == 1.3 and r.cable_lengths_m == (1.1, 1.1) for r in team.robots)
+    assert team.load.mass_kg == 0.338
+    assert team.controller == ControllerConfig()
+    assert team.graph == GraphConfig("complete")
+
+
+def test_missing_keys_take_the_defaults() -> None:
+    team = team_from_dict({"name": "t", "platform": {"regular": 3}})
+    assert team == regular_team(3, name="t")
+    robots = [{"attach_points_m": r["attach_points_m"]} for r in _base()["robots"]]
+    explicit = team_from_dict({"name": "t", "robots": robots})
+    assert explicit.robots == regular_team(3).robots
+    assert explicit.load == LoadConfig()
+    assert explicit.controller == ControllerConfig()
+
+
+# --------------------------------------------------------------------------
+# Regular platform
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("n", range(3, 13))
+def test_regular_team_is_valid_and_reachable(n: int) -> None:
+    edge, cable = 0.866, 1.1
+    team = regular_team(n, edge_length_m=edge, cable_length_m=cable)
+    validate_team(team)
+    vertices = np.array(regular_vertices(n, edge))
+    assert np.allclose(np.linalg.norm(vertices, axis=1), circumradius(n, edge))
+    assert np.allclose(vertices[:, 2], 0.0)
+    for i, robot in enumerate(team.robots):
+        b1, b2 = (np.array(b) for b in robot.attach_points_m)
+        assert np.allclose(b1, vertices[i]) and np.allclose(b2, vertices[(i + 1) % n])
+        assert np.linalg.norm(b1 - b2) == pytest.approx(edge, abs=1e-9)
+        circle = cable_circle(robot)
+        assert circle.radius > 0
+        assert np.allclose(circle.center, (b1 + b2) / 2)
+        top = circle.point(math.pi / 2)
+        assert np.linalg.norm(top - b1) == pytest.approx(cable, abs=1e-9)
+        assert np.linalg.norm(top - b2) == pytest.approx(cable, abs=1e-9)
+        assert top[2] > 0
+        # Robot i hangs over the midpoint of edge i, at azimuth 2πi/N.
+        azimuth = math.atan2(circle.center[1], circle.center[0])
+        assert math.cos(azimuth - 2 * math.pi * i / n) == pytest.approx(1.0)
+        assert float(circle.e[:2] @ circle.center[:2]) > 0
+
+
+def test_plate_inertia_matches_known_plates() -> None:
+    m, a = 0.338, 0.866
+    assert plate_inertia(m, 3, a)[2] == pytest.approx(m * a**2 / 12, rel=1e-9)
+    assert plate_inertia(m, 4, a)[2] == pytest.approx(m * a**2 / 6, rel=1e-9)
+    r = circumradius(1000, 0.01)
+    assert plate_inertia(m, 1000, 0.01)[2] == pytest.approx(m * r**2 / 2, rel=1e-4)
+    ix, iy, iz = plate_inertia(m, 5, a)
+    assert ix == iy == pytest.approx(iz / 2)
+    assert regular_team(3).load.inertia_kgm2 == plate_inertia(0.338, 3, 0.866)
+
+
+# --------------------------------------------------------------------------
+# Round trips and shipped files
+# --------------------------------------------------------------------------
+
+
+def _custom_team() -> TeamConfig:
+    controller = ControllerConfig(
+        horizon_steps=15,
+        horizon_s=1.5,
+        weights=Weights(p=(1.0, 2.0, 3.0), alpha_terminal=0.5),
+        consensus=(ConsensusPart("velocity", 3.0), ConsensusPart("angular_velocity", 1e-3)),
+        obstacles=(Obstacle((1.0, -2.0, 0.5), 0.5, 1.0), Obstacle((0.0, 0.0, 3.0), 0.1, 0.25)),
+        solve_mode="converged",
+        deadline_policy="drop",
+        admm_iterations=7,
+    )
+    graph = GraphConfig("edges", ((0, 1), (1, 2), (2, 3), (3, 4)))
+    return regular_team(5, name="custom-5_x", controller=controller, graph=graph)
+
+
+@pytest.mark.parametrize(
+    "team",
+    [regular_team(3, name="paper3"), regular_team(8, graph=GraphConfig("line")), _custom_team()],
+)
+def test_round_trip_through_toml(team: TeamConfig) -> None:
+    text = dump_team_toml(team)
+    assert team_from_dict(tomllib.loads(text)) == team
+    assert team_from_dict(team_to_dict(team)) == team
+
+
+def test_round_trip_through_file(tmp_path: Path) -> None:
+    team = _custom_team()
+    path = tmp_path / "custom.toml"
+    path.write_text(dump_team_toml(team))
+    assert load_team(path) == team
+    assert load_team(str(path)) == team
+
+
+def test_dump_escapes_strings() -> None:
+    odd = dataclasses.replace(regular_team(3), name='a"b\\c\nd\té')
+    assert tomllib.loads(dump_team_toml(odd))["name"] == 'a"b\\c\nd\té'
+
+
+def test_shipped_team_files_load() -> None:
+    files = sorted(TEAMS_DIR.glob("*.toml"))
+    assert {f.name for f in files} >= {"paper3.toml", "hex6.toml"}
+    for path in files:
+        validate_team(load_team(path))
+
+
+def test_paper3_file_is_the_regular_triangle() -> None:
+    team = load_team(TEAMS_DIR / "paper3.toml")
+    assert team == regular_team(3, name="paper3", graph=GraphConfig("complete"))
+    assert [(p.name, p.rho) for p in team.controller.consensus] == [
+        ("position", 20.0),
+        ("angular_velocity", 10.0),
+    ]
+    assert "[[robots]]" in (TEAMS_DIR / "paper3.toml").read_text()
+
+
+def test_hex6_file_is_the_regular_hexagon_on_a_ring() -> None:
+    team = load_team(TEAMS_DIR / "hex6.toml")
+    assert team == regular_team(6, name="hex6", graph=GraphConfig("ring"))
+    assert team.neighbours(0) == (1, 5)
+
+
+# --------------------------------------------------------------------------
+# Rejections: every one names the exact key
+# --------------------------------------------------------------------------
+
+_DELETE = object()
+_PATH_TOKEN = re.compile(r"([A-Za-z_]\w*)|\[(\d+)\]")
+
+
+def _base() -> dict[str, Any]:
+    return team_to_dict(regular_team(3, name="t"))
+
+
+def _set(d: Any, path: str, value: Any) -> None:
+    """Set (or delete, with _DELETE) the value at a path like ``robots[2].mass_kg``."""
+    tokens: list[str | int] = [
+        name if name else int(index) for name, index in _PATH_TOKEN.findall(path)
+    ]
+    for token in tokens[:-1]:
+        d = d[token]
+    if value is _DELETE:
+        del d[tokens[-1]]
+    else:
+        d[tokens[-1]] = value
+
+
+def _with(*changes: tuple[str, Any], base: dict[str, Any] | None = None) -> dict[str, Any]:
+    d = copy.deepcopy(_base() if base is None else base)
+    for path, value in changes:
+        _set(d, path, value)
+    return d
+
+
+def _platform(**platform: Any) -> dict[str, Any]:
+    return {"name": "t", "platform": {"regular": 3, **platform}}
+
+
+def _case(case_id: str, document: dict[str, Any], key: str, fragment: str) -> Any:
+    """One rejection: ``document`` must fail with ``key`` and a message containing ``fragment``."""
+    return pytest.param(document, key, fragment, id=case_id)
+
+
+def _at(case_id: str, key: str, value: Any, fragment: str) -> Any:
+    """Set the value at ``key`` in the valid base document; the error must name ``key``."""
+    return _case(case_id, _with((key, value)), key, fragment)
+
+
+def _edges(*edges: list[int]) -> dict[str, Any]:
+    return _with(("graph.kind", "edges"), ("graph.edges", list(edges)))
+
+
+def _obstacle(radius_m: float, safe_distance_m: float, **extra: Any) -> dict[str, Any]:
+    return {
+        "center_m": [0, 0, 0],
+        "radius_m": radius_m,
+        "safe_distance_m": safe_distance_m,
+        **extra,
+    }
+
+
+def _consensus(*parts: str) -> list[dict[str, Any]]:
+    return [{"name": p, "rho": 1.0} for p in parts]
+
+
+REJECTIONS = [
+    # Unknown keys, with a suggestion of the closest known key.
+    _at("unknown-top", "nmae", "x", "did you mean 'name'"),
+    _at("unknown-robot", "robots[1].mass", 1.0, "did you mean 'mass_kg'"),
+    _at("unknown-weight", "controller.weights.omgea", 1.0, "did you mean 'omega'"),
+    _at("unknown-graph", "graph.edge", [], "did you mean 'edges'"),
+    _at("unknown-controller", "controller.horizon", 1.0, "did you mean 'horizon_s'"),
+    _case("unknown-top-platform", _with(("platfrom", {})), "platfrom", "'platform'"),
+    _case(
+        "unknown-platform",
+        _platform(edge_length=1.0),
+        "platform.edge_length",
+        "did you mean 'edge_length_m'",
+    ),
+    _case(
+        "unknown-obstacle",
+        _with(("controller.obstacles", [_obstacle(0.1, 1.0, r=1)])),
+        "controller.obstacles[0].r",
+        "unknown key 'r'",
+    ),
+    # Wrong types (bool is not a number) and non-finite numbers.
+    _at("bool-mass", "robots[0].mass_kg", True, "expected a number"),
+    _at("str-mass", "load.mass_kg", "0.3", "expected a number"),
+    _case(
+        "bool-in-vector",
+        _with(("load.inertia_kgm2", [0.1, True, 0.1])),
+        "load.inertia_kgm2[1]",
+        "expected a number",
+    ),
+    _at("short-vector", "load.inertia_kgm2", [0.1, 0.1], "expected 3 entries, got 2"),
+    _at("scalar-for-vector", "controller.weights.p", 1.0, "expected an array"),
+    _at("table-expected", "controller", 3, "expected a table"),
+    _at("robots-not-array", "robots", {"a": 1}, "expected an array"),
+    _at("float-horizon-steps", "controller.horizon_steps", 20.0, "expected an integer"),
+    _at("nan", "load.mass_kg", math.nan, "must be finite"),
+    _at("inf", "controller.horizon_s", math.inf, "must be finite"),
+    _at("inf-in-vector", "robots[2].attach_points_m[1][0]", -math.inf, "must be finite"),
+    _at("name-not-str", "name", 3, "expected a string"),
+    # Missing required keys.
+    _at("missing-name", "name", _DELETE, "missing required key"),
+    _case("missing-robots", {"name": "t"}, "robots", "missing required key"),
+    _at("missing-attach", "robots[1].attach_points_m", _DELETE, "missing required key"),
+    _at("missing-rho", "controller.consensus[1].rho", _DELETE, "missing required key"),
+    # Team size and the [platform] shorthand.
+    _case("two-robots", _with(("robots", _base()["robots"][:2])), "robots", "at least 3"),
+    _case("regular-2", _platform(regular=2), "platform.regular", "must be >= 3"),
+    _case("regular-float", _platform(regular=3.0), "platform.regular", "expected an integer"),
+    _case("platform-and-robots", {**_base(), "platform": {"regular": 3}}, "platform", "not both"),
+    _case("platform-edge", _platform(edge_length_m=0), "platform.edge_length_m", "must be > 0"),
+    _case(
+        "platform-short-cables",
+        _platform(cable_length_m=0.4),
+        "platform.cable_length_m",
+        "edge_length_m / 2",
+    ),
+    _case("platform-load-mass", {**_platform(), "load": {"mass_kg": -1}}, "load.mass_kg", "> 0"),
+    # Non-positive lengths, masses, inertia, rates, horizon, rho.
+    _at("negative-cable", "robots[2].cable_lengths_m", [1.1, -1.0], "must be > 0, got -1.0"),
+    _at("zero-robot-mass", "robots[0].mass_kg", 0, "must be > 0"),
+    _at("zero-load-mass", "load.mass_kg", 0.0, "must be > 0"),
+    _at("zero-inertia", "load.inertia_kgm2", [0.01, 0.0, 0.02], "must be > 0"),
+    _at("negative-weight", "controller.weights.v", [8, -1, 8], "must be >= 0"),
+    _at("zero-rate", "controller.rate_hz", 0, "must be > 0"),
+    _at("negative-horizon", "controller.horizon_s", -1.0, "must be > 0"),
+    _at("horizon-steps-1", "controller.horizon_steps", 1, "must be >= 2"),
+    _at("zero-rho", "controller.consensus[0].rho", 0, "must be > 0"),
+    _at("zero-tol", "controller.converged_tol", 0.0, "must be > 0"),
+    _at("admm-zero", "controller.admm_iterations", 0, "must be >= 1"),
+    _at("a-max-zero", "controller.a_max_mps2", 0.0, "must be > 0"),
+    _at("v-max-negative", "controller.v_max_mps", -3, "must be > 0"),
+    # Unreachable attachment geometry (onboard.model.cable_circle).
+    _at("short-cables", "robots[1].cable_lengths_m", [0.2, 0.2], "cannot both be taut"),
+    _at("unequal-cables", "robots[0].cable_lengths_m", [0.1, 1.1], "cannot both be taut"),
+    _at("coincident", "robots[1].attach_points_m", [[0.5, 0, 0], [0.5, 0, 0]], "coincide"),
+    _at("vertical", "robots[1].attach_points_m", [[0.5, 0, 0], [0.5, 0, 0.3]], "vertically"),
+    _at("centre-on-axis", "robots[0].attach_points_m", [[0.3, 0, 0], [-0.3, 0, 0]], "z axis"),
+    # Cable-angle bounds (5) and the nominal angle of (9).
+    _at("alpha-order", "controller.alpha_min_rad", 2.5, "must be < alpha_max_rad"),
+    _at("alpha-min-zero", "controller.alpha_min_rad", 0.0, "must be in (0, π)"),
+    _at("alpha-max-pi", "controller.alpha_max_rad", math.pi, "must be in (0, π)"),
+    _at("alpha-nominal-below", "controller.alpha_nominal_rad", 0.5, "[alpha_min_rad, alpha_max"),
+    _at("alpha-nominal-above", "controller.alpha_nominal_rad", 2.5, "[alpha_min_rad, alpha_max"),
+    # Obstacles.
+    _case(
+        "obstacle-inside",
+        _with(("controller.obstacles", [_obstacle(0.5, 1.0), _obstacle(0.5, 0.5)])),
+        "controller.obstacles[1].safe_distance_m",
+        "must be > radius_m",
+    ),
+    _case(
+        "obstacle-radius",
+        _with(("controller.obstacles", [_obstacle(0.0, 1.0)])),
+        "controller.obstacles[0].radius_m",
+        "must be > 0",
+    ),
+    # Consensus parts.
+    _at("empty-consensus", "controller.consensus", [], "at least one"),
+    _at("duplicate-consensus", "controller.consensus[1].name", "position", "duplicate"),
+    _at("unknown-consensus", "controller.consensus[0].name", "attitude", "unknown value"),
+    _at(
+        "consensus-no-omega",
+        "controller.consensus",
+        _consensus("position", "velocity"),
+        "cannot pin the load trajectory",
+    ),
+    _at(
+        "consensus-only-omega",
+        "controller.consensus",
+        _consensus("angular_velocity"),
+        "'position' or 'velocity'",
+    ),
+    # Graph.
+    _at("graph-kind", "graph.kind", "rings", "did you mean 'ring'"),
+    _at("edges-without-kind", "graph.edges", [[0, 1]], "only used with kind = 'edges'"),
+    _case("edge-self-loop", _edges([0, 1], [2, 2], [1, 2]), "graph.edges[1]", "self-loop"),
+    _case("edge-out-of-range", _edges([0, 1], [1, 3]), "graph.edges[1]", "outside 0..2"),
+    _case("edge-negative", _edges([0, 1], [-1, 2]), "graph.edges[1]", "outside 0..2"),
+    _case("edge-duplicate", _edges([0, 1], [1, 0], [1, 2]), "graph.edges[1]", "duplicate"),
+    _case("edge-not-pair", _edges([0, 1, 2]), "graph.edges[0]", "expected 2 entries"),
+    _case("edge-float", _edges([0, 1.0]), "graph.edges[0][1]", "expected an integer"),  # type: ignore[list-item]
+    _case("disconnected", _edges([0, 1]), "graph.edges", "robots [2] cannot reach robot 0"),
+    _case("no-edges", _edges(), "graph.edges", "disconnected"),
+    # Timing, names, enumerations.
+    _at("slow-rate", "controller.rate_hz", 0.5, "longer than the horizon"),
+    _at("empty-name", "name", "", "Zenoh key segment"),
+    _at("slash-name", "name", "team/1", "Zenoh key segment"),
+    _at("space-name", "name", "team 1", "Zenoh key segment"),
+    _at("wildcard-name", "name", "team*", "Zenoh key segment"),
+    _at("deadline-policy", "controller.deadline_policy", "later", "unknown value 'later'"),
+    _at("solve-mode", "controller.solve_mode", "exact", "unknown value 'exact'"),
+    _at("solve-mode-type", "controller.solve_mode", 1, "expected one of"),
+]
+
+
+@pytest.mark.parametrize(("document", "key", "fragment"), REJECTIONS)
+def test_rejection_names_the_key(document: dict[str, Any], key: str, fragment: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        team_from_dict(document, source="case.toml")
+    assert info.value.key == key
+    assert str(info.value).startswith(f"{key}: ")
+    assert fragment in info.value.message
+    assert str(info.value).endswith("(in case.toml)")
+
+
+def test_base_document_is_valid() -> None:
+    """The rejections above are only meaningful if the unmodified document passes."""
+    assert team_from_dict(_base()) == regular_team(3, name="t")
+    assert team_from_dict(_platform()) == regular_team(3, name="t")
+
+
+def test_platform_shorthand_uses_the_load_table() -> None:
+    doc = {**_platform(regular=4, edge_length_m=1.0), "load": {"mass_kg": 0.5}}
+    assert team_from_dict(doc).load.inertia_kgm2 == plate_inertia(0.5, 4, 1.0)
+    doc["load"] = {"inertia_kgm2": [1.0, 2.0, 3.0], "initial_position_m": [0, 0, 0.675]}
+    load = team_from_dict(doc).load
+    assert load == LoadConfig(inertia_kgm2=(1.0, 2.0, 3.0), initial_position_m=(0.0, 0.0, 0.675))
+
+
+def test_ints_are_accepted_for_floats() -> None:
+    team = team_from_dict(_with(("robots[0].mass_kg", 2), ("controller.rate_hz", 50)))
+    assert team.robots[0].mass_kg == 2.0 and isinstance(team.robots[0].mass_kg, float)
+    assert isinstance(team.controller.rate_hz, float)
+
+
+def test_load_team_reports_file_and_toml_errors(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    bad.write_text(dump_team_toml(regular_team(3)).replace("rate_hz = 30.0", "rate_hz = -30.0"))
+    with pytest.raises(ConfigError, match=r"^controller\.rate_hz: must be > 0") as info:
+        load_team(bad)
+    assert str(bad) in str(info.value)
+    broken = tmp_path / "broken.toml"
+    broken.write_text("name = \n")
+    with pytest.raises(ConfigError) as info:
+        load_team(broken)
+    assert info.value.key == "<root>" and "TOML" in info.value.message
+
+
+def test_non_mapping_document_is_rejected() -> None:
+    with pytest.raises(ConfigError) as info:
+        team_from_dict([1, 2, 3])  # type: ignore[arg-type]
+    assert info.value.key == "<root>"
+
+
+# validate_team on dataclasses built in code
+
+
+def _replace_controller(**changes: Any) -> TeamConfig:
+    team = regular_team(3)
+    return dataclasses.replace(team, controller=dataclasses.replace(team.controller, **changes))
+
+
+@pytest.mark.parametrize(
+    ("team", "key"),
+    [
+        (_replace_controller(horizon_steps=1), "controller.horizon_steps"),
+        (_replace_controller(consensus=(ConsensusPart("velocity", 1.0),)), "controller.consensus"),
+        (_replace_controller(alpha_max_rad=0.5), "controller.alpha_min_rad"),
+        (_replace_controller(solve_mode="fast"), "controller.solve_mode"),
+        (dataclasses.replace(regular_team(3), name="a.b"), "name"),
+        (dataclasses.replace(regular_team(3), robots=regular_team(3).robots[:2]), "robots"),
+        (
+            dataclasses.replace(regular_team(3), load=LoadConfig(mass_kg=True)),
+            "load.mass_kg",
+        ),
+        (
+            dataclasses.replace(regular_team(3), graph=GraphConfig("edges", ((0, 1), (0, 1)))),
+            "graph.edges[1]",
+        ),
+        (
+            dataclasses.replace(
+                regular_team(3),
+                robots=(*regular_team(3).robots[:2], RobotConfig(((0.5, 0, 0), (0.5, 0, 0)))),
+            ),
+            "robots[2].attach_points_m",
+        ),
+    ],
+)
+def test_validate_team_rejects_code_built_teams(team: TeamConfig, key: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        validate_team(team)
+    assert info.value.key == key
+    assert str(info.value).startswith(f"{key}: ")
+
+
+def test_regular_team_rejects_bad_arguments() -> None:
+    with pytest.raises(ConfigError) as info:
+        regular_team(2)
+    assert info.value.key == "platform.regular"
+    with pytest.raises(ConfigError) as info:
+        regular_team(4, robot_mass_kg=-1.0)
+    assert info.value.key == "platform.robot_mass_kg"
+    with pytest.raises(ConfigError) as info:
+        regular_team(4, name="bad name")
+    assert info.value.key == "name"
+    with pytest.raises(ConfigError) as info:
+        regular_team(3, graph=GraphConfig("edges", ((0, 1),)))
+    assert info.value.key == "graph.edges"
+
+
+# --------------------------------------------------------------------------
+# Graphs
+# --------------------------------------------------------------------------
+
+
+def test_complete_graph() -> None:
+    edges = g.graph_edges(GraphConfig("complete"), 4)
+    assert edges == ((0, 1), (0, 2), (0, 3), (1, 2), (1, 3), (2, 3))
+    assert g.neighbours(edges, 4) == ((1, 2, 3), (0, 2, 3), (0, 1, 3), (0, 1, 2))
+    assert len(g.graph_edges(GraphConfig("complete"), 9)) == 36
+
+
+def test_ring_graph() -> None:
+    edges = g.graph_edges(GraphConfig("ring"), 5)
+    assert edges == ((0, 1), (0, 4), (1, 2), (2, 3), (3, 4))
+    assert g.neighbours(edges, 5)[0] == (1, 4)
+    assert g.graph_edges(GraphConfig("ring"), 3) == ((0, 1), (0, 2), (1, 2))
+    with pytest.raises(ValueError, match="at least 3"):
+        g.graph_edges(GraphConfig("ring"), 2)
+
+
+def test_line_graph() -> None:
+    edges = g.graph_edges(GraphConfig("line"), 4)
+    assert edges == ((0, 1), (1, 2), (2, 3))
+    assert g.neighbours(edges, 4) == ((1,), (0, 2), (1, 3), (2,))
+
+
+def test_explicit_edges_are_normalised() -> None:
+    graph = GraphConfig("edges", ((3, 1), (0, 1), (2, 0), (1, 3)))
+    assert g.graph_edges(graph, 4) == ((0, 1), (0, 2), (1, 3))
+    with pytest.raises(ValueError, match="self-loop"):
+        g.graph_edges(GraphConfig("edges", ((1, 1),)), 3)
+    with pytest.raises(ValueError, match="outside"):
+        g.graph_edges(GraphConfig("edges", ((0, 3),)), 3)
+
+
+def test_neighbours_are_sorted_whatever_the_edge_order() -> None:
+    edges = ((0, 17), (0, 9), (0, 1), (0, 33))
+    assert g.neighbours(edges, 34)[0] == (1, 9, 17, 33)
+    assert g.neighbours(edges, 34)[9] == (0,)
+    assert g.neighbours(edges, 34)[2] == ()
+
+
+@pytest.mark.parametrize(
+    ("edges", "n", "connected"),
+    [
+        ((), 1, True),
+        ((), 2, False),
+        (((0, 1), (1, 2)), 3, True),
+        (((0, 1), (2, 3)), 4, False),
+        (((0, 1), (2, 3), (1, 2)), 4, True),
+        (((0, 1), (1, 2), (0, 2)), 4, False),
+    ],
+)
+def test_is_connected(edges: tuple[tuple[int, int], ...], n: int, connected: bool) -> None:
+    assert g.is_connected(edges, n) is connected
+
+
+@pytest.mark.parametrize("kind", ["complete", "ring", "line"])
+@pytest.mark.parametrize("n", [3, 4, 7, 12])
+def test_builtin_graphs_are_connected(kind: str, n: int) -> None:
+    edges = g.graph_edges(GraphConfig(kind), n)  # type: ignore[arg-type]
+    assert g.is_connected(edges, n)
+    assert all(i < j for i, j in edges) and list(edges) == sorted(set(edges))
+
+
+def test_team_edges_and_neighbours() -> None:
+    team = regular_team(6, graph=GraphConfig("ring"))
+    assert team.edges() == g.graph_edges(GraphConfig("ring"), 6)
+    assert [team.neighbours(i) for i in range(6)] == [
+        (1, 5),
+        (0, 2),
+        (1, 3),
+        (2, 4),
+        (3, 5),
+        (0, 4),
+    ]
+    with pytest.raises(IndexError):
+        team.neighbours(6)
