@@ -1,0 +1,83 @@
+"""Kinematic closed loop (lockstep, in process) and the benchmark commands."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard.reference import TrajectorySpec, make_trajectory
+from sitl import cli
+from sitl.closed_loop import (
+    CentralizedTeam,
+    DistributedTeam,
+    initial_plant_state,
+    metrics,
+    run_closed_loop,
+)
+from sitl.kinematic import KinematicPlant
+from tests.helpers import team
+
+
+@pytest.mark.parametrize("kind", ["distributed", "centralized"])
+def test_kinematic_circle_is_tracked(kind: str) -> None:
+    t = team(3)
+    traj = make_trajectory(TrajectorySpec("circle", {}))
+    plant = KinematicPlant(t, *initial_plant_state(t, traj))
+    ctl = DistributedTeam(t) if kind == "distributed" else CentralizedTeam(t)
+    log = run_closed_loop(t, traj, plant, ctl, 4.0)
+    m = metrics(t, log)
+    assert m["solver_failures"] == 0
+    assert m["alpha_violations"] == 0
+    assert m["rms_pos_m"] < 0.02
+    assert m["rms_ori_deg"] < 2.0
+    if kind == "distributed":
+        assert 0 < m["consensus_residual_m"] < 0.01
+    # the load really went round: it moved along the circle, not just hovered
+    assert np.linalg.norm(log.p_load[-1] - log.p_load[0]) > 1.0
+
+
+def test_kinematic_plant_keeps_the_load_consistent_with_4() -> None:
+    from onboard import model
+
+    t = team(3)
+    traj = make_trajectory(TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}))
+    plant = KinematicPlant(t, *initial_plant_state(t, traj))
+    from sitl.vehicle import Setpoint
+
+    for i, a in enumerate([[0.5, 0, 0], [0.5, 0, 0], [0.5, 0, 0]]):
+        plant.command(i, Setpoint(acceleration_mps2=np.array(a, dtype=float)))
+    plant.step(0.4)
+    p_l, q_l = plant.load_pose()
+    np.testing.assert_allclose(p_l, [0.5 * 0.5 * 0.16, 0, 1.0], atol=1e-9)  # rigid translation
+    p_r, _ = plant.robot_states()
+    alpha = model.cable_angles(plant.circles, p_l, q_l, p_r)
+    np.testing.assert_allclose(
+        model.robot_positions(plant.circles, p_l, q_l, alpha), p_r, atol=1e-9
+    )
+
+
+def test_bench_closed_loop_writes_the_documented_keys(tmp_path: Path) -> None:
+    out = tmp_path / "cl.json"
+    argv = ["bench", "closed-loop", "--plant", "kinematic", "--scenario", "circle"]
+    argv += ["--duration", "2.5", "--no-compile", "--json", str(out)]
+    assert cli.main(argv) == 0
+    data = json.loads(out.read_text())
+    for key in ("rms_pos_m", "max_pos_m", "rms_ori_deg", "max_ori_deg", "alpha_violations"):
+        assert key in data
+    assert data["consensus_residual_m"] > 0 and data["step_ms"] > 0
+
+
+def test_bench_solver_writes_the_documented_keys(tmp_path: Path) -> None:
+    out = tmp_path / "s.json"
+    argv = ["bench", "solver", "--agents", "3,4", "--graphs", "ring", "--ticks", "4"]
+    argv += ["--no-compile", "--json", str(out)]
+    assert cli.main(argv) == 0
+    data = json.loads(out.read_text())
+    assert set(data["distributed_step_ms"]) == {"3", "4"}
+    assert set(data["centralized_step_ms"]) == {"3", "4"}
+    assert {"median", "p90"} <= set(data["ipopt_agent_ms"])
+    assert data["horizon"] == 20
+    assert 0 <= data["rti_u0_error"] < 0.05
