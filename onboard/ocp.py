@@ -167,9 +167,10 @@ class OcpFunctions:
     p: ca.SX
     cost: ca.SX
     constraints: ca.SX
-    #: Lower/upper bounds of ``constraints`` except the a_max / v_max entries,
-    #: which :class:`~onboard.solver.OcpSolver` fills from the configuration.
+    #: 1 for the equality rows of ``constraints`` (dynamics gaps and (4)).
     eq_mask: FloatArray
+    #: Rows of ||a_i||², ||v_i||² and ||p_i − c_o||² − d_safe²; their bounds
+    #: come from the configuration (:class:`~onboard.solver.OcpSolver`).
     acc_rows: IntArray
     vel_rows: IntArray
     obstacle_rows: IntArray

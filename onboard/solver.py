@@ -113,7 +113,7 @@ class OcpSolver:
                 "N": L.horizon,
                 "nx": [L.nx] * (L.horizon + 1),
                 "nu": [L.nu] * L.horizon + [0],
-                "ng": self._stage_ng(),
+                "ng": L.stage_constraint_counts(),
                 # HPIPM boxes every variable; "infinite" bounds become ±inf_bound.
                 # With the plugin's default 1e8 the IPM stalls at iter_max on this
                 # OCP; 1e4 (far outside any physical value here) converges in ~5.
@@ -131,9 +131,6 @@ class OcpSolver:
             {"h": self._h_sparsity, "a": self._a_sparsity},
             opts,
         )
-
-    def _stage_ng(self) -> list[int]:
-        return self.layout.stage_constraint_counts()
 
     def rti_step(self, w: FloatArray, p: FloatArray) -> tuple[FloatArray, StepInfo]:
         """One SQP step from ``w`` (node 0 is reset to the parameter x0 first)."""
