@@ -27,6 +27,7 @@ TOML layout (every missing key takes the dataclass default)::
     [[controller.consensus]]        # name, rho
     [[controller.obstacles]]        # center_m, radius_m, safe_distance_m
     [graph]                         # kind, edges
+    [safety]                        # SafetyConfig: fault thresholds (DESIGN §7, §8)
 
 Instead of ``[[robots]]`` a ``[platform]`` table (``regular = N``,
 ``edge_length_m``, ``cable_length_m``, ``robot_mass_kg``) expands through
@@ -188,6 +189,34 @@ class GraphConfig:
 
 
 @dataclass(frozen=True)
+class SafetyConfig:
+    """Fault thresholds and mission timing of the onboard service (DESIGN §7, §8).
+
+    Read by :mod:`onboard.supervisor` (fault detection) and :mod:`onboard.mission`
+    (take-off and ``start`` checks). Every value is > 0.
+    """
+
+    #: A neighbour silent for longer than this is lost → HOLD (DESIGN §8) [s].
+    peer_lost_s: float = 0.5
+    #: A load pose older than this is stale → HOLD (DESIGN §8) [s].
+    mocap_timeout_s: float = 0.25
+    #: A failing solver may reuse the shifted previous plan this long, then HOLD [s].
+    plan_reuse_s: float = 0.3
+    #: Per ADMM iteration, how long to wait for neighbours' messages (DESIGN §6) [s].
+    iteration_deadline_s: float = 0.006
+    #: TAKEOFF lifts the load this high above its resting position (DESIGN §7) [m].
+    takeoff_height_m: float = 1.0
+    #: The lifted load is settled once its speed stays below this [m/s] ...
+    load_settled_speed_mps: float = 0.05
+    #: ... for this long (DESIGN §7: the team is ready when the load is settled) [s].
+    load_settled_s: float = 1.0
+    #: Status alerts when α_i comes within this of a bound of (5) [rad].
+    alpha_margin_rad: float = 0.05
+    #: A ``start`` whose start time is further in the future than this is refused [s].
+    max_start_delay_s: float = 30.0
+
+
+@dataclass(frozen=True)
 class TeamConfig:
     """A whole team: what every agent, the simulator and the ground station read."""
 
@@ -196,6 +225,7 @@ class TeamConfig:
     load: LoadConfig = field(default_factory=LoadConfig)
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
+    safety: SafetyConfig = field(default_factory=SafetyConfig)
 
     @property
     def n_robots(self) -> int:
@@ -575,6 +605,7 @@ _RANGES: dict[type, dict[str, _Range]] = {
         "converged_tol": _POSITIVE,
         "converged_max_iter": _at_least(1),
     },
+    SafetyConfig: {f.name: _POSITIVE for f in dataclasses.fields(SafetyConfig)},
     _Platform: {
         "regular": _at_least(3),
         "edge_length_m": _POSITIVE,
@@ -589,7 +620,8 @@ def validate_team(team: TeamConfig) -> None:
 
     Checks, in order: types and finiteness of every field, per-field ranges,
     the team name, N ≥ 3 and reachable cable geometry, controller consistency
-    (α bounds, rates, consensus parts, obstacles), and the graph.
+    (α bounds, rates, consensus parts, obstacles), the graph, and the safety
+    timings against the controller's.
     """
     checked: TeamConfig = _coerce(TeamConfig, team, "")
     _check_ranges(checked, "")
@@ -597,6 +629,7 @@ def validate_team(team: TeamConfig) -> None:
     _check_robots(checked.robots)
     _check_controller(checked.controller)
     _check_graph(checked.graph, checked.n_robots)
+    _check_safety(checked.safety, checked.controller)
 
 
 def _check_ranges(obj: Any, path: str) -> None:
@@ -748,6 +781,36 @@ def _check_edge_list(edges: tuple[tuple[int, int], ...], n: int) -> None:
         if pair in seen:
             raise ConfigError(key, f"duplicate edge {pair}")
         seen.add(pair)
+
+
+def _check_safety(s: SafetyConfig, c: ControllerConfig) -> None:
+    """Safety timings (DESIGN §8) must fit the controller's tick, horizon and α bounds."""
+    period = 1.0 / c.rate_hz
+    if not s.iteration_deadline_s < period:
+        raise ConfigError(
+            "safety.iteration_deadline_s",
+            f"must be < the control period 1/rate_hz = {period:g} s, "
+            f"got {s.iteration_deadline_s!r}",
+        )
+    if not s.peer_lost_s > period:
+        raise ConfigError(
+            "safety.peer_lost_s",
+            f"must be > the control period 1/rate_hz = {period:g} s (a neighbour is heard at "
+            f"most once per tick), got {s.peer_lost_s!r}",
+        )
+    if not s.plan_reuse_s < c.horizon_s:
+        raise ConfigError(
+            "safety.plan_reuse_s",
+            f"must be < horizon_s = {c.horizon_s!r} (the shifted plan runs out), "
+            f"got {s.plan_reuse_s!r}",
+        )
+    half_band = (c.alpha_max_rad - c.alpha_min_rad) / 2.0
+    if not s.alpha_margin_rad < half_band:
+        raise ConfigError(
+            "safety.alpha_margin_rad",
+            f"must be < (alpha_max_rad - alpha_min_rad) / 2 = {half_band!r} (else α is always "
+            f"near a bound), got {s.alpha_margin_rad!r}",
+        )
 
 
 # --------------------------------------------------------------------------

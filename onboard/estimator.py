@@ -312,34 +312,13 @@ class LoadEstimator:
         Y = np.empty((n, 6))
         for k, x in enumerate(self._samples):
             Y[k, 0:3] = x.p
-            Y[k, 3:6] = log_map(quat.multiply(q_ref_c, x.q))
+            Y[k, 3:6] = quat.log_map(quat.multiply(q_ref_c, x.q))
         coef: FloatArray = np.asarray(np.linalg.lstsq(A, Y, rcond=None)[0], dtype=float)
         p0, v = coef[0, 0:3], coef[1, 0:3] / self.window_s
         phi0, w = coef[0, 3:6], coef[1, 3:6] / self.window_s
         q = quat.normalize(quat.multiply(newest.q, quat.exp_map(phi0)))
         omega = w - 0.5 * np.cross(phi0, w)
         return _Fit(t=newest.t, p=p0, q=q, v=v, omega_body=omega, n=n)
-
-
-def log_map(q: ArrayLike) -> FloatArray:
-    """Rotation vector φ with exp_map(φ) = ±q (inverse of :func:`onboard.quaternion.exp_map`).
-
-    The shortest rotation (|φ| ≤ π) is returned, so q and −q give the same φ;
-    smooth at the identity (series of θ / sin(θ/2)).
-    """
-    q = np.asarray(q, dtype=float)
-    if q[0] < 0.0:
-        q = -q
-    w = float(q[0])
-    vec = q[1:]
-    s2 = float(vec @ vec)
-    if s2 < 1e-12:
-        # 2 atan2(s, w) / s = (2 / w) (1 − s² / (3 w²) + O(s⁴)), w ≈ 1 here.
-        k = 2.0 / w * (1.0 - s2 / (3.0 * w * w))
-    else:
-        s = math.sqrt(s2)
-        k = 2.0 * math.atan2(s, w) / s
-    return k * vec
 
 
 def cable_state(

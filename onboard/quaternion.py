@@ -6,6 +6,8 @@ Numeric (NumPy) versions. The symbolic twins used inside the OCP live in
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
@@ -116,6 +118,27 @@ def exp_map(rotation_vector: ArrayLike) -> FloatArray:
         c = float(np.cos(th))
         sinc = float(np.sin(th) / th)
     return np.array([c, *(sinc * half)])
+
+
+def log_map(q: ArrayLike) -> FloatArray:
+    """Rotation vector φ with exp_map(φ) = ±q (inverse of :func:`exp_map`).
+
+    The shortest rotation (|φ| ≤ π) is returned, so q and −q give the same φ;
+    smooth at the identity (series of θ / sin(θ/2)).
+    """
+    q = np.asarray(q, dtype=float)
+    if q[0] < 0.0:
+        q = -q
+    w = float(q[0])
+    vec = q[1:]
+    s2 = float(vec @ vec)
+    if s2 < 1e-12:
+        # 2 atan2(s, w) / s = (2 / w) (1 − s² / (3 w²) + O(s⁴)), w ≈ 1 here.
+        k = 2.0 / w * (1.0 - s2 / (3.0 * w * w))
+    else:
+        s = math.sqrt(s2)
+        k = 2.0 * math.atan2(s, w) / s
+    return k * vec
 
 
 def angle_between(a: ArrayLike, b: ArrayLike) -> float:

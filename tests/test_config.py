@@ -23,6 +23,7 @@ from onboard.config import (
     LoadConfig,
     Obstacle,
     RobotConfig,
+    SafetyConfig,
     TeamConfig,
     Weights,
     circumradius,
@@ -385,6 +386,21 @@ REJECTIONS = [
     _at("deadline-policy", "controller.deadline_policy", "later", "unknown value 'later'"),
     _at("solve-mode", "controller.solve_mode", "exact", "unknown value 'exact'"),
     _at("solve-mode-type", "controller.solve_mode", 1, "expected one of"),
+    # Safety thresholds (DESIGN §8): every one > 0, and consistent with the controller.
+    *(
+        _at(f"safety-zero-{f.name}", f"safety.{f.name}", 0.0, "must be > 0, got 0.0")
+        for f in dataclasses.fields(SafetyConfig)
+    ),
+    _at("safety-negative", "safety.mocap_timeout_s", -0.25, "must be > 0, got -0.25"),
+    _at("safety-nan", "safety.plan_reuse_s", math.nan, "must be finite"),
+    _at("safety-bool", "safety.peer_lost_s", True, "expected a number"),
+    _at("safety-str", "safety.max_start_delay_s", "30", "expected a number"),
+    _at("safety-unknown", "safety.peer_lost", 0.5, "did you mean 'peer_lost_s'"),
+    _at("safety-not-table", "safety", 0.5, "expected a table"),
+    _at("safety-deadline-tick", "safety.iteration_deadline_s", 0.04, "control period"),
+    _at("safety-peer-lost-tick", "safety.peer_lost_s", 0.02, "control period"),
+    _at("safety-reuse-horizon", "safety.plan_reuse_s", 1.0, "must be < horizon_s"),
+    _at("safety-alpha-margin", "safety.alpha_margin_rad", 0.7, "always near a bound"),
 ]
 
 
@@ -437,6 +453,65 @@ def test_non_mapping_document_is_rejected() -> None:
     assert info.value.key == "<root>"
 
 
+# --------------------------------------------------------------------------
+# Safety section (DESIGN §8)
+# --------------------------------------------------------------------------
+
+
+def test_safety_defaults() -> None:
+    s = SafetyConfig()
+    assert (s.peer_lost_s, s.mocap_timeout_s, s.plan_reuse_s) == (0.5, 0.25, 0.3)
+    assert s.iteration_deadline_s == 0.006
+    assert (s.takeoff_height_m, s.load_settled_speed_mps, s.load_settled_s) == (1.0, 0.05, 1.0)
+    assert (s.alpha_margin_rad, s.max_start_delay_s) == (0.05, 30.0)
+    assert regular_team(3).safety == s
+    assert team_from_dict({"name": "t", "platform": {"regular": 3}}).safety == s
+    doc = _base()
+    del doc["safety"]
+    assert team_from_dict(doc).safety == s
+
+
+def test_safety_partial_table_takes_the_other_defaults() -> None:
+    team = team_from_dict(_with(("safety", {"peer_lost_s": 1, "takeoff_height_m": 0.5})))
+    assert team.safety == SafetyConfig(peer_lost_s=1.0, takeoff_height_m=0.5)
+    assert isinstance(team.safety.peer_lost_s, float)
+
+
+def test_safety_round_trip(tmp_path: Path) -> None:
+    safety = SafetyConfig(
+        peer_lost_s=0.75,
+        mocap_timeout_s=0.1,
+        plan_reuse_s=0.2,
+        iteration_deadline_s=0.004,
+        takeoff_height_m=1.25,
+        load_settled_speed_mps=0.02,
+        load_settled_s=2.5,
+        alpha_margin_rad=0.1,
+        max_start_delay_s=5.0,
+    )
+    team = dataclasses.replace(regular_team(4, name="s4"), safety=safety)
+    text = dump_team_toml(team)
+    assert "[safety]" in text and "iteration_deadline_s = 0.004" in text
+    assert team_from_dict(tomllib.loads(text)) == team
+    assert team_to_dict(team)["safety"]["max_start_delay_s"] == 5.0
+    path = tmp_path / "s4.toml"
+    path.write_text(text)
+    assert load_team(path).safety == safety
+
+
+def test_paper3_file_lists_the_safety_defaults() -> None:
+    raw = tomllib.loads((TEAMS_DIR / "paper3.toml").read_text())
+    assert raw["safety"] == dataclasses.asdict(SafetyConfig())
+
+
+def test_load_team_names_the_bad_safety_key(tmp_path: Path) -> None:
+    bad = tmp_path / "bad.toml"
+    text = dump_team_toml(regular_team(3)).replace("peer_lost_s = 0.5", "peer_lost_s = -1.0")
+    bad.write_text(text)
+    with pytest.raises(ConfigError, match=r"^safety\.peer_lost_s: must be > 0, got -1\.0"):
+        load_team(bad)
+
+
 # validate_team on dataclasses built in code
 
 
@@ -457,6 +532,14 @@ def _replace_controller(**changes: Any) -> TeamConfig:
         (
             dataclasses.replace(regular_team(3), load=LoadConfig(mass_kg=True)),
             "load.mass_kg",
+        ),
+        (
+            dataclasses.replace(regular_team(3), safety=SafetyConfig(mocap_timeout_s=0.0)),
+            "safety.mocap_timeout_s",
+        ),
+        (
+            dataclasses.replace(regular_team(3), safety=SafetyConfig(plan_reuse_s=2.0)),
+            "safety.plan_reuse_s",
         ),
         (
             dataclasses.replace(regular_team(3), graph=GraphConfig("edges", ((0, 1), (0, 1)))),

@@ -10,8 +10,9 @@ import pytest
 from onboard import model
 from onboard import quaternion as quat
 from onboard.config import regular_team
-from onboard.estimator import COUNTER_KEYS, LoadEstimate, LoadEstimator, cable_state, log_map
+from onboard.estimator import COUNTER_KEYS, LoadEstimate, LoadEstimator, cable_state
 from onboard.mpc import LoadMeasurement, RobotMeasurement
+from onboard.quaternion import log_map
 
 #: UNIX epoch times, as on the wire: the fit must not lose precision on them.
 T0 = 1.7e9
