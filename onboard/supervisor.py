@@ -1,0 +1,354 @@
+"""Fault detector of the onboard service (DESIGN §8), sans IO.
+
+The :class:`Supervisor` watches the inputs the DNMPC depends on and turns
+silence and failures into :class:`Fault` values for the mission state machine
+(:mod:`onboard.mission`, DESIGN §7), which answers each with HOLD from the
+airborne states. It never reads a clock: every call takes ``now_s``, the
+service's monotonic time [s], so tests drive it with exact numbers.
+
+Faults (DESIGN §8, thresholds from :class:`onboard.config.SafetyConfig`):
+
+``PEER_LOST``
+    A neighbour silent for strictly more than ``peer_lost_s``. A neighbour not
+    heard since the supervisor started (or was :meth:`~Supervisor.reset`) gets
+    the same grace: it is lost only ``peer_lost_s`` after the start.
+``MOCAP_STALE``
+    No load-pose sample for strictly more than ``mocap_timeout_s`` (the same
+    grace from the start applies).
+``SOLVER_FAILED``
+    The primal solve has been failing (error or non-finite result) for strictly
+    more than ``plan_reuse_s`` since its first failure in the current run of
+    failures. Until then :meth:`~Supervisor.reuse_plan` is true and the service
+    flies the shifted previous plan; one good solve ends the run.
+
+Faults are *levels*: :meth:`~Supervisor.check` returns every fault active at
+``now_s`` each time it is called, until the cause goes away. Counters count
+*activations*, not calls: a fault when :meth:`~Supervisor.check` (or
+:meth:`~Supervisor.status`) first sees it active, PEER_LATE when a neighbour
+that was not late misses a deadline, ALPHA_NEAR_BOUND when α enters the
+margin, PLAN_REUSED when a run of solver failures begins.
+
+Status only (no fault, DESIGN §8 "alert in status"): neighbours that missed a
+per-iteration deadline (:meth:`~Supervisor.deadline_missed`) within the last
+``peer_lost_s`` are *late*; α_i within ``alpha_margin_rad`` of a bound of (5)
+(:meth:`~Supervisor.alpha_check`); the plan being reused.
+
+What counts as "heard from a neighbour" is the service's choice: any valid
+message of agent j (consensus or status) — malformed ones are dropped and
+counted by the decoder (DESIGN §8, first row) and must not be fed here.
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections.abc import Collection, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+from onboard.config import SafetyConfig
+
+
+class FaultKind(enum.Enum):
+    """Faults that send an airborne agent to HOLD (DESIGN §8)."""
+
+    PEER_LOST = "peer_lost"
+    MOCAP_STALE = "mocap_stale"
+    SOLVER_FAILED = "solver_failed"
+
+
+class AlertKind(enum.Enum):
+    """Status-only warnings (no state change)."""
+
+    PEER_LATE = "peer_late"
+    ALPHA_NEAR_BOUND = "alpha_near_bound"
+    PLAN_REUSED = "plan_reused"
+
+
+@dataclass(frozen=True)
+class Fault:
+    """One active fault; ``peer`` is the neighbour concerned (PEER_LOST only)."""
+
+    kind: FaultKind
+    detail: str
+    peer: int | None = None
+
+
+@dataclass(frozen=True)
+class Alert:
+    """One active warning; ``peer`` is the neighbour concerned (PEER_LATE only)."""
+
+    kind: AlertKind
+    detail: str
+    peer: int | None = None
+
+
+@dataclass(frozen=True)
+class SupervisorStatus:
+    """Snapshot for the ``agent/<i>/status`` publication (DESIGN §6, §8)."""
+
+    #: Active faults, in the order of :meth:`Supervisor.check`.
+    faults: tuple[Fault, ...]
+    #: Active warnings: late peers, α near a bound, plan reused.
+    alerts: tuple[Alert, ...]
+    peers_lost: tuple[int, ...]
+    peers_late: tuple[int, ...]
+    #: Per neighbour: time since its last message (or since the start) [s].
+    peer_silence_s: Mapping[int, float]
+    #: Time since the last load-pose sample (or since the start) [s].
+    mocap_age_s: float
+    #: How long the solver has been failing [s]; None while it succeeds.
+    solver_failing_s: float | None
+    reusing_plan: bool
+    #: Last α_i given to :meth:`Supervisor.alpha_check` (None before the first).
+    alpha_rad: float | None
+    #: Iterations that hit their deadline, in total and per missing neighbour.
+    deadline_misses: int
+    deadline_misses_by_peer: Mapping[int, int]
+    #: Failed or non-finite solve results.
+    solver_failures: int
+    #: Messages from agents that are not neighbours (ignored).
+    unknown_peer_messages: int
+    #: Activations per fault / alert kind (keys: the enum values).
+    fault_counts: Mapping[str, int]
+    alert_counts: Mapping[str, int]
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready values (enum members as their string values)."""
+        return {
+            "faults": [_event_dict(f.kind.value, f.detail, f.peer) for f in self.faults],
+            "alerts": [_event_dict(a.kind.value, a.detail, a.peer) for a in self.alerts],
+            "peers_lost": list(self.peers_lost),
+            "peers_late": list(self.peers_late),
+            "peer_silence_s": {str(j): s for j, s in self.peer_silence_s.items()},
+            "mocap_age_s": self.mocap_age_s,
+            "solver_failing_s": self.solver_failing_s,
+            "reusing_plan": self.reusing_plan,
+            "alpha_rad": self.alpha_rad,
+            "deadline_misses": self.deadline_misses,
+            "deadline_misses_by_peer": {str(j): n for j, n in self.deadline_misses_by_peer.items()},
+            "solver_failures": self.solver_failures,
+            "unknown_peer_messages": self.unknown_peer_messages,
+            "fault_counts": dict(self.fault_counts),
+            "alert_counts": dict(self.alert_counts),
+        }
+
+
+def _event_dict(kind: str, detail: str, peer: int | None) -> dict[str, Any]:
+    out: dict[str, Any] = {"kind": kind, "detail": detail}
+    if peer is not None:
+        out["peer"] = peer
+    return out
+
+
+@dataclass
+class _Counters:
+    deadline_misses: int = 0
+    deadline_misses_by_peer: dict[int, int] = field(default_factory=dict)
+    solver_failures: int = 0
+    unknown_peer_messages: int = 0
+    faults: dict[FaultKind, int] = field(default_factory=lambda: dict.fromkeys(FaultKind, 0))
+    alerts: dict[AlertKind, int] = field(default_factory=lambda: dict.fromkeys(AlertKind, 0))
+
+
+class Supervisor:
+    """Fault detector of DESIGN §8 for one agent (see the module docstring).
+
+    ``neighbours`` are N_i (``TeamConfig.neighbours(i)``); ``now_s`` is the
+    start of every grace period.
+    """
+
+    def __init__(self, safety: SafetyConfig, neighbours: tuple[int, ...], now_s: float) -> None:
+        if len(set(neighbours)) != len(neighbours):
+            raise ValueError(f"neighbours must be distinct, got {neighbours}")
+        self._safety = safety
+        self._neighbours = tuple(sorted(neighbours))
+        self._counters = _Counters(deadline_misses_by_peer=dict.fromkeys(self._neighbours, 0))
+        self._active_faults: set[tuple[FaultKind, int | None]] = set()
+        self._alpha: float | None = None
+        self._alpha_bounds: tuple[float, float] = (-math.inf, math.inf)
+        self._start(now_s)
+
+    def _start(self, now_s: float) -> None:
+        self._peer_heard_s: dict[int, float] = dict.fromkeys(self._neighbours, now_s)
+        self._peers_ever_heard: set[int] = set()
+        self._peer_late_s: dict[int, float] = {}
+        self._mocap_s = now_s
+        self._fail_since_s: float | None = None
+
+    @property
+    def neighbours(self) -> tuple[int, ...]:
+        """N_i, sorted."""
+        return self._neighbours
+
+    def reset(self, now_s: float) -> None:
+        """Start over at ``now_s``: new grace periods, no solver failure run; counters kept.
+
+        For the service to call when it (re)starts the DNMPC after a pause.
+        """
+        self._start(now_s)
+
+    # --- inputs ---------------------------------------------------------------
+
+    def peer_heard(self, j: int, now_s: float) -> None:
+        """A valid message of agent ``j`` arrived; non-neighbours are counted and ignored."""
+        if j not in self._peer_heard_s:
+            self._counters.unknown_peer_messages += 1
+            return
+        self._peer_heard_s[j] = max(self._peer_heard_s[j], now_s)
+        self._peers_ever_heard.add(j)
+
+    def mocap_sample(self, now_s: float) -> None:
+        """A valid load-pose sample arrived."""
+        self._mocap_s = max(self._mocap_s, now_s)
+
+    def solve_result(self, ok: bool, finite: bool, now_s: float) -> None:
+        """Outcome of one primal solve: it failed unless ``ok`` and ``finite``."""
+        if ok and finite:
+            self._fail_since_s = None
+            return
+        self._counters.solver_failures += 1
+        if self._fail_since_s is None:
+            self._fail_since_s = now_s
+            self._counters.alerts[AlertKind.PLAN_REUSED] += 1
+
+    def deadline_missed(self, peers: Collection[int], now_s: float) -> None:
+        """One ADMM iteration hit ``iteration_deadline_s`` with ``peers`` still missing.
+
+        ``peers`` may be empty (e.g. the agent's own step overran); each listed
+        neighbour is *late* in the status for the next ``peer_lost_s``.
+        """
+        self._counters.deadline_misses += 1
+        late = self._peers_late(now_s, ())
+        for j in peers:
+            if j in self._peer_heard_s:
+                self._counters.deadline_misses_by_peer[j] += 1
+                if j not in late:
+                    self._counters.alerts[AlertKind.PEER_LATE] += 1
+                self._peer_late_s[j] = now_s
+
+    def alpha_check(self, alpha: float, bounds: tuple[float, float]) -> bool:
+        """Whether α_i is within ``alpha_margin_rad`` of (or beyond) a bound of (5).
+
+        ``bounds`` is (α_min, α_max). A non-finite α counts as near. The
+        latest call sets the ALPHA_NEAR_BOUND alert.
+        """
+        was_near = self._alpha_near()
+        self._alpha = float(alpha)
+        self._alpha_bounds = bounds
+        near = self._alpha_near()
+        if near and not was_near:
+            self._counters.alerts[AlertKind.ALPHA_NEAR_BOUND] += 1
+        return near
+
+    def _alpha_near(self) -> bool:
+        if self._alpha is None:
+            return False
+        lo, hi = self._alpha_bounds
+        margin = self._safety.alpha_margin_rad
+        a = self._alpha
+        return not math.isfinite(a) or a <= lo + margin or a >= hi - margin
+
+    # --- outputs --------------------------------------------------------------
+
+    def reuse_plan(self, now_s: float) -> bool:
+        """True while the solver fails but for no more than ``plan_reuse_s``: fly the old plan."""
+        failing = self._failing_s(now_s)
+        return failing is not None and failing <= self._safety.plan_reuse_s
+
+    def _failing_s(self, now_s: float) -> float | None:
+        return None if self._fail_since_s is None else now_s - self._fail_since_s
+
+    def _faults(self, now_s: float) -> list[Fault]:
+        s = self._safety
+        faults = []
+        for j in self._neighbours:
+            silent = now_s - self._peer_heard_s[j]
+            if silent > s.peer_lost_s:
+                what = "silent" if j in self._peers_ever_heard else "not heard since start"
+                faults.append(
+                    Fault(
+                        FaultKind.PEER_LOST,
+                        f"agent {j} {what} for {silent:.3f} s (peer_lost_s = {s.peer_lost_s:g})",
+                        peer=j,
+                    )
+                )
+        age = now_s - self._mocap_s
+        if age > s.mocap_timeout_s:
+            faults.append(
+                Fault(
+                    FaultKind.MOCAP_STALE,
+                    f"no load pose for {age:.3f} s (mocap_timeout_s = {s.mocap_timeout_s:g})",
+                )
+            )
+        failing = self._failing_s(now_s)
+        if failing is not None and failing > s.plan_reuse_s:
+            faults.append(
+                Fault(
+                    FaultKind.SOLVER_FAILED,
+                    f"solver failing for {failing:.3f} s (plan_reuse_s = {s.plan_reuse_s:g})",
+                )
+            )
+        return faults
+
+    def _alerts(self, now_s: float, lost: Collection[int]) -> list[Alert]:
+        alerts = [
+            Alert(AlertKind.PEER_LATE, f"agent {j} missed an iteration deadline", peer=j)
+            for j in self._peers_late(now_s, lost)
+        ]
+        if self._alpha_near():
+            lo, hi = self._alpha_bounds
+            alerts.append(
+                Alert(
+                    AlertKind.ALPHA_NEAR_BOUND,
+                    f"alpha = {self._alpha:.4f} rad within {self._safety.alpha_margin_rad:g} "
+                    f"of its bounds [{lo:.4f}, {hi:.4f}]",
+                )
+            )
+        failing = self._failing_s(now_s)
+        if failing is not None and failing <= self._safety.plan_reuse_s:
+            alerts.append(
+                Alert(AlertKind.PLAN_REUSED, f"solver failing for {failing:.3f} s: reusing plan")
+            )
+        return alerts
+
+    def _peers_late(self, now_s: float, lost: Collection[int]) -> list[int]:
+        window = self._safety.peer_lost_s
+        return [
+            j
+            for j in self._neighbours
+            if j not in lost and j in self._peer_late_s and now_s - self._peer_late_s[j] <= window
+        ]
+
+    def check(self, now_s: float) -> list[Fault]:
+        """Every fault active at ``now_s`` (PEER_LOST by peer, then MOCAP_STALE, SOLVER_FAILED)."""
+        faults = self._faults(now_s)
+        keys = {(f.kind, f.peer) for f in faults}
+        for kind, _ in keys - self._active_faults:
+            self._counters.faults[kind] += 1
+        self._active_faults = keys
+        return faults
+
+    def status(self, now_s: float) -> SupervisorStatus:
+        """Snapshot at ``now_s`` (also counts fault activations, like :meth:`check`)."""
+        faults = self.check(now_s)
+        lost = tuple(f.peer for f in faults if f.peer is not None)
+        alerts = self._alerts(now_s, lost)
+        c = self._counters
+        return SupervisorStatus(
+            faults=tuple(faults),
+            alerts=tuple(alerts),
+            peers_lost=lost,
+            peers_late=tuple(a.peer for a in alerts if a.peer is not None),
+            peer_silence_s={j: now_s - t for j, t in self._peer_heard_s.items()},
+            mocap_age_s=now_s - self._mocap_s,
+            solver_failing_s=self._failing_s(now_s),
+            reusing_plan=self.reuse_plan(now_s),
+            alpha_rad=self._alpha,
+            deadline_misses=c.deadline_misses,
+            deadline_misses_by_peer=dict(c.deadline_misses_by_peer),
+            solver_failures=c.solver_failures,
+            unknown_peer_messages=c.unknown_peer_messages,
+            fault_counts={k.value: n for k, n in c.faults.items()},
+            alert_counts={k.value: n for k, n in c.alerts.items()},
+        )

@@ -1,0 +1,652 @@
+"""Mission state machine of DESIGN §7 (onboard.mission), with the fault rules of §8."""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import math
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from onboard.config import SafetyConfig, regular_team
+from onboard.mission import (
+    AIRBORNE_MODES,
+    FAULT_HOLD_MODES,
+    Command,
+    Intent,
+    IntentKind,
+    LiftDetector,
+    Mission,
+    Mode,
+    Reply,
+    hover_spec,
+    lifted_load_position,
+    takeoff_targets,
+)
+from onboard.model import team_circles
+from onboard.reference import TrajectorySpec, make_trajectory
+from onboard.supervisor import FaultKind
+
+TEAM = regular_team(3, name="t")
+T0 = 1000.0  # process start [s, shared clock]
+TICK = 1.0 / TEAM.controller.rate_hz
+MS = 1e-3
+HERE = (0.4, -0.1, 1.9)  # a robot position for HOLD targets
+LINE = TrajectorySpec("line", {"start_m": [0.0, 0.0, 1.0], "end_m": [1.0, 2.0, 1.5]})
+CIRCLE = TrajectorySpec("circle", {"center_m": [0.0, 0.0, 1.0]})
+
+
+# --------------------------------------------------------------------------
+# Reaching each mode through legal transitions
+# --------------------------------------------------------------------------
+
+
+@dataclasses.dataclass
+class Flight:
+    """A mission plus the current time (advanced by each step)."""
+
+    m: Mission
+    t: float
+
+    def step(self, dt: float = 0.1) -> float:
+        self.t += dt
+        return self.t
+
+
+def _connecting() -> Flight:
+    return Flight(Mission(TEAM, 0, T0), T0)
+
+
+def _idle() -> Flight:
+    f = _connecting()
+    f.m.autopilot_connected(in_air=False, armed=False, now_s=f.step())
+    return f
+
+
+def _armed() -> Flight:
+    f = _idle()
+    assert f.m.arm(f.step()).ok
+    f.m.armed(True, f.step())
+    return f
+
+
+def _takeoff() -> Flight:
+    f = _armed()
+    assert f.m.takeoff(f.step()).ok
+    f.m.in_air(True, f.step())
+    f.m.robot_position(HERE, f.step())
+    return f
+
+
+def _hover() -> Flight:
+    f = _takeoff()
+    f.m.load_lifted_and_settled(f.step())
+    return f
+
+
+def _tracking() -> Flight:
+    f = _hover()
+    assert f.m.start(LINE, f.t + 1.0, f.step()).ok
+    return f
+
+
+def _hold() -> Flight:
+    f = _hover()
+    assert f.m.hold(f.step()).ok
+    return f
+
+
+def _landing() -> Flight:
+    f = _hover()
+    assert f.m.land(f.step()).ok
+    return f
+
+
+def _abort() -> Flight:
+    f = _hover()
+    assert f.m.abort(f.step()).ok
+    return f
+
+
+REACH: dict[Mode, Callable[[], Flight]] = {
+    Mode.CONNECTING: _connecting,
+    Mode.IDLE: _idle,
+    Mode.ARMED: _armed,
+    Mode.TAKEOFF: _takeoff,
+    Mode.HOVER: _hover,
+    Mode.TRACKING: _tracking,
+    Mode.HOLD: _hold,
+    Mode.LANDING: _landing,
+    Mode.ABORT: _abort,
+}
+
+
+@pytest.mark.parametrize("mode", list(Mode))
+def test_every_mode_is_reachable(mode: Mode) -> None:
+    assert REACH[mode]().m.mode is mode
+
+
+def _send(f: Flight, command: Command) -> Reply:
+    now = f.step()
+    if command is Command.START:
+        return f.m.start(LINE, now, now)
+    return f.m.command(command, now)
+
+
+def _snapshot(m: Mission) -> tuple[Any, ...]:
+    s = m.status()
+    return (m.mode, m.since_s, m.reason, m.intent, m.transitions, s.armed, s.in_air, s.last_fault)
+
+
+# --------------------------------------------------------------------------
+# Commands: the full (mode, command) table
+# --------------------------------------------------------------------------
+
+#: (mode, command) → mode after an accepted command; every other pair is refused.
+LEGAL: dict[tuple[Mode, Command], Mode] = {
+    (Mode.IDLE, Command.ARM): Mode.ARMED,
+    (Mode.ARMED, Command.ARM): Mode.ARMED,  # repeat: ack, no change
+    (Mode.ARMED, Command.TAKEOFF): Mode.TAKEOFF,
+    (Mode.TAKEOFF, Command.TAKEOFF): Mode.TAKEOFF,
+    (Mode.TAKEOFF, Command.HOLD): Mode.HOLD,
+    (Mode.TAKEOFF, Command.LAND): Mode.LANDING,
+    (Mode.HOVER, Command.START): Mode.TRACKING,
+    (Mode.HOVER, Command.HOLD): Mode.HOLD,
+    (Mode.HOVER, Command.LAND): Mode.LANDING,
+    (Mode.TRACKING, Command.HOLD): Mode.HOLD,
+    (Mode.TRACKING, Command.LAND): Mode.LANDING,
+    (Mode.HOLD, Command.HOLD): Mode.HOLD,
+    (Mode.HOLD, Command.LAND): Mode.LANDING,
+    (Mode.LANDING, Command.HOLD): Mode.HOLD,
+    (Mode.LANDING, Command.LAND): Mode.LANDING,
+    **{(mode, Command.ABORT): Mode.ABORT for mode in Mode},
+}
+PAIRS = [(mode, cmd) for mode in Mode for cmd in Command]
+
+
+@pytest.mark.parametrize(("mode", "command"), PAIRS, ids=[f"{m.name}-{c.value}" for m, c in PAIRS])
+def test_command_table(mode: Mode, command: Command) -> None:
+    f = REACH[mode]()
+    before = _snapshot(f.m)
+    refused_before = f.m.status().commands_refused
+    reply = _send(f, command)
+    if (mode, command) in LEGAL:
+        assert reply.ok, reply.reason
+        assert f.m.mode is LEGAL[mode, command]
+        if LEGAL[mode, command] is mode and command is not Command.ABORT:
+            assert _snapshot(f.m) == before  # idempotent repeat
+            assert "already" in reply.reason
+    else:
+        assert not reply.ok
+        assert reply.reason
+        assert _snapshot(f.m) == before
+        assert f.m.status().commands_refused == refused_before + 1
+
+
+def test_refusal_reasons_name_the_mode() -> None:
+    f = _idle()
+    reply = f.m.takeoff(f.step())
+    assert reply == Reply(False, "takeoff is only accepted in ARMED; mode is IDLE")
+    now = f.step()
+    assert f.m.start(LINE, now, now).reason == "start is only accepted in HOVER; mode is IDLE"
+    assert "airborne" in f.m.land(f.step()).reason
+    assert "airborne" in f.m.hold(f.step()).reason
+
+
+def test_command_dispatch_by_name() -> None:
+    f = _idle()
+    assert f.m.command("arm", f.step()).ok and f.m.mode is Mode.ARMED
+    reply = f.m.command("fly", f.step())
+    assert not reply.ok and "unknown command 'fly'" in reply.reason
+    f = _hover()
+    assert not f.m.command("start", f.step()).ok  # no spec
+    assert f.m.mode is Mode.HOVER
+    now = f.step()
+    assert f.m.command("start", now, spec=LINE, start_time_s=now).ok
+    assert f.m.command("abort", f.step(), kill=True).ok
+    assert f.m.intent.kind is IntentKind.KILL
+
+
+# --------------------------------------------------------------------------
+# The nominal mission, intent by intent
+# --------------------------------------------------------------------------
+
+
+def test_nominal_mission() -> None:
+    m = Mission(TEAM, 1, T0)
+    assert m.mode is Mode.CONNECTING and m.intent == Intent(IntentKind.NONE)
+    m.autopilot_connected(in_air=False, armed=False, now_s=T0 + 1)
+    assert m.mode is Mode.IDLE and m.intent == Intent(IntentKind.NONE)
+
+    assert m.arm(T0 + 2) == Reply(True, "arming")
+    assert m.mode is Mode.ARMED and m.intent == Intent(IntentKind.ARM)
+    assert not m.takeoff(T0 + 2.1).ok  # not armed yet
+    m.armed(True, T0 + 2.5)
+    assert m.intent == Intent(IntentKind.NONE)
+
+    assert m.takeoff(T0 + 3).ok
+    target = takeoff_targets(TEAM)[1]
+    assert m.intent == Intent(IntentKind.TAKEOFF_TO, target_m=target)
+    m.in_air(True, T0 + 3.5)
+    m.load_lifted_and_settled(T0 + 8)
+    assert m.mode is Mode.HOVER
+    hover = hover_spec(lifted_load_position(TEAM))
+    assert m.intent == Intent(IntentKind.RUN_DNMPC, reference=hover, start_time_s=T0 + 8)
+
+    start = T0 + 12
+    assert m.start(LINE, start, T0 + 10).ok
+    assert m.mode is Mode.TRACKING
+    full = make_trajectory(LINE).spec
+    assert m.intent == Intent(IntentKind.RUN_DNMPC, reference=full, start_time_s=start)
+    duration = make_trajectory(LINE).duration_s
+    assert m.update(start + duration - MS).kind is IntentKind.RUN_DNMPC
+    assert m.mode is Mode.TRACKING
+    intent = m.update(start + duration)
+    assert m.mode is Mode.HOVER
+    assert intent == Intent(
+        IntentKind.RUN_DNMPC, reference=hover_spec([1.0, 2.0, 1.5]), start_time_s=start + duration
+    )
+
+    assert m.land(start + duration + 1).ok
+    assert m.intent == Intent(IntentKind.LAND)
+    m.landed(start + duration + 5)
+    assert m.mode is Mode.IDLE and m.intent == Intent(IntentKind.DISARM)
+    m.armed(False, start + duration + 6)
+    assert m.intent == Intent(IntentKind.NONE)
+    assert [(tr.source, tr.target) for tr in m.transitions] == [
+        (Mode.CONNECTING, Mode.IDLE),
+        (Mode.IDLE, Mode.ARMED),
+        (Mode.ARMED, Mode.TAKEOFF),
+        (Mode.TAKEOFF, Mode.HOVER),
+        (Mode.HOVER, Mode.TRACKING),
+        (Mode.TRACKING, Mode.HOVER),
+        (Mode.HOVER, Mode.LANDING),
+        (Mode.LANDING, Mode.IDLE),
+    ]
+
+
+def test_takeoff_targets_are_the_nominal_configuration_over_the_lifted_load() -> None:
+    team = dataclasses.replace(
+        TEAM,
+        load=dataclasses.replace(TEAM.load, initial_position_m=(1.0, -2.0, 0.1)),
+        safety=SafetyConfig(takeoff_height_m=0.8),
+    )
+    p_load = np.array(lifted_load_position(team))
+    assert p_load == pytest.approx([1.0, -2.0, 0.9])
+    targets = takeoff_targets(team)
+    circles = team_circles(team)
+    alpha = team.controller.alpha_nominal_rad
+    for i, (robot, target) in enumerate(zip(team.robots, targets, strict=True)):
+        # Both cables taut (identity attitude), at the nominal cable angle α^d.
+        for b, length in zip(robot.attach_points_m, robot.cable_lengths_m, strict=True):
+            assert np.linalg.norm(np.array(target) - p_load - b) == pytest.approx(length)
+        assert circles[i].angle(np.array(target) - p_load) == pytest.approx(alpha)
+        assert Mission(team, i, T0).takeoff_target_m == target
+    assert all(t[2] > p_load[2] for t in targets)
+
+
+def test_tracking_ends_in_hover_at_the_final_pose() -> None:
+    spec = TrajectorySpec("yaw_rotation", {"position_m": [0.5, 0.0, 1.2], "yaw_rad": 0.3})
+    f = _hover()
+    start = f.t + 0.5
+    assert f.m.start(spec, start, f.step()).ok
+    end = start + make_trajectory(spec).duration_s
+    f.m.update(end - MS)
+    assert f.m.mode is Mode.TRACKING
+    intent = f.m.update(end + MS)
+    assert f.m.mode is Mode.HOVER and f.m.reason == "trajectory finished"
+    assert intent.reference is not None and intent.reference.kind == "hover"
+    assert intent.reference.params["position_m"] == pytest.approx([0.5, 0.0, 1.2])
+    assert intent.reference.params["yaw_rad"] == pytest.approx(0.3)
+
+
+def test_endless_trajectory_keeps_tracking() -> None:
+    f = _hover()
+    now = f.step()
+    assert f.m.start(CIRCLE, now, now).ok
+    f.m.update(now + 1e5)
+    assert f.m.mode is Mode.TRACKING
+
+
+def test_hover_after_tracking_accepts_a_new_start() -> None:
+    f = _tracking()
+    f.m.update(f.t + 60.0)
+    assert f.m.mode is Mode.HOVER
+    assert f.m.start(CIRCLE, f.t + 60.0, f.t + 60.0).ok
+
+
+# --------------------------------------------------------------------------
+# start: the timing and spec checks
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    ("lead_s", "ok"),
+    [
+        (-TICK - MS, False),
+        (-TICK + MS, True),
+        (0.0, True),
+        (SafetyConfig().max_start_delay_s, True),
+        (SafetyConfig().max_start_delay_s + MS, False),
+    ],
+)
+def test_start_time_window(lead_s: float, ok: bool) -> None:
+    f = _hover()
+    before = _snapshot(f.m)
+    now = f.step()
+    reply = f.m.start(LINE, now + lead_s, now)
+    assert reply.ok is ok, reply.reason
+    if ok:
+        assert f.m.mode is Mode.TRACKING and f.m.intent.start_time_s == now + lead_s
+    else:
+        assert _snapshot(f.m) == before
+        assert ("in the past" if lead_s < 0 else "max_start_delay_s") in reply.reason
+
+
+@pytest.mark.parametrize(
+    ("spec", "fragment"),
+    [
+        (TrajectorySpec("warp", {}), "kind: unknown trajectory kind"),
+        (TrajectorySpec("hover", {}), "hover.position_m: missing"),
+        (TrajectorySpec("line", {"duration_s": -1.0}), "line.duration_s: must be > 0"),
+        (TrajectorySpec("line", {"speed": 1.0}), "line.speed: unknown parameter"),
+    ],
+)
+def test_start_with_a_bad_spec_is_refused(spec: TrajectorySpec, fragment: str) -> None:
+    f = _hover()
+    before = _snapshot(f.m)
+    now = f.step()
+    reply = f.m.start(spec, now, now)
+    assert not reply.ok and reply.reason.startswith("bad trajectory: ") and fragment in reply.reason
+    assert _snapshot(f.m) == before
+
+
+@pytest.mark.parametrize("when", [math.nan, math.inf, -math.inf])
+def test_start_time_must_be_finite(when: float) -> None:
+    f = _hover()
+    reply = f.m.start(LINE, when, f.step())
+    assert not reply.ok and f.m.mode is Mode.HOVER
+
+
+# --------------------------------------------------------------------------
+# Faults (DESIGN §8)
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("kind", list(FaultKind))
+@pytest.mark.parametrize("mode", [m for m in Mode if m in FAULT_HOLD_MODES])
+def test_fault_sends_airborne_modes_to_hold(mode: Mode, kind: FaultKind) -> None:
+    f = REACH[mode]()
+    f.m.robot_position((1.0, 2.0, 3.0), f.step())
+    f.m.fault(kind, "detail", f.step())
+    assert f.m.mode is Mode.HOLD
+    assert f.m.reason == f"fault {kind.value}: detail"
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=(1.0, 2.0, 3.0))
+    assert f.m.status().last_fault == (kind, "detail", f.t)
+
+
+@pytest.mark.parametrize("mode", [Mode.HOLD, Mode.LANDING, Mode.ABORT])
+def test_fault_does_not_interrupt_hold_landing_or_abort(mode: Mode) -> None:
+    f = REACH[mode]()
+    before = _snapshot(f.m)
+    f.m.fault(FaultKind.MOCAP_STALE, "no load pose", f.step())
+    assert _snapshot(f.m)[:5] == before[:5]
+    assert f.m.status().faults_received == 1
+
+
+@pytest.mark.parametrize("mode", [Mode.CONNECTING, Mode.IDLE, Mode.ARMED])
+@pytest.mark.parametrize("kind", list(FaultKind))
+def test_fault_on_the_ground_is_recorded_only(mode: Mode, kind: FaultKind) -> None:
+    f = REACH[mode]()
+    before = _snapshot(f.m)
+    f.m.fault(kind, "x", f.step())
+    assert _snapshot(f.m)[:5] == before[:5]
+    assert f.m.status().last_fault == (kind, "x", f.t)
+
+
+def test_every_airborne_mode_can_reach_hold() -> None:
+    for mode in AIRBORNE_MODES:
+        f = REACH[mode]()
+        assert f.m.hold(f.step()).ok and f.m.mode is Mode.HOLD, mode
+
+
+# --------------------------------------------------------------------------
+# HOLD target
+# --------------------------------------------------------------------------
+
+
+def test_hold_target_is_the_position_at_entry() -> None:
+    f = _hover()
+    f.m.robot_position((0.1, 0.2, 2.0), f.step())
+    assert f.m.hold(f.step()).ok
+    f.m.robot_position((0.3, 0.2, 2.1), f.step())  # drifting does not move the target
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=(0.1, 0.2, 2.0))
+    f.m.robot_position((math.nan, 0.0, 0.0), f.step())  # ignored
+    assert f.m.intent.target_m == (0.1, 0.2, 2.0)
+
+
+def test_hold_target_unknown_until_the_first_position() -> None:
+    m = Mission(TEAM, 2, T0)
+    m.autopilot_connected(in_air=True, armed=True, now_s=T0 + 1)
+    assert m.mode is Mode.HOLD and m.intent == Intent(IntentKind.POSITION_HOLD, target_m=None)
+    m.robot_position(np.array([1.0, 1.0, 2.0]), T0 + 1.1)
+    m.robot_position((5.0, 5.0, 5.0), T0 + 1.2)
+    assert m.intent == Intent(IntentKind.POSITION_HOLD, target_m=(1.0, 1.0, 2.0))
+
+
+# --------------------------------------------------------------------------
+# ABORT
+# --------------------------------------------------------------------------
+
+
+def _air_flags(mode: Mode) -> bool | None:
+    """Whether the vehicle is in the air in REACH[mode] (None: unknown)."""
+    if mode is Mode.CONNECTING:
+        return None
+    return mode in AIRBORNE_MODES or mode is Mode.ABORT
+
+
+@pytest.mark.parametrize("mode", list(Mode))
+def test_abort_from_every_mode(mode: Mode) -> None:
+    f = REACH[mode]()
+    assert f.m.abort(f.step()).ok
+    assert f.m.mode is Mode.ABORT
+    in_air = _air_flags(mode)
+    expected = IntentKind.DISARM if in_air is False else IntentKind.LAND
+    assert f.m.intent == Intent(expected)
+    for refused in (Command.TAKEOFF, Command.HOLD, Command.LAND, Command.START):
+        assert not _send(f, refused).ok
+        assert f.m.mode is Mode.ABORT
+    # arm leaves ABORT only on the ground and disarmed (here: only from IDLE).
+    assert _send(f, Command.ARM).ok is (mode is Mode.IDLE)
+    assert f.m.mode is (Mode.ARMED if mode is Mode.IDLE else Mode.ABORT)
+
+
+def test_abort_lands_then_disarms_and_latches_until_arm() -> None:
+    f = _tracking()
+    assert f.m.abort(f.step()).ok
+    assert f.m.intent == Intent(IntentKind.LAND)
+    f.m.update(f.t + 100.0)  # the trajectory end does not leave ABORT
+    f.m.landed(f.step())
+    assert f.m.mode is Mode.ABORT and f.m.intent == Intent(IntentKind.DISARM)
+    assert not f.m.arm(f.step()).ok  # still armed
+    f.m.armed(False, f.step())
+    f.m.update(f.step())
+    assert f.m.mode is Mode.ABORT
+    assert f.m.abort(f.step()) == Reply(True, "already in ABORT")
+    assert f.m.arm(f.step()).ok
+    assert f.m.mode is Mode.ARMED and f.m.intent == Intent(IntentKind.ARM)
+
+
+def test_abort_survives_a_link_loss() -> None:
+    f = _abort()
+    f.m.autopilot_lost(f.step())
+    assert f.m.mode is Mode.ABORT and f.m.intent == Intent(IntentKind.LAND)
+    f.m.autopilot_connected(in_air=True, armed=True, now_s=f.step())
+    assert f.m.mode is Mode.ABORT and f.m.intent == Intent(IntentKind.LAND)
+
+
+def test_kill() -> None:
+    f = _hover()
+    assert f.m.abort(f.step()).ok
+    assert f.m.abort(f.step(), kill=True) == Reply(True, "kill requested")
+    assert f.m.intent == Intent(IntentKind.KILL)
+    f.m.armed(False, f.step())
+    f.m.landed(f.step())
+    assert f.m.arm(f.step()).ok
+    assert f.m.abort(f.step()) == Reply(True, "aborting")
+    assert f.m.intent == Intent(IntentKind.DISARM)  # a fresh abort does not kill
+
+
+# --------------------------------------------------------------------------
+# Restart and link loss: rejoin in IDLE or HOLD, never TRACKING
+# --------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("in_air", [False, True])
+@pytest.mark.parametrize("armed", [False, True])
+def test_process_restart_rejoins_in_idle_or_hold(in_air: bool, armed: bool) -> None:
+    m = Mission(TEAM, 0, T0)
+    assert m.mode is Mode.CONNECTING
+    m.autopilot_connected(in_air=in_air, armed=armed, now_s=T0 + 0.5)
+    assert m.mode is (Mode.HOLD if in_air else Mode.IDLE)
+    if not in_air:
+        assert m.intent == Intent(IntentKind.DISARM if armed else IntentKind.NONE)
+    for t in (T0 + 1, T0 + 100):
+        m.update(t)
+        assert m.mode is (Mode.HOLD if in_air else Mode.IDLE)
+
+
+@pytest.mark.parametrize("mode", [m for m in Mode if m is not Mode.CONNECTING])
+@pytest.mark.parametrize("in_air", [False, True])
+def test_link_loss_rejoins_never_tracking(mode: Mode, in_air: bool) -> None:
+    f = REACH[mode]()
+    f.m.autopilot_lost(f.step())
+    assert f.m.mode is (Mode.ABORT if mode is Mode.ABORT else Mode.CONNECTING)
+    if mode is not Mode.ABORT:
+        assert f.m.intent == Intent(IntentKind.NONE)
+    f.m.autopilot_connected(in_air=in_air, armed=in_air, now_s=f.step())
+    f.m.update(f.step())
+    if mode is Mode.ABORT:
+        expected = Mode.ABORT
+    elif not in_air:
+        expected = Mode.IDLE
+    elif mode is Mode.LANDING:
+        expected = Mode.LANDING  # a landing carries on
+    else:
+        expected = Mode.HOLD
+    assert f.m.mode is expected
+    assert f.m.mode not in (Mode.TRACKING, Mode.HOVER, Mode.TAKEOFF)
+
+
+def test_commands_need_the_autopilot() -> None:
+    f = _connecting()
+    for cmd in (Command.ARM, Command.TAKEOFF, Command.HOLD, Command.LAND):
+        reply = _send(f, cmd)
+        assert not reply.ok and "CONNECTING" in reply.reason
+
+
+# --------------------------------------------------------------------------
+# Autopilot-driven transitions
+# --------------------------------------------------------------------------
+
+
+def test_arm_timeout_returns_to_idle() -> None:
+    m = Mission(TEAM, 0, T0, arm_timeout_s=2.0)
+    m.autopilot_connected(in_air=False, armed=False, now_s=T0)
+    assert m.arm(T0 + 1).ok
+    m.update(T0 + 3 - MS)
+    assert m.mode is Mode.ARMED
+    m.update(T0 + 3 + MS)
+    assert m.mode is Mode.IDLE and "did not arm within 2 s" in m.reason
+    with pytest.raises(ValueError, match="arm_timeout_s"):
+        Mission(TEAM, 0, T0, arm_timeout_s=0.0)
+    with pytest.raises(IndexError):
+        Mission(TEAM, 3, T0)
+
+
+def test_disarm_in_armed_returns_to_idle() -> None:
+    f = _armed()
+    f.m.armed(False, f.step())
+    assert f.m.mode is Mode.IDLE and f.m.reason == "autopilot disarmed"
+
+
+def test_arm_with_the_autopilot_already_armed() -> None:
+    m = Mission(TEAM, 0, T0)
+    m.autopilot_connected(in_air=False, armed=True, now_s=T0)
+    assert m.intent == Intent(IntentKind.DISARM)
+    assert m.arm(T0 + 1).ok and m.intent == Intent(IntentKind.NONE)
+    assert m.takeoff(T0 + 2).ok
+
+
+@pytest.mark.parametrize("mode", [Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD])
+def test_on_the_ground_and_disarmed_goes_idle(mode: Mode) -> None:
+    f = REACH[mode]()
+    f.m.landed(f.step())
+    assert f.m.mode is mode  # still armed: a touch-down alone changes nothing
+    f.m.armed(False, f.step())
+    assert f.m.mode is Mode.IDLE
+
+
+def test_takeoff_is_complete_only_in_takeoff() -> None:
+    f = _hold()
+    f.m.load_lifted_and_settled(f.step())
+    assert f.m.mode is Mode.HOLD
+
+
+def test_link_loss_forgets_the_position() -> None:
+    f = _hover()
+    f.m.autopilot_lost(f.step())
+    f.m.autopilot_connected(in_air=True, armed=True, now_s=f.step())
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=None)
+
+
+def test_status_is_json_ready() -> None:
+    f = _tracking()
+    f.m.fault(FaultKind.PEER_LOST, "agent 2 silent", f.step())
+    d = json.loads(json.dumps(f.m.status().to_dict()))
+    assert d["mode"] == "HOLD"
+    assert d["intent"]["kind"] == "POSITION_HOLD" and d["intent"]["target_m"] == list(HERE)
+    assert d["last_fault"]["kind"] == "peer_lost"
+    assert d["armed"] is True and d["in_air"] is True and d["connected"] is True
+    f = _tracking()
+    d = f.m.status().to_dict()
+    assert d["intent"]["reference"]["kind"] == "line"
+
+
+# --------------------------------------------------------------------------
+# LiftDetector
+# --------------------------------------------------------------------------
+
+
+def test_lift_detector_needs_height_and_calm_for_load_settled_s() -> None:
+    safety = SafetyConfig()
+    det = LiftDetector(safety, rest_height_m=0.1)
+    lifted = [0.0, 0.0, 0.1 + 0.5 * safety.takeoff_height_m]
+    slow = [safety.load_settled_speed_mps, 0.0, 0.0]
+    assert not det.sample([0.0, 0.0, lifted[2] - MS], [0, 0, 0], T0)  # not high enough
+    assert not det.sample(lifted, slow, T0 + 1)
+    assert not det.sample(lifted, slow, T0 + 1 + safety.load_settled_s - MS)
+    assert det.sample(lifted, slow, T0 + 1 + safety.load_settled_s)
+    # Any fast sample restarts the calm period.
+    assert not det.sample(lifted, [0.0, 0.0, safety.load_settled_speed_mps + MS], T0 + 3)
+    assert not det.sample(lifted, [0, 0, 0], T0 + 3.1)
+    assert not det.sample(lifted, [0, 0, 0], T0 + 3.1 + safety.load_settled_s - MS)
+    assert det.sample(lifted, [0, 0, 0], T0 + 3.1 + safety.load_settled_s)
+    assert not det.sample(lifted, [math.nan, 0, 0], T0 + 5)
+    det.reset()
+    assert not det.sample(lifted, [0, 0, 0], T0 + 6)
+
+
+def test_a_refused_command_triggers_no_pending_transition() -> None:
+    f = _tracking()
+    late = f.t + 60.0  # the line has ended, but no update() has run yet
+    before = _snapshot(f.m)
+    assert not f.m.start(LINE, late, late).ok
+    assert _snapshot(f.m) == before
+    f.m.update(late)
+    assert f.m.mode is Mode.HOVER
+    assert f.m.start(LINE, late, late).ok

@@ -1,0 +1,283 @@
+"""Fault detector of DESIGN §8 (onboard.supervisor): every threshold at ±1 ms."""
+
+from __future__ import annotations
+
+import json
+import math
+
+import pytest
+
+from onboard.config import SafetyConfig
+from onboard.supervisor import AlertKind, Fault, FaultKind, Supervisor
+
+T0 = 1000.0  # supervisor start [s]
+MS = 1e-3
+SAFETY = SafetyConfig()
+BOUNDS = (math.pi / 4, 2 * math.pi / 3)
+
+
+def _sup(neighbours: tuple[int, ...] = (1, 2), safety: SafetyConfig = SAFETY) -> Supervisor:
+    return Supervisor(safety, neighbours, T0)
+
+
+def _kinds(faults: list[Fault]) -> list[tuple[FaultKind, int | None]]:
+    return [(f.kind, f.peer) for f in faults]
+
+
+def _feed_all(sup: Supervisor, now: float) -> None:
+    """Everything healthy at ``now``."""
+    for j in sup.neighbours:
+        sup.peer_heard(j, now)
+    sup.mocap_sample(now)
+    sup.solve_result(True, True, now)
+
+
+def test_nothing_is_wrong_at_the_start() -> None:
+    sup = _sup()
+    assert sup.check(T0) == []
+    status = sup.status(T0)
+    assert status.faults == status.alerts == ()
+    assert not status.reusing_plan and status.solver_failing_s is None
+    assert status.peer_silence_s == {1: 0.0, 2: 0.0}
+    assert sup.neighbours == (1, 2)
+
+
+def test_duplicate_neighbours_are_rejected() -> None:
+    with pytest.raises(ValueError, match="distinct"):
+        Supervisor(SAFETY, (1, 1), T0)
+
+
+# --- PEER_LOST ----------------------------------------------------------------
+
+
+def test_peer_lost_exactly_past_peer_lost_s() -> None:
+    sup = _sup()
+    t = T0 + 0.2
+    _feed_all(sup, t)
+    sup.peer_heard(1, t + 1.0)
+    sup.mocap_sample(t + 1.0)
+    # Agent 2 last heard at t; agent 1 at t + 1.0.
+    _feed_all(sup, t + 0.3)
+    sup.peer_heard(1, t + 0.6)
+    last2 = t + 0.3
+    assert sup.check(last2 + SAFETY.peer_lost_s - MS) == []
+    assert sup.check(last2 + SAFETY.peer_lost_s) == []  # strictly "past" the threshold
+    faults = sup.check(last2 + SAFETY.peer_lost_s + MS)
+    assert _kinds(faults) == [(FaultKind.PEER_LOST, 2)]
+    assert "agent 2 silent" in faults[0].detail and "peer_lost_s = 0.5" in faults[0].detail
+
+
+def test_peers_never_heard_get_the_grace_period_from_start() -> None:
+    sup = _sup()
+    sup.mocap_sample(T0 + 0.4)
+    assert sup.check(T0 + SAFETY.peer_lost_s - MS) == []
+    faults = sup.check(T0 + SAFETY.peer_lost_s + MS)
+    assert _kinds(faults) == [(FaultKind.PEER_LOST, 1), (FaultKind.PEER_LOST, 2)]
+    assert all("not heard since start" in f.detail for f in faults)
+
+
+def test_lost_peer_recovers_and_activations_are_counted_once() -> None:
+    sup = _sup(neighbours=(3,))
+    t = T0 + SAFETY.peer_lost_s + MS
+    for k in range(5):  # repeated checks of the same loss
+        sup.mocap_sample(t + k * MS)
+        assert _kinds(sup.check(t + k * MS)) == [(FaultKind.PEER_LOST, 3)]
+    assert sup.status(t + 5 * MS).fault_counts["peer_lost"] == 1
+    sup.peer_heard(3, t + 0.01)
+    sup.mocap_sample(t + 0.01)
+    assert sup.check(t + 0.01) == []
+    sup.mocap_sample(t + 0.52)
+    assert _kinds(sup.check(t + 0.52)) == [(FaultKind.PEER_LOST, 3)]
+    assert sup.status(t + 0.52).fault_counts == {
+        "peer_lost": 2,
+        "mocap_stale": 0,
+        "solver_failed": 0,
+    }
+
+
+def test_messages_from_non_neighbours_are_ignored_and_counted() -> None:
+    sup = _sup(neighbours=(1,))
+    sup.peer_heard(7, T0 + 0.4)
+    sup.mocap_sample(T0 + 0.5)
+    assert _kinds(sup.check(T0 + 0.5 + MS)) == [(FaultKind.PEER_LOST, 1)]
+    assert sup.status(T0 + 0.5 + MS).unknown_peer_messages == 1
+
+
+def test_late_timestamp_does_not_unhear_a_peer() -> None:
+    sup = _sup(neighbours=(1,))
+    sup.peer_heard(1, T0 + 0.4)
+    sup.peer_heard(1, T0 + 0.1)  # out of order: the newest time counts
+    sup.mocap_sample(T0 + 0.8)
+    assert sup.check(T0 + 0.9 - MS) == []
+    assert _kinds(sup.check(T0 + 0.9 + MS)) == [(FaultKind.PEER_LOST, 1)]
+
+
+# --- MOCAP_STALE --------------------------------------------------------------
+
+
+def test_mocap_stale_exactly_past_mocap_timeout_s() -> None:
+    sup = _sup(neighbours=())
+    sup.mocap_sample(T0 + 2.0)
+    assert sup.check(T0 + 2.0 + SAFETY.mocap_timeout_s - MS) == []
+    assert sup.check(T0 + 2.0 + SAFETY.mocap_timeout_s) == []
+    faults = sup.check(T0 + 2.0 + SAFETY.mocap_timeout_s + MS)
+    assert _kinds(faults) == [(FaultKind.MOCAP_STALE, None)]
+    assert "mocap_timeout_s = 0.25" in faults[0].detail
+    sup.mocap_sample(T0 + 2.3)
+    assert sup.check(T0 + 2.3) == []
+
+
+def test_mocap_grace_from_start() -> None:
+    sup = _sup(neighbours=())
+    assert sup.check(T0 + SAFETY.mocap_timeout_s - MS) == []
+    assert _kinds(sup.check(T0 + SAFETY.mocap_timeout_s + MS)) == [(FaultKind.MOCAP_STALE, None)]
+    status = sup.status(T0 + 0.3)
+    assert status.mocap_age_s == pytest.approx(0.3)
+    assert status.fault_counts["mocap_stale"] == 1
+
+
+# --- SOLVER_FAILED and the plan-reuse window ----------------------------------
+
+
+@pytest.mark.parametrize(("ok", "finite"), [(False, True), (True, False), (False, False)])
+def test_solver_failed_exactly_past_plan_reuse_s(ok: bool, finite: bool) -> None:
+    sup = _sup(neighbours=())
+    t_fail = T0 + 0.1
+    sup.solve_result(ok, finite, t_fail)
+    sup.mocap_sample(t_fail + SAFETY.plan_reuse_s)
+    assert sup.reuse_plan(t_fail)
+    assert sup.reuse_plan(t_fail + SAFETY.plan_reuse_s - MS)
+    assert sup.check(t_fail + SAFETY.plan_reuse_s - MS) == []
+    assert sup.reuse_plan(t_fail + SAFETY.plan_reuse_s)
+    assert sup.check(t_fail + SAFETY.plan_reuse_s) == []
+    assert not sup.reuse_plan(t_fail + SAFETY.plan_reuse_s + MS)
+    faults = sup.check(t_fail + SAFETY.plan_reuse_s + MS)
+    assert _kinds(faults) == [(FaultKind.SOLVER_FAILED, None)]
+    assert "plan_reuse_s = 0.3" in faults[0].detail
+
+
+def test_plan_reuse_window_runs_from_the_first_failure_and_a_good_solve_ends_it() -> None:
+    sup = _sup(neighbours=())
+    tick = 1.0 / 30.0
+    t = T0 + 0.05
+    for k in range(8):  # failing every tick for 8 ticks = 0.267 s < 0.3 s
+        now = t + k * tick
+        sup.solve_result(False, True, now)
+        sup.mocap_sample(now)
+        assert sup.reuse_plan(now), k
+        assert sup.check(now) == []
+    status = sup.status(t + 7 * tick)
+    assert status.reusing_plan and status.solver_failing_s == pytest.approx(7 * tick)
+    assert [a.kind for a in status.alerts] == [AlertKind.PLAN_REUSED]
+    assert status.solver_failures == 8
+    # One good solve ends the run; the next failure starts a fresh window.
+    sup.solve_result(True, True, t + 8 * tick)
+    assert not sup.reuse_plan(t + 8 * tick)
+    assert sup.status(t + 8 * tick).solver_failing_s is None
+    t2 = t + 9 * tick
+    sup.solve_result(True, False, t2)
+    sup.mocap_sample(t2 + 0.299)
+    assert sup.reuse_plan(t2 + 0.299) and sup.check(t2 + 0.299) == []
+    sup.solve_result(False, False, t2 + 0.2)  # later failures do not move the start
+    assert _kinds(sup.check(t2 + 0.301)) == [(FaultKind.SOLVER_FAILED, None)]
+    assert sup.status(t2 + 0.301).alert_counts["plan_reused"] == 2
+
+
+def test_no_plan_reuse_while_the_solver_succeeds() -> None:
+    sup = _sup(neighbours=())
+    sup.solve_result(True, True, T0)
+    assert not sup.reuse_plan(T0 + 10.0)
+
+
+# --- status: deadlines, late peers, alpha -------------------------------------
+
+
+def test_deadline_misses_are_counted_and_mark_peers_late() -> None:
+    sup = _sup(neighbours=(1, 2))
+    t = T0 + 0.1
+    _feed_all(sup, t)
+    sup.deadline_missed((), t)  # own overrun: counted, nobody late
+    sup.deadline_missed((2,), t + 0.01)
+    sup.deadline_missed((2, 9), t + 0.02)  # 9 is not a neighbour: not attributed
+    status = sup.status(t + 0.02)
+    assert status.deadline_misses == 3
+    assert status.deadline_misses_by_peer == {1: 0, 2: 2}
+    assert status.peers_late == (2,)
+    assert [(a.kind, a.peer) for a in status.alerts] == [(AlertKind.PEER_LATE, 2)]
+    assert status.alert_counts["peer_late"] == 1  # one activation for two misses
+    # Late for peer_lost_s after its last miss, then the alert clears.
+    _feed_all(sup, t + 0.3)
+    assert sup.status(t + 0.02 + SAFETY.peer_lost_s - MS).peers_late == (2,)
+    assert sup.status(t + 0.02 + SAFETY.peer_lost_s + MS).peers_late == ()
+
+
+def test_a_lost_peer_is_not_listed_as_late() -> None:
+    sup = _sup(neighbours=(1,))
+    sup.deadline_missed((1,), T0 + 0.45)
+    sup.mocap_sample(T0 + 0.5)
+    status = sup.status(T0 + 0.5 + MS)
+    assert status.peers_lost == (1,) and status.peers_late == ()
+
+
+def test_alpha_check_at_its_margin() -> None:
+    sup = _sup(neighbours=())
+    lo, hi = BOUNDS
+    m = SAFETY.alpha_margin_rad
+    assert not sup.alpha_check((lo + hi) / 2, BOUNDS)
+    assert not sup.alpha_check(lo + m + MS, BOUNDS)
+    assert sup.alpha_check(lo + m - MS, BOUNDS)
+    assert sup.alpha_check(lo - 0.1, BOUNDS)  # beyond the bound
+    assert not sup.alpha_check(hi - m - MS, BOUNDS)
+    assert sup.alpha_check(hi - m + MS, BOUNDS)
+    assert sup.alpha_check(math.nan, BOUNDS)
+    status = sup.status(T0 + 0.1)
+    assert [a.kind for a in status.alerts] == [AlertKind.ALPHA_NEAR_BOUND]
+    assert status.alpha_rad is not None and math.isnan(status.alpha_rad)
+    assert status.alert_counts["alpha_near_bound"] == 2  # two entries into the margin
+    assert not sup.alpha_check(1.2, BOUNDS)
+    assert sup.status(T0 + 0.1).alerts == ()
+
+
+def test_status_is_json_ready_and_faults_come_in_a_fixed_order() -> None:
+    sup = _sup(neighbours=(2, 1))
+    sup.solve_result(False, True, T0)
+    sup.alpha_check(0.8, BOUNDS)
+    sup.deadline_missed((1,), T0 + 0.4)
+    status = sup.status(T0 + 0.6)
+    assert [f.kind for f in status.faults] == [
+        FaultKind.PEER_LOST,
+        FaultKind.PEER_LOST,
+        FaultKind.MOCAP_STALE,
+        FaultKind.SOLVER_FAILED,
+    ]
+    assert status.peers_lost == (1, 2)
+    d = json.loads(json.dumps(status.to_dict()))
+    assert d["faults"][0] == {"kind": "peer_lost", "detail": status.faults[0].detail, "peer": 1}
+    assert d["deadline_misses"] == 1 and d["deadline_misses_by_peer"] == {"1": 1, "2": 0}
+    assert d["alerts"][0]["kind"] == "alpha_near_bound"
+
+
+def test_reset_restarts_the_grace_periods_and_the_solver_window() -> None:
+    sup = _sup()
+    sup.solve_result(False, True, T0)
+    assert len(sup.check(T0 + 1.0)) == 4
+    sup.reset(T0 + 1.0)
+    assert sup.check(T0 + 1.0 + SAFETY.mocap_timeout_s - MS) == []
+    assert not sup.reuse_plan(T0 + 1.0)
+    assert _kinds(sup.check(T0 + 1.0 + SAFETY.mocap_timeout_s + MS)) == [
+        (FaultKind.MOCAP_STALE, None)
+    ]
+    assert sup.status(T0 + 1.3).fault_counts["solver_failed"] == 1  # counters kept
+
+
+def test_thresholds_come_from_the_config() -> None:
+    safety = SafetyConfig(peer_lost_s=2.0, mocap_timeout_s=1.0, plan_reuse_s=0.5)
+    sup = Supervisor(safety, (1,), T0)
+    sup.solve_result(False, True, T0)
+    assert _kinds(sup.check(T0 + 0.5 - MS)) == []
+    assert _kinds(sup.check(T0 + 0.5 + MS)) == [(FaultKind.SOLVER_FAILED, None)]
+    assert _kinds(sup.check(T0 + 1.0 + MS)) == [
+        (FaultKind.MOCAP_STALE, None),
+        (FaultKind.SOLVER_FAILED, None),
+    ]
+    assert (FaultKind.PEER_LOST, 1) in _kinds(sup.check(T0 + 2.0 + MS))
