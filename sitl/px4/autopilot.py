@@ -1,0 +1,678 @@
+"""Sans-IO core of the fake PX4 autopilot: modes, arming, offboard, failsafe.
+
+The core never touches sockets or clocks: every call takes ``now_s`` (the
+simulation time of the vehicle it drives) and the core turns commands into
+:class:`~sitl.vehicle.Setpoint` calls on its :class:`~sitl.vehicle.SimVehicle`.
+Everything here is ENU (DESIGN §2); NED lives in the MAVLink adapter.
+
+Behaviour, PX4-like (PX4 parameter names in brackets):
+
+- **Modes**: HOLD (AUTO_LOITER: position hold where the mode was entered; on
+  the ground it means "stay landed": the setpoint is pressed below the ground),
+  TAKEOFF (climb to ``takeoff_altitude_m`` above home [MIS_TAKEOFF_ALT], then
+  HOLD there), LAND (descend at ``land_speed_mps`` [MPC_LAND_SPEED]; disarm
+  ``land_disarm_delay_s`` [COM_DISARM_LAND] after touchdown), OFFBOARD (track
+  the streamed setpoints). The vehicle boots disarmed in HOLD.
+- **Arming** is refused unless the vehicle is healthy (finite state, no
+  injected sensor fault), on the ground and level (tilt ≤ ``max_arm_tilt_rad``),
+  and, in OFFBOARD, the setpoint stream is alive. ``force`` skips the checks,
+  like PX4's 21196 magic. Disarming in the air needs ``force`` (kill). A vehicle
+  armed but never airborne disarms after ``preflight_disarm_s``
+  [COM_DISARM_PRFLT]. Home is (re)set on arming.
+- **Offboard acceptance**: OFFBOARD is accepted only while setpoints stream
+  faster than ``offboard_min_rate_hz`` (2 Hz): the last setpoint is at most
+  ``1 / offboard_min_rate_hz`` old and so is the interval before it (the first
+  setpoint of a fresh stream — after more than ``_STREAM_RESTART_GAP_S`` of
+  silence — is given the benefit of the doubt, as PX4 does).
+- **Offboard-loss failsafe**: in OFFBOARD, no setpoint for
+  ``offboard_loss_timeout_s`` [COM_OF_LOSS_T] → ``offboard_loss_action``
+  (``"hold"`` or ``"land"``) [COM_OBL_RC_ACT]. The vehicle stays in the
+  failsafe mode until it is commanded out of it.
+- Disarmed, only HOLD and OFFBOARD can be selected; TAKEOFF and LAND need the
+  vehicle armed.
+"""
+
+from __future__ import annotations
+
+import enum
+import logging
+import math
+from dataclasses import dataclass, replace
+from typing import Literal
+
+import numpy as np
+from numpy.typing import NDArray
+
+from sitl.vehicle import Setpoint, SimVehicle, VehicleState
+
+FloatArray = NDArray[np.float64]
+OffboardLossAction = Literal["hold", "land"]
+
+logger = logging.getLogger(__name__)
+
+#: A setpoint after this much silence starts a new stream (see module docstring).
+_STREAM_RESTART_GAP_S = 3.0
+#: How far below the touchdown point the LAND position ramp may run [m].
+_LAND_RAMP_OVERSHOOT_M = 0.5
+#: Acceleration of the TAKEOFF / LAND speed profiles [m/s²].
+_RAMP_ACCEL_MPS2 = 1.5
+#: HOLD on the ground holds this far below the current position (stays landed) [m].
+_GROUND_PRESS_M = 0.3
+
+
+class FlightMode(enum.Enum):
+    """The PX4 modes this autopilot implements."""
+
+    HOLD = "hold"
+    TAKEOFF = "takeoff"
+    LAND = "land"
+    OFFBOARD = "offboard"
+
+
+class CommandResult(enum.IntEnum):
+    """Outcome of a command; values are MAVLink's MAV_RESULT."""
+
+    ACCEPTED = 0
+    TEMPORARILY_REJECTED = 1
+    DENIED = 2
+    UNSUPPORTED = 3
+    FAILED = 4
+    IN_PROGRESS = 5
+
+
+class LandedState(enum.IntEnum):
+    """Values are MAVLink's MAV_LANDED_STATE."""
+
+    UNDEFINED = 0
+    ON_GROUND = 1
+    IN_AIR = 2
+    TAKEOFF = 3
+    LANDING = 4
+
+
+class Severity(enum.IntEnum):
+    """Status text severity; values are MAVLink's MAV_SEVERITY."""
+
+    CRITICAL = 2
+    ERROR = 3
+    WARNING = 4
+    NOTICE = 5
+    INFO = 6
+
+
+@dataclass(frozen=True)
+class Decision:
+    """The answer to a command: result code and a human-readable reason."""
+
+    result: CommandResult
+    reason: str = ""
+
+    @property
+    def accepted(self) -> bool:
+        return self.result is CommandResult.ACCEPTED
+
+
+@dataclass(frozen=True)
+class StatusText:
+    """A message for the ground (MAVLink STATUSTEXT)."""
+
+    t_s: float
+    severity: Severity
+    text: str
+
+
+@dataclass(frozen=True)
+class OffboardCommand:
+    """One offboard setpoint as received (ENU), plus an optional yaw rate.
+
+    ``setpoint.yaw_rad`` None with ``yaw_rate_radps`` None means "keep the
+    heading"; with a yaw rate, the core integrates the heading itself.
+    """
+
+    setpoint: Setpoint
+    yaw_rate_radps: float | None = None
+
+
+@dataclass(frozen=True)
+class AutopilotConfig:
+    """Tunables of the fake autopilot (PX4 parameter in brackets)."""
+
+    #: Offboard-loss timeout [COM_OF_LOSS_T] [s].
+    offboard_loss_timeout_s: float = 1.0
+    #: What the failsafe does on offboard loss [COM_OBL_RC_ACT]: "hold" or "land".
+    offboard_loss_action: OffboardLossAction = "hold"
+    #: OFFBOARD is accepted only if setpoints stream faster than this [Hz].
+    offboard_min_rate_hz: float = 2.0
+    #: Take-off altitude above home [MIS_TAKEOFF_ALT] [m].
+    takeoff_altitude_m: float = 2.5
+    #: Take-off climb rate [MPC_TKO_SPEED] [m/s].
+    takeoff_speed_mps: float = 1.5
+    #: Take-off is complete within this distance of the target altitude [m].
+    takeoff_tolerance_m: float = 0.15
+    #: Landing descent rate [MPC_LAND_SPEED] [m/s].
+    land_speed_mps: float = 0.7
+    #: Disarm this long after touchdown [COM_DISARM_LAND] [s]; <= 0 disables.
+    land_disarm_delay_s: float = 2.0
+    #: Disarm if armed this long without taking off [COM_DISARM_PRFLT] [s]; <= 0 disables.
+    preflight_disarm_s: float = 10.0
+    #: Largest tilt at which arming is allowed [rad].
+    max_arm_tilt_rad: float = math.radians(20.0)
+
+    def __post_init__(self) -> None:
+        positive = {
+            "offboard_loss_timeout_s": self.offboard_loss_timeout_s,
+            "offboard_min_rate_hz": self.offboard_min_rate_hz,
+            "takeoff_altitude_m": self.takeoff_altitude_m,
+            "takeoff_speed_mps": self.takeoff_speed_mps,
+            "takeoff_tolerance_m": self.takeoff_tolerance_m,
+            "land_speed_mps": self.land_speed_mps,
+            "max_arm_tilt_rad": self.max_arm_tilt_rad,
+        }
+        for key, value in positive.items():
+            if not (math.isfinite(value) and value > 0.0):
+                raise ValueError(f"{key}: must be a finite number > 0, got {value!r}")
+        for key, value in {
+            "land_disarm_delay_s": self.land_disarm_delay_s,
+            "preflight_disarm_s": self.preflight_disarm_s,
+        }.items():
+            if not math.isfinite(value):
+                raise ValueError(f"{key}: must be finite, got {value!r}")
+        if self.offboard_loss_action not in ("hold", "land"):
+            raise ValueError(
+                f"offboard_loss_action: must be 'hold' or 'land', got {self.offboard_loss_action!r}"
+            )
+
+
+@dataclass(frozen=True)
+class Health:
+    """What the autopilot reports in SYS_STATUS."""
+
+    gyro_ok: bool
+    accel_ok: bool
+    mag_ok: bool
+    #: Local (vision/MoCap) position estimate valid.
+    local_position_ok: bool
+    #: Pre-arm checks pass (MAVSDK's ``is_armable``).
+    armable: bool
+
+
+#: Sensor names accepted by :meth:`AutopilotCore.inject_fault`.
+SENSORS = ("gyro", "accel", "mag", "position")
+
+
+@dataclass
+class _Ramp:
+    """A straight position ramp used by TAKEOFF and LAND."""
+
+    start_m: FloatArray
+    start_s: float
+    speed_mps: float  # signed, along z
+    end_z_m: float
+    yaw_rad: float
+
+
+@dataclass
+class _StreamClock:
+    """Arrival times of offboard setpoints (for the >2 Hz rule and the failsafe)."""
+
+    last_s: float | None = None
+    previous_s: float | None = None
+    count: int = 0
+
+    def mark(self, now_s: float) -> None:
+        if self.last_s is not None and now_s - self.last_s > _STREAM_RESTART_GAP_S:
+            self.previous_s = None  # a new stream
+        else:
+            self.previous_s = self.last_s
+        self.last_s = now_s
+        self.count += 1
+
+
+@dataclass
+class AutopilotStats:
+    """Counters for tests and logs."""
+
+    setpoints_received: int = 0
+    failsafes: int = 0
+    commands_denied: int = 0
+    #: When the last offboard-loss failsafe fired (simulation time) [s].
+    last_failsafe_s: float | None = None
+
+
+class AutopilotCore:
+    """The fake PX4 for one vehicle. Not thread-safe: call it from one thread."""
+
+    def __init__(
+        self,
+        vehicle: SimVehicle,
+        config: AutopilotConfig | None = None,
+        *,
+        now_s: float = 0.0,
+    ) -> None:
+        self.vehicle = vehicle
+        self.config = config if config is not None else AutopilotConfig()
+        self.stats = AutopilotStats()
+        self._armed = False
+        self._mode = FlightMode.HOLD
+        self._faults: set[str] = set()
+        self._stream = _StreamClock()
+        self._offboard: OffboardCommand | None = None
+        self._yaw_hold_rad = 0.0
+        self._yaw_rate_last_s: float | None = None
+        self._ramp: _Ramp | None = None
+        self._armed_at_s = now_s
+        self._airborne_since_arm = False
+        self._ground_since_s: float | None = None
+        self._status: list[StatusText] = []
+        state = self.vehicle.state()
+        self._home_m = np.array(state.position_m, dtype=float)
+        self._yaw_hold_rad = _yaw_of(state)
+
+    # --- read-only views -------------------------------------------------------------
+
+    @property
+    def armed(self) -> bool:
+        return self._armed
+
+    @property
+    def mode(self) -> FlightMode:
+        return self._mode
+
+    @property
+    def home_position_m(self) -> FloatArray:
+        """Home (ENU): the position at boot, reset on every arming."""
+        return self._home_m.copy()
+
+    @property
+    def last_setpoint_s(self) -> float | None:
+        """When the last offboard setpoint arrived (None: never)."""
+        return self._stream.last_s
+
+    @property
+    def offboard_command(self) -> OffboardCommand | None:
+        """The last offboard setpoint received (applied only in OFFBOARD)."""
+        return self._offboard
+
+    def landed_state(self) -> LandedState:
+        """PX4's land detector, from the simulator's ground contact and the mode."""
+        state = self.vehicle.state()
+        if state.on_ground:
+            if self._armed and self._mode is FlightMode.TAKEOFF:
+                return LandedState.TAKEOFF
+            return LandedState.ON_GROUND
+        if self._mode is FlightMode.TAKEOFF:
+            return LandedState.TAKEOFF
+        if self._mode is FlightMode.LAND:
+            return LandedState.LANDING
+        return LandedState.IN_AIR
+
+    def health(self, now_s: float) -> Health:
+        """Sensor health and the pre-arm result (the SYS_STATUS bits)."""
+        state = self.vehicle.state()
+        finite = _finite(state)
+        return Health(
+            gyro_ok=finite and "gyro" not in self._faults,
+            accel_ok=finite and "accel" not in self._faults,
+            mag_ok=finite and "mag" not in self._faults,
+            local_position_ok=finite and "position" not in self._faults,
+            armable=self._armed or self._arming_checks(now_s, state).accepted,
+        )
+
+    def offboard_available(self, now_s: float) -> bool:
+        """True while setpoints stream faster than ``offboard_min_rate_hz``."""
+        last, prev = self._stream.last_s, self._stream.previous_s
+        if last is None:
+            return False
+        window = 1.0 / self.config.offboard_min_rate_hz
+        if now_s - last > window:
+            return False
+        return prev is None or last - prev <= window
+
+    def drain_status_texts(self) -> list[StatusText]:
+        """Status texts produced since the last call (oldest first)."""
+        out, self._status = self._status, []
+        return out
+
+    # --- configuration and fault injection ---------------------------------------------
+
+    def reconfigure(self, **changes: object) -> None:
+        """Replace config fields (validated), e.g. from a PARAM_SET."""
+        self.config = replace(self.config, **changes)  # type: ignore[arg-type]
+
+    def inject_fault(self, sensor: str, faulty: bool = True) -> None:
+        """Mark a sensor (one of :data:`SENSORS`) faulty or healthy again."""
+        if sensor not in SENSORS:
+            raise ValueError(f"unknown sensor {sensor!r}; expected one of {SENSORS}")
+        if faulty:
+            self._faults.add(sensor)
+        else:
+            self._faults.discard(sensor)
+
+    # --- commands ----------------------------------------------------------------------
+
+    def arm(self, now_s: float, *, force: bool = False) -> Decision:
+        """Arm the motors, unless unsafe (``force`` skips the pre-arm checks)."""
+        if self._armed:
+            return Decision(CommandResult.ACCEPTED, "already armed")
+        state = self.vehicle.state()
+        if not force:
+            check = self._arming_checks(now_s, state)
+            if not check.accepted:
+                return self._deny(now_s, check.reason)
+        self._armed = True
+        self._armed_at_s = now_s
+        self._airborne_since_arm = not state.on_ground
+        self._ground_since_s = now_s if state.on_ground else None
+        if state.on_ground and _finite(state):
+            self._home_m = np.array(state.position_m, dtype=float)
+        self.vehicle.set_armed(True)
+        self._info(now_s, "Armed" + (" (forced)" if force else ""))
+        self._apply_mode_setpoint(now_s, state)
+        return Decision(CommandResult.ACCEPTED)
+
+    def disarm(self, now_s: float, *, force: bool = False) -> Decision:
+        """Cut the motors; in the air only with ``force`` (kill)."""
+        if not self._armed:
+            return Decision(CommandResult.ACCEPTED, "already disarmed")
+        state = self.vehicle.state()
+        if not state.on_ground and not force:
+            return self._deny(now_s, "Disarming denied: vehicle in air")
+        self._disarm(now_s, "Disarmed" + (" (kill)" if force and not state.on_ground else ""))
+        return Decision(CommandResult.ACCEPTED)
+
+    def set_mode(self, now_s: float, mode: FlightMode) -> Decision:
+        """Switch mode (TAKEOFF and LAND use the default altitude / speed)."""
+        if mode is FlightMode.TAKEOFF:
+            return self.takeoff(now_s)
+        if mode is FlightMode.LAND:
+            return self.land(now_s)
+        if mode is FlightMode.HOLD:
+            return self.hold(now_s)
+        if not self.offboard_available(now_s):
+            return self._deny(now_s, "Switching to Offboard denied: no setpoint stream > 2 Hz")
+        if self._mode is not FlightMode.OFFBOARD:
+            self._enter(now_s, FlightMode.OFFBOARD)
+        return Decision(CommandResult.ACCEPTED)
+
+    def hold(self, now_s: float) -> Decision:
+        """Position hold at the current position."""
+        self._enter(now_s, FlightMode.HOLD)
+        return Decision(CommandResult.ACCEPTED)
+
+    def takeoff(self, now_s: float, altitude_m: float | None = None) -> Decision:
+        """Climb to ``altitude_m`` above home (default MIS_TAKEOFF_ALT), then hold."""
+        if not self._armed:
+            return self._deny(now_s, "Takeoff denied: disarmed")
+        alt = self.config.takeoff_altitude_m if altitude_m is None else altitude_m
+        if not (math.isfinite(alt) and alt > 0.0):
+            return self._deny(now_s, f"Takeoff denied: bad altitude {alt!r}")
+        state = self.vehicle.state()
+        start = np.array(state.position_m, dtype=float)
+        target_z = float(self._home_m[2]) + alt
+        speed = math.copysign(self.config.takeoff_speed_mps, target_z - start[2])
+        self._ramp = _Ramp(start, now_s, speed, target_z, _yaw_of(state))
+        self._set_mode(now_s, FlightMode.TAKEOFF)
+        self._apply_mode_setpoint(now_s, state)
+        return Decision(CommandResult.ACCEPTED)
+
+    def land(self, now_s: float) -> Decision:
+        """Descend at the current horizontal position; disarm after touchdown."""
+        if not self._armed:
+            return self._deny(now_s, "Land denied: disarmed")
+        state = self.vehicle.state()
+        start = np.array(state.position_m, dtype=float)
+        end_z = min(float(self._home_m[2]), float(start[2])) - _LAND_RAMP_OVERSHOOT_M
+        self._ramp = _Ramp(start, now_s, -self.config.land_speed_mps, end_z, _yaw_of(state))
+        self._set_mode(now_s, FlightMode.LAND)
+        self._apply_mode_setpoint(now_s, state)
+        return Decision(CommandResult.ACCEPTED)
+
+    def offboard_setpoint(self, now_s: float, command: OffboardCommand) -> None:
+        """Record one streamed setpoint; track it if in OFFBOARD and armed."""
+        self._stream.mark(now_s)
+        self.stats.setpoints_received += 1
+        self._offboard = command
+        self._yaw_rate_last_s = now_s
+        if command.setpoint.yaw_rad is not None:
+            self._yaw_hold_rad = command.setpoint.yaw_rad
+        if self._mode is FlightMode.OFFBOARD and self._armed:
+            self.vehicle.set_setpoint(self._offboard_setpoint(now_s))
+
+    # --- time --------------------------------------------------------------------------
+
+    def tick(self, now_s: float) -> None:
+        """Advance timers: failsafe, ramps, land detector, auto-disarm. Call often (≥ 50 Hz)."""
+        state = self.vehicle.state()
+        if self._mode is FlightMode.OFFBOARD:
+            last = self._stream.last_s
+            if last is None or now_s - last > self.config.offboard_loss_timeout_s:
+                self._offboard_lost(now_s)
+            elif (
+                self._armed
+                and self._offboard is not None
+                and self._offboard.yaw_rate_radps is not None
+            ):
+                self.vehicle.set_setpoint(self._offboard_setpoint(now_s))  # integrate yaw
+        if not self._armed:
+            return
+        if state.on_ground:
+            if self._ground_since_s is None:
+                self._ground_since_s = now_s
+        else:
+            self._ground_since_s = None
+            self._airborne_since_arm = True
+        if self._mode in (FlightMode.TAKEOFF, FlightMode.LAND):
+            self._apply_mode_setpoint(now_s, state)
+            if self._mode is FlightMode.TAKEOFF:
+                self._check_takeoff_done(now_s, state)
+        self._check_auto_disarm(now_s)
+
+    # --- internals ---------------------------------------------------------------------
+
+    def _arming_checks(self, now_s: float, state: VehicleState) -> Decision:
+        if not _finite(state):
+            return Decision(CommandResult.DENIED, "Arming denied: no valid state estimate")
+        if self._faults:
+            names = ", ".join(sorted(self._faults))
+            return Decision(CommandResult.DENIED, f"Arming denied: sensor fault ({names})")
+        if not state.on_ground:
+            return Decision(CommandResult.DENIED, "Arming denied: not landed")
+        tilt = _tilt_rad(state.attitude)
+        if tilt > self.config.max_arm_tilt_rad:
+            return Decision(
+                CommandResult.DENIED, f"Arming denied: tilted {math.degrees(tilt):.0f} deg"
+            )
+        if self._mode is FlightMode.OFFBOARD and not self.offboard_available(now_s):
+            return Decision(CommandResult.DENIED, "Arming denied: offboard signal lost")
+        return Decision(CommandResult.ACCEPTED)
+
+    def _check_takeoff_done(self, now_s: float, state: VehicleState) -> None:
+        ramp = self._ramp
+        if ramp is None:
+            return
+        ramp_done = _ramp_z(ramp, now_s)[0] == ramp.end_z_m
+        if ramp_done and abs(float(state.position_m[2]) - ramp.end_z_m) <= (
+            self.config.takeoff_tolerance_m
+        ):
+            target = np.array([ramp.start_m[0], ramp.start_m[1], ramp.end_z_m])
+            self._info(now_s, "Takeoff complete")
+            self._set_mode(now_s, FlightMode.HOLD)
+            self._ramp = None
+            self.vehicle.set_setpoint(
+                Setpoint(position_m=target, velocity_mps=np.zeros(3), yaw_rad=ramp.yaw_rad)
+            )
+
+    def _check_auto_disarm(self, now_s: float) -> None:
+        if self._ground_since_s is None:
+            return
+        on_ground_s = now_s - self._ground_since_s
+        cfg = self.config
+        if self._airborne_since_arm:
+            if 0.0 < cfg.land_disarm_delay_s <= on_ground_s:
+                self._disarm(now_s, "Landing detected, disarmed")
+        elif (
+            self._mode is not FlightMode.TAKEOFF
+            and 0.0 < cfg.preflight_disarm_s <= now_s - self._armed_at_s
+        ):
+            self._disarm(now_s, "Disarmed: no takeoff after arming")
+
+    def _offboard_lost(self, now_s: float) -> None:
+        if not self._armed:
+            self._set_mode(now_s, FlightMode.HOLD)
+            return
+        self.stats.failsafes += 1
+        self.stats.last_failsafe_s = now_s
+        action = self.config.offboard_loss_action
+        self._emit(now_s, Severity.CRITICAL, f"Failsafe: offboard signal lost, {action}")
+        logger.warning("vehicle %d: offboard signal lost -> %s", self.vehicle.index, action)
+        if action == "land":
+            self.land(now_s)
+        else:
+            self.hold(now_s)
+
+    def _enter(self, now_s: float, mode: FlightMode) -> None:
+        self._ramp = None
+        self._set_mode(now_s, mode)
+        self._apply_mode_setpoint(now_s, self.vehicle.state())
+
+    def _set_mode(self, now_s: float, mode: FlightMode) -> None:
+        if mode is not self._mode:
+            logger.info("vehicle %d: mode %s -> %s", self.vehicle.index, self._mode, mode)
+            self._mode = mode
+
+    def _apply_mode_setpoint(self, now_s: float, state: VehicleState) -> None:
+        """Issue the setpoint of the current mode (only when armed)."""
+        if not self._armed:
+            return
+        if self._mode is FlightMode.HOLD:
+            yaw = _yaw_of(state)
+            self._yaw_hold_rad = yaw
+            position = np.array(state.position_m, dtype=float)
+            if state.on_ground:  # stay landed: press below the ground (PX4's landed idle)
+                position[2] -= _GROUND_PRESS_M
+            self.vehicle.set_setpoint(
+                Setpoint(position_m=position, velocity_mps=np.zeros(3), yaw_rad=yaw)
+            )
+        elif self._mode is FlightMode.OFFBOARD:
+            if self._offboard is not None:
+                self.vehicle.set_setpoint(self._offboard_setpoint(now_s))
+        elif self._ramp is not None:
+            ramp = self._ramp
+            z, vz, az = _ramp_z(ramp, now_s)
+            self.vehicle.set_setpoint(
+                Setpoint(
+                    position_m=np.array([ramp.start_m[0], ramp.start_m[1], z]),
+                    velocity_mps=np.array([0.0, 0.0, vz]),
+                    acceleration_mps2=np.array([0.0, 0.0, az]),
+                    yaw_rad=ramp.yaw_rad,
+                )
+            )
+
+    def _offboard_setpoint(self, now_s: float) -> Setpoint:
+        command = self._offboard
+        assert command is not None
+        sp = command.setpoint
+        if sp.yaw_rad is not None:
+            return sp
+        if command.yaw_rate_radps is not None and self._yaw_rate_last_s is not None:
+            dt = max(0.0, now_s - self._yaw_rate_last_s)
+            self._yaw_hold_rad = _wrap(self._yaw_hold_rad + command.yaw_rate_radps * dt)
+            self._yaw_rate_last_s = now_s
+        return replace(sp, yaw_rad=self._yaw_hold_rad)
+
+    def _disarm(self, now_s: float, text: str) -> None:
+        self._armed = False
+        self._ramp = None
+        self._ground_since_s = None
+        self.vehicle.set_armed(False)
+        if self._mode in (FlightMode.TAKEOFF, FlightMode.LAND):
+            self._set_mode(now_s, FlightMode.HOLD)
+        self._info(now_s, text)
+
+    def _deny(self, now_s: float, reason: str) -> Decision:
+        self.stats.commands_denied += 1
+        self._emit(now_s, Severity.WARNING, reason)
+        logger.info("vehicle %d: %s", self.vehicle.index, reason)
+        return Decision(CommandResult.DENIED, reason)
+
+    def _info(self, now_s: float, text: str) -> None:
+        self._emit(now_s, Severity.INFO, text)
+        logger.info("vehicle %d: %s", self.vehicle.index, text)
+
+    def _emit(self, now_s: float, severity: Severity, text: str) -> None:
+        self._status.append(StatusText(now_s, severity, text))
+        if len(self._status) > 64:  # nobody is draining: keep the newest
+            del self._status[0]
+
+
+def _ramp_z(ramp: _Ramp, now_s: float) -> tuple[float, float, float]:
+    """Height, vertical speed and acceleration of a trapezoidal-velocity ramp at ``now_s``.
+
+    Accelerates at ``_RAMP_ACCEL_MPS2`` to ``|speed_mps|``, cruises, and
+    decelerates to stop exactly at ``end_z_m`` (a triangle if too short).
+    """
+    z0 = float(ramp.start_m[2])
+    distance = abs(ramp.end_z_m - z0)
+    sign = 1.0 if ramp.end_z_m >= z0 else -1.0
+    v, a = abs(ramp.speed_mps), _RAMP_ACCEL_MPS2
+    t = max(0.0, now_s - ramp.start_s)
+    if distance <= v * v / a:  # never reaches cruise speed
+        v = math.sqrt(distance * a)
+    t_acc = v / a
+    t_cruise = (distance - v * t_acc) / v if v > 0 else 0.0
+    if t < t_acc:
+        s, speed, acc = 0.5 * a * t * t, a * t, a
+    elif t < t_acc + t_cruise:
+        s, speed, acc = 0.5 * v * t_acc + v * (t - t_acc), v, 0.0
+    elif t < 2 * t_acc + t_cruise:
+        td = 2 * t_acc + t_cruise - t
+        s, speed, acc = distance - 0.5 * a * td * td, a * td, -a
+    else:
+        s, speed, acc = distance, 0.0, 0.0
+    return z0 + sign * s, sign * speed, sign * acc
+
+
+def _finite(state: VehicleState) -> bool:
+    return bool(
+        np.all(np.isfinite(state.position_m))
+        and np.all(np.isfinite(state.velocity_mps))
+        and np.all(np.isfinite(state.attitude))
+    )
+
+
+def _yaw_of(state: VehicleState) -> float:
+    w, x, y, z = (float(c) for c in state.attitude)
+    if not all(math.isfinite(c) for c in (w, x, y, z)):
+        return 0.0
+    return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
+
+
+def _tilt_rad(q: FloatArray) -> float:
+    """Angle between body z and world z."""
+    w, x, y, z = (float(c) for c in q)
+    n2 = w * w + x * x + y * y + z * z
+    if not (math.isfinite(n2) and n2 > 0.0):
+        return math.pi
+    cos_tilt = 1.0 - 2.0 * (x * x + y * y) / n2
+    return math.acos(max(-1.0, min(1.0, cos_tilt)))
+
+
+def _wrap(angle: float) -> float:
+    return math.atan2(math.sin(angle), math.cos(angle))
+
+
+__all__ = [
+    "SENSORS",
+    "AutopilotConfig",
+    "AutopilotCore",
+    "AutopilotStats",
+    "CommandResult",
+    "Decision",
+    "FlightMode",
+    "Health",
+    "LandedState",
+    "OffboardCommand",
+    "OffboardLossAction",
+    "Severity",
+    "StatusText",
+]

@@ -1,0 +1,284 @@
+"""``flycrane-sitl run``: the MuJoCo world, one fake PX4 per drone, and the MoCap emulator.
+
+Everything runs in one process on one asyncio loop: the world is stepped in
+(scaled) real time from a monotonic clock (:mod:`sitl.px4.realtime`); after
+each batch of physics steps the autopilots tick, telemetry goes out over UDP
+(vehicle i → 127.0.0.1:base_port+i, MAVLink sysid i+1) and the MoCap samples
+and ground truth go out over Zenoh (``flycrane/<team>/mocap/*``,
+``flycrane/<team>/sim/truth``).
+
+Without ``--zenoh-config`` the Zenoh session is a loopback peer listening on
+``tcp/127.0.0.1:7447`` with multicast scouting off; onboard services connect
+to that endpoint. One line per vehicle is printed on stdout when it is ready,
+e.g. ``vehicle 0 ready: sysid 1 udp 127.0.0.1:14540``. SIGINT/SIGTERM shut
+down cleanly (exit 0). Exit 2 on a bad command line or team file.
+
+Timestamps: the UNIX time of a sample is the wall-clock time at start plus
+the elapsed *simulation* time, so with ``--realtime-factor`` ≠ 1 message
+stamps follow the simulation, not the wall clock.
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import math
+import os
+import signal
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+import numpy as np
+
+from sitl.mocap import (
+    BodyState,
+    MocapConfig,
+    MocapEmulator,
+    RateGate,
+    ZenohMocapPublisher,
+    encode_truth,
+    load_zenoh_config,
+    loopback_zenoh_config,
+)
+from sitl.px4.autopilot import AutopilotConfig
+from sitl.px4.realtime import run_realtime
+from sitl.px4.service import DEFAULT_BASE_PORT, AutopilotService
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
+VIEWER_RATE_HZ = 30.0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(
+        prog="flycrane-sitl run",
+        description="Run the MuJoCo world with fake PX4 autopilots and MoCap emulation.",
+    )
+    p.add_argument("--team", required=True, help="team file (TOML)")
+    p.add_argument("--realtime-factor", type=float, default=1.0, help="sim s per wall s")
+    p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help="UDP port of vehicle 0")
+    p.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: loopback peer)")
+    p.add_argument("--seed", type=int, default=0, help="seed of wind gusts and MoCap noise")
+    p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
+    p.add_argument(
+        "--offboard-loss-action", choices=("hold", "land"), default="hold", help="failsafe action"
+    )
+    p.add_argument("--offboard-loss-timeout", type=float, default=1.0, help="COM_OF_LOSS_T [s]")
+    p.add_argument("--mocap-rate", type=float, default=MocapConfig.rate_hz, help="[Hz]")
+    p.add_argument("--mocap-latency", type=float, default=MocapConfig.latency_s, help="[s]")
+    p.add_argument("--mocap-noise", type=float, default=MocapConfig.position_noise_m, help="[m]")
+    p.add_argument(
+        "--mocap-dropout", type=float, default=MocapConfig.dropout_probability, help="probability"
+    )
+    p.add_argument("-v", "--verbose", action="store_true", help="debug logging")
+    return p
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(list(sys.argv[1:] if argv is None else argv))
+    logging.basicConfig(
+        level=logging.DEBUG if args.verbose else logging.INFO,
+        format="%(asctime)s %(levelname)s %(name)s: %(message)s",
+        stream=sys.stderr,
+    )
+    try:
+        autopilot_config = AutopilotConfig(
+            offboard_loss_timeout_s=args.offboard_loss_timeout,
+            offboard_loss_action=args.offboard_loss_action,
+        )
+        mocap_config = MocapConfig(
+            rate_hz=args.mocap_rate,
+            latency_s=args.mocap_latency,
+            position_noise_m=args.mocap_noise,
+            dropout_probability=args.mocap_dropout,
+        )
+        if not args.realtime_factor > 0:
+            raise ValueError(f"--realtime-factor: must be > 0, got {args.realtime_factor}")
+    except ValueError as exc:
+        parser.error(str(exc))
+
+    from onboard.config import ConfigError, load_team
+
+    try:
+        team = load_team(args.team)
+    except (ConfigError, OSError) as exc:
+        sys.stderr.write(f"flycrane-sitl run: {args.team}: {exc}\n")
+        return 2
+    try:
+        from sitl.world import World
+    except ImportError as exc:
+        sys.stderr.write(
+            f"flycrane-sitl run: the MuJoCo world (sitl.world) is unavailable: {exc}\n"
+        )
+        return 2
+    try:
+        if args.zenoh_config:
+            zenoh_config = load_zenoh_config(args.zenoh_config)
+        else:
+            zenoh_config = loopback_zenoh_config(listen=[DEFAULT_ZENOH_LISTEN])
+    except Exception as exc:  # zenoh.ZError and file errors
+        sys.stderr.write(f"flycrane-sitl run: --zenoh-config: {exc}\n")
+        return 2
+
+    try:
+        world = World(team, seed=args.seed)
+    except ValueError as exc:  # e.g. a geometry the world cannot lay out
+        sys.stderr.write(f"flycrane-sitl run: {args.team}: cannot build the world: {exc}\n")
+        return 2
+    return asyncio.run(_serve(world, team.name, args, autopilot_config, mocap_config, zenoh_config))
+
+
+def _bodies(truth: Any) -> dict[str, BodyState]:
+    """Pose and twist of the load and of every drone from :meth:`sitl.world.World.truth`."""
+    bodies = {
+        "load": BodyState(
+            truth.load_position_m,
+            truth.load_attitude,
+            truth.load_velocity_mps,
+            truth.load_body_rates_radps,
+        )
+    }
+    for i, s in enumerate(truth.vehicles):
+        bodies[f"uav{i}"] = BodyState(s.position_m, s.attitude, s.velocity_mps, s.body_rates_radps)
+    return bodies
+
+
+def _truth_extra(truth: Any) -> dict[str, Any]:
+    return {
+        "cable_lengths_m": np.asarray(truth.cable_lengths_m).tolist(),
+        "cable_tensions_n": np.asarray(truth.cable_tensions_n).tolist(),
+        "cable_taut": np.asarray(truth.cable_taut).tolist(),
+        "on_ground": [bool(s.on_ground) for s in truth.vehicles],
+    }
+
+
+def _open_viewer(world: Any) -> Any:
+    if not (os.environ.get("DISPLAY") or os.environ.get("WAYLAND_DISPLAY")):
+        logger.warning("--viewer: no display (DISPLAY unset); running headless")
+        return None
+    try:
+        import mujoco.viewer
+
+        return mujoco.viewer.launch_passive(world.model, world.data)
+    except Exception as exc:
+        logger.warning("--viewer: cannot open the MuJoCo viewer (%s); running headless", exc)
+        return None
+
+
+class _Outputs:
+    """What happens after each batch of physics steps, besides the autopilots:
+    MoCap samples, ground truth (rate-limited) and the optional viewer."""
+
+    def __init__(
+        self,
+        world: Any,
+        publisher: ZenohMocapPublisher,
+        emulator: MocapEmulator,
+        truth_rate_hz: float,
+        viewer: Any,
+        stop: asyncio.Event,
+    ) -> None:
+        self._world = world
+        self._publisher = publisher
+        self._emulator = emulator
+        self._truth_gate = RateGate(truth_rate_hz)
+        self._viewer = viewer
+        self._viewer_gate = RateGate(VIEWER_RATE_HZ)
+        self._stop = stop
+        self._sim0, self._unix0 = float(world.time_s), time.time()
+        self._last_error_s = -math.inf
+
+    def __call__(self, now_s: float) -> None:
+        try:
+            self._publish(now_s)
+        except Exception:  # never let a bus hiccup stop the simulation
+            if now_s - self._last_error_s > 5.0:
+                logger.exception("MoCap / truth publication failed")
+                self._last_error_s = now_s
+        viewer = self._viewer
+        if viewer is not None and self._viewer_gate.due(now_s):
+            if viewer.is_running():
+                viewer.sync()
+            else:
+                self._stop.set()
+
+    def _publish(self, now_s: float) -> None:
+        unix_s = self._unix0 + (now_s - self._sim0)
+        cache: list[Any] = []  # world.truth() at most once per tick, only when needed
+
+        def truth() -> Any:
+            if not cache:
+                cache.append(self._world.truth())
+            return cache[0]
+
+        self._publisher.publish_samples(
+            self._emulator.update(now_s, unix_s, lambda: _bodies(truth()))
+        )
+        if self._truth_gate.due(now_s):
+            t = truth()
+            self._publisher.publish_truth(encode_truth(unix_s, now_s, _bodies(t), _truth_extra(t)))
+
+
+async def _serve(
+    world: Any,
+    team_name: str,
+    args: argparse.Namespace,
+    autopilot_config: AutopilotConfig,
+    mocap_config: MocapConfig,
+    zenoh_config: Any,
+) -> int:
+    import zenoh
+
+    loop = asyncio.get_running_loop()
+    stop = asyncio.Event()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    service = AutopilotService(
+        world.vehicles,
+        lambda: float(world.time_s),
+        base_port=args.base_port,
+        config=autopilot_config,
+    )
+    emulator = MocapEmulator(mocap_config, np.random.default_rng(args.seed))
+    viewer = _open_viewer(world) if args.viewer else None
+    names = ["load", *(f"uav{i}" for i in range(len(world.vehicles)))]
+    try:
+        with zenoh.open(zenoh_config) as session:
+            publisher = ZenohMocapPublisher(session, team_name, names)
+            try:
+                for info in await service.start():
+                    host, port = info.target
+                    print(
+                        f"vehicle {info.index} ready: sysid {info.system_id} udp {host}:{port}",
+                        flush=True,
+                    )
+                outputs = _Outputs(
+                    world, publisher, emulator, mocap_config.truth_rate_hz, viewer, stop
+                )
+
+                def on_tick(now_s: float) -> None:
+                    service.tick(now_s)
+                    outputs(now_s)
+
+                await run_realtime(world, on_tick, stop, realtime_factor=args.realtime_factor)
+            finally:
+                service.close()
+                publisher.close()
+    except OSError as exc:
+        sys.stderr.write(f"flycrane-sitl run: cannot open UDP sockets: {exc}\n")
+        return 1
+    except zenoh.ZError as exc:
+        sys.stderr.write(f"flycrane-sitl run: cannot open the Zenoh session: {exc}\n")
+        return 1
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)
+        if viewer is not None:
+            viewer.close()
+    logger.info("stopped")
+    return 0

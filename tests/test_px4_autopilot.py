@@ -1,0 +1,349 @@
+"""The sans-IO autopilot core (sitl.px4.autopilot), driven in lockstep with a test double."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import replace
+
+import numpy as np
+import pytest
+
+from onboard.quaternion import from_euler
+from sitl.px4.autopilot import (
+    AutopilotConfig,
+    AutopilotCore,
+    CommandResult,
+    FlightMode,
+    LandedState,
+    OffboardCommand,
+)
+from sitl.px4.params import ParamTable, ParamType, decode_param_value, encode_param_value
+from sitl.vehicle import Setpoint, VehicleState
+from tests.conftest import PointMassVehicle
+
+pytestmark = pytest.mark.timeout(30)
+
+DT = 0.002
+
+
+class StaticVehicle:
+    """Test double with a state set by the test (for arming checks)."""
+
+    def __init__(self, state: VehicleState) -> None:
+        self.current = state
+        self.armed = False
+        self.setpoints: list[Setpoint] = []
+
+    @property
+    def index(self) -> int:
+        return 0
+
+    def state(self) -> VehicleState:
+        return self.current
+
+    def set_armed(self, armed: bool) -> None:
+        self.armed = armed
+
+    def set_setpoint(self, setpoint: Setpoint) -> None:
+        self.setpoints.append(setpoint)
+
+
+def landed(**changes: object) -> VehicleState:
+    base = VehicleState(
+        t_s=0.0,
+        position_m=np.zeros(3),
+        velocity_mps=np.zeros(3),
+        attitude=np.array([1.0, 0.0, 0.0, 0.0]),
+        body_rates_radps=np.zeros(3),
+        on_ground=True,
+    )
+    return replace(base, **changes)  # type: ignore[arg-type]
+
+
+class Sim:
+    """Steps a point mass and ticks the core every physics step."""
+
+    def __init__(self, config: AutopilotConfig | None = None) -> None:
+        self.vehicle = PointMassVehicle(0)
+        self.core = AutopilotCore(self.vehicle, config)
+        self.t = 0.0
+
+    def run(self, seconds: float, setpoint_hz: float = 0.0, command: object = None) -> None:
+        n = round(seconds / DT)
+        every = round(1.0 / (setpoint_hz * DT)) if setpoint_hz else 0
+        for k in range(n):
+            if every and k % every == 0:
+                assert isinstance(command, OffboardCommand)
+                self.core.offboard_setpoint(self.t, command)
+            self.vehicle.step(DT)
+            self.t += DT
+            self.core.tick(self.t)
+
+    def run_until(self, pred: object, timeout_s: float) -> float:
+        start = self.t
+        while not pred():  # type: ignore[operator]
+            assert self.t - start < timeout_s, "condition not reached"
+            self.run(DT)
+        return self.t - start
+
+
+def hover_command(z: float = 1.0) -> OffboardCommand:
+    return OffboardCommand(Setpoint(position_m=np.array([0.0, 0.0, z]), yaw_rad=0.0))
+
+
+# --- arming ------------------------------------------------------------------------------
+
+
+def test_arming_succeeds_landed_level_and_healthy() -> None:
+    vehicle = StaticVehicle(landed(position_m=np.array([1.0, 2.0, 0.0])))
+    core = AutopilotCore(vehicle)
+    assert core.health(0.0).armable
+    assert core.arm(0.0).result is CommandResult.ACCEPTED
+    assert vehicle.armed and core.armed
+    assert np.allclose(core.home_position_m, [1.0, 2.0, 0.0])
+    # HOLD on the ground stays landed: the setpoint presses below the ground
+    assert vehicle.setpoints[-1].position_m is not None
+    assert vehicle.setpoints[-1].position_m[2] < 0.0
+    assert core.arm(0.1).accepted  # idempotent
+
+
+@pytest.mark.parametrize(
+    "state, reason",
+    [
+        (landed(on_ground=False, position_m=np.array([0.0, 0.0, 1.0])), "not landed"),
+        (landed(attitude=from_euler(math.radians(30), 0.0, 0.0)), "tilted"),
+        (landed(position_m=np.array([np.nan, 0.0, 0.0])), "no valid state"),
+    ],
+)
+def test_arming_is_refused_when_unsafe(state: VehicleState, reason: str) -> None:
+    vehicle = StaticVehicle(state)
+    core = AutopilotCore(vehicle)
+    decision = core.arm(0.0)
+    assert decision.result is CommandResult.DENIED and reason in decision.reason
+    assert not vehicle.armed and not core.health(0.0).armable
+    assert any(reason in s.text for s in core.drain_status_texts())
+    assert core.arm(0.0, force=True).accepted  # PX4's force-arm skips the checks
+
+
+def test_sensor_fault_blocks_arming_and_shows_in_health() -> None:
+    core = AutopilotCore(StaticVehicle(landed()))
+    core.inject_fault("mag")
+    health = core.health(0.0)
+    assert not health.mag_ok and health.gyro_ok and not health.armable
+    assert core.arm(0.0).result is CommandResult.DENIED
+    core.inject_fault("mag", faulty=False)
+    assert core.arm(0.0).accepted
+    with pytest.raises(ValueError):
+        core.inject_fault("lidar")
+
+
+def test_disarm_in_air_needs_force() -> None:
+    vehicle = StaticVehicle(landed())
+    core = AutopilotCore(vehicle)
+    core.arm(0.0)
+    vehicle.current = landed(on_ground=False, position_m=np.array([0.0, 0.0, 2.0]))
+    assert core.disarm(1.0).result is CommandResult.DENIED
+    assert core.armed
+    assert core.disarm(1.0, force=True).accepted
+    assert not core.armed and not vehicle.armed
+
+
+def test_armed_without_takeoff_disarms_after_preflight_timeout() -> None:
+    sim = Sim(AutopilotConfig(preflight_disarm_s=1.0))
+    sim.core.arm(0.0)
+    sim.run(0.9)
+    assert sim.core.armed
+    sim.run(0.2)
+    assert not sim.core.armed
+
+
+# --- takeoff, hold, land ---------------------------------------------------------------
+
+
+def test_takeoff_climbs_to_mis_takeoff_alt_then_holds() -> None:
+    sim = Sim()
+    assert sim.core.takeoff(0.0).result is CommandResult.DENIED  # disarmed
+    sim.core.arm(0.0)
+    assert sim.core.takeoff(0.0).accepted
+    assert sim.core.mode is FlightMode.TAKEOFF
+    assert sim.core.landed_state() is LandedState.TAKEOFF
+    sim.run_until(lambda: sim.core.mode is FlightMode.HOLD, 6.0)
+    sim.run(2.0)
+    assert sim.vehicle.p[2] == pytest.approx(2.5, abs=0.02)
+    assert sim.core.landed_state() is LandedState.IN_AIR
+    assert sim.core.armed
+
+
+def test_takeoff_to_explicit_altitude() -> None:
+    sim = Sim()
+    sim.core.arm(0.0)
+    sim.core.takeoff(0.0, altitude_m=1.0)
+    sim.run_until(lambda: sim.core.mode is FlightMode.HOLD, 4.0)
+    sim.run(1.5)
+    assert sim.vehicle.p[2] == pytest.approx(1.0, abs=0.02)
+
+
+def test_hold_is_position_hold_at_the_current_position() -> None:
+    sim = Sim()
+    sim.core.arm(0.0)
+    sim.core.offboard_setpoint(0.0, OffboardCommand(Setpoint(velocity_mps=np.array([0.5, 0, 0.5]))))
+    assert sim.core.set_mode(0.0, FlightMode.OFFBOARD).accepted
+    sim.run(1.5, setpoint_hz=20, command=sim.core.offboard_command)
+    assert sim.core.hold(sim.t).accepted
+    held = sim.vehicle.setpoint.position_m
+    assert held is not None and np.allclose(held, sim.vehicle.p)
+    sim.run(3.0)
+    assert np.linalg.norm(sim.vehicle.p - held) < 0.3  # brakes, then comes back
+    sim.run(2.0)
+    assert np.linalg.norm(sim.vehicle.p - held) < 0.01
+
+
+def test_land_descends_and_disarms_two_seconds_after_touchdown() -> None:
+    sim = Sim()
+    sim.core.arm(0.0)
+    sim.core.takeoff(0.0, altitude_m=1.0)
+    sim.run_until(lambda: sim.core.mode is FlightMode.HOLD, 4.0)
+    assert sim.core.land(sim.t).accepted
+    assert sim.core.landed_state() is LandedState.LANDING
+    sim.run(0.8)
+    assert sim.vehicle.v[2] == pytest.approx(-0.7, abs=0.05)  # MPC_LAND_SPEED
+    sim.run_until(lambda: sim.vehicle.on_ground, 3.0)
+    on_ground_for = sim.run_until(lambda: not sim.core.armed, 3.0)
+    assert on_ground_for == pytest.approx(2.0, abs=0.01)
+    assert sim.core.mode is FlightMode.HOLD
+    assert sim.core.landed_state() is LandedState.ON_GROUND
+
+
+def test_land_is_denied_when_disarmed() -> None:
+    core = AutopilotCore(StaticVehicle(landed()))
+    assert core.land(0.0).result is CommandResult.DENIED
+    assert core.set_mode(0.0, FlightMode.LAND).result is CommandResult.DENIED
+
+
+# --- offboard ----------------------------------------------------------------------------
+
+
+def test_offboard_needs_a_setpoint_stream_faster_than_2_hz() -> None:
+    sim = Sim()
+    assert not sim.core.offboard_available(0.0)
+    assert sim.core.set_mode(0.0, FlightMode.OFFBOARD).result is CommandResult.DENIED
+    cmd = hover_command()
+    # 1 Hz stream: too slow, even right after a setpoint
+    sim.run(2.01, setpoint_hz=1.0, command=cmd)  # setpoints at t = 0, 1, 2
+    assert sim.core.set_mode(sim.t, FlightMode.OFFBOARD).result is CommandResult.DENIED
+    # 4 Hz stream: accepted
+    sim.run(1.0, setpoint_hz=4.0, command=cmd)
+    assert sim.core.set_mode(sim.t, FlightMode.OFFBOARD).accepted
+    assert sim.core.mode is FlightMode.OFFBOARD
+
+
+def test_first_setpoint_of_a_stream_allows_offboard() -> None:
+    sim = Sim()
+    sim.core.offboard_setpoint(0.0, hover_command())  # MAVSDK: set_*() then start()
+    assert sim.core.set_mode(0.01, FlightMode.OFFBOARD).accepted
+    sim.core.hold(0.02)
+    assert not sim.core.offboard_available(0.7)  # stale
+
+
+def test_offboard_tracks_setpoints_only_when_armed_and_in_offboard() -> None:
+    sim = Sim()
+    sim.core.arm(0.0)
+    before = sim.vehicle.setpoints_received
+    sim.core.offboard_setpoint(0.0, hover_command(1.0))
+    assert sim.vehicle.setpoints_received == before  # HOLD: stored, not applied
+    sim.core.set_mode(0.0, FlightMode.OFFBOARD)
+    assert sim.vehicle.setpoint.position_m is not None
+    assert np.allclose(sim.vehicle.setpoint.position_m, [0.0, 0.0, 1.0])
+    sim.run(4.0, setpoint_hz=20.0, command=hover_command(1.0))
+    assert sim.vehicle.p == pytest.approx([0.0, 0.0, 1.0], abs=0.01)
+
+
+@pytest.mark.parametrize("action, expected", [("hold", FlightMode.HOLD), ("land", FlightMode.LAND)])
+@pytest.mark.parametrize("timeout_s", [0.3, 1.0])
+def test_offboard_loss_failsafe(action: str, expected: FlightMode, timeout_s: float) -> None:
+    cfg = AutopilotConfig(offboard_loss_timeout_s=timeout_s, offboard_loss_action=action)  # type: ignore[arg-type]
+    sim = Sim(cfg)
+    sim.core.arm(0.0)
+    cmd = hover_command(1.0)
+    sim.core.offboard_setpoint(0.0, cmd)
+    sim.core.set_mode(0.0, FlightMode.OFFBOARD)
+    sim.run(3.0, setpoint_hz=20.0, command=cmd)
+    last = sim.core.last_setpoint_s
+    assert last is not None
+    sim.run_until(lambda: sim.core.mode is not FlightMode.OFFBOARD, timeout_s + 0.1)
+    assert sim.t - last == pytest.approx(timeout_s, abs=2 * DT)
+    assert sim.core.mode is expected
+    assert sim.core.stats.failsafes == 1
+    assert any("Failsafe" in s.text for s in sim.core.drain_status_texts())
+    # new setpoints do not take the vehicle out of the failsafe by themselves
+    sim.run(0.5, setpoint_hz=20.0, command=cmd)
+    assert sim.core.mode is expected
+    if action == "land":
+        sim.run_until(lambda: not sim.core.armed, 5.0)
+    else:
+        assert sim.core.set_mode(sim.t, FlightMode.OFFBOARD).accepted
+
+
+def test_arming_in_offboard_needs_the_stream() -> None:
+    vehicle = StaticVehicle(landed())
+    core = AutopilotCore(vehicle)
+    core.offboard_setpoint(0.0, hover_command())
+    assert core.set_mode(0.0, FlightMode.OFFBOARD).accepted
+    core.tick(0.2)
+    assert core.arm(0.2).accepted
+    assert vehicle.setpoints[-1].position_m is not None
+    assert np.allclose(vehicle.setpoints[-1].position_m, [0.0, 0.0, 1.0])
+
+
+def test_disarmed_offboard_without_stream_falls_back_to_hold() -> None:
+    core = AutopilotCore(StaticVehicle(landed()))
+    core.offboard_setpoint(0.0, hover_command())
+    core.set_mode(0.0, FlightMode.OFFBOARD)
+    core.tick(1.5)
+    assert core.mode is FlightMode.HOLD
+    assert core.stats.failsafes == 0
+
+
+def test_yaw_rate_is_integrated_and_missing_yaw_is_held() -> None:
+    sim = Sim()
+    sim.core.arm(0.0)
+    cmd = OffboardCommand(Setpoint(velocity_mps=np.zeros(3)), yaw_rate_radps=0.5)
+    sim.core.offboard_setpoint(0.0, cmd)
+    sim.core.set_mode(0.0, FlightMode.OFFBOARD)
+    sim.run(1.0, setpoint_hz=20.0, command=cmd)
+    assert sim.vehicle.setpoint.yaw_rad == pytest.approx(0.5, abs=0.01)
+    no_yaw = OffboardCommand(Setpoint(velocity_mps=np.zeros(3)))
+    sim.run(0.5, setpoint_hz=20.0, command=no_yaw)
+    assert sim.vehicle.setpoint.yaw_rad == pytest.approx(0.5, abs=0.01)
+
+
+def test_config_validation() -> None:
+    with pytest.raises(ValueError, match="offboard_loss_timeout_s"):
+        AutopilotConfig(offboard_loss_timeout_s=0.0)
+    with pytest.raises(ValueError, match="offboard_loss_action"):
+        AutopilotConfig(offboard_loss_action="rtl")  # type: ignore[arg-type]
+
+
+# --- parameters --------------------------------------------------------------------------
+
+
+def test_param_table_reads_and_writes_the_config() -> None:
+    core = AutopilotCore(StaticVehicle(landed()))
+    table = ParamTable(core, system_id=3)
+    i = table.index_of("MIS_TAKEOFF_ALT")
+    assert i is not None and table.value(i) == pytest.approx(2.5)
+    assert table.set(i, 4.0) and core.config.takeoff_altitude_m == 4.0
+    assert not table.set(i, -1.0) and core.config.takeoff_altitude_m == 4.0
+    j = table.index_of("COM_OBL_RC_ACT")
+    assert j is not None and table.spec(j).type is ParamType.INT32
+    assert table.set(j, 4) and core.config.offboard_loss_action == "land"
+    assert not table.set(j, 3)  # RTL is not implemented
+    k = table.index_of("MAV_SYS_ID")
+    assert k is not None and table.value(k) == 3 and not table.set(k, 7)
+
+
+@pytest.mark.parametrize("value", [0, 1, 4, 5, 255, -1, 2**31 - 1])
+def test_int32_params_use_bytewise_encoding(value: int) -> None:
+    raw = encode_param_value(ParamType.INT32, value)
+    assert decode_param_value(ParamType.INT32, raw) == value
+    assert encode_param_value(ParamType.REAL32, 1.5) == 1.5
