@@ -8,20 +8,9 @@ Topics, under ``flycrane/<team>/``:
   Gaussian noise (seeded :class:`numpy.random.Generator`) and dropouts.
 - ``sim/truth`` — the ground-truth world state at ~100 Hz.
 
-Pose sample wire format (version 1), UTF-8 JSON object with exactly three keys::
-
-    {"t": 1718000000.123456, "p": [x, y, z], "q": [w, x, y, z]}
-
-- ``t``: capture time, UNIX seconds (float). In SITL it is the wall-clock
-  time that corresponds to the simulation instant of the capture.
-- ``p``: position of the body frame origin, world ENU, metres.
-- ``q``: unit quaternion ``[w, x, y, z]``, body (FLU) → world (ENU).
-
-:func:`encode_pose_sample` / :func:`decode_pose_sample` are pure (no Zenoh)
-so the onboard side can reuse them; the decoder validates size, keys,
-finiteness and ranges and raises :class:`PoseSampleError` (a ValueError).
-They belong in ``onboard/codecs.py`` once that module exists; until then they
-live here.
+Pose samples are :class:`onboard.messages.PoseSample` (``{"t", "p", "q"}``
+JSON; the format is documented there). In SITL ``t`` is the wall-clock time
+that corresponds to the simulation instant of the capture.
 
 Ground truth wire format, UTF-8 JSON::
 
@@ -49,92 +38,10 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from onboard import quaternion as quat
+from onboard.messages import PoseSample, mocap_key, truth_key
 
 FloatArray = NDArray[np.float64]
 logger = logging.getLogger(__name__)
-
-KEY_PREFIX = "flycrane"
-#: Largest pose-sample payload accepted by the decoder [bytes].
-MAX_POSE_SAMPLE_BYTES = 1024
-#: Positions beyond this are rejected by the decoder [m].
-MAX_ABS_POSITION_M = 1e4
-#: Quaternion norms outside 1 ± this are rejected (inside, they are normalised).
-QUATERNION_NORM_TOLERANCE = 1e-3
-
-
-# --- pose sample codec (pure) -------------------------------------------------------
-
-
-class PoseSampleError(ValueError):
-    """A pose sample payload is malformed."""
-
-
-@dataclass(frozen=True)
-class PoseSample:
-    """One MoCap measurement of one rigid body (see the module docstring)."""
-
-    t: float
-    p: FloatArray
-    q: FloatArray
-
-
-def encode_pose_sample(sample: PoseSample) -> bytes:
-    """Serialise a pose sample (JSON, version 1)."""
-    payload = {
-        "t": float(sample.t),
-        "p": [float(x) for x in sample.p],
-        "q": [float(x) for x in sample.q],
-    }
-    return json.dumps(payload, separators=(",", ":"), allow_nan=False).encode("utf-8")
-
-
-def decode_pose_sample(payload: bytes | bytearray | memoryview | str) -> PoseSample:
-    """Parse and validate a pose sample; raises :class:`PoseSampleError`."""
-    if isinstance(payload, str):
-        payload = payload.encode("utf-8")
-    raw = bytes(payload)
-    if len(raw) > MAX_POSE_SAMPLE_BYTES:
-        raise PoseSampleError(f"payload too large ({len(raw)} bytes)")
-    try:
-        obj = json.loads(raw.decode("utf-8"))
-    except (UnicodeDecodeError, json.JSONDecodeError) as exc:
-        raise PoseSampleError(f"not JSON: {exc}") from None
-    if not isinstance(obj, dict):
-        raise PoseSampleError("not a JSON object")
-    if set(obj) != {"t", "p", "q"}:
-        raise PoseSampleError(f"keys must be exactly t, p, q; got {sorted(obj)}")
-    t = obj["t"]
-    if isinstance(t, bool) or not isinstance(t, int | float) or not math.isfinite(t) or t < 0:
-        raise PoseSampleError(f"t: must be a finite number >= 0, got {t!r}")
-    p = _number_list(obj["p"], 3, "p")
-    if np.any(np.abs(p) > MAX_ABS_POSITION_M):
-        raise PoseSampleError(f"p: out of range, got {p.tolist()}")
-    q = _number_list(obj["q"], 4, "q")
-    norm = float(np.linalg.norm(q))
-    if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
-        raise PoseSampleError(f"q: not a unit quaternion (norm {norm:.6g})")
-    return PoseSample(float(t), p, q / norm)
-
-
-def _number_list(value: Any, n: int, key: str) -> FloatArray:
-    if not isinstance(value, list) or len(value) != n:
-        raise PoseSampleError(f"{key}: must be a list of {n} numbers")
-    if any(isinstance(v, bool) or not isinstance(v, int | float) for v in value):
-        raise PoseSampleError(f"{key}: must be a list of {n} numbers")
-    arr = np.array(value, dtype=float)
-    if not np.all(np.isfinite(arr)):
-        raise PoseSampleError(f"{key}: must be finite")
-    return arr
-
-
-def mocap_key(team: str, body: str) -> str:
-    """``flycrane/<team>/mocap/<body>``."""
-    return f"{KEY_PREFIX}/{team}/mocap/{body}"
-
-
-def truth_key(team: str) -> str:
-    """``flycrane/<team>/sim/truth``."""
-    return f"{KEY_PREFIX}/{team}/sim/truth"
 
 
 # --- ground truth codec ---------------------------------------------------------------
@@ -296,7 +203,7 @@ class MocapEmulator:
             delay = cfg.latency_s
             if cfg.latency_jitter_s > 0:
                 delay += cfg.latency_jitter_s * float(self._rng.random())
-            sample = PoseSample(unix_s, p, q)
+            sample = PoseSample(t_s=unix_s, p=p, q=q)
             heapq.heappush(self._queue, (now_s + delay, next(self._order), name, sample))
 
 
@@ -354,7 +261,7 @@ class ZenohMocapPublisher:
             if publisher is None:
                 publisher = self._session.declare_publisher(mocap_key(self._team, body))
                 self._publishers[body] = publisher
-            publisher.put(encode_pose_sample(sample))
+            publisher.put(sample.to_json())
 
     def publish_truth(self, payload: bytes) -> None:
         self._truth.put(payload)

@@ -11,8 +11,9 @@ import math
 import numpy as np
 import pytest
 
+from onboard import frames
 from onboard import quaternion as quat
-from sitl import frames
+from sitl import frames as sim_frames
 from sitl.vehicle import VehicleState
 
 N = 300
@@ -118,7 +119,7 @@ def test_state_to_ned_and_body_velocity(rng: np.random.Generator) -> None:
         rng.standard_normal((50, 3)),
         strict=True,
     ):
-        s = frames.state_to_ned(VehicleState(0.0, p, v, q, w, False))
+        s = sim_frames.state_to_ned(VehicleState(0.0, p, v, q, w, False))
         assert np.allclose(s.position_ned_m, frames.enu_to_ned(p))
         assert np.allclose(s.velocity_ned_mps, frames.enu_to_ned(v))
         assert np.allclose(s.rates_frd_radps, frames.flu_to_frd(w))
@@ -144,7 +145,7 @@ def test_setpoint_from_ned(rng: np.random.Generator) -> None:
         rng.uniform(-math.pi, math.pi, 50),
         strict=True,
     ):
-        sp = frames.setpoint_from_ned(p, v, a, yaw)
+        sp = sim_frames.setpoint_from_ned(p, v, a, yaw)
         assert sp.position_m is not None and sp.velocity_mps is not None
         assert sp.acceleration_mps2 is not None and sp.yaw_rad is not None
         assert np.allclose(frames.enu_to_ned(sp.position_m), p)
@@ -153,17 +154,17 @@ def test_setpoint_from_ned(rng: np.random.Generator) -> None:
         assert math.remainder(frames.yaw_enu_to_ned(sp.yaw_rad) - yaw, 2 * math.pi) == (
             pytest.approx(0.0, abs=1e-12)
         )
-    empty = frames.setpoint_from_ned()
+    empty = sim_frames.setpoint_from_ned()
     assert empty.position_m is None and empty.velocity_mps is None
     assert empty.acceleration_mps2 is None and empty.yaw_rad is None
 
 
 def test_geodetic_round_trip_and_scale(rng: np.random.Generator) -> None:
-    origin = frames.GeodeticOrigin()
+    origin = sim_frames.GeodeticOrigin()
     for ned in rng.uniform(-50.0, 50.0, (N, 3)):
-        lat, lon, alt = frames.ned_to_geodetic(ned, origin)
-        assert np.allclose(frames.geodetic_to_ned(lat, lon, alt, origin), ned, atol=1e-6)
-    lat, _, alt = frames.ned_to_geodetic([111.32, 0.0, -2.0], origin)
+        lat, lon, alt = sim_frames.ned_to_geodetic(ned, origin)
+        assert np.allclose(sim_frames.geodetic_to_ned(lat, lon, alt, origin), ned, atol=1e-6)
+    lat, _, alt = sim_frames.ned_to_geodetic([111.32, 0.0, -2.0], origin)
     assert lat - origin.latitude_deg == pytest.approx(0.001, rel=1e-3)  # ~111 km per degree
     assert alt == pytest.approx(origin.altitude_amsl_m + 2.0)
 

@@ -1,9 +1,11 @@
-"""MoCap emulator (sitl.mocap): pose-sample codec, noise / latency / dropouts, Zenoh loopback."""
+"""MoCap emulator (sitl.mocap): noise / latency / dropouts, truth codec, Zenoh loopback.
+
+The pose-sample codec itself is onboard.messages.PoseSample (tests/test_messages.py).
+"""
 
 from __future__ import annotations
 
 import itertools
-import json
 import threading
 from typing import Any
 
@@ -11,21 +13,16 @@ import numpy as np
 import pytest
 
 from onboard import quaternion as quat
+from onboard.messages import PoseSample
 from sitl.mocap import (
     BodyState,
     MocapConfig,
     MocapEmulator,
-    PoseSample,
-    PoseSampleError,
     RateGate,
     ZenohMocapPublisher,
-    decode_pose_sample,
     decode_truth,
-    encode_pose_sample,
     encode_truth,
     loopback_zenoh_config,
-    mocap_key,
-    truth_key,
 )
 
 pytestmark = pytest.mark.timeout(30)
@@ -51,66 +48,11 @@ def run(emulator: MocapEmulator, seconds: float) -> list[tuple[float, str, PoseS
     return out
 
 
-# --- codec ---------------------------------------------------------------------------------
-
-
-def test_pose_sample_round_trip() -> None:
-    s = PoseSample(1718000000.25, np.array([1.0, -2.0, 3.5]), quat.from_euler(0.1, 0.2, 0.3))
-    payload = encode_pose_sample(s)
-    assert set(json.loads(payload)) == {"t", "p", "q"}
-    back = decode_pose_sample(payload)
-    assert back.t == s.t and np.array_equal(back.p, s.p) and np.allclose(back.q, s.q)
-    assert decode_pose_sample(payload.decode()).t == s.t
-
-
-@pytest.mark.parametrize(
-    "payload",
-    [
-        b"\xff\xfe",
-        b"not json",
-        b"[1, 2, 3]",
-        b'{"t": 1.0, "p": [0, 0, 0]}',
-        b'{"t": 1.0, "p": [0, 0, 0], "q": [1, 0, 0, 0], "extra": 1}',
-        b'{"t": NaN, "p": [0, 0, 0], "q": [1, 0, 0, 0]}',
-        b'{"t": -1, "p": [0, 0, 0], "q": [1, 0, 0, 0]}',
-        b'{"t": true, "p": [0, 0, 0], "q": [1, 0, 0, 0]}',
-        b'{"t": 1.0, "p": [0, 0], "q": [1, 0, 0, 0]}',
-        b'{"t": 1.0, "p": [0, "0", 0], "q": [1, 0, 0, 0]}',
-        b'{"t": 1.0, "p": [0, Infinity, 0], "q": [1, 0, 0, 0]}',
-        b'{"t": 1.0, "p": [1e9, 0, 0], "q": [1, 0, 0, 0]}',
-        b'{"t": 1.0, "p": [0, 0, 0], "q": [2, 0, 0, 0]}',
-        b'{"t": 1.0, "p": [0, 0, 0], "q": [0, 0, 0, 0]}',
-        b'{"t": 1.0, "p": [0, 0, 0], "q": [1, 0, 0, 0], ' + b" " * 2000 + b"}",
-    ],
-)
-def test_malformed_pose_samples_are_rejected(payload: bytes) -> None:
-    with pytest.raises(PoseSampleError):
-        decode_pose_sample(payload)
-
-
 def test_truth_round_trip() -> None:
     bodies = bodies_at(1.0)
     t, sim_t, back = decode_truth(encode_truth(5.0, 1.0, bodies, {"cable_taut": [True]}))
     assert (t, sim_t) == (5.0, 1.0) and set(back) == set(bodies)
     assert np.allclose(back["uav0"].q, bodies["uav0"].q)
-
-
-def test_wire_format_matches_the_onboard_decoder() -> None:
-    """Contract: what the emulator writes is what the onboard side reads (and back)."""
-    messages = pytest.importorskip("onboard.messages")
-    sample = PoseSample(1718000000.5, np.array([0.1, -0.2, 0.7]), quat.from_euler(0.1, 0.0, 1.0))
-    onboard = messages.PoseSample.from_json(encode_pose_sample(sample))
-    assert onboard.t_s == sample.t and np.array_equal(onboard.p, sample.p)
-    assert np.allclose(onboard.q, sample.q, atol=1e-15)
-    back = decode_pose_sample(onboard.to_json())
-    assert back.t == sample.t and np.array_equal(back.p, sample.p)
-    assert messages.mocap_key("paper3", "load") == mocap_key("paper3", "load")
-    assert messages.truth_key("paper3") == truth_key("paper3")
-
-
-def test_keys() -> None:
-    assert mocap_key("paper3", "uav2") == "flycrane/paper3/mocap/uav2"
-    assert truth_key("paper3") == "flycrane/paper3/sim/truth"
 
 
 # --- emulator --------------------------------------------------------------------------------
@@ -124,11 +66,11 @@ def test_rate_latency_and_stamps() -> None:
     load = [(t, s) for t, b, s in out if b == "load"]
     assert len(load) == pytest.approx(2.0 * 120 - 0.02 * 120, abs=2)
     for delivered, sample in load:
-        captured = sample.t - 1000.0
+        captured = sample.t_s - 1000.0
         assert delivered - captured == pytest.approx(0.02, abs=DT + 1e-9)
         # noise-free: exactly the truth at capture time
         assert np.allclose(sample.p, bodies_at(captured)["load"].p, atol=1e-12)
-    stamps = np.array([s.t for _, s in load])
+    stamps = np.array([s.t_s for _, s in load])
     assert np.allclose(np.diff(stamps), 1 / 120, atol=DT + 1e-9)
 
 
@@ -139,7 +81,7 @@ def test_noise_statistics_match_the_config() -> None:
     err = np.array([s.p for s in drone]) - np.array([1.0, 2.0, 3.0])
     assert np.all(np.abs(err.mean(axis=0)) < 0.0003)
     assert np.allclose(err.std(axis=0), 0.002, rtol=0.1)
-    angles = np.array([quat.angle_between(s.q, bodies_at(s.t - 1000.0)["uav0"].q) for s in drone])
+    angles = np.array([quat.angle_between(s.q, bodies_at(s.t_s - 1000.0)["uav0"].q) for s in drone])
     # |δ| of a 3-D Gaussian rotation vector: Maxwell, mean 2σ·sqrt(2/π)
     assert angles.mean() == pytest.approx(0.01 * 2 * np.sqrt(2 / np.pi), rel=0.1)
     assert all(abs(np.linalg.norm(s.q) - 1.0) < 1e-12 and s.q[0] >= 0 for s in drone)
@@ -159,10 +101,10 @@ def test_dropouts_and_determinism() -> None:
 def test_jitter_delays_and_can_reorder() -> None:
     cfg = MocapConfig(latency_s=0.005, latency_jitter_s=0.03)
     out = run(MocapEmulator(cfg, np.random.default_rng(3)), 3.0)
-    stamps = [s.t for _, b, s in out if b == "load"]
+    stamps = [s.t_s for _, b, s in out if b == "load"]
     assert any(b < a for a, b in itertools.pairwise(stamps)), "expected out-of-order samples"
     for delivered, _, s in out:
-        assert 0.005 - DT <= delivered - (s.t - 1000.0) <= 0.035 + DT
+        assert 0.005 - DT <= delivered - (s.t_s - 1000.0) <= 0.035 + DT
 
 
 def test_config_validation_and_rate_gate() -> None:
@@ -217,6 +159,6 @@ def test_samples_and_truth_over_zenoh(tcp_port: int) -> None:
             "flycrane/team_a/mocap/uav0",
             "flycrane/team_a/sim/truth",
         }
-        sample = decode_pose_sample(received["flycrane/team_a/mocap/uav0"][-1])
+        sample = PoseSample.from_json(received["flycrane/team_a/mocap/uav0"][-1])
         assert np.linalg.norm(sample.p - [1.0, 2.0, 3.0]) < 0.005  # 0.5 mm noise
         decode_truth(received["flycrane/team_a/sim/truth"][-1])

@@ -32,7 +32,8 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
-from sitl import frames
+from onboard import frames
+from sitl import frames as sim_frames
 from sitl.px4.autopilot import AutopilotConfig, OffboardLossAction
 from sitl.px4.autopilot import FlightMode as CoreMode
 
@@ -129,7 +130,7 @@ def test_mavsdk_flies_offboard_and_telemetry_matches_truth(start_sitl: Any) -> N
             assert abs(euler.yaw_deg - 90.0) < 1.5
             assert np.linalg.norm(truth.position_m - frames.ned_to_enu(target_ned)) < 0.03
             # home is where the vehicle armed (the origin), at the SITL origin lat/lon
-            origin = frames.GeodeticOrigin()
+            origin = sim_frames.GeodeticOrigin()
             assert home.latitude_deg == pytest.approx(origin.latitude_deg, abs=1e-6)
             assert home.relative_altitude_m == pytest.approx(0.0, abs=0.01)
 

@@ -29,8 +29,9 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
 
-from sitl import frames
-from sitl.mocap import decode_pose_sample, decode_truth, loopback_zenoh_config
+from onboard import frames
+from onboard.messages import PoseSample
+from sitl.mocap import decode_truth, loopback_zenoh_config
 from tests.conftest import free_tcp_port, free_udp_port
 from tests.test_px4_mavsdk import connected, wait_for
 
@@ -181,7 +182,7 @@ def test_mavsdk_flies_the_mujoco_drone_and_failsafe_holds(sitl_process: RunningS
 
     def on_mocap(sample: Any) -> None:
         with lock:
-            mocap.append(decode_pose_sample(sample.payload.to_bytes()))
+            mocap.append(PoseSample.from_json(sample.payload.to_bytes()))
 
     with zenoh.open(loopback_zenoh_config(connect=[sitl_process.zenoh_endpoint])) as session:
         sub = session.declare_subscriber("flycrane/paper3/mocap/uav0", on_mocap)
@@ -250,7 +251,7 @@ def test_mocap_and_truth_are_published(sitl_process: RunningSitl) -> None:
             if key.endswith("sim/truth"):
                 truths.append(decode_truth(payload))
             else:
-                samples.setdefault(key.rsplit("/", 1)[1], []).append(decode_pose_sample(payload))
+                samples.setdefault(key.rsplit("/", 1)[1], []).append(PoseSample.from_json(payload))
             if len(truths) > 50 and all(len(samples.get(b, [])) > 60 for b in ("load", "uav2")):
                 got.set()
 
@@ -269,7 +270,7 @@ def test_mocap_and_truth_are_published(sitl_process: RunningSitl) -> None:
         for name in ("load", "uav2"):
             p = np.array([s.p for s in samples[name][-60:]])
             assert np.all(np.abs(p - bodies[name].p) < 0.005), name  # 10 sigma
-        t = np.array([s.t for s in samples["uav2"][-60:]])
+        t = np.array([s.t_s for s in samples["uav2"][-60:]])
         rate = (len(t) - 1) / (t[-1] - t[0])
         assert 100.0 < rate < 140.0
         assert abs(t[-1] - time.time()) < 1.0

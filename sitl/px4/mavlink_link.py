@@ -30,7 +30,7 @@ garbage never corrupts the next datagram; a handler error is logged, counted
 and swallowed.
 
 The dialect is pymavlink's ``common`` (MAVLink 2); the local NED origin is
-the simulator's world origin, at geodetic :class:`~sitl.frames.GeodeticOrigin`.
+the simulator's world origin, at geodetic :class:`~sitl.sim_frames.GeodeticOrigin`.
 """
 
 from __future__ import annotations
@@ -48,7 +48,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import (mavutil reads it)
 from pymavlink.dialects.v20 import common as mavlink
 
-from sitl import frames
+from onboard import frames
+from sitl import frames as sim_frames
 from sitl.px4.autopilot import (
     AutopilotCore,
     CommandResult,
@@ -171,7 +172,7 @@ class MavlinkEndpoint:
         *,
         system_id: int,
         component_id: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
-        origin: frames.GeodeticOrigin | None = None,
+        origin: sim_frames.GeodeticOrigin | None = None,
         boot_s: float = 0.0,
     ) -> None:
         if not 1 <= system_id <= 254:
@@ -179,7 +180,7 @@ class MavlinkEndpoint:
         self.core = core
         self.system_id = system_id
         self.component_id = component_id
-        self.origin = origin if origin is not None else frames.GeodeticOrigin()
+        self.origin = origin if origin is not None else sim_frames.GeodeticOrigin()
         self.stats = LinkStats()
         self.params = ParamTable(core, system_id)
         self._boot_s = boot_s
@@ -473,7 +474,7 @@ class MavlinkEndpoint:
             acc = None if acc is None else frames.body_velocity_frd_to_ned(acc, yaw_now)
         elif frame != mavlink.MAV_FRAME_LOCAL_NED:
             return None
-        setpoint = frames.setpoint_from_ned(pos, vel, acc, yaw)
+        setpoint = sim_frames.setpoint_from_ned(pos, vel, acc, yaw)
         rate_enu = None
         if yaw is None and yaw_rate is not None:
             rate_enu = frames.yaw_rate_ned_to_enu(yaw_rate)
@@ -537,8 +538,8 @@ class MavlinkEndpoint:
     def _boot_us(self, now_s: float) -> int:
         return int(max(0.0, now_s - self._boot_s) * 1e6)
 
-    def _ned(self) -> frames.NedState:
-        return frames.state_to_ned(self.core.vehicle.state())
+    def _ned(self) -> sim_frames.NedState:
+        return sim_frames.state_to_ned(self.core.vehicle.state())
 
     def _heartbeat(self, now_s: float) -> Any:
         armed = self.core.armed
@@ -642,7 +643,7 @@ class MavlinkEndpoint:
 
     def _global_position_int(self, now_s: float) -> Any:
         s = self._ned()
-        lat, lon, alt = frames.ned_to_geodetic(s.position_ned_m, self.origin)
+        lat, lon, alt = sim_frames.ned_to_geodetic(s.position_ned_m, self.origin)
         home_ned = frames.enu_to_ned(self.core.home_position_m)
         relative_alt = float(home_ned[2] - s.position_ned_m[2])
         v = s.velocity_ned_mps
@@ -661,7 +662,7 @@ class MavlinkEndpoint:
 
     def _home_position(self, now_s: float) -> Any:
         home_ned = frames.enu_to_ned(self.core.home_position_m)
-        lat, lon, alt = frames.ned_to_geodetic(home_ned, self.origin)
+        lat, lon, alt = sim_frames.ned_to_geodetic(home_ned, self.origin)
         return self._tx.home_position_encode(
             round(lat * 1e7),
             round(lon * 1e7),
