@@ -30,7 +30,7 @@ import itertools
 import json
 import logging
 import math
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Iterable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from onboard import quaternion as quat
+from onboard.io.zenoh_config import load_config, loopback_config
 from onboard.messages import PoseSample, mocap_key, truth_key
 
 FloatArray = NDArray[np.float64]
@@ -225,23 +226,9 @@ class RateGate:
 # --- Zenoh IO ---------------------------------------------------------------------------
 
 
-def loopback_zenoh_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> Any:
-    """A ``zenoh.Config``: peer mode, explicit endpoints, multicast scouting off."""
-    import zenoh
-
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
-    return conf
-
-
-def load_zenoh_config(path: str) -> Any:
-    """A ``zenoh.Config`` from a JSON5 file (passed through unchanged)."""
-    import zenoh
-
-    return zenoh.Config.from_file(path)
+#: Kept for this module's users; the one implementation is :mod:`onboard.io.zenoh_config`.
+loopback_zenoh_config = loopback_config
+load_zenoh_config = load_config
 
 
 class ZenohMocapPublisher:

@@ -1,0 +1,6 @@
+"""IO adapters of the onboard service: the real implementations of :mod:`onboard.ports`.
+
+Each module wraps one library (MAVSDK, Zenoh, systemd's notify socket, ...)
+behind a protocol of :mod:`onboard.ports`; frame conversions to and from
+NED/FRD happen only in :mod:`onboard.io.mavsdk_autopilot` (DESIGN §2, §10).
+"""
