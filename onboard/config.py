@@ -167,6 +167,11 @@ class ControllerConfig:
     converged_max_iter: int = 100
     #: What to do with a neighbour whose message for this iteration is late.
     deadline_policy: DeadlinePolicy = "reuse_last"
+    #: The robot's initial state x̂_i of (8)/(16) is its previous plan, shifted to
+    #: now, while the measured position is within this distance of it; the
+    #: low-level controller closes the robot's own loop (paper §III-C). Farther
+    #: away, the measurement resets the plan. 0 = always the measurement [m].
+    robot_state_tolerance_m: float = 0.1
 
     @property
     def dt_s(self) -> float:
@@ -202,8 +207,10 @@ class SafetyConfig:
     mocap_timeout_s: float = 0.25
     #: A failing solver may reuse the shifted previous plan this long, then HOLD [s].
     plan_reuse_s: float = 0.3
-    #: Per ADMM iteration, how long to wait for neighbours' messages (DESIGN §6) [s].
-    iteration_deadline_s: float = 0.006
+    #: Time kept back for each later ADMM iteration of the tick: iteration k of K
+    #: waits for the neighbours until 0.9·T − (K−1−k)·this after the tick start
+    #: (DESIGN §6), so late neighbours cost the early iterations first [s].
+    iteration_deadline_s: float = 0.004
     #: TAKEOFF lifts the load this high above its resting position (DESIGN §7) [m].
     takeoff_height_m: float = 1.0
     #: The lifted load is settled once its speed stays below this [m/s] ...
@@ -604,6 +611,7 @@ _RANGES: dict[type, dict[str, _Range]] = {
         "admm_iterations": _at_least(1),
         "converged_tol": _POSITIVE,
         "converged_max_iter": _at_least(1),
+        "robot_state_tolerance_m": _NON_NEGATIVE,
     },
     SafetyConfig: {f.name: _POSITIVE for f in dataclasses.fields(SafetyConfig)},
     _Platform: {

@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from onboard import model
-from onboard.admm import shift_nodes
+from onboard import quaternion as quat
 from onboard.config import TeamConfig
 from onboard.ocp import REF_SIZE, Z_FULL, OcpLayout, build_ocp, weight_vector
 from onboard.reference import ReferenceSample
@@ -105,10 +105,24 @@ class Mpc:
 
     # -- inputs ---------------------------------------------------------------
     def set_state(self, load: LoadMeasurement, robots: list[RobotMeasurement]) -> None:
-        """Measured initial state x̂ of (8); cold-starts the guess on first use."""
+        """Initial state x̂ of (8); cold-starts the guess on first use.
+
+        The load is always the measurement. Each robot is its own shifted plan
+        while the measurement is within ``robot_state_tolerance_m`` of it (the
+        low-level controller makes the robot follow the plan, and its integrator
+        absorbs what the kinematic model leaves out, e.g. the cable tension);
+        otherwise the measurement, which restarts the robot's plan from reality.
+        """
+        tol = self.team.controller.robot_state_tolerance_m
         parts = [load.p, load.q]
-        for r in robots:
-            parts += [r.p, r.v, np.array([r.alpha])]
+        for k, r in enumerate(robots):
+            state = np.concatenate([r.p, r.v, [r.alpha]])
+            if self.w is not None and tol > 0:
+                ix = self.layout.robot_x(k)
+                planned = self.states()[0, ix : ix + 7]
+                if float(np.linalg.norm(planned[0:3] - r.p)) < tol:
+                    state = planned.copy()
+            parts.append(state)
         x0 = np.concatenate(parts).astype(float)
         self.p[self.layout.params["x0"]] = x0
         if self.w is None:
@@ -165,16 +179,34 @@ class Mpc:
         return info
 
     def shift(self, dt_s: float) -> None:
-        """Warm start for the next tick: move the whole plan ``dt_s`` ahead."""
+        """Warm start for the next tick: the plan as it stands ``dt_s`` later.
+
+        Node h of the result is the plan's state at h·Δt + dt_s, propagated
+        exactly from the node before it with the input active there (the exact
+        discretisation of (1)-(3)), and its input is the one active at that
+        time; past the horizon the last input continues. So a robot that did
+        what the plan said is exactly at node 0 of the shifted plan.
+        """
         if self.w is None:
             return
         L = self.layout
-        nodes = dt_s / self.team.controller.dt_s
+        dt = self.team.controller.dt_s
+        t = np.arange(L.horizon + 1) * dt + dt_s
+        j = np.minimum(np.floor(t / dt + 1e-9).astype(np.int64), L.horizon - 1)
+        tau = (t - j * dt)[:, None]
+        x, u = self.states()[j], self.inputs()[j]
+        new = x.copy()
+        new[:, 0:3] = x[:, 0:3] + tau * u[:, 0:3]
+        new[:, 3:7] = quat_step(x[:, 3:7], u[:, 3:6] * tau)
+        for k in range(L.n_robots):
+            ix, iu = L.robot_x(k), L.robot_u(k)
+            a = u[:, iu : iu + 3]
+            new[:, ix : ix + 3] = x[:, ix : ix + 3] + tau * x[:, ix + 3 : ix + 6] + 0.5 * tau**2 * a
+            new[:, ix + 3 : ix + 6] = x[:, ix + 3 : ix + 6] + tau * a
+            new[:, ix + 6] = x[:, ix + 6] + tau[:, 0] * u[:, iu + 3]
         w = self.w.copy()
-        w[L.states] = shift_nodes(self.w[L.states], nodes)
-        w[L.inputs] = shift_nodes(self.w[L.inputs], nodes)
-        q = w[L.states[:, 3:7]]
-        w[L.states[:, 3:7]] = q / np.linalg.norm(q, axis=1, keepdims=True)
+        w[L.states] = new
+        w[L.inputs] = u[: L.horizon]
         self.w = w
 
     # -- outputs --------------------------------------------------------------
@@ -210,6 +242,12 @@ class Mpc:
         w = np.zeros(L.n_w)
         w[L.states] = x0
         return w
+
+
+def quat_step(q: FloatArray, phi: FloatArray) -> FloatArray:
+    """Row-wise q ⊗ exp(φ/2) for rotation vectors φ (the exact step of (2)), unit rows."""
+    out = np.array([quat.multiply(qi, quat.exp_map(pi)) for qi, pi in zip(q, phi, strict=True)])
+    return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 
 def local_mpc(team: TeamConfig, index: int, options: SolverOptions | None = None) -> Mpc:

@@ -461,7 +461,7 @@ def test_non_mapping_document_is_rejected() -> None:
 def test_safety_defaults() -> None:
     s = SafetyConfig()
     assert (s.peer_lost_s, s.mocap_timeout_s, s.plan_reuse_s) == (0.5, 0.25, 0.3)
-    assert s.iteration_deadline_s == 0.006
+    assert s.iteration_deadline_s == 0.004
     assert (s.takeoff_height_m, s.load_settled_speed_mps, s.load_settled_s) == (1.0, 0.05, 1.0)
     assert (s.alpha_margin_rad, s.max_start_delay_s) == (0.05, 30.0)
     assert regular_team(3).safety == s
@@ -482,7 +482,7 @@ def test_safety_round_trip(tmp_path: Path) -> None:
         peer_lost_s=0.75,
         mocap_timeout_s=0.1,
         plan_reuse_s=0.2,
-        iteration_deadline_s=0.004,
+        iteration_deadline_s=0.005,
         takeoff_height_m=1.25,
         load_settled_speed_mps=0.02,
         load_settled_s=2.5,
@@ -491,7 +491,7 @@ def test_safety_round_trip(tmp_path: Path) -> None:
     )
     team = dataclasses.replace(regular_team(4, name="s4"), safety=safety)
     text = dump_team_toml(team)
-    assert "[safety]" in text and "iteration_deadline_s = 0.004" in text
+    assert "[safety]" in text and "iteration_deadline_s = 0.005" in text
     assert team_from_dict(tomllib.loads(text)) == team
     assert team_to_dict(team)["safety"]["max_start_delay_s"] == 5.0
     path = tmp_path / "s4.toml"
