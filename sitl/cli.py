@@ -18,6 +18,7 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("bench", "closed-loop"), "sitl.bench_closed_loop:main", "closed-loop tracking figures"),
     (("bench", "physics"), "sitl.bench_physics:main", "lockstep physics real-time factor"),
     (("bench", "tracking"), "sitl.bench_tracking:main", "low-level controller tracking"),
+    (("bench", "mission"), "sitl.mission:main", "full-stack flight: SITL + N onboard services"),
 )
 
 

@@ -1,0 +1,119 @@
+"""``flycrane-onboard``: the per-drone service (one process per drone).
+
+::
+
+    flycrane-onboard run --team FILE --id I [--mavlink URL] [--zenoh-config FILE]
+                         [--log-dir DIR] [--no-compile]
+
+A bad team file, id or Zenoh config refuses to start with one message naming
+the problem (exit 2). SIGINT / SIGTERM stop the service cleanly (exit 0).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import logging
+import signal
+import sys
+from collections.abc import Sequence
+
+from onboard.config import ConfigError, TeamConfig, load_team
+from onboard.solver import SolverOptions
+
+log = logging.getLogger("flycrane.onboard")
+
+#: PX4 SITL convention: vehicle i talks to the API port 14540 + i.
+BASE_MAVLINK_PORT = 14540
+
+
+def parse_args(argv: Sequence[str]) -> argparse.Namespace:
+    ap = argparse.ArgumentParser(prog="flycrane-onboard", description=__doc__)
+    sub = ap.add_subparsers(dest="command", required=True)
+    run = sub.add_parser("run", help="run the DNMPC service for one drone")
+    run.add_argument("--team", required=True, help="team TOML file")
+    run.add_argument("--id", type=int, required=True, help="robot index 0..N-1")
+    run.add_argument("--mavlink", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+id)")
+    run.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: Zenoh's defaults)")
+    run.add_argument("--log-dir", help="directory for the onboard MCAP tick log")
+    run.add_argument("--no-compile", action="store_true", help="do not compile the OCP to C")
+    run.add_argument("--log-level", default="INFO")
+    return ap.parse_args(list(argv))
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    args = parse_args(sys.argv[1:] if argv is None else argv)
+    logging.basicConfig(
+        level=args.log_level.upper(),
+        format=f"%(asctime)s agent{args.id} %(levelname)s %(name)s: %(message)s",
+    )
+    try:
+        team = load_team(args.team)
+    except ConfigError as exc:
+        sys.stderr.write(f"flycrane-onboard: {exc}\n")
+        return 2
+    except OSError as exc:
+        sys.stderr.write(f"flycrane-onboard: cannot read team file: {exc}\n")
+        return 2
+    if not 0 <= args.id < team.n_robots:
+        sys.stderr.write(
+            f"flycrane-onboard: --id: must be in 0..{team.n_robots - 1} for team "
+            f"{team.name!r}, got {args.id}\n"
+        )
+        return 2
+    try:
+        return asyncio.run(serve(team, args))
+    except KeyboardInterrupt:
+        return 0
+
+
+async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
+    # The IO adapters are imported here: the math core never needs them.
+    import zenoh
+
+    from onboard.io.clock import SystemClock
+    from onboard.io.mavsdk_autopilot import MavsdkAutopilot
+    from onboard.io.sdnotify import Notifier
+    from onboard.io.ticklog import TickLog
+    from onboard.io.zenoh_bus import ZenohBus
+    from onboard.io.zenoh_config import load_config
+    from onboard.service import OnboardService
+
+    try:
+        zenoh_config = load_config(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+    except (OSError, ValueError) as exc:
+        sys.stderr.write(f"flycrane-onboard: --zenoh-config: {exc}\n")
+        return 2
+    url = args.mavlink or f"udpin://0.0.0.0:{BASE_MAVLINK_PORT + args.id}"
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    notifier = Notifier.from_env()
+    tick_log = TickLog(args.log_dir, prefix=f"agent{args.id}") if args.log_dir else None
+    autopilot = MavsdkAutopilot(url)
+    bus = await ZenohBus.open(zenoh_config)
+    try:
+        service = OnboardService(
+            team,
+            args.id,
+            autopilot,
+            bus,
+            SystemClock(),
+            solver_options=SolverOptions(compile=not args.no_compile),
+            tick_log=tick_log,
+            notify=notifier.notify,
+        )
+        log.info("agent %d of team %s: mavlink %s", args.id, team.name, url)
+        await service.run(stop)
+    finally:
+        notifier.notify(STOPPING=1)
+        await autopilot.close()
+        await bus.close()
+        if tick_log is not None:
+            tick_log.close()
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

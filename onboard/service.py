@@ -1,0 +1,531 @@
+"""The per-drone onboard service (DESIGN §1, §5–§8): asyncio around the sans-IO core.
+
+One :class:`OnboardService` per drone. It owns robot i's
+:class:`~onboard.agent.DistributedAgent`, the :class:`~onboard.mission.Mission`
+state machine and the :class:`~onboard.supervisor.Supervisor`, and drives
+them from three IO ports (:mod:`onboard.ports`): the autopilot, the team bus
+and the shared clock. Per control tick k (starting at k·T on the shared clock):
+
+1. read the newest autopilot telemetry and the load estimate (MoCap, latency
+   compensated), feed mission events and the supervisor;
+2. execute the mission's intent: arm / take-off ramp / DNMPC / hold / land;
+3. for the DNMPC: K ADMM iterations, each a primal step (16), one consensus
+   message out, the neighbours' messages in (deadline and stale policy of
+   :mod:`onboard.exchange`), the dual update (17);
+4. stream the setpoint (p, v, a from the plan at the time it applies).
+
+Status (10 Hz) and plan (5 Hz) are published beside the loop; commands
+arrive on the ``agent/<i>/cmd`` queryable. Nothing here blocks the loop for
+longer than one primal solve (≈ 1 ms); no bad input reaches the control loop
+(every decoder validates and counts).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import logging
+import math
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from numpy.typing import NDArray
+
+from onboard import codec, messages
+from onboard import quaternion as quat
+from onboard.agent import DistributedAgent
+from onboard.config import TeamConfig
+from onboard.estimator import LoadEstimator, agent_measurement
+from onboard.exchange import ConsensusExchange, apply_policy
+from onboard.mission import Intent as MissionIntent
+from onboard.mission import IntentKind, LiftDetector, Mission, Mode
+from onboard.model import team_circles
+from onboard.ports import Autopilot, AutopilotError, Bus, Clock, Subscription, VehicleTelemetry
+from onboard.reference import Trajectory, TrajectorySpec, make_trajectory, sample_horizon
+from onboard.solver import SolverOptions
+from onboard.supervisor import Supervisor
+
+FloatArray = NDArray[np.float64]
+log = logging.getLogger(__name__)
+
+#: Speed of the take-off ramp from the ground to the lifted configuration [m/s].
+TAKEOFF_SPEED_MPS = 0.3
+STATUS_PERIOD_S = 0.1
+#: Share of the control period the ADMM iterations may use; the rest is for
+#: sending the setpoint and for scheduling jitter.
+TICK_BUDGET = 0.9
+PLAN_PERIOD_S = 0.2
+
+
+@dataclass
+class TickStats:
+    """Figures of the last ticks, for status and the benchmarks."""
+
+    ticks: int = 0
+    late_ticks: int = 0
+    solve_ms: float = 0.0
+    iterations: int = 0
+    #: Tick start → setpoint sent [s], last 1000 ticks.
+    latency_s: list[float] = field(default_factory=list)
+    #: Scheduling lag of the tick start [s], last 1000 ticks.
+    lag_s: list[float] = field(default_factory=list)
+    consensus_residual_m: float = 0.0
+    #: DNMPC ticks run, and ADMM iterations in them that missed a deadline.
+    dnmpc_ticks: int = 0
+    missed_iterations: int = 0
+
+    def push(self, latency_s: float, lag_s: float) -> None:
+        self.latency_s.append(latency_s)
+        self.lag_s.append(lag_s)
+        del self.latency_s[:-1000], self.lag_s[:-1000]
+
+
+class OnboardService:
+    """Robot ``index``'s DNMPC service on IO ports."""
+
+    def __init__(
+        self,
+        team: TeamConfig,
+        index: int,
+        autopilot: Autopilot,
+        bus: Bus,
+        clock: Clock,
+        *,
+        solver_options: SolverOptions | None = None,
+        tick_log: Any = None,
+        notify: Callable[..., None] | None = None,
+    ) -> None:
+        self.team = team
+        self.index = index
+        self.autopilot = autopilot
+        self.bus = bus
+        self.clock = clock
+        self.tick_log = tick_log
+        self._notify = notify or (lambda **_: None)
+        c = team.controller
+        self.period_s = 1.0 / c.rate_hz
+        self.circle = team_circles(team)[index]
+        self.agent = DistributedAgent(team, index, solver_options)
+        now = clock.time()
+        self.mission = Mission(team, index, now)
+        self.supervisor = Supervisor(team.safety, self.agent.neighbours, now)
+        self.estimator = LoadEstimator()
+        self.lift = LiftDetector(team.safety, team.load.initial_position_m[2])
+        self.exchange = ConsensusExchange(
+            codec.ConsensusDecoder.for_agent(team, index), self.agent.neighbours
+        )
+        self.team_hash = codec.team_hash(team)
+        self.stats = TickStats()
+        self.bad_messages: dict[str, int] = {}
+        self._subs: list[Subscription] = []
+        self._executed: MissionIntent | None = None
+        self._ramp: tuple[float, Trajectory] | None = None
+        self._trajectory: tuple[TrajectorySpec, Trajectory] | None = None
+        self._dnmpc_active = False
+        self._yaw_rad = 0.0
+        self._tick = 0
+        self._connected = False
+        self._last_telemetry: VehicleTelemetry | None = None
+        self._timeline: list[float] = []
+        self._plan_t_s = 0.0  # wall time of node 0 of the agent's plan
+
+    # -- wiring -----------------------------------------------------------------
+    def start_io(self) -> None:
+        """Subscriptions, the command queryable and the liveliness token."""
+        name = self.team.name
+        self._subs.append(self.bus.subscribe(messages.mocap_key(name, "load"), self._on_mocap))
+        for j in self.agent.neighbours:
+            key = messages.consensus_key(name, j)
+            self._subs.append(self.bus.subscribe(key, self._on_consensus))
+            self._subs.append(self.bus.subscribe(messages.status_key(name, j), self._on_status))
+        self._subs.append(self.bus.serve(messages.cmd_key(name, self.index), self._on_command))
+        self._subs.append(self.bus.liveliness(messages.alive_key(name, self.index)))
+
+    def stop_io(self) -> None:
+        for sub in self._subs:
+            try:
+                sub.close()
+            except Exception:  # closing is best effort; never mask the real exit
+                log.exception("closing a subscription failed")
+        self._subs.clear()
+
+    def _count_bad(self, reason: str) -> None:
+        self.bad_messages[reason] = self.bad_messages.get(reason, 0) + 1
+
+    def _on_mocap(self, key: str, payload: bytes) -> None:
+        try:
+            sample = messages.PoseSample.from_json(payload)
+        except messages.MessageError:
+            self._count_bad("mocap")
+            return
+        now = self.clock.time()
+        if self.estimator.add(sample.t_s, sample.p, sample.q, now):
+            self.supervisor.mocap_sample(now)
+
+    def _on_consensus(self, key: str, payload: bytes) -> None:
+        msg = self.exchange.on_payload(payload)
+        if msg is not None:
+            self.supervisor.peer_heard(msg.agent_id, self.clock.time())
+
+    def _on_status(self, key: str, payload: bytes) -> None:
+        try:
+            status = messages.AgentStatus.from_json(payload)
+        except messages.MessageError:
+            self._count_bad("status")
+            return
+        if status.agent_id in self.agent.neighbours:
+            self.supervisor.peer_heard(status.agent_id, self.clock.time())
+
+    async def _on_command(self, payload: bytes) -> bytes:
+        now = self.clock.time()
+        try:
+            cmd = messages.Command.from_json(payload)
+        except messages.MessageError as exc:
+            self._count_bad("command")
+            reply = messages.CommandReply(False, f"bad command: {exc}", self.mission.mode.value, "")
+            return reply.to_json()
+        result = self.mission.command(
+            cmd.name, now, spec=cmd.trajectory, start_time_s=cmd.start_time_s
+        )
+        if self.tick_log is not None:
+            self.tick_log.log("events", now, {"command": cmd.name, "ok": result.ok})
+        reason = result.reason or ("ok" if result.ok else "refused")
+        return messages.CommandReply(
+            result.ok, reason, self.mission.mode.value, cmd.request_id
+        ).to_json()
+
+    # -- the control loop -------------------------------------------------------
+    async def run(self, stop: asyncio.Event) -> None:
+        """Connect, then tick until ``stop`` is set."""
+        self.start_io()
+        publisher = asyncio.create_task(self._publish_loop(stop))
+        try:
+            await self._connect(stop)
+            self._notify(READY=1, STATUS="connected")
+            tick = math.floor(self.clock.time() / self.period_s) + 1
+            while not stop.is_set():
+                t_tick = tick * self.period_s
+                await self.clock.sleep_until(t_tick)
+                lag = self.clock.time() - t_tick
+                if lag > self.period_s:  # we fell behind: skip to the current tick
+                    self.stats.late_ticks += 1
+                    tick = math.floor(self.clock.time() / self.period_s)
+                    t_tick = tick * self.period_s
+                await self.tick(tick, t_tick)
+                self._notify(WATCHDOG=1)
+                tick += 1
+        finally:
+            publisher.cancel()
+            self.stop_io()
+
+    async def _connect(self, stop: asyncio.Event) -> None:
+        while not stop.is_set():
+            try:
+                await self.autopilot.connect(timeout_s=5.0)
+                return
+            except (AutopilotError, TimeoutError, OSError) as exc:
+                log.warning("autopilot not reachable yet: %s", exc)
+                await asyncio.sleep(1.0)
+
+    async def tick(self, tick: int, t_tick: float) -> None:
+        """One control tick (never raises: a failing tick is logged and counted)."""
+        self._tick = tick
+        try:
+            await self._tick_body(tick, t_tick)
+        except Exception:
+            log.exception("tick %d failed", tick)
+            self.supervisor.solve_result(False, False, self.clock.time())
+        self.stats.ticks += 1
+
+    async def _tick_body(self, tick: int, t_tick: float) -> None:
+        now = self.clock.time()
+        lag = now - t_tick
+        telemetry = self._feed_autopilot(now)
+        load = self.estimator.estimate(now)
+        if (
+            load is not None
+            and self.mission.mode is Mode.TAKEOFF
+            and self.lift.sample(load.p, load.v, now)
+        ):
+            self.mission.load_lifted_and_settled(now)
+        for fault in self.supervisor.check(now):
+            self.mission.fault(fault.kind, fault.detail, now)
+        intent = self.mission.update(now)
+        if intent.kind is not IntentKind.RUN_DNMPC:
+            self._dnmpc_active = False
+        await self._execute(intent, telemetry, now)
+        if intent.kind is IntentKind.RUN_DNMPC and telemetry is not None:
+            if load is None:
+                return  # the supervisor turns a lasting MoCap loss into HOLD
+            await self._dnmpc_tick(intent, telemetry, load, tick, t_tick)
+        self.stats.push(self.clock.time() - t_tick, lag)
+
+    def _feed_autopilot(self, now: float) -> VehicleTelemetry | None:
+        connected = self.autopilot.connected
+        telemetry = self.autopilot.telemetry() if connected else None
+        if connected and telemetry is not None and not self._connected:
+            self._connected = True
+            self.mission.autopilot_connected(telemetry.in_air, telemetry.armed, now)
+        elif not connected and self._connected:
+            self._connected = False
+            self.mission.autopilot_lost(now)
+            self._executed = None
+        if telemetry is not None:
+            self.mission.armed(telemetry.armed, now)
+            self.mission.in_air(telemetry.in_air, now)
+            self.mission.robot_position(telemetry.position_m, now)
+        self._last_telemetry = telemetry
+        return telemetry
+
+    async def _execute(
+        self, intent: MissionIntent, telemetry: VehicleTelemetry | None, now: float
+    ) -> None:
+        """Carry out the mission's intent; one-shot actions only when it changes."""
+        changed = intent != self._executed
+        kind = intent.kind
+        try:
+            if kind is IntentKind.ARM and changed:
+                await self.autopilot.arm()
+            elif kind is IntentKind.DISARM and changed:
+                await self.autopilot.disarm()
+            elif kind is IntentKind.KILL and changed:
+                await self.autopilot.kill()
+            elif kind is IntentKind.LAND and changed:
+                await self.autopilot.land()
+            elif kind is IntentKind.TAKEOFF_TO and telemetry is not None:
+                await self._takeoff_step(intent, telemetry, now, changed)
+            elif kind is IntentKind.POSITION_HOLD and intent.target_m is not None:
+                zero = np.zeros(3)
+                await self.autopilot.set_setpoint(
+                    np.array(intent.target_m), zero, zero, self._yaw_rad
+                )
+        except AutopilotError as exc:
+            log.warning("%s failed: %s", kind.value, exc)
+            self._executed = None  # try again next tick
+            return
+        self._executed = intent
+
+    async def _takeoff_step(
+        self, intent: MissionIntent, telemetry: VehicleTelemetry, now: float, changed: bool
+    ) -> None:
+        if changed or self._ramp is None:
+            start = telemetry.position_m
+            target = np.array(intent.target_m, dtype=float)
+            duration = max(2.0, float(np.linalg.norm(target - start)) / TAKEOFF_SPEED_MPS * 1.9)
+            spec = TrajectorySpec(
+                "line",
+                {"start_m": start.tolist(), "end_m": target.tolist(), "duration_s": duration},
+            )
+            self._ramp = (now, make_trajectory(spec))
+            self._yaw_rad = float(quat.to_euler(telemetry.attitude)[2])
+            self.lift.reset()
+        t0, ramp = self._ramp
+        s = ramp.sample(now - t0)
+        await self.autopilot.set_setpoint(s.p, s.v, s.a, self._yaw_rad)
+        if telemetry.flight_mode != "OFFBOARD":
+            await self.autopilot.start_offboard()
+
+    async def _dnmpc_tick(
+        self,
+        intent: MissionIntent,
+        telemetry: VehicleTelemetry,
+        load: Any,
+        tick: int,
+        t_tick: float,
+    ) -> None:
+        c = self.team.controller
+        spec = intent.reference
+        assert spec is not None and intent.start_time_s is not None
+        if self._trajectory is None or self._trajectory[0] != spec:
+            self._trajectory = (spec, make_trajectory(spec))
+        trajectory = self._trajectory[1]
+        now = self.clock.time()
+        ref = sample_horizon(trajectory, now - intent.start_time_s, c.dt_s, c.horizon_steps + 1)
+        load_m, robot_m = agent_measurement(
+            self.circle, load, telemetry.position_m, telemetry.velocity_mps
+        )
+        agent = self.agent
+        if not self._dnmpc_active:  # (re)entering: start from a clean warm start
+            agent.mpc.w = None
+            agent.z = None
+            agent.z_neighbours = {}
+            agent.q[:] = 0.0
+            self._dnmpc_active = True
+        elif t_tick > self._plan_t_s:
+            # warm start: move plan, duals and copies to this tick's time (ticks
+            # may have been skipped on a busy machine, so never assume one period)
+            agent.end_tick(t_tick - self._plan_t_s)
+        self._plan_t_s = t_tick
+        agent.begin_tick(load_m, robot_m, ref)
+        loop = asyncio.get_running_loop()
+        solve_s = 0.0
+        missed_iterations = 0
+        timeline: list[float] = []  # per iteration: sent, heard everyone (s after tick start)
+        ok = True
+        for it in range(c.admm_iterations):
+            t0 = time.perf_counter()
+            z = agent.primal()
+            solve_s += time.perf_counter() - t0
+            finite = bool(np.all(np.isfinite(z)))
+            ok = ok and agent.last_info.ok and finite
+            last = it == c.admm_iterations - 1
+            self._send_consensus(tick, it, z, last)
+            timeline.append(self.clock.time() - t_tick)
+            self.exchange.begin(tick, it)
+            await self.exchange.gather(self._deadline(loop, t_tick, it), loop)
+            timeline.append(self.clock.time() - t_tick)
+            missing = self.exchange.record_misses()
+            if missing:
+                missed_iterations += 1
+                self.supervisor.deadline_missed(missing, self.clock.time())
+            agent.z_neighbours = apply_policy(
+                c.deadline_policy, self.exchange.fresh(), missing, agent.z_neighbours
+            )
+            agent.dual()
+        self.supervisor.solve_result(ok, ok, self.clock.time())
+        self.stats.solve_ms = 1e3 * solve_s
+        self.stats.iterations = c.admm_iterations
+        self.stats.consensus_residual_m = agent.disagreement()
+        sent = ok or self.supervisor.reuse_plan(self.clock.time())
+        if sent:
+            lead = self.clock.time() - t_tick
+            p, v, a = agent.setpoint(lead)
+            await self.autopilot.set_setpoint(p, v, a, self._yaw_rad)
+        latency = self.clock.time() - t_tick
+        self._timeline = timeline
+        self.stats.dnmpc_ticks += 1
+        self.stats.missed_iterations += missed_iterations
+        self._log_tick(
+            tick, t_tick, load_m, robot_m, ok, ref.p[0], sent, missed_iterations, latency
+        )
+
+    def _deadline(self, loop: asyncio.AbstractEventLoop, t_tick: float, it: int) -> float:
+        """Loop time until which iteration ``it``'s neighbour messages are awaited.
+
+        The K iterations share :data:`TICK_BUDGET` of the tick; each later
+        iteration keeps ``iteration_deadline_s`` for itself, so a neighbour
+        whose solve ran late (a busy core) costs the early iterations' slack
+        first and the tick still ends on time (DESIGN §6).
+        """
+        c = self.team.controller
+        later = c.admm_iterations - 1 - it
+        if c.deadline_policy == "wait":
+            later = 0
+        slot_end = t_tick + TICK_BUDGET * self.period_s
+        slot_end -= later * self.team.safety.iteration_deadline_s
+        return loop.time() + max(0.0, slot_end - self.clock.time())
+
+    def _send_consensus(self, tick: int, it: int, z: FloatArray, last: bool) -> None:
+        if not np.all(np.isfinite(z)):
+            return  # never put a non-finite vector on the wire
+        msg = codec.ConsensusMessage(
+            agent_id=self.index,
+            team_hash=self.team_hash,
+            tick=tick,
+            iteration=it,
+            last_iteration=last,
+            send_time_s=self.clock.time(),
+            z=z,
+        )
+        key = messages.consensus_key(self.team.name, self.index)
+        self.bus.publish(key, codec.encode_consensus(msg))
+
+    def _log_tick(
+        self,
+        tick: int,
+        t_tick: float,
+        load_m: Any,
+        robot_m: Any,
+        ok: bool,
+        ref_p: FloatArray,
+        sent: bool,
+        missed_iterations: int,
+        latency_s: float,
+    ) -> None:
+        if self.tick_log is None:
+            return
+        self.tick_log.log(
+            "tick",
+            t_tick,
+            {
+                "tick": tick,
+                "ok": ok,
+                "load_p": load_m.p,
+                "ref_p": ref_p,
+                "load_q": load_m.q,
+                "robot_p": robot_m.p,
+                "robot_v": robot_m.v,
+                "alpha": robot_m.alpha,
+                "solve_ms": self.stats.solve_ms,
+                "z": self.agent.z,
+                "neighbours": {str(j): z for j, z in self.agent.z_neighbours.items()},
+                "missing": list(self.exchange.stats.last_missing),
+                "missed_iterations": missed_iterations,
+                "iterations": self.team.controller.admm_iterations,
+                "setpoint_sent": sent,
+                "latency_s": latency_s,
+                "timeline_s": self._timeline,
+            },
+        )
+
+    # -- publications -----------------------------------------------------------
+    async def _publish_loop(self, stop: asyncio.Event) -> None:
+        next_plan = 0.0
+        while not stop.is_set():
+            now = self.clock.time()
+            try:
+                name = self.team.name
+                self.bus.publish(messages.status_key(name, self.index), self.status(now))
+                if now >= next_plan and self.agent.mpc.w is not None and self._dnmpc_active:
+                    self.bus.publish(messages.plan_key(name, self.index), self.plan(now))
+                    next_plan = now + PLAN_PERIOD_S
+            except Exception:
+                log.exception("publishing status failed")
+            await asyncio.sleep(STATUS_PERIOD_S)
+
+    def status(self, now: float) -> bytes:
+        sup = self.supervisor.status(now)
+        tel = self._last_telemetry
+        load = self.estimator.estimate(now)
+        alpha = None
+        if tel is not None and load is not None:
+            alpha = agent_measurement(self.circle, load, tel.position_m, tel.velocity_mps)[1].alpha
+        rejected = {k: v for k, v in self.exchange.decoder.counters.items() if k != "accepted"}
+        rejected |= self.bad_messages
+        return messages.AgentStatus(
+            agent_id=self.index,
+            mode=self.mission.mode.value,
+            t_s=now,
+            tick=self._tick,
+            deadline_policy=self.team.controller.deadline_policy,
+            health={
+                "autopilot": self._connected,
+                "mocap_fresh": not self.estimator.stale(now, self.team.safety.mocap_timeout_s),
+            },
+            alerts=tuple(f"{f.kind.value}: {f.detail}" for f in sup.faults)
+            + tuple(f"{a.kind.value}: {a.detail}" for a in sup.alerts),
+            solve_ms=self.stats.solve_ms,
+            admm_iterations=self.stats.iterations,
+            deadline_misses=self.exchange.stats.deadline_misses,
+            consensus_residual_m=self.stats.consensus_residual_m,
+            rejected_messages=rejected,
+            robot_p=None if tel is None else tel.position_m,
+            robot_v=None if tel is None else tel.velocity_mps,
+            alpha_rad=alpha,
+            load_p=None if load is None else load.p,
+            load_q=None if load is None else load.q,
+        ).to_json()
+
+    def plan(self, now: float) -> bytes:
+        states = self.agent.mpc.states()
+        return messages.AgentPlan(
+            agent_id=self.index,
+            tick=self._tick,
+            t0_s=self._tick * self.period_s,
+            dt_s=self.team.controller.dt_s,
+            robot_p=states[:, 7:10],
+            load_p=states[:, 0:3],
+            load_q=states[:, 3:7] / np.linalg.norm(states[:, 3:7], axis=1, keepdims=True),
+        ).to_json()

@@ -1,0 +1,177 @@
+"""Launch the whole team on one machine: ``flycrane-sitl run`` + N ``flycrane-onboard``.
+
+Real processes, real MAVLink (UDP) and real Zenoh (TCP), all on loopback with
+free ports, so several stacks can run side by side. Zenoh members form a full
+mesh of explicit endpoints with multicast scouting off (DESIGN §6). Every
+process runs in its own session (process group) and is stopped on exit —
+SIGTERM first, SIGKILL after a grace period — also when the caller fails.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import os
+import signal
+import socket
+import subprocess
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import TracebackType
+
+from onboard.config import load_team
+
+
+def free_port(kind: int = socket.SOCK_STREAM, count: int = 1) -> int:
+    """First of ``count`` consecutive ports free on 127.0.0.1 for ``kind``."""
+    for _ in range(200):
+        with socket.socket(socket.AF_INET, kind) as s:
+            s.bind(("127.0.0.1", 0))
+            base = int(s.getsockname()[1])
+        if base + count > 65535:
+            continue
+        try:
+            for p in range(base, base + count):
+                with socket.socket(socket.AF_INET, kind) as s:
+                    s.bind(("127.0.0.1", p))
+        except OSError:
+            continue
+        return base
+    raise RuntimeError("no free port range found on 127.0.0.1")
+
+
+def zenoh_peer_config(listen: str, connect: Sequence[str]) -> dict[str, object]:
+    """A loopback peer: one listen endpoint, explicit peers, no multicast."""
+    return {
+        "mode": "peer",
+        "listen": {"endpoints": [listen]},
+        "connect": {"endpoints": list(connect)},
+        "scouting": {"multicast": {"enabled": False}},
+    }
+
+
+@dataclass
+class Member:
+    name: str
+    process: subprocess.Popen[bytes]
+    log_path: Path
+
+
+@dataclass
+class Stack:
+    """Context manager running the SITL and one onboard service per robot."""
+
+    team_file: Path
+    workdir: Path
+    onboard_args: Sequence[str] = ()
+    sitl_args: Sequence[str] = ()
+    ready_timeout_s: float = 60.0
+    members: list[Member] = field(default_factory=list)
+
+    def __post_init__(self) -> None:
+        self.team = load_team(self.team_file)
+        self.workdir.mkdir(parents=True, exist_ok=True)
+        n = self.team.n_robots
+        self.base_port = free_port(socket.SOCK_DGRAM, n)
+        names = ["sitl", *(f"agent{i}" for i in range(n)), "gs"]
+        endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in names}
+        self.zenoh_configs: dict[str, Path] = {}
+        for name in names:
+            others = [e for other, e in endpoints.items() if other != name]
+            path = self.workdir / f"zenoh-{name}.json5"
+            path.write_text(json.dumps(zenoh_peer_config(endpoints[name], others), indent=2))
+            self.zenoh_configs[name] = path
+
+    # -- lifecycle ----------------------------------------------------------------
+    def __enter__(self) -> Stack:
+        try:
+            self._start()
+        except BaseException:
+            self.stop()
+            raise
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        self.stop()
+
+    def _spawn(self, name: str, argv: list[str]) -> Member:
+        log_path = self.workdir / f"{name}.log"
+        log = log_path.open("wb")
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        proc = subprocess.Popen(
+            argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+        )
+        log.close()
+        member = Member(name, proc, log_path)
+        self.members.append(member)
+        return member
+
+    def _start(self) -> None:
+        py = sys.executable
+        sitl = self._spawn(
+            "sitl",
+            [
+                *(py, "-m", "sitl.cli", "run", "--team", str(self.team_file)),
+                *("--base-port", str(self.base_port)),
+                *("--zenoh-config", str(self.zenoh_configs["sitl"])),
+                *self.sitl_args,
+            ],
+        )
+        self._wait_for_lines(sitl, "ready:", self.team.n_robots)
+        for i in range(self.team.n_robots):
+            self._spawn(
+                f"agent{i}",
+                [
+                    *(py, "-m", "onboard.cli", "run", "--team", str(self.team_file)),
+                    *("--id", str(i), "--mavlink", f"udpin://127.0.0.1:{self.base_port + i}"),
+                    *("--zenoh-config", str(self.zenoh_configs[f"agent{i}"])),
+                    *("--log-dir", str(self.workdir / "logs")),
+                    *self.onboard_args,
+                ],
+            )
+
+    def _wait_for_lines(self, member: Member, marker: str, count: int) -> None:
+        deadline = time.monotonic() + self.ready_timeout_s
+        while time.monotonic() < deadline:
+            text = member.log_path.read_text(errors="replace")
+            if text.count(marker) >= count:
+                return
+            if member.process.poll() is not None:
+                raise RuntimeError(f"{member.name} exited early:\n{text[-3000:]}")
+            time.sleep(0.1)
+        raise TimeoutError(f"{member.name} not ready after {self.ready_timeout_s} s")
+
+    def stop(self, grace_s: float = 5.0) -> None:
+        """SIGTERM every process group, then SIGKILL what is left."""
+        for m in reversed(self.members):
+            if m.process.poll() is None:
+                _signal_group(m.process, signal.SIGTERM)
+        deadline = time.monotonic() + grace_s
+        for m in self.members:
+            try:
+                m.process.wait(timeout=max(0.0, deadline - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                _signal_group(m.process, signal.SIGKILL)
+                m.process.wait()
+
+    def returncodes(self) -> dict[str, int | None]:
+        return {m.name: m.process.poll() for m in self.members}
+
+    def logs(self, tail_chars: int = 4000) -> str:
+        return "\n".join(
+            f"--- {m.name} ---\n{m.log_path.read_text(errors='replace')[-tail_chars:]}"
+            for m in self.members
+        )
+
+
+def _signal_group(proc: subprocess.Popen[bytes], sig: int) -> None:
+    with contextlib.suppress(ProcessLookupError):
+        os.killpg(proc.pid, sig)

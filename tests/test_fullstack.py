@@ -1,0 +1,127 @@
+"""Full stack: ``flycrane-sitl run`` + three ``flycrane-onboard`` processes (real
+MAVSDK, real Zenoh, loopback only, free ports), commanded like a ground station.
+
+The first test flies the paper's mission end to end; the others inject faults
+into a hovering team. Every process is stopped when the test ends, failed or not.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard import codec, messages
+from onboard.config import TEAMS_DIR
+from onboard.io.zenoh_bus import ZenohBus
+from onboard.io.zenoh_config import load_config
+from sitl.mission import MissionError, Observer, fly
+from sitl.stack import Stack
+
+pytestmark = pytest.mark.timeout(300)
+TEAM = TEAMS_DIR / "paper3.toml"
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[Stack]:
+    with Stack(TEAM, tmp_path, onboard_args=("--no-compile",)) as s:
+        try:
+            yield s
+        except BaseException:
+            print(s.logs())
+            raise
+
+
+def test_mission_arm_takeoff_line_land(stack: Stack) -> None:
+    result = asyncio.run(fly(stack))
+    # generous versions of the figures `flycrane-sitl bench mission` reports
+    assert result.tracking_samples > 500
+    assert result.rms_pos_m < 0.10 and result.max_pos_m < 0.20, result
+    assert result.max_ori_deg < 15.0, result
+    assert result.alpha_violations == 0, result
+    assert result.landed_disarmed, result
+    assert result.deadline_miss_ratio < 0.2, result
+    assert all(code == 0 for code in stack.returncodes().values()), stack.returncodes()
+
+
+async def hovering(stack: Stack, bus: ZenohBus) -> Observer:
+    obs = Observer(bus, stack.team)
+    await obs.wait_modes({"IDLE"}, 120.0, "start-up")
+    await obs.command("arm")
+    await obs.command("takeoff", retry_s=5.0)
+    await obs.wait_modes({"HOVER"}, 60.0, "take-off")
+    return obs
+
+
+def test_faults_on_a_hovering_team(stack: Stack) -> None:
+    """Illegal command, malformed consensus, a silent neighbour, a restart (DESIGN §8)."""
+    team = stack.team
+
+    async def main() -> None:
+        async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
+            obs = Observer(bus, team)
+            await obs.wait_modes({"IDLE"}, 120.0, "start-up")
+            # illegal command: `land` in IDLE is refused with a reason, nothing changes
+            with pytest.raises(MissionError, match="refused"):
+                await obs.command("land")
+            assert set(obs.modes().values()) == {"IDLE"}
+
+            await obs.command("arm")
+            await obs.command("takeoff", retry_s=5.0)
+            await obs.wait_modes({"HOVER"}, 60.0, "take-off")
+
+            # malformed and misconfigured consensus messages: dropped and counted
+            key = messages.consensus_key(team.name, 1)
+            bus.publish(key, b"\x00garbage")
+            z = codec.ConsensusMessage(1, 0x1234, 1, 0, False, time.time(), np.zeros((20, 6)))
+            bus.publish(key, codec.encode_consensus(z))
+            await asyncio.sleep(1.0)
+            rejected = obs.status[0].rejected_messages
+            assert rejected["size"] >= 1 and rejected["layout_mismatch"] >= 1, rejected
+            assert obs.modes()[0] == "HOVER"
+
+            # a silent neighbour: agent 2 stops (SIGSTOP) → its neighbours HOLD
+            agent2 = next(m for m in stack.members if m.name == "agent2")
+            os.kill(agent2.process.pid, signal.SIGSTOP)
+            t0 = time.monotonic()
+            while not (obs.modes()[0] == "HOLD" and obs.modes()[1] == "HOLD"):
+                assert time.monotonic() - t0 < 3.0, obs.modes()
+                await asyncio.sleep(0.05)
+            assert any("peer_lost" in a for a in obs.status[0].alerts), obs.status[0].alerts
+
+            # restart: agent 2 is killed and started again; it rejoins in HOLD (in the air)
+            agent2.process.send_signal(signal.SIGKILL)
+            agent2.process.wait()
+            restarted = subprocess.Popen(
+                [
+                    *(sys.executable, "-m", "onboard.cli", "run", "--team", str(TEAM), "--id", "2"),
+                    *("--mavlink", f"udpin://127.0.0.1:{stack.base_port + 2}", "--no-compile"),
+                    *("--zenoh-config", str(stack.zenoh_configs["agent2"])),
+                ],
+                stdout=agent2.log_path.open("ab"),
+                stderr=subprocess.STDOUT,
+                start_new_session=True,
+            )
+            agent2.process = restarted
+            del obs.status[2]
+            t0 = time.monotonic()
+            while obs.status.get(2) is None or obs.status[2].mode == "CONNECTING":
+                assert time.monotonic() - t0 < 60.0, "restarted agent never reported"
+                await asyncio.sleep(0.1)
+            seen = {obs.status[2].mode}
+            for _ in range(20):
+                seen.add(obs.status[2].mode)
+                await asyncio.sleep(0.1)
+            assert seen == {"HOLD"}, seen
+            await obs.command("land")
+            await obs.wait_modes({"IDLE"}, 40.0, "landing")
+
+    asyncio.run(main())
