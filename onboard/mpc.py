@@ -173,6 +173,9 @@ class Mpc:
         return self._accept(w, info)
 
     def _accept(self, w: FloatArray, info: StepInfo) -> StepInfo:
+        """Keep a solution only if the solver succeeded and it is finite (DESIGN §8)."""
+        if info.ok and not np.all(np.isfinite(w)):
+            info = StepInfo(False, info.iterations, info.step_inf_norm, "non-finite solution")
         if info.ok:
             self.w = w
         self.last_info = info

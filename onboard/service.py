@@ -57,6 +57,8 @@ STATUS_PERIOD_S = 0.1
 #: sending the setpoint and for scheduling jitter.
 TICK_BUDGET = 0.9
 PLAN_PERIOD_S = 0.2
+#: Period of the event-loop lag probe [s].
+LAG_PROBE_S = 0.01
 
 
 @dataclass
@@ -75,6 +77,8 @@ class TickStats:
     #: DNMPC ticks run, and ADMM iterations in them that missed a deadline.
     dnmpc_ticks: int = 0
     missed_iterations: int = 0
+    #: Longest event-loop stall seen by the lag probe since the last tick log [s].
+    loop_lag_max_s: float = 0.0
 
     def push(self, latency_s: float, lag_s: float) -> None:
         self.latency_s.append(latency_s)
@@ -201,6 +205,7 @@ class OnboardService:
         """Connect, then tick until ``stop`` is set."""
         self.start_io()
         publisher = asyncio.create_task(self._publish_loop(stop))
+        lag_monitor = asyncio.create_task(self._lag_monitor(stop))
         try:
             await self._connect(stop)
             self._notify(READY=1, STATUS="connected")
@@ -218,6 +223,7 @@ class OnboardService:
                 tick += 1
         finally:
             publisher.cancel()
+            lag_monitor.cancel()
             self.stop_io()
 
     async def _connect(self, stop: asyncio.Event) -> None:
@@ -467,8 +473,19 @@ class OnboardService:
                 "setpoint_sent": sent,
                 "latency_s": latency_s,
                 "timeline_s": self._timeline,
+                "loop_lag_max_s": self.stats.loop_lag_max_s,
             },
         )
+        self.stats.loop_lag_max_s = 0.0
+
+    async def _lag_monitor(self, stop: asyncio.Event) -> None:
+        """Measure how late the event loop runs a 10 ms timer (its longest stall)."""
+        loop = asyncio.get_running_loop()
+        while not stop.is_set():
+            t0 = loop.time()
+            await asyncio.sleep(LAG_PROBE_S)
+            lag = loop.time() - t0 - LAG_PROBE_S
+            self.stats.loop_lag_max_s = max(self.stats.loop_lag_max_s, lag)
 
     # -- publications -----------------------------------------------------------
     async def _publish_loop(self, stop: asyncio.Event) -> None:

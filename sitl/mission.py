@@ -54,6 +54,8 @@ class MissionResult:
     setpoint_latency_p99_ms: float = float("nan")
     solve_ms_p50: float = float("nan")
     dnmpc_ticks: int = 0
+    #: Longest event-loop stall of any agent while it ran the DNMPC [ms].
+    loop_lag_max_ms: float = float("nan")
     tracking_samples: int = 0
     commands: list[str] = field(default_factory=list)
 
@@ -207,7 +209,7 @@ def tick_figures(result: MissionResult, log_dir: Path) -> None:
     """Deadline misses, tick-start → setpoint latency and solve times from the tick logs."""
     from onboard.io.ticklog import read_records
 
-    latencies, solves = [], []
+    latencies, solves, lags = [], [], []
     missed = iterations = ticks = 0
     if not log_dir.exists():
         return
@@ -218,11 +220,13 @@ def tick_figures(result: MissionResult, log_dir: Path) -> None:
         iterations += int(r.get("iterations", 0))
         latencies.append(float(r.get("latency_s", np.nan)))
         solves.append(float(r.get("solve_ms", np.nan)))
+        lags.append(float(r.get("loop_lag_max_s", np.nan)))
     if ticks:
         result.dnmpc_ticks = ticks
         result.deadline_miss_ratio = missed / max(1, iterations)
         result.setpoint_latency_p99_ms = float(1e3 * np.nanpercentile(latencies, 99))
         result.solve_ms_p50 = float(np.nanmedian(solves))
+        result.loop_lag_max_ms = float(1e3 * np.nanmax(lags))
 
 
 def main(argv: Sequence[str]) -> int:

@@ -1,0 +1,257 @@
+"""The onboard service in process: three agents on the in-memory bus, stepped tick
+by tick on a manual clock, each over a kinematic vehicle.
+
+``KinematicVehicle`` is a **test double** of the autopilot port: the vehicle is
+wherever its last setpoint put it (in the air once it leaves the ground). The
+load pose is the least-squares solution of (4) for the vehicles' positions,
+published as MoCap samples. That is enough to reach HOVER and exercise the
+failsafes that need control over MoCap and the solver (DESIGN §8).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import uuid
+from collections.abc import Awaitable, Callable
+from typing import Any
+
+import numpy as np
+import pytest
+
+from onboard import messages, model
+from onboard import quaternion as quat
+from onboard.io.memory_bus import MemoryNetwork
+from onboard.mission import Mode
+from onboard.ports import VehicleTelemetry
+from onboard.service import OnboardService
+from onboard.solver import StepInfo
+from tests.helpers import team
+
+pytestmark = pytest.mark.timeout(120)
+
+
+class ManualClock:
+    def __init__(self, t_s: float) -> None:
+        self.t_s = t_s
+
+    def time(self) -> float:
+        return self.t_s
+
+    async def sleep_until(self, t_s: float) -> None:
+        self.t_s = max(self.t_s, t_s)
+
+
+class KinematicVehicle:
+    """Test double of :class:`onboard.ports.Autopilot` (see the module docstring)."""
+
+    def __init__(self, p: np.ndarray, clock: ManualClock) -> None:
+        self.p, self.v = p.astype(float), np.zeros(3)
+        self.clock = clock
+        self.armed = self.in_air = False
+        self.mode = "HOLD"
+        self.connected = True
+        self.setpoints = 0
+
+    async def connect(self, timeout_s: float) -> None:
+        self.connected = True
+
+    def telemetry(self) -> VehicleTelemetry:
+        return VehicleTelemetry(
+            self.clock.time(), self.p.copy(), self.v.copy(), quat.IDENTITY.copy(),
+            self.armed, self.in_air, self.mode, True,
+        )  # fmt: skip
+
+    async def arm(self) -> None:
+        self.armed = True
+
+    async def disarm(self) -> None:
+        self.armed = False
+
+    async def kill(self) -> None:
+        self.armed = False
+
+    async def set_setpoint(
+        self, position_m: np.ndarray, velocity_mps: np.ndarray, a: np.ndarray, yaw_rad: float
+    ) -> None:
+        assert np.all(np.isfinite(position_m)) and np.all(np.isfinite(velocity_mps))
+        self.p, self.v = np.array(position_m, dtype=float), np.array(velocity_mps, dtype=float)
+        self.in_air = self.in_air or self.p[2] > 0.05
+        self.setpoints += 1
+
+    async def start_offboard(self) -> None:
+        self.mode = "OFFBOARD"
+
+    async def hold(self) -> None:
+        self.mode = "HOLD"
+
+    async def land(self) -> None:
+        self.mode = "LAND"
+
+    async def close(self) -> None:
+        self.connected = False
+
+
+class Team:
+    """Three services, their vehicles, the bus and a MoCap publisher."""
+
+    def __init__(self) -> None:
+        self.cfg = team(3)
+        self.clock = ManualClock(1_800_000_000.0)
+        self.circles = model.team_circles(self.cfg)
+        alpha = np.full(3, self.cfg.controller.alpha_nominal_rad)
+        # on the ground beside the resting load: below its nominal lifted position
+        self.p_load = np.array(self.cfg.load.initial_position_m, dtype=float)
+        self.q_load = quat.IDENTITY.copy()
+        self.alpha = alpha
+        starts = model.robot_positions(self.circles, self.p_load, self.q_load, alpha)
+        starts[:, 2] = 0.0
+        self.vehicles = [KinematicVehicle(p, self.clock) for p in starts]
+        self.services: list[OnboardService] = []
+        self.mocap_on = True
+        self.period = 1.0 / self.cfg.controller.rate_hz
+        self.tick = round(self.clock.time() / self.period)
+
+    async def start(self) -> None:
+        self.net = MemoryNetwork()
+        self.mocap = self.net.bus("mocap")
+        for i, v in enumerate(self.vehicles):
+            bus = self.net.bus(f"agent{i}")
+            s = OnboardService(self.cfg, i, v, bus, self.clock)
+            s.start_io()
+            self.services.append(s)
+
+    def load_pose(self) -> tuple[np.ndarray, np.ndarray]:
+        robots = np.array([v.p for v in self.vehicles])
+        if min(r[2] for r in robots) < 0.5:  # cables slack: the load rests on the ground
+            return self.p_load, self.q_load
+        self.p_load, self.q_load, self.alpha = model.load_pose_from_robots(
+            self.circles, robots, self.p_load, self.q_load, self.alpha
+        )
+        return self.p_load, self.q_load
+
+    async def step(self, n: int = 1) -> None:
+        for _ in range(n):
+            self.tick += 1
+            t = self.tick * self.period
+            self.clock.t_s = t
+            if self.mocap_on:
+                p, q = self.load_pose()
+                sample = messages.PoseSample(t_s=t - 0.01, p=p, q=q)
+                self.mocap.publish(messages.mocap_key(self.cfg.name, "load"), sample.to_json())
+            if self.tick % 3 == 0:  # the services' 10 Hz status (their publisher task)
+                for s in self.services:
+                    s.bus.publish(messages.status_key(self.cfg.name, s.index), s.status(t))
+            await asyncio.sleep(0.002)  # let the bus deliver
+            await asyncio.gather(*(s.tick(self.tick, t) for s in self.services))
+
+    async def command(self, name: str, **kw: Any) -> list[messages.CommandReply]:
+        out = []
+        for s in self.services:
+            cmd = messages.Command(name=name, request_id=uuid.uuid4().hex[:8], **kw)  # type: ignore[arg-type]
+            out.append(messages.CommandReply.from_json(await s._on_command(cmd.to_json())))
+        return out
+
+    def modes(self) -> list[Mode]:
+        return [s.mission.mode for s in self.services]
+
+    async def until(self, pred: Callable[[], bool], max_ticks: int, what: str) -> int:
+        for k in range(max_ticks):
+            if pred():
+                return k
+            await self.step()
+        raise AssertionError(f"{what}: modes {self.modes()}")
+
+    async def hover(self) -> None:
+        await self.start()
+        await self.step()
+        assert self.modes() == [Mode.IDLE] * 3
+        assert all(r.ok for r in await self.command("arm"))
+        await self.until(lambda: all(v.armed for v in self.vehicles), 5, "arming")
+        await self.step()  # the mission sees the armed telemetry
+        assert all(r.ok for r in await self.command("takeoff")), self.modes()
+        await self.until(lambda: self.modes() == [Mode.HOVER] * 3, 30 * 30, "take-off")
+        await self.step(15)
+        assert self.modes() == [Mode.HOVER] * 3
+
+
+def run(test: Callable[[Team], Awaitable[None]]) -> None:
+    async def main() -> None:
+        t = Team()
+        try:
+            await test(t)
+        finally:
+            for s in t.services:
+                s.stop_io()
+
+    asyncio.run(main())
+
+
+def test_illegal_command_is_refused_and_changes_nothing() -> None:
+    async def body(t: Team) -> None:
+        await t.start()
+        await t.step()
+        replies = await t.command("takeoff")
+        assert not any(r.ok for r in replies)
+        assert all("takeoff" in r.reason or "ARMED" in r.reason for r in replies), replies
+        assert t.modes() == [Mode.IDLE] * 3
+        bad = await t.services[0]._on_command(b'{"kind": "command", "name": 3}')
+        assert not messages.CommandReply.from_json(bad).ok
+        assert t.services[0].bad_messages["command"] == 1
+
+    run(body)
+
+
+def test_mocap_dropout_sends_the_team_to_hold() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        t.mocap_on = False
+        timeout = t.cfg.safety.mocap_timeout_s
+        ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, 60, "mocap dropout")
+        assert (ticks - 2) * t.period <= timeout + 0.1
+        assert all("mocap_stale" in s.mission.reason for s in t.services)
+        held = [v.p.copy() for v in t.vehicles]
+        await t.step(10)  # HOLD: plain position hold where the robot was
+        for v, p in zip(t.vehicles, held, strict=True):
+            np.testing.assert_allclose(v.p, p, atol=1e-9)
+
+    run(body)
+
+
+def test_a_short_mocap_gap_rides_through() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        t.mocap_on = False
+        await t.step(int(0.5 * t.cfg.safety.mocap_timeout_s / t.period))
+        t.mocap_on = True
+        await t.step(10)
+        assert t.modes() == [Mode.HOVER] * 3
+
+    run(body)
+
+
+def test_non_finite_solver_output_reuses_the_plan_then_holds() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        broken = t.services[0].agent.mpc
+        inner = broken.solver
+
+        class NanSolver:
+            layout = inner.layout
+
+            def rti_step(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+                return np.full_like(w, np.nan), StepInfo(True, 1, float("nan"))
+
+        broken.solver = NanSolver()  # type: ignore[assignment]
+        sent_before = t.vehicles[0].setpoints
+        reuse = t.cfg.safety.plan_reuse_s
+        await t.step(int(0.5 * reuse / t.period))
+        assert t.services[0].mission.mode is Mode.HOVER  # rides on the shifted plan
+        assert t.vehicles[0].setpoints > sent_before
+        assert np.all(np.isfinite(t.vehicles[0].p))
+        await t.until(lambda: t.modes()[0] is Mode.HOLD, 30, "solver failure")
+        assert "solver_failed" in t.services[0].mission.reason
+        # nothing non-finite ever reached the wire or the autopilot
+        for s in t.services[1:]:
+            assert s.exchange.decoder.counters["non_finite"] == 0
+
+    run(body)
