@@ -37,6 +37,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     run.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: Zenoh's defaults)")
     run.add_argument("--log-dir", help="directory for the onboard MCAP tick log")
     run.add_argument("--no-compile", action="store_true", help="do not compile the OCP to C")
+    run.add_argument(
+        "--forward-vision",
+        action="store_true",
+        help="send this drone's MoCap pose (mocap/uav<id>) to the autopilot as external vision",
+    )
     run.add_argument("--log-level", default="INFO")
     return ap.parse_args(list(argv))
 
@@ -103,6 +108,7 @@ async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
             solver_options=SolverOptions(compile=not args.no_compile),
             tick_log=tick_log,
             notify=notifier.notify,
+            forward_vision=args.forward_vision,
         )
         log.info("agent %d of team %s: mavlink %s", args.id, team.name, url)
         await service.run(stop)

@@ -83,6 +83,11 @@ class Autopilot(Protocol):
 
     async def land(self) -> None: ...
 
+    async def forward_vision(
+        self, t_s: float, position_m: FloatArray, attitude: FloatArray
+    ) -> None:
+        """The drone's own MoCap pose (ENU, [w,x,y,z] FLU→ENU) as external vision."""
+
     async def close(self) -> None: ...
 
 

@@ -100,6 +100,7 @@ class OnboardService:
         solver_options: SolverOptions | None = None,
         tick_log: Any = None,
         notify: Callable[..., None] | None = None,
+        forward_vision: bool = False,
     ) -> None:
         self.team = team
         self.index = index
@@ -107,6 +108,8 @@ class OnboardService:
         self.bus = bus
         self.clock = clock
         self.tick_log = tick_log
+        self.forward_vision = forward_vision
+        self._vision_tasks: set[asyncio.Task[None]] = set()
         self._notify = notify or (lambda **_: None)
         c = team.controller
         self.period_s = 1.0 / c.rate_hz
@@ -140,6 +143,9 @@ class OnboardService:
         """Subscriptions, the command queryable and the liveliness token."""
         name = self.team.name
         self._subs.append(self.bus.subscribe(messages.mocap_key(name, "load"), self._on_mocap))
+        if self.forward_vision:
+            own = messages.mocap_key(name, f"uav{self.index}")
+            self._subs.append(self.bus.subscribe(own, self._on_own_pose))
         for j in self.agent.neighbours:
             key = messages.consensus_key(name, j)
             self._subs.append(self.bus.subscribe(key, self._on_consensus))
@@ -167,6 +173,25 @@ class OnboardService:
         now = self.clock.time()
         if self.estimator.add(sample.t_s, sample.p, sample.q, now):
             self.supervisor.mocap_sample(now)
+
+    def _on_own_pose(self, key: str, payload: bytes) -> None:
+        """Forward this drone's MoCap pose to the autopilot as external vision."""
+        try:
+            sample = messages.PoseSample.from_json(payload)
+        except messages.MessageError:
+            self._count_bad("mocap")
+            return
+        if not self._connected or len(self._vision_tasks) > 4:
+            return  # never queue up stale poses behind a slow link
+        task = asyncio.ensure_future(self._send_vision(sample))
+        self._vision_tasks.add(task)
+        task.add_done_callback(self._vision_tasks.discard)
+
+    async def _send_vision(self, sample: messages.PoseSample) -> None:
+        try:
+            await self.autopilot.forward_vision(sample.t_s, sample.p, sample.q)
+        except (AutopilotError, ValueError) as exc:
+            log.debug("vision forward failed: %s", exc)
 
     def _on_consensus(self, key: str, payload: bytes) -> None:
         msg = self.exchange.on_payload(payload)

@@ -68,6 +68,12 @@ def build_parser() -> argparse.ArgumentParser:
         "--offboard-loss-action", choices=("hold", "land"), default="hold", help="failsafe action"
     )
     p.add_argument("--offboard-loss-timeout", type=float, default=1.0, help="COM_OF_LOSS_T [s]")
+    p.add_argument(
+        "--vision-timeout",
+        type=float,
+        default=0.0,
+        help="local position needs external vision this fresh [s] (0: not needed)",
+    )
     p.add_argument("--mocap-rate", type=float, default=MocapConfig.rate_hz, help="[Hz]")
     p.add_argument("--mocap-latency", type=float, default=MocapConfig.latency_s, help="[s]")
     p.add_argument("--mocap-noise", type=float, default=MocapConfig.position_noise_m, help="[m]")
@@ -90,6 +96,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         autopilot_config = AutopilotConfig(
             offboard_loss_timeout_s=args.offboard_loss_timeout,
             offboard_loss_action=args.offboard_loss_action,
+            vision_timeout_s=args.vision_timeout,
         )
         mocap_config = MocapConfig(
             rate_hz=args.mocap_rate,

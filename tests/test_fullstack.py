@@ -63,8 +63,26 @@ async def hovering(stack: Stack, bus: ZenohBus) -> Observer:
     return obs
 
 
-def test_faults_on_a_hovering_team(stack: Stack) -> None:
-    """Illegal command, malformed consensus, a silent neighbour, a restart (DESIGN §8)."""
+@pytest.fixture
+def vision_stack(tmp_path: Path) -> Iterator[Stack]:
+    """Autopilots that need external vision for local position; agents forward MoCap."""
+    sitl = ("--vision-timeout", "0.5")
+    onboard = ("--no-compile", "--forward-vision")
+    with Stack(TEAM, tmp_path, onboard_args=onboard, sitl_args=sitl) as s:
+        try:
+            yield s
+        except BaseException:
+            print(s.logs())
+            raise
+
+
+def test_faults_on_a_hovering_team(vision_stack: Stack) -> None:
+    """Illegal command, malformed consensus, a silent neighbour, a restart (DESIGN §8).
+
+    The autopilots here refuse to arm without fresh external vision, so arming at
+    all shows that each agent forwards its own MoCap pose.
+    """
+    stack = vision_stack
     team = stack.team
 
     async def main() -> None:
@@ -105,7 +123,8 @@ def test_faults_on_a_hovering_team(stack: Stack) -> None:
             restarted = subprocess.Popen(
                 [
                     *(sys.executable, "-m", "onboard.cli", "run", "--team", str(TEAM), "--id", "2"),
-                    *("--mavlink", f"udpin://127.0.0.1:{stack.base_port + 2}", "--no-compile"),
+                    *("--mavlink", f"udpin://127.0.0.1:{stack.base_port + 2}"),
+                    *("--no-compile", "--forward-vision"),
                     *("--zenoh-config", str(stack.zenoh_configs["agent2"])),
                 ],
                 stdout=agent2.log_path.open("ab"),

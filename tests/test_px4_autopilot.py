@@ -137,6 +137,19 @@ def test_sensor_fault_blocks_arming_and_shows_in_health() -> None:
         core.inject_fault("lidar")
 
 
+def test_required_vision_feeds_local_position_health_and_arming() -> None:
+    core = AutopilotCore(StaticVehicle(landed()), AutopilotConfig(vision_timeout_s=0.5))
+    assert not core.health(0.0).local_position_ok
+    assert core.arm(0.0).result is CommandResult.DENIED
+    core.vision_estimate(1.0)
+    assert core.health(1.2).local_position_ok and core.stats.vision_estimates == 1
+    assert not core.health(1.6).local_position_ok  # stale after vision_timeout_s
+    core.vision_estimate(2.0)
+    assert core.arm(2.1).accepted
+    # without the requirement the simulator's state is the estimate
+    assert AutopilotCore(StaticVehicle(landed())).health(0.0).local_position_ok
+
+
 def test_disarm_in_air_needs_force() -> None:
     vehicle = StaticVehicle(landed())
     core = AutopilotCore(vehicle)

@@ -87,6 +87,9 @@ class KinematicVehicle:
     async def land(self) -> None:
         self.mode = "LAND"
 
+    async def forward_vision(self, t_s: float, p: np.ndarray, q: np.ndarray) -> None:
+        pass
+
     async def close(self) -> None:
         self.connected = False
 

@@ -157,6 +157,10 @@ class AutopilotConfig:
     preflight_disarm_s: float = 10.0
     #: Largest tilt at which arming is allowed [rad].
     max_arm_tilt_rad: float = math.radians(20.0)
+    #: If > 0, the local position estimate needs external vision
+    #: (VISION_POSITION_ESTIMATE) no older than this, as an indoor PX4 fusing
+    #: MoCap in EKF2 [EKF2_EV_CTRL]; 0: the simulator's state is the estimate [s].
+    vision_timeout_s: float = 0.0
 
     def __post_init__(self) -> None:
         positive = {
@@ -235,6 +239,7 @@ class AutopilotStats:
     setpoints_received: int = 0
     failsafes: int = 0
     commands_denied: int = 0
+    vision_estimates: int = 0
     #: When the last offboard-loss failsafe fired (simulation time) [s].
     last_failsafe_s: float | None = None
 
@@ -256,6 +261,7 @@ class AutopilotCore:
         self._mode = FlightMode.HOLD
         self._faults: set[str] = set()
         self._stream = _StreamClock()
+        self._last_vision_s: float | None = None
         self._offboard: OffboardCommand | None = None
         self._yaw_hold_rad = 0.0
         self._yaw_rate_last_s: float | None = None
@@ -314,9 +320,22 @@ class AutopilotCore:
             gyro_ok=finite and "gyro" not in self._faults,
             accel_ok=finite and "accel" not in self._faults,
             mag_ok=finite and "mag" not in self._faults,
-            local_position_ok=finite and "position" not in self._faults,
+            local_position_ok=finite
+            and "position" not in self._faults
+            and self._vision_fresh(now_s),
             armable=self._armed or self._arming_checks(now_s, state).accepted,
         )
+
+    def vision_estimate(self, now_s: float) -> None:
+        """An external-vision pose arrived (VISION_POSITION_ESTIMATE)."""
+        self._last_vision_s = now_s
+        self.stats.vision_estimates += 1
+
+    def _vision_fresh(self, now_s: float) -> bool:
+        timeout = self.config.vision_timeout_s
+        if timeout <= 0:
+            return True
+        return self._last_vision_s is not None and now_s - self._last_vision_s <= timeout
 
     def offboard_available(self, now_s: float) -> bool:
         """True while setpoints stream faster than ``offboard_min_rate_hz``."""
@@ -475,6 +494,8 @@ class AutopilotCore:
         if self._faults:
             names = ", ".join(sorted(self._faults))
             return Decision(CommandResult.DENIED, f"Arming denied: sensor fault ({names})")
+        if not self._vision_fresh(now_s):
+            return Decision(CommandResult.DENIED, "Arming denied: no local position (vision)")
         if not state.on_ground:
             return Decision(CommandResult.DENIED, "Arming denied: not landed")
         tilt = _tilt_rad(state.attitude)

@@ -150,6 +150,7 @@ class LinkStats:
     ignored_messages: int = 0
     not_for_us: int = 0
     rejected_setpoints: int = 0
+    rejected_vision: int = 0
     handler_errors: int = 0
     commands: int = 0
     sent: int = 0
@@ -209,6 +210,7 @@ class MavlinkEndpoint:
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
+            "VISION_POSITION_ESTIMATE": self._on_vision_position_estimate,
         }
 
     # --- public ------------------------------------------------------------------------
@@ -444,6 +446,15 @@ class MavlinkEndpoint:
             return []
         self.stats.setpoint_kinds.add((int(msg.coordinate_frame), int(msg.type_mask)))
         self.core.offboard_setpoint(now_s, command)
+        return []
+
+    def _on_vision_position_estimate(self, msg: Any, now_s: float) -> list[bytes]:
+        """External vision (MAVSDK's Mocap plugin): it feeds the local-position health."""
+        values = (msg.x, msg.y, msg.z, msg.roll, msg.pitch, msg.yaw)
+        if all(math.isfinite(float(v)) for v in values):
+            self.core.vision_estimate(now_s)
+        else:
+            self.stats.rejected_vision += 1
         return []
 
     def _decode_position_target(self, msg: Any) -> OffboardCommand | None:
