@@ -23,6 +23,7 @@ import numpy as np
 import pytest
 
 from onboard.quaternion import from_rotation_matrix
+from sitl.stack import free_port
 from sitl.vehicle import Setpoint, VehicleState
 
 T = TypeVar("T")
@@ -32,35 +33,14 @@ GRAVITY_MPS2 = 9.81
 # --- ports ------------------------------------------------------------------------------
 
 
-def _free_port(kind: int, count: int = 1) -> int:
-    """A port p on 127.0.0.1 such that p .. p+count-1 are currently free for ``kind``."""
-    for _ in range(200):
-        with socket.socket(socket.AF_INET, kind) as s:
-            s.bind(("127.0.0.1", 0))
-            base = int(s.getsockname()[1])
-        if base + count > 65535:
-            continue
-        ok = True
-        for p in range(base, base + count):
-            with socket.socket(socket.AF_INET, kind) as s:
-                try:
-                    s.bind(("127.0.0.1", p))
-                except OSError:
-                    ok = False
-                    break
-        if ok:
-            return base
-    raise RuntimeError("no free port range found")
-
-
 def free_udp_port(count: int = 1) -> int:
     """First of ``count`` consecutive free UDP ports on loopback."""
-    return _free_port(socket.SOCK_DGRAM, count)
+    return free_port(socket.SOCK_DGRAM, count)
 
 
 def free_tcp_port() -> int:
     """A free TCP port on loopback."""
-    return _free_port(socket.SOCK_STREAM)
+    return free_port(socket.SOCK_STREAM)
 
 
 @pytest.fixture

@@ -674,7 +674,33 @@ class MemoryNetwork:
             del self._buses[bus.name]
 
 
-class MemoryBus:
+class DeclarationOwner:
+    """What both buses share: the set of live declarations and how one is made.
+
+    A declaration removes itself from the set when closed; ``close()`` of the
+    bus closes whatever is left.
+    """
+
+    _declarations: set[Declaration]
+
+    def _declare(
+        self,
+        kind: str,
+        key_expr: str,
+        undeclare: Callable[[], None],
+        inbox: Inbox[Any] | None = None,
+    ) -> Declaration:
+        def undeclare_and_forget() -> None:
+            self._declarations.discard(declaration)
+            undeclare()
+
+        declaration = Declaration(kind, key_expr, undeclare_and_forget, inbox)
+        self._declarations.add(declaration)
+        logger.debug("%s declared on %s", kind, key_expr)
+        return declaration
+
+
+class MemoryBus(DeclarationOwner):
     """One member of a :class:`MemoryNetwork`; implements :class:`onboard.ports.Bus`.
 
     Create it with :meth:`MemoryNetwork.bus` inside the running loop, and use it
@@ -886,21 +912,6 @@ class MemoryBus:
     def _check_open(self) -> None:
         if self._closed:
             raise BusClosedError(f"memory bus {self.name} is closed")
-
-    def _declare(
-        self,
-        kind: str,
-        key_expr: str,
-        undeclare: Callable[[], None],
-        inbox: Inbox[Any] | None = None,
-    ) -> Declaration:
-        def undeclare_and_forget() -> None:
-            self._declarations.discard(declaration)
-            undeclare()
-
-        declaration = Declaration(kind, key_expr, undeclare_and_forget, inbox)
-        self._declarations.add(declaration)
-        return declaration
 
     def _matching_inboxes(self, key: str) -> list[Inbox[tuple[str, bytes]]]:
         return [inbox for expr, inbox in self._subscriptions if key_expr_includes(expr, key)]

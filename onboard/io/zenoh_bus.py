@@ -48,7 +48,7 @@ import concurrent.futures
 import logging
 import math
 import threading
-from collections.abc import Callable, Generator
+from collections.abc import Generator
 from dataclasses import dataclass, field
 from types import TracebackType
 from typing import TYPE_CHECKING, Any
@@ -63,6 +63,7 @@ from onboard.io.memory_bus import (
     BusStats,
     Counters,
     Declaration,
+    DeclarationOwner,
     Inbox,
     LivelinessHandler,
     QueryReply,
@@ -100,7 +101,7 @@ class _Server:
     tasks: set[asyncio.Task[None]] = field(default_factory=set)
 
 
-class ZenohBus:
+class ZenohBus(DeclarationOwner):
     """:class:`onboard.ports.Bus` over a Zenoh session (see the module docstring).
 
     Use from the thread of the event loop it was opened on. ``publish``,
@@ -469,22 +470,6 @@ class ZenohBus:
     def _check_open(self) -> None:
         if self._closed:
             raise BusClosedError("Zenoh bus is closed")
-
-    def _declare(
-        self,
-        kind: str,
-        key_expr: str,
-        undeclare: Callable[[], None],
-        inbox: Inbox[Any] | None = None,
-    ) -> Declaration:
-        def undeclare_and_forget() -> None:
-            self._declarations.discard(declaration)
-            undeclare()
-
-        declaration = Declaration(kind, key_expr, undeclare_and_forget, inbox)
-        self._declarations.add(declaration)
-        logger.debug("%s declared on %s", kind, key_expr)
-        return declaration
 
 
 class _OpeningBus:

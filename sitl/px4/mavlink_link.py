@@ -310,29 +310,15 @@ class MavlinkEndpoint:
     def _on_command_long(self, msg: Any, now_s: float) -> list[bytes]:
         if not self._for_us(msg):
             return []
-        params = [
-            float(msg.param1),
-            float(msg.param2),
-            float(msg.param3),
-            float(msg.param4),
-            float(msg.param5),
-            float(msg.param6),
-            float(msg.param7),
-        ]
-        return self._command(int(msg.command), params, msg, now_s)
+        names = ("param1", "param2", "param3", "param4", "param5", "param6", "param7")
+        return self._command(int(msg.command), [float(getattr(msg, n)) for n in names], msg, now_s)
 
     def _on_command_int(self, msg: Any, now_s: float) -> list[bytes]:
         if not self._for_us(msg):
             return []
-        params = [
-            float(msg.param1),
-            float(msg.param2),
-            float(msg.param3),
-            float(msg.param4),
-            float(msg.x),
-            float(msg.y),
-            float(msg.z),
-        ]
+        # COMMAND_INT carries params 5-7 as x, y, z (x, y are integers there)
+        names = ("param1", "param2", "param3", "param4", "x", "y", "z")
+        params = [float(getattr(msg, n)) for n in names]
         return self._command(int(msg.command), params, msg, now_s)
 
     def _command(self, command: int, p: list[float], msg: Any, now_s: float) -> list[bytes]:
