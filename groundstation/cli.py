@@ -1,0 +1,205 @@
+"""``flycrane-gs``: the ground station's command line.
+
+::
+
+    flycrane-gs arm|takeoff|hold|land|abort --team FILE [--zenoh-config FILE] [--timeout S]
+    flycrane-gs run TRAJECTORY [--param k=v ...] [--start-in S] [--force] --team FILE ...
+    flycrane-gs monitor --team FILE [--zenoh-config FILE] [--once]
+
+Commands print one line per agent (``agent 0: ack (mode HOVER)``,
+``agent 1: NACK: <reason> (mode IDLE)``, ``agent 2: no answer``).
+
+Exit status: 0 every agent acked; 1 an agent refused or did not answer,
+``run`` found the team not ready, or the Zenoh session could not be opened;
+2 bad usage (arguments, trajectory parameters, team or Zenoh config).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import importlib
+import sys
+import time
+from collections.abc import Sequence
+from typing import Any
+
+from groundstation import commands
+from onboard.config import ConfigError, TeamConfig, load_team
+
+EXIT_OK = 0
+EXIT_REFUSED = 1
+EXIT_USAGE = 2
+
+SIMPLE_COMMANDS = ("arm", "takeoff", "hold", "land", "abort")
+
+
+def _parser() -> argparse.ArgumentParser:
+    ap = argparse.ArgumentParser(
+        prog="flycrane-gs",
+        description="Fly-Crane ground station: commands, monitor; record, report, plot.",
+    )
+    sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    def common(p: argparse.ArgumentParser) -> None:
+        p.add_argument("--team", required=True, metavar="FILE", help="team TOML file")
+        p.add_argument(
+            "--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (default: Zenoh's defaults)"
+        )
+
+    def timeout(p: argparse.ArgumentParser) -> None:
+        p.add_argument(
+            "--timeout",
+            type=float,
+            default=commands.DEFAULT_TIMEOUT_S,
+            metavar="S",
+            help=f"seconds each agent has to answer (default {commands.DEFAULT_TIMEOUT_S:g})",
+        )
+
+    for name in SIMPLE_COMMANDS:
+        p = sub.add_parser(name, help=f"send '{name}' to every agent")
+        common(p)
+        timeout(p)
+
+    run = sub.add_parser("run", help="start a trajectory on a hovering team")
+    run.add_argument(
+        "trajectory",
+        metavar="TRAJECTORY",
+        help="trajectory kind (hover, line, spiral, circle, yaw_rotation; see onboard.reference)",
+    )
+    run.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="K=V",
+        help="trajectory parameter: a number or comma-separated numbers (repeatable)",
+    )
+    run.add_argument(
+        "--start-in",
+        type=float,
+        default=commands.DEFAULT_START_IN_S,
+        metavar="S",
+        help=f"trajectory t = 0 this long from now (default {commands.DEFAULT_START_IN_S:g} s)",
+    )
+    run.add_argument(
+        "--force", action="store_true", help="start even if the team is not hovering healthy"
+    )
+    common(run)
+    timeout(run)
+
+    mon = sub.add_parser("monitor", help="live terminal view of the team")
+    common(mon)
+    mon.add_argument("--once", action="store_true", help="print one frame after ~1 s and exit")
+    return ap
+
+
+#: Sub-commands with their own argument parser: name → "module:function".
+OFFLINE_COMMANDS = {
+    "record": "groundstation.recorder:record_main",
+    "report": "groundstation.report:report_main",
+    "plot": "groundstation.plots:plot_main",
+}
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Run ``flycrane-gs`` with ``argv`` (default: ``sys.argv[1:]``); the exit status."""
+    words = list(sys.argv[1:] if argv is None else argv)
+    if words and words[0] in OFFLINE_COMMANDS:
+        module_name, func_name = OFFLINE_COMMANDS[words[0]].split(":")
+        func = getattr(importlib.import_module(module_name), func_name)
+        return int(func(words[1:]))
+    ap = _parser()
+    try:
+        args = ap.parse_args(words)
+    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
+        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
+    try:
+        team = load_team(args.team)
+    except (OSError, ConfigError) as exc:
+        _err(f"--team: {exc}")
+        return EXIT_USAGE
+    if args.command == "run":
+        if not args.start_in >= 0.0:
+            _err(f"--start-in: must be >= 0, got {args.start_in!r}")
+            return EXIT_USAGE
+        try:
+            spec = commands.build_spec(args.trajectory, commands.parse_params(args.param))
+        except commands.ParamError as exc:
+            _err(str(exc))
+            return EXIT_USAGE
+        args.spec = spec
+    if getattr(args, "timeout", 1.0) <= 0.0:
+        _err(f"--timeout: must be > 0, got {args.timeout!r}")
+        return EXIT_USAGE
+    try:
+        config = _zenoh_config(args.zenoh_config)
+    except ValueError as exc:
+        _err(f"--zenoh-config: {exc}")
+        return EXIT_USAGE
+    try:
+        return asyncio.run(_run(args, team, config))
+    except KeyboardInterrupt:
+        return EXIT_REFUSED if args.command != "monitor" else EXIT_OK
+    except ConnectionError as exc:  # the Zenoh session could not be opened
+        _err(str(exc))
+        return EXIT_REFUSED
+
+
+def _zenoh_config(path: str | None) -> Any:
+    import zenoh
+
+    from onboard.io.zenoh_config import load_config
+
+    return load_config(path) if path else zenoh.Config()
+
+
+async def _run(args: argparse.Namespace, team: TeamConfig, config: Any) -> int:
+    from onboard.io.zenoh_bus import ZenohBus
+
+    async with ZenohBus.open(config) as bus:
+        if args.command == "monitor":
+            from groundstation.monitor import run_monitor
+
+            with contextlib.suppress(asyncio.CancelledError):
+                await run_monitor(bus, team, once=args.once)
+            return EXIT_OK
+        if args.command == "run":
+            return await _start(bus, team, args)
+        answers = await commands.send_command(bus, team, args.command, timeout_s=args.timeout)
+        return _report(answers)
+
+
+async def _start(bus: Any, team: TeamConfig, args: argparse.Namespace) -> int:
+    statuses = await commands.collect_statuses(bus, team)
+    problems = commands.readiness_problems(team, statuses)
+    if problems:
+        if not args.force:
+            _err("run refused: the team is not hovering with healthy links (--force overrides):")
+            for p in problems:
+                _err(f"  {p}")
+            return EXIT_REFUSED
+        _err("run: --force, starting despite:")
+        for p in problems:
+            _err(f"  {p}")
+    start_time_s = time.time() + args.start_in
+    answers = await commands.start_trajectory(
+        bus, team, args.spec, start_time_s, timeout_s=args.timeout
+    )
+    code = _report(answers)
+    print(f"start {args.spec.to_json()} at {start_time_s:.3f} (in {args.start_in:g} s)")
+    return code
+
+
+def _report(answers: Sequence[commands.AgentAnswer]) -> int:
+    for a in answers:
+        print(a.line())
+    return EXIT_OK if commands.all_acked(answers) else EXIT_REFUSED
+
+
+def _err(text: str) -> None:
+    print(f"flycrane-gs: {text}", file=sys.stderr)
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,309 @@
+"""``flycrane-gs record``: every team topic into one MCAP file (issue 5, deliverable 3).
+
+Subscribes to ``flycrane/<team>/**`` and writes each sample as it arrives; the
+channel layout, schemas and metadata are in :mod:`groundstation.schemas`. Load
+and drone poses use Foxglove's ``foxglove.PoseInFrame`` schema, so Foxglove's
+3D and plot panels open the file without configuration.
+
+Nothing is dropped silently: a sample its topic's decoder refuses is stored raw
+on ``<key>#raw`` and counted (:class:`RecorderStats`, also written as the
+``flycrane.recorder`` metadata on close and logged).
+
+Readable after a crash: the file is written in small chunks (64 KiB), and at
+least every ``flush_interval_s`` the chunk in progress is closed and the file
+flushed (like :mod:`onboard.io.ticklog`), so a SIGKILL loses at most that much;
+:func:`groundstation.report.read_recording` reads such a torn file up to its
+last intact chunk. SIGINT / SIGTERM and ``--duration`` finish the file cleanly
+(summary and footer).
+"""
+
+from __future__ import annotations
+
+import argparse
+import asyncio
+import contextlib
+import json
+import logging
+import os
+import signal
+import time
+from collections.abc import Sequence
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from mcap.writer import CompressionType, Writer
+
+from groundstation import schemas
+from onboard import messages
+from onboard.config import TeamConfig, load_team
+from onboard.io.ticklog import _flush_writer
+from onboard.ports import Bus, Subscription
+
+log = logging.getLogger(__name__)
+
+LIBRARY = "flycrane-gs-record"
+DEFAULT_CHUNK_SIZE = 64 * 1024
+DEFAULT_FLUSH_INTERVAL_S = 0.5
+
+
+@dataclass
+class RecorderStats:
+    """What the recorder wrote."""
+
+    #: Messages written, every channel.
+    written: int = 0
+    #: Samples their decoder refused, stored raw on ``<key>#raw``.
+    undecodable: int = 0
+    #: Samples outside ``flycrane/<team>/`` (stored raw too).
+    foreign: int = 0
+    #: Per topic (the Zenoh key) count of messages written.
+    by_topic: dict[str, int] = field(default_factory=dict)
+
+
+_JSON_SCHEMAS: dict[str, tuple[dict[str, Any], type[messages._JsonMessage] | None]] = {
+    "status": (schemas.STATUS_SCHEMA, messages.AgentStatus),
+    "plan": (schemas.PLAN_SCHEMA, messages.AgentPlan),
+}
+
+
+class Recorder:
+    """Writes Zenoh samples into an MCAP file (no Zenoh here: feed it with :meth:`write`).
+
+    ``team`` names the key prefix and is stored in the file's metadata
+    (``team_toml``: the team file's text, for reports without the file).
+    """
+
+    def __init__(
+        self,
+        path: str | os.PathLike[str],
+        team: TeamConfig,
+        *,
+        team_toml: str | None = None,
+        team_source: str = "",
+        chunk_size: int = DEFAULT_CHUNK_SIZE,
+        flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+    ) -> None:
+        self.path = Path(path)
+        self.team = team
+        self.flush_interval_s = flush_interval_s
+        self.stats = RecorderStats()
+        self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
+        self._writer.start(profile="", library=LIBRARY)
+        self._writer.add_metadata(
+            schemas.TEAM_METADATA,
+            {"name": team.name, "toml": team_toml or "", "source": team_source},
+        )
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[tuple[str, str], int] = {}
+        self._closed = False
+        self._last_flush = time.monotonic()
+        self._file.flush()
+
+    # -- writing ------------------------------------------------------------------
+    def write(self, key: str, payload: bytes, receive_s: float | None = None) -> None:
+        """Store one sample of ``key`` (never raises for a bad payload)."""
+        if self._closed:
+            return
+        now_s = time.time() if receive_s is None else receive_s
+        data = bytes(payload)
+        split = schemas.split_key(key)
+        if split is None or split[0] != self.team.name:
+            self.stats.foreign += 1
+            self._raw(key, data, now_s)
+            return
+        rest = split[1]
+        try:
+            self._dispatch(key, rest, data, now_s)
+        except (ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
+            self.stats.undecodable += 1
+            if self.stats.undecodable <= 10:
+                log.warning("record: %s: undecodable sample stored raw (%s)", key, exc)
+            self._raw(key, data, now_s)
+        if time.monotonic() - self._last_flush >= self.flush_interval_s:
+            self.flush()
+
+    def _dispatch(self, key: str, rest: str, data: bytes, now_s: float) -> None:
+        parts = rest.split("/")
+        if parts[0] == "mocap" and len(parts) == 2:
+            sample = messages.PoseSample.from_json(data)
+            msg = schemas.pose_sample_to_foxglove(sample.t_s, sample.p, sample.q)
+            body = json.dumps(msg, separators=(",", ":")).encode()
+            self._add(key, schemas.JSON_ENCODING, "pose", body, now_s, sample.t_s)
+        elif parts[0] == "agent" and len(parts) == 3 and parts[2] == "consensus":
+            self._add(key, schemas.CONSENSUS_ENCODING, None, data, now_s, now_s)
+        elif parts[0] == "agent" and len(parts) == 3 and parts[2] in _JSON_SCHEMAS:
+            _, cls = _JSON_SCHEMAS[parts[2]]
+            assert cls is not None
+            decoded = cls.from_json(data)
+            t = getattr(decoded, "t_s", getattr(decoded, "t0_s", now_s))
+            self._add(key, schemas.JSON_ENCODING, parts[2], data, now_s, float(t))
+        elif rest == messages.REFERENCE:
+            messages.ReferenceAnnouncement.from_json(data)
+            self._add(key, schemas.JSON_ENCODING, "reference", data, now_s, now_s)
+        elif rest == messages.TRUTH:
+            obj = json.loads(data)
+            t = float(obj["t"])
+            if not isinstance(obj["bodies"], dict):
+                raise ValueError("sim/truth.bodies: must be an object")
+            self._add(key, schemas.JSON_ENCODING, "truth", data, now_s, t)
+        else:
+            obj = json.loads(data)
+            if not isinstance(obj, dict):
+                raise ValueError("not a JSON object")
+            self._add(key, schemas.JSON_ENCODING, "generic", data, now_s, now_s)
+
+    def _raw(self, key: str, data: bytes, now_s: float) -> None:
+        self._add(key + schemas.RAW_SUFFIX, schemas.RAW_ENCODING, None, data, now_s, now_s)
+
+    def _schema_id(self, kind: str | None) -> int:
+        if kind is None:
+            return 0
+        sid = self._schemas.get(kind)
+        if sid is None:
+            schema, name = {
+                "pose": (schemas.POSE_IN_FRAME_SCHEMA, schemas.POSE_SCHEMA_NAME),
+                "status": (schemas.STATUS_SCHEMA, "flycrane.AgentStatus"),
+                "plan": (schemas.PLAN_SCHEMA, "flycrane.AgentPlan"),
+                "reference": (schemas.REFERENCE_SCHEMA, "flycrane.ReferenceAnnouncement"),
+                "truth": (schemas.TRUTH_SCHEMA, "flycrane.Truth"),
+                "generic": (schemas.GENERIC_SCHEMA, "flycrane.json"),
+            }[kind]
+            sid = self._writer.register_schema(
+                name=name, encoding=schemas.SCHEMA_ENCODING, data=json.dumps(schema).encode()
+            )
+            self._schemas[kind] = sid
+        return sid
+
+    def _add(
+        self, topic: str, encoding: str, kind: str | None, data: bytes, now_s: float, t_s: float
+    ) -> None:
+        channel = self._channels.get((topic, encoding))
+        if channel is None:
+            channel = self._writer.register_channel(
+                topic=topic, message_encoding=encoding, schema_id=self._schema_id(kind)
+            )
+            self._channels[(topic, encoding)] = channel
+        log_ns = max(0, round(now_s * 1e9))
+        pub_ns = max(0, round(t_s * 1e9)) if t_s == t_s else log_ns
+        self._writer.add_message(
+            channel_id=channel,
+            log_time=log_ns,
+            publish_time=pub_ns,
+            data=data,
+            sequence=self.stats.written & 0xFFFFFFFF,
+        )
+        self.stats.written += 1
+        self.stats.by_topic[topic] = self.stats.by_topic.get(topic, 0) + 1
+
+    # -- flushing and closing ---------------------------------------------------------
+    def flush(self) -> None:
+        """Close the chunk in progress and flush the file (readable up to here)."""
+        if self._closed:
+            return
+        _flush_writer(self._writer, self._file)
+        self._last_flush = time.monotonic()
+
+    def close(self) -> None:
+        """Write the statistics metadata, summary and footer; close the file. Idempotent."""
+        if self._closed:
+            return
+        self._writer.add_metadata(
+            schemas.RECORDER_METADATA,
+            {k: str(v) for k, v in asdict(self.stats).items() if k != "by_topic"}
+            | {f"topic:{k}": str(v) for k, v in self.stats.by_topic.items()},
+        )
+        self._writer.finish()
+        self._closed = True
+        self._file.close()
+
+    def __enter__(self) -> Recorder:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()
+
+
+def _compression() -> CompressionType:
+    """zstd when the ``zstandard`` module is there, else lz4, else none."""
+    for module, kind in (("zstandard", CompressionType.ZSTD), ("lz4", CompressionType.LZ4)):
+        try:
+            __import__(module)
+        except ImportError:
+            continue
+        return kind
+    return CompressionType.NONE
+
+
+def attach(bus: Bus, recorder: Recorder, team_name: str) -> Subscription:
+    """Subscribe ``recorder`` to ``flycrane/<team_name>/**`` on ``bus`` (close it to stop)."""
+    return bus.subscribe(
+        messages.key(team_name, "**"),
+        lambda key, payload: recorder.write(key, payload),
+    )
+
+
+async def record(
+    bus: Bus,
+    recorder: Recorder,
+    duration_s: float | None = None,
+    stop: asyncio.Event | None = None,
+) -> RecorderStats:
+    """Record from ``bus`` until ``duration_s`` has passed or ``stop`` is set; closes the file."""
+    stop = stop or asyncio.Event()
+    subscription = attach(bus, recorder, recorder.team.name)
+    try:
+        deadline = None if duration_s is None else time.monotonic() + duration_s
+        while not stop.is_set():
+            timeout = recorder.flush_interval_s
+            if deadline is not None:
+                timeout = min(timeout, deadline - time.monotonic())
+                if timeout <= 0:
+                    break
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(stop.wait(), timeout)
+            recorder.flush()
+    finally:
+        with contextlib.suppress(Exception):
+            subscription.close()
+        recorder.close()
+    return recorder.stats
+
+
+def record_main(argv: Sequence[str]) -> int:
+    """``flycrane-gs record -o FILE.mcap [--duration S] --team FILE [--zenoh-config FILE]``."""
+    ap = argparse.ArgumentParser(prog="flycrane-gs record", description=__doc__.split("\n")[0])
+    ap.add_argument("-o", "--output", required=True, help="MCAP file to write")
+    ap.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    ap.add_argument("--team", required=True, help="team TOML file")
+    ap.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: Zenoh's defaults)")
+    args = ap.parse_args(list(argv))
+    team = load_team(args.team)
+    toml_text = Path(args.team).read_text(encoding="utf-8")
+    stats = asyncio.run(_record_cli(args, team, toml_text))
+    print(
+        f"{args.output}: {stats.written} messages on {len(stats.by_topic)} topics, "
+        f"{stats.undecodable} undecodable (stored raw), {stats.foreign} foreign"
+    )
+    return 0
+
+
+async def _record_cli(args: argparse.Namespace, team: TeamConfig, toml_text: str) -> RecorderStats:
+    import zenoh
+
+    from onboard.io.zenoh_bus import ZenohBus
+    from onboard.io.zenoh_config import load_config
+
+    config = load_config(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+    stop = asyncio.Event()
+    loop = asyncio.get_running_loop()
+    for sig in (signal.SIGINT, signal.SIGTERM):
+        loop.add_signal_handler(sig, stop.set)
+    try:
+        async with ZenohBus.open(config) as bus:
+            recorder = Recorder(args.output, team, team_toml=toml_text, team_source=args.team)
+            return await record(bus, recorder, args.duration, stop)
+    finally:
+        for sig in (signal.SIGINT, signal.SIGTERM):
+            loop.remove_signal_handler(sig)

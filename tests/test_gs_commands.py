@@ -1,0 +1,168 @@
+"""``flycrane-gs`` mission commands against real onboard services (SITL stack).
+
+One stack (``flycrane-sitl run`` + three ``flycrane-onboard``, loopback Zenoh)
+serves every test of this module; the CLI's ``main()`` runs in-process with its
+own Zenoh session on the stack's ground-station config. The Stack context
+manager stops every process, also when a test fails.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import re
+import time
+from collections.abc import Iterator
+
+import pytest
+
+from groundstation import commands
+from groundstation.cli import main
+from onboard import messages
+from onboard.config import TEAMS_DIR, load_team
+from onboard.io.zenoh_bus import ZenohBus
+from onboard.io.zenoh_config import load_config
+from sitl.stack import Stack
+
+pytestmark = pytest.mark.timeout(240)
+TEAM = TEAMS_DIR / "paper3.toml"
+
+
+async def _wait_all_idle(stack: Stack, timeout_s: float) -> None:
+    team = stack.team
+    deadline = time.monotonic() + timeout_s
+    async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
+        while True:
+            statuses = await commands.collect_statuses(bus, team, 0.3)
+            modes = {i: s.mode for i, s in statuses.items()}
+            if len(modes) == team.n_robots and set(modes.values()) == {"IDLE"}:
+                return
+            if time.monotonic() > deadline:
+                raise TimeoutError(f"agents not IDLE after {timeout_s} s: {modes}")
+
+
+@pytest.fixture(scope="module")
+def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    with Stack(TEAM, tmp_path_factory.mktemp("gs"), onboard_args=("--no-compile",)) as s:
+        try:
+            asyncio.run(_wait_all_idle(s, 120.0))
+            yield s
+        except BaseException:
+            print(s.logs())
+            raise
+
+
+def gs(stack: Stack, *args: str) -> list[str]:
+    return [*args, "--team", str(TEAM), "--zenoh-config", str(stack.zenoh_configs["gs"])]
+
+
+def test_illegal_command_is_nacked_with_reason(
+    stack: Stack, capsys: pytest.CaptureFixture[str]
+) -> None:
+    code = main(gs(stack, "land"))
+    out = capsys.readouterr().out.splitlines()
+    assert code != 0
+    assert len(out) == 3, out
+    for i, line in enumerate(out):
+        assert re.fullmatch(rf"agent {i}: NACK: .+ \(mode IDLE\)", line), line
+        assert "land" in line  # the reason names the refused command
+
+
+def test_run_refused_when_not_hovering(stack: Stack, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(gs(stack, "run", "line", "--param", "duration_s=5"))
+    captured = capsys.readouterr()
+    assert code == 1
+    assert "run refused" in captured.err
+    for i in range(3):
+        assert f"agent {i}: in IDLE, not HOVER" in captured.err
+    assert captured.out == ""  # nothing was sent
+
+
+def test_run_with_a_bad_parameter_is_a_usage_error(
+    stack: Stack, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(gs(stack, "run", "line", "--param", "duration_s=-1")) == 2
+    assert "line.duration_s: must be > 0" in capsys.readouterr().err
+    assert main(gs(stack, "run", "line", "--param", "start_m=1,x,3")) == 2
+    assert "--param start_m" in capsys.readouterr().err
+    assert main(gs(stack, "run", "zigzag")) == 2
+    assert "unknown trajectory kind" in capsys.readouterr().err
+
+
+def test_agent_that_does_not_exist_gives_no_answer(stack: Stack) -> None:
+    async def ask() -> list[commands.AgentAnswer]:
+        async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
+            return await commands.send_command(
+                bus, load_team(TEAM), "hold", agents=[7], timeout_s=1.0
+            )
+
+    (answer,) = asyncio.run(ask())
+    assert not answer.ok and answer.line() == "agent 7: no answer"
+
+
+def test_arm_is_acked_by_every_agent(stack: Stack, capsys: pytest.CaptureFixture[str]) -> None:
+    code = main(gs(stack, "arm"))
+    out = capsys.readouterr().out.splitlines()
+    assert out == [f"agent {i}: ack (mode ARMED)" for i in range(3)]
+    assert code == 0
+    # repeating it is acknowledged (a retry after a lost reply), hold is illegal in ARMED
+    assert main(gs(stack, "arm")) == 0
+    capsys.readouterr()
+    assert main(gs(stack, "hold")) == 1
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 3 and all(": NACK: " in line and "ARMED" in line for line in out), out
+
+
+def test_takeoff_run_and_monitor_on_a_hovering_team(
+    stack: Stack, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """After arm: takeoff (refused until the autopilot reports armed), HOVER, then
+    ``run`` acks, the reference is announced, and ``monitor --once`` shows it."""
+    team = stack.team
+    deadline = time.monotonic() + 10.0
+    while main(gs(stack, "takeoff")) != 0:
+        assert time.monotonic() < deadline, capsys.readouterr().out
+        time.sleep(0.5)
+    capsys.readouterr()
+
+    # a second ground-station session beside main()'s: same peers, no listener of its own
+    conf = json.loads(stack.zenoh_configs["gs"].read_text())
+    conf["listen"] = {"endpoints": []}
+    observer = stack.workdir / "zenoh-observer.json5"
+    observer.write_text(json.dumps(conf))
+
+    async def hover_then_run() -> tuple[int, list[bytes]]:
+        async with ZenohBus.open(load_config(observer)) as bus:
+            end = time.monotonic() + 60.0
+            while True:
+                statuses = await commands.collect_statuses(bus, team, 0.3)
+                if not commands.readiness_problems(team, statuses):
+                    break
+                assert time.monotonic() < end, commands.readiness_problems(team, statuses)
+            load_p = statuses[0].load_p
+            assert load_p is not None
+            announced: list[bytes] = []
+            sub = bus.subscribe(messages.reference_key(team.name), lambda k, p: announced.append(p))
+            position = ",".join(f"{x:.3f}" for x in load_p)
+            # main() opens its own session: run it in a thread, off this loop
+            code = await asyncio.to_thread(
+                main, gs(stack, "run", "hover", "--param", f"position_m={position}")
+            )
+            await asyncio.sleep(0.5)
+            sub.close()
+            return code, announced
+
+    code, announced = asyncio.run(hover_then_run())
+    out = capsys.readouterr().out.splitlines()
+    assert code == 0, out
+    assert out[:3] == [f"agent {i}: ack (mode TRACKING)" for i in range(3)]
+    assert len(announced) == 1
+    ref = messages.ReferenceAnnouncement.from_json(announced[0])
+    assert ref.trajectory.kind == "hover" and ref.start_time_s > time.time() - 5.0
+
+    assert main([*gs(stack, "monitor"), "--once"]) == 0
+    frame = capsys.readouterr().out
+    for i in range(3):
+        assert re.search(rf"^{i} +\| TRACKING ", frame, re.MULTILINE), frame
+    assert "SILENT" not in frame
+    assert main(gs(stack, "abort")) == 0
