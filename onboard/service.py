@@ -79,6 +79,9 @@ class TickStats:
     missed_iterations: int = 0
     #: Longest event-loop stall seen by the lag probe since the last tick log [s].
     loop_lag_max_s: float = 0.0
+    #: Longest stretch of the tick's own work between two awaits, in CPU time of
+    #: the loop's thread (what our code holds the loop for, whatever the OS does) [s].
+    block_max_s: float = 0.0
 
     def push(self, latency_s: float, lag_s: float) -> None:
         self.latency_s.append(latency_s)
@@ -271,6 +274,7 @@ class OnboardService:
         self.stats.ticks += 1
 
     async def _tick_body(self, tick: int, t_tick: float) -> None:
+        cpu0 = time.thread_time()
         now = self.clock.time()
         lag = now - t_tick
         telemetry = self._feed_autopilot(now)
@@ -286,6 +290,7 @@ class OnboardService:
         intent = self.mission.update(now)
         if intent.kind is not IntentKind.RUN_DNMPC:
             self._dnmpc_active = False
+        self._blocked(cpu0)
         await self._execute(intent, telemetry, now)
         if intent.kind is IntentKind.RUN_DNMPC and telemetry is not None:
             if load is None:
@@ -396,9 +401,10 @@ class OnboardService:
         timeline: list[float] = []  # per iteration: sent, heard everyone (s after tick start)
         ok = True
         for it in range(c.admm_iterations):
-            t0 = time.perf_counter()
+            t0, cpu0 = time.perf_counter(), time.thread_time()
             z = agent.primal()
             solve_s += time.perf_counter() - t0
+            self._blocked(cpu0)
             finite = bool(np.all(np.isfinite(z)))
             ok = ok and agent.last_info.ok and finite
             last = it == c.admm_iterations - 1
@@ -499,18 +505,24 @@ class OnboardService:
                 "latency_s": latency_s,
                 "timeline_s": self._timeline,
                 "loop_lag_max_s": self.stats.loop_lag_max_s,
+                "block_max_s": self.stats.block_max_s,
             },
         )
-        self.stats.loop_lag_max_s = 0.0
+        self.stats.loop_lag_max_s = self.stats.block_max_s = 0.0
 
     async def _lag_monitor(self, stop: asyncio.Event) -> None:
-        """Measure how late the event loop runs a 10 ms timer (its longest stall)."""
+        """Measure how late the event loop runs a 10 ms timer (wall time: this
+        includes the OS running other processes on a busy machine)."""
         loop = asyncio.get_running_loop()
         while not stop.is_set():
             t0 = loop.time()
             await asyncio.sleep(LAG_PROBE_S)
             lag = loop.time() - t0 - LAG_PROBE_S
             self.stats.loop_lag_max_s = max(self.stats.loop_lag_max_s, lag)
+
+    def _blocked(self, cpu0_s: float) -> None:
+        """Account a section that ran without yielding to the loop (thread CPU time)."""
+        self.stats.block_max_s = max(self.stats.block_max_s, time.thread_time() - cpu0_s)
 
     # -- publications -----------------------------------------------------------
     async def _publish_loop(self, stop: asyncio.Event) -> None:

@@ -14,7 +14,6 @@ import asyncio
 import json
 import tempfile
 import time
-import uuid
 from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -23,8 +22,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard import messages, model
-from onboard import quaternion as quat
+from groundstation import commands, report
+from onboard import messages
 from onboard.config import TEAMS_DIR, TeamConfig
 from onboard.reference import TrajectorySpec, make_trajectory
 from sitl.mocap import decode_truth
@@ -54,8 +53,10 @@ class MissionResult:
     setpoint_latency_p99_ms: float = float("nan")
     solve_ms_p50: float = float("nan")
     dnmpc_ticks: int = 0
-    #: Longest event-loop stall of any agent while it ran the DNMPC [ms].
+    #: Longest event-loop stall of any agent while it ran the DNMPC (wall time) [ms].
     loop_lag_max_ms: float = float("nan")
+    #: Longest stretch an agent's tick held its event loop (CPU time) [ms].
+    block_max_ms: float = float("nan")
     tracking_samples: int = 0
     commands: list[str] = field(default_factory=list)
 
@@ -101,31 +102,13 @@ class Observer:
 
     async def command(
         self, name: str, retry_s: float = 0.0, **kw: Any
-    ) -> list[messages.CommandReply]:
-        """Ask every agent; raises unless every agent acknowledged within ``retry_s``."""
-        deadline = time.monotonic() + retry_s
-        while True:
-            try:
-                return await self._command_once(name, **kw)
-            except MissionError:
-                if time.monotonic() > deadline:
-                    raise
-                await asyncio.sleep(0.25)
-
-    async def _command_once(self, name: str, **kw: Any) -> list[messages.CommandReply]:
-
-        async def ask(i: int) -> messages.CommandReply:
-            cmd = messages.Command(name=name, request_id=uuid.uuid4().hex[:12], **kw)  # type: ignore[arg-type]
-            replies = await self.bus.query(messages.cmd_key(self.team.name, i), cmd.to_json(), 3.0)
-            if not replies:
-                raise MissionError(f"{name}: agent {i} did not answer")
-            return messages.CommandReply.from_json(replies[0])
-
-        replies = list(await asyncio.gather(*(ask(i) for i in range(self.team.n_robots))))
-        refused = [(i, r.reason) for i, r in enumerate(replies) if not r.ok]
-        if refused:
+    ) -> list[commands.AgentAnswer]:
+        """Ask every agent (the ground station's code); raises unless all acknowledged."""
+        answers = await commands.send_command(self.bus, self.team, name, retry_s=retry_s, **kw)
+        if not commands.all_acked(answers):
+            refused = [a.line() for a in answers if not a.ok]
             raise MissionError(f"{name} refused: {refused}")
-        return replies
+        return answers
 
 
 async def fly(stack: Stack, line_delta_m: Sequence[float] = LINE_DELTA_M) -> MissionResult:
@@ -177,39 +160,27 @@ def tracking(
     spec: TrajectorySpec,
     start_s: float,
 ) -> None:
-    """Load pose error against the reference, and α, over the line (ground truth)."""
-    traj = make_trajectory(spec)
-    circles = model.team_circles(team)
-    c = team.controller
-    pos, ori, alphas = [], [], []
-    for t, bodies in truth:
-        tau = t - start_s
-        if not 0.0 <= tau <= traj.duration_s:
-            continue
-        ref = traj.sample(tau)
-        load = bodies["load"]
-        pos.append(float(np.linalg.norm(load.p - np.asarray(ref.p))))
-        ori.append(float(np.degrees(quat.angle_between(load.q, ref.q))))
-        drones = np.array([bodies[f"uav{i}"].p for i in range(team.n_robots)])
-        alphas.append(model.cable_angles(circles, load.p, load.q, drones))
-    if not pos:
+    """Load pose error against the reference, and α, over the line (ground truth).
+
+    The same computation as ``flycrane-gs report`` on a recording of the flight.
+    """
+    poses = report.poses_from_truth(truth, team.n_robots)
+    reference = messages.ReferenceAnnouncement(trajectory=spec, start_time_s=start_s)
+    m = report.metrics_from_samples(team, poses, [reference], pose_source="sim/truth")
+    if m.tracking_samples == 0:
         raise MissionError("no ground truth during the line")
-    a = np.array(alphas)
-    result.rms_pos_m = float(np.sqrt(np.mean(np.square(pos))))
-    result.max_pos_m = float(np.max(pos))
-    result.rms_ori_deg = float(np.sqrt(np.mean(np.square(ori))))
-    result.max_ori_deg = float(np.max(ori))
-    result.alpha_min_rad = float(a.min())
-    result.alpha_max_rad = float(a.max())
-    result.alpha_violations = int(np.sum((a < c.alpha_min_rad) | (a > c.alpha_max_rad)))
-    result.tracking_samples = len(pos)
+    result.rms_pos_m, result.max_pos_m = m.rms_pos_m, m.max_pos_m
+    result.rms_ori_deg, result.max_ori_deg = m.rms_ori_deg, m.max_ori_deg
+    result.alpha_min_rad, result.alpha_max_rad = m.alpha_min_rad, m.alpha_max_rad
+    result.alpha_violations = m.alpha_violations
+    result.tracking_samples = m.tracking_samples
 
 
 def tick_figures(result: MissionResult, log_dir: Path) -> None:
     """Deadline misses, tick-start → setpoint latency and solve times from the tick logs."""
     from onboard.io.ticklog import read_records
 
-    latencies, solves, lags = [], [], []
+    latencies, solves, lags, busy = [], [], [], []
     missed = iterations = ticks = 0
     if not log_dir.exists():
         return
@@ -221,12 +192,14 @@ def tick_figures(result: MissionResult, log_dir: Path) -> None:
         latencies.append(float(r.get("latency_s", np.nan)))
         solves.append(float(r.get("solve_ms", np.nan)))
         lags.append(float(r.get("loop_lag_max_s", np.nan)))
+        busy.append(float(r.get("block_max_s", np.nan)))
     if ticks:
         result.dnmpc_ticks = ticks
         result.deadline_miss_ratio = missed / max(1, iterations)
         result.setpoint_latency_p99_ms = float(1e3 * np.nanpercentile(latencies, 99))
         result.solve_ms_p50 = float(np.nanmedian(solves))
         result.loop_lag_max_ms = float(1e3 * np.nanmax(lags))
+        result.block_max_ms = float(1e3 * np.nanmax(busy))
 
 
 def main(argv: Sequence[str]) -> int:

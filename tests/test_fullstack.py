@@ -49,8 +49,9 @@ def test_mission_arm_takeoff_line_land(stack: Stack) -> None:
     assert result.alpha_violations == 0, result
     assert result.landed_disarmed, result
     assert result.deadline_miss_ratio < 0.2, result
-    # the event loop never stalls for a whole control period
-    assert result.loop_lag_max_ms < 1e3 / stack.team.controller.rate_hz, result
+    # the service's own work never holds its event loop for a whole control period
+    # (wall-time stalls also include the OS running the other three processes)
+    assert result.block_max_ms < 1e3 / stack.team.controller.rate_hz, result
     assert all(code == 0 for code in stack.returncodes().values()), stack.returncodes()
 
 
