@@ -99,6 +99,7 @@ OFFLINE_COMMANDS = {
     "record": "groundstation.recorder:record_main",
     "report": "groundstation.report:report_main",
     "plot": "groundstation.plots:plot_main",
+    "live": "groundstation.live:live_main",
 }
 
 
