@@ -29,7 +29,6 @@ import io
 import json
 import logging
 import os
-import signal
 from collections.abc import Sequence
 from typing import Final
 
@@ -39,7 +38,7 @@ from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3
 from mcap.writer import Writer
 
 from groundstation import schemas
-from groundstation.recorder import Recorder, RecorderStats, record
+from groundstation.recorder import Recorder, RecorderStats, record, team_bus
 from onboard.config import TeamConfig, load_team
 from onboard.ports import Bus
 
@@ -266,22 +265,8 @@ def live_main(argv: Sequence[str]) -> int:
 
 
 async def _live_cli(args: argparse.Namespace, team: TeamConfig) -> tuple[RecorderStats, int]:
-    import zenoh
-
-    from onboard.io.zenoh_bus import ZenohBus
-    from onboard.io.zenoh_config import load_config
-
-    config = load_config(args.zenoh_config) if args.zenoh_config else zenoh.Config()
-    stop = asyncio.Event()
-    loop = asyncio.get_running_loop()
-    for sig in (signal.SIGINT, signal.SIGTERM):
-        loop.add_signal_handler(sig, stop.set)
-    try:
-        async with ZenohBus.open(config) as bus:
-            view = LiveView(team, args.host, args.port)
-            print(f"live: Foxglove WebSocket server on ws://{args.host}:{view.port}", flush=True)
-            stats = await live(bus, view, args.duration, stop)
-            return stats, view.recorder.publish_errors
-    finally:
-        for sig in (signal.SIGINT, signal.SIGTERM):
-            loop.remove_signal_handler(sig)
+    async with team_bus(args.zenoh_config) as (bus, stop):
+        view = LiveView(team, args.host, args.port)
+        print(f"live: Foxglove WebSocket server on ws://{args.host}:{view.port}", flush=True)
+        stats = await live(bus, view, args.duration, stop)
+        return stats, view.recorder.publish_errors

@@ -80,31 +80,28 @@ def plot_recording(rec: Recording, out_dir: str | os.PathLike[str]) -> list[Path
         plt.close(fig)
         written.append(path)
 
+    def against_reference(actual: np.ndarray, ref: np.ndarray, ylabels: Sequence[str]) -> Any:
+        """Three stacked axes: each component of ``actual`` with its reference."""
+        fig, axes = plt.subplots(3, 1, sharex=True, figsize=(8, 7))
+        for k, ax in enumerate(axes):
+            ax.plot(tt, actual[:, k], label=label)
+            ax.plot(tt, ref[:, k], "--", label="reference")
+            ax.set_ylabel(ylabels[k])
+            ax.grid(True)
+        axes[0].legend(loc="best")
+        axes[-1].set_xlabel("t [s]")
+        return fig
+
     # load position per axis
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(8, 7))
-    for k, ax in enumerate(axes):
-        ax.plot(tt, load_p[:, k], label=label)
-        ax.plot(tt, ref_p[:, k], "--", label="reference")
-        ax.set_ylabel(f"{'xyz'[k]} [m]")
-        ax.grid(True)
-    axes[0].legend(loc="best")
-    axes[-1].set_xlabel("t [s]")
-    save(fig, "load_position")
+    save(against_reference(load_p, ref_p, ["x [m]", "y [m]", "z [m]"]), "load_position")
 
     # roll / pitch / yaw
     eul = np.degrees(np.array([quat.to_euler(q) for q in load_q]).reshape(-1, 3))
     ref_eul = np.degrees(
         np.array([quat.to_euler(q) if np.all(np.isfinite(q)) else [np.nan] * 3 for q in ref_q])
     ).reshape(-1, 3)
-    fig, axes = plt.subplots(3, 1, sharex=True, figsize=(8, 7))
-    for k, ax in enumerate(axes):
-        ax.plot(tt, eul[:, k], label=label)
-        ax.plot(tt, ref_eul[:, k], "--", label="reference")
-        ax.set_ylabel(f"{('roll', 'pitch', 'yaw')[k]} [deg]")
-        ax.grid(True)
-    axes[0].legend(loc="best")
-    axes[-1].set_xlabel("t [s]")
-    save(fig, "load_orientation")
+    names = ["roll [deg]", "pitch [deg]", "yaw [deg]"]
+    save(against_reference(eul, ref_eul, names), "load_orientation")
 
     # error norms
     e_pos = np.linalg.norm(load_p - ref_p, axis=1)

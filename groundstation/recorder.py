@@ -27,7 +27,7 @@ import logging
 import os
 import signal
 import time
-from collections.abc import Sequence
+from collections.abc import AsyncIterator, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import IO, Any
@@ -290,20 +290,27 @@ def record_main(argv: Sequence[str]) -> int:
 
 
 async def _record_cli(args: argparse.Namespace, team: TeamConfig, toml_text: str) -> RecorderStats:
+    async with team_bus(args.zenoh_config) as (bus, stop):
+        recorder = Recorder(args.output, team, team_toml=toml_text, team_source=args.team)
+        return await record(bus, recorder, args.duration, stop)
+
+
+@contextlib.asynccontextmanager
+async def team_bus(zenoh_config: str | None) -> AsyncIterator[tuple[Bus, asyncio.Event]]:
+    """A Zenoh session for a listening CLI, and an event set by SIGINT / SIGTERM."""
     import zenoh
 
     from onboard.io.zenoh_bus import ZenohBus
     from onboard.io.zenoh_config import load_config
 
-    config = load_config(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+    config = load_config(zenoh_config) if zenoh_config else zenoh.Config()
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):
         loop.add_signal_handler(sig, stop.set)
     try:
         async with ZenohBus.open(config) as bus:
-            recorder = Recorder(args.output, team, team_toml=toml_text, team_source=args.team)
-            return await record(bus, recorder, args.duration, stop)
+            yield bus, stop
     finally:
         for sig in (signal.SIGINT, signal.SIGTERM):
             loop.remove_signal_handler(sig)

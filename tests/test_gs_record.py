@@ -134,18 +134,10 @@ def test_report_gives_the_exact_metrics_of_a_synthetic_recording(tmp_path: Path)
     out = tmp_path / "m.json"
     assert report_main([str(path), "--json", str(out)]) == 0
     data = json.loads(out.read_text())
-    for k in (
-        "rms_pos_m",
-        "max_pos_m",
-        "rms_ori_deg",
-        "max_ori_deg",
-        "alpha_violations",
-        "min_obstacle_dist_m",
-        "solve_ms_p50",
-        "solve_ms_p99",
-        "deadline_miss_ratio",
-    ):
-        assert k in data
+    # the issue's keys, spelled out here so that renaming one in report.py fails
+    issue_keys = "rms_pos_m max_pos_m rms_ori_deg max_ori_deg alpha_violations"
+    issue_keys += " min_obstacle_dist_m solve_ms_p50 solve_ms_p99 deadline_miss_ratio"
+    assert set(issue_keys.split()) <= set(data)
     assert data["min_obstacle_dist_m"] is None
     assert data["rms_pos_m"] == pytest.approx(0.01, abs=1e-9)
 
