@@ -684,29 +684,33 @@ def test_loss_rate_over_2000_samples_is_within_tolerance() -> None:
     assert none == list(range(2000)) and clean.lost == 0
 
 
+async def stream(
+    network: MemoryNetwork, n: int, gap_s: float
+) -> tuple[list[float], list[int], Any]:
+    """Publish ``n`` numbered samples a → b every ``gap_s``: latencies, order, link stats."""
+    loop = asyncio.get_running_loop()
+    async with network.bus("a") as a, network.bus("b") as b:
+        sent: dict[int, float] = {}
+        latency: list[float] = []
+        order: list[int] = []
+
+        def on_sample(key: str, payload: bytes) -> None:
+            i = from_u32(payload)
+            order.append(i)
+            latency.append(loop.time() - sent[i])
+
+        b.subscribe("t/x", on_sample)
+        for i in range(n):
+            sent[i] = loop.time()
+            a.publish("t/x", u32(i))
+            await asyncio.sleep(gap_s)
+        await until(lambda: len(order) == n)
+        return latency, order, network.link_stats("a", "b")
+
+
 def test_delay_and_jitter_keep_a_link_fifo_without_reorder() -> None:
-    async def body() -> tuple[list[float], list[int], Any]:
-        network = MemoryNetwork(FaultConfig(delay_s=0.05, jitter_s=0.02, seed=3))
-        loop = asyncio.get_running_loop()
-        async with network.bus("a") as a, network.bus("b") as b:
-            sent: dict[int, float] = {}
-            latency: list[float] = []
-            order: list[int] = []
-
-            def on_sample(key: str, payload: bytes) -> None:
-                i = from_u32(payload)
-                order.append(i)
-                latency.append(loop.time() - sent[i])
-
-            b.subscribe("t/x", on_sample)
-            for i in range(100):
-                sent[i] = loop.time()
-                a.publish("t/x", u32(i))
-                await asyncio.sleep(0.002)
-            await until(lambda: len(order) == 100)
-            return latency, order, network.link_stats("a", "b")
-
-    latency, order, stats = run(body())
+    network = MemoryNetwork(FaultConfig(delay_s=0.05, jitter_s=0.02, seed=3))
+    latency, order, stats = run(stream(network, 100, 0.002))
     assert order == list(range(100)) and stats.reordered == 0 and stats.lost == 0
     assert min(latency) >= 0.05 - 1e-3
     assert max(latency) < 0.05 + 0.02 + 0.03
@@ -715,29 +719,9 @@ def test_delay_and_jitter_keep_a_link_fifo_without_reorder() -> None:
 
 
 def test_reordering_lets_samples_overtake() -> None:
-    async def body() -> tuple[list[float], list[int], Any]:
-        network = MemoryNetwork()
-        network.set_faults(FaultConfig(delay_s=0.01, jitter_s=0.03, reorder=True, seed=5))
-        loop = asyncio.get_running_loop()
-        async with network.bus("a") as a, network.bus("b") as b:
-            sent: dict[int, float] = {}
-            latency: list[float] = []
-            order: list[int] = []
-
-            def on_sample(key: str, payload: bytes) -> None:
-                i = from_u32(payload)
-                order.append(i)
-                latency.append(loop.time() - sent[i])
-
-            b.subscribe("t/x", on_sample)
-            for i in range(200):
-                sent[i] = loop.time()
-                a.publish("t/x", u32(i))
-                await asyncio.sleep(0.001)
-            await until(lambda: len(order) == 200)
-            return latency, order, network.link_stats("a", "b")
-
-    latency, order, stats = run(body())
+    network = MemoryNetwork()
+    network.set_faults(FaultConfig(delay_s=0.01, jitter_s=0.03, reorder=True, seed=5))
+    latency, order, stats = run(stream(network, 200, 0.001))
     assert sorted(order) == list(range(200)) and order != list(range(200))
     overtaken = sum(1 for k, i in enumerate(order) if i < max(order[: k + 1]))
     assert overtaken == stats.reordered > 10

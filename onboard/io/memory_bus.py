@@ -674,6 +674,13 @@ class MemoryNetwork:
             del self._buses[bus.name]
 
 
+def sample_inbox(
+    loop: asyncio.AbstractEventLoop, handler: SampleHandler, capacity: int, name: str
+) -> Inbox[tuple[str, bytes]]:
+    """The bounded queue that hands (key, payload) samples to ``handler`` on the loop."""
+    return Inbox(loop, lambda item: handler(item[0], item[1]), capacity=capacity, name=name)
+
+
 class DeclarationOwner:
     """What both buses share: the set of live declarations and how one is made.
 
@@ -751,11 +758,11 @@ class MemoryBus(DeclarationOwner):
         """
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[tuple[str, bytes]] = Inbox(
+        inbox = sample_inbox(
             self._loop,
-            lambda item: handler(item[0], item[1]),
-            capacity=capacity or self._queue_capacity,
-            name=f"{self.name} subscriber {key_expr}",
+            handler,
+            capacity or self._queue_capacity,
+            f"{self.name} subscriber {key_expr}",
         )
         entry = (key_expr, inbox)
         self._subscriptions.append(entry)

@@ -70,6 +70,7 @@ from onboard.io.memory_bus import (
     error_payload,
     error_reply_key,
     run_query_handler,
+    sample_inbox,
     validate_key_expr,
 )
 from onboard.ports import QueryHandler, SampleHandler
@@ -233,11 +234,8 @@ class ZenohBus(DeclarationOwner):
         """
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[tuple[str, bytes]] = Inbox(
-            self._loop,
-            lambda item: handler(item[0], item[1]),
-            capacity=capacity or self._queue_capacity,
-            name=f"zenoh subscriber {key_expr}",
+        inbox = sample_inbox(
+            self._loop, handler, capacity or self._queue_capacity, f"zenoh subscriber {key_expr}"
         )
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh-python's callback thread
