@@ -253,8 +253,10 @@ class MavsdkAutopilot:
         self._position_m: FloatArray | None = None
         self._velocity_mps: FloatArray | None = None
         self._attitude: FloatArray | None = None
-        self._armed = False
-        self._in_air = False
+        # None until the autopilot has said: a service restarted in the air must
+        # not take MAVSDK's initial "not in air" for a fact (it would rejoin IDLE).
+        self._armed: bool | None = None
+        self._in_air: bool | None = None
         self._flight_mode = "UNKNOWN"
         self._health: Any = None
         self._updated_s = 0.0
@@ -372,7 +374,8 @@ class MavsdkAutopilot:
         return self._connected
 
     def telemetry(self) -> VehicleTelemetry | None:
-        """The newest snapshot (ENU/FLU), or None before position and attitude arrived.
+        """The newest snapshot (ENU/FLU), or None before position, attitude, the armed
+        state and the landed state have all been reported.
 
         ``t_s`` is the wall time of the newest update of any field; the arrays
         are read-only. ``healthy`` means gyro, accelerometer and magnetometer
@@ -380,8 +383,11 @@ class MavsdkAutopilot:
         pass (``is_armable``).
         """
         if self._snapshot is None:
-            if self._position_m is None or self._velocity_mps is None or self._attitude is None:
+            missing = (self._position_m, self._velocity_mps, self._attitude, self._armed)
+            if any(x is None for x in missing) or self._in_air is None:
                 return None
+            assert self._position_m is not None and self._velocity_mps is not None
+            assert self._attitude is not None and self._armed is not None
             self._snapshot = VehicleTelemetry(
                 t_s=self._updated_s,
                 position_m=_read_only(self._position_m),
