@@ -31,8 +31,11 @@ Kinds and parameters (vectors are 3 floats, world frame):
     clockwise seen from above, ``yaw_rad=0``.
 ``circle``
     Fast horizontal circle (§IV-C(iii)) ``center_m=[0, 0, 0.6]``,
-    ``radius_m=1.3``, ``speed_mps=1.5``, ramp-up over ``ramp_s=2``, periodic
-    (``duration_s = inf``), start angle 0, ``yaw_rad=0``.
+    ``radius_m=1.3``, ``speed_mps=1.08``: the paper's robots reach 1.5 m/s on
+    it, and the paper team's robots fly 0.51 m outside the load's path at
+    α^d, so the load moves at 1.5·1.3/(1.3 + 0.51) m/s. Same envelope as the
+    spiral (``ramp_s=2``, ``duration_s=20``, about 2.6 laps), start angle 0,
+    ``yaw_rad=0``.
 ``yaw_rotation``
     Large yaw with smaller roll/pitch about ``position_m=[0, 0, 0.675]``
     (§IV-C(ii)): each Z-Y-X Euler angle is ``A·e(t)·sin(2π t / T)`` with
@@ -257,7 +260,7 @@ class _Line(_Base):
 
 
 class _Helix(_Base):
-    """Spiral (and, with zero climb and no end, circle): speed = speed_mps·e(t)."""
+    """Spiral (and, with zero climb, circle): speed = speed_mps·e(t)."""
 
     def __init__(
         self,
@@ -323,8 +326,8 @@ _DEFAULTS: dict[str, dict[str, ParamValue | None]] = {
              "yaw_rad": 0.0},
     "spiral": {"center_m": [0.0, 0.0, 0.675], "radius_m": 1.0, "climb_mps": 0.05,
                "speed_mps": 1.5, "ramp_s": 2.0, "duration_s": 20.0, "yaw_rad": 0.0},
-    "circle": {"center_m": [0.0, 0.0, 0.6], "radius_m": 1.3, "speed_mps": 1.5, "ramp_s": 2.0,
-               "yaw_rad": 0.0},
+    "circle": {"center_m": [0.0, 0.0, 0.6], "radius_m": 1.3, "speed_mps": 1.08, "ramp_s": 2.0,
+               "duration_s": 20.0, "yaw_rad": 0.0},
     "yaw_rotation": {"position_m": [0.0, 0.0, 0.675], "yaw_amplitude_rad": math.pi / 2,
                      "roll_amplitude_rad": _DEG10, "pitch_amplitude_rad": _DEG10,
                      "yaw_period_s": 12.0, "roll_period_s": 6.0, "pitch_period_s": 8.0,
@@ -339,7 +342,7 @@ _BUILDERS: dict[str, Callable[..., _Base]] = {
     "hover": _Hover,
     "line": _Line,
     "spiral": _Helix,
-    "circle": lambda spec, **k: _Helix(spec, duration_s=math.inf, **k),
+    "circle": _Helix,
     "yaw_rotation": _YawRotation,
 }
 
@@ -381,7 +384,7 @@ def make_trajectory(spec: TrajectorySpec) -> Trajectory:
 def _check_ranges(kind: str, p: Mapping[str, Any]) -> None:
     if "climb_mps" in p and not abs(p["climb_mps"]) < p["speed_mps"]:
         raise ValueError(f"{kind}.climb_mps: |climb| must be < speed_mps, got {p['climb_mps']}")
-    if kind in ("spiral", "yaw_rotation") and p["duration_s"] < 2.0 * p["ramp_s"]:
+    if kind in ("spiral", "circle", "yaw_rotation") and p["duration_s"] < 2.0 * p["ramp_s"]:
         raise ValueError(f"{kind}.duration_s: must be >= 2·ramp_s, got {p['duration_s']}")
     if kind == "yaw_rotation" and not abs(p["pitch_amplitude_rad"]) < math.pi / 2:
         raise ValueError(f"{kind}.pitch_amplitude_rad: |pitch| must be < π/2 (gimbal lock)")

@@ -106,7 +106,7 @@ def test_spec_round_trip_gives_identical_samples(name: str) -> None:
 def test_defaults_are_filled_and_match_paper() -> None:
     circle = make_trajectory(TrajectorySpec("circle", {})).spec.params
     assert circle["center_m"] == [0.0, 0.0, 0.6] and circle["radius_m"] == 1.3
-    assert circle["speed_mps"] == 1.5 and circle["ramp_s"] == 2.0
+    assert circle["speed_mps"] == 1.08 and circle["ramp_s"] == 2.0
     line = make_trajectory(TrajectorySpec("line", {})).spec.params
     assert line["start_m"] == [0.0, 0.0, 0.675] and line["end_m"] == [0.0, 5.0, 1.0]
     assert make_trajectory(TrajectorySpec("spiral", {})).spec.params["speed_mps"] == 1.5
@@ -114,21 +114,23 @@ def test_defaults_are_filled_and_match_paper() -> None:
 
 def test_circle_geometry_and_speed() -> None:
     traj = make_trajectory(TrajectorySpec("circle", {}))
-    assert traj.duration_s == math.inf
+    assert traj.duration_s == 20.0
     s0 = traj.sample(0.0)
     np.testing.assert_allclose(s0.p, [1.3, 0.0, 0.6], atol=1e-15)
     np.testing.assert_allclose(s0.q, [1.0, 0.0, 0.0, 0.0], atol=1e-15)
-    t = np.linspace(0.0, 60.0, 4001)
+    t = np.linspace(0.0, 25.0, 4001)
     s = traj.sample(t)
     np.testing.assert_allclose(np.linalg.norm(s.p[:, :2], axis=1), 1.3, atol=1e-12)
     np.testing.assert_allclose(s.p[:, 2], 0.6, atol=1e-15)
     np.testing.assert_allclose(s.q, np.tile([1.0, 0.0, 0.0, 0.0], (t.size, 1)), atol=1e-15)
     speed = np.linalg.norm(s.v, axis=1)
-    assert np.all(speed <= 1.5 + 1e-9)
-    np.testing.assert_allclose(speed[t >= 2.0], 1.5, atol=1e-12)
+    full = (t >= 2.0) & (t <= 18.0)
+    assert np.all(speed <= 1.08 + 1e-9)
+    np.testing.assert_allclose(speed[full], 1.08, atol=1e-12)
     # centripetal acceleration v²/r once at full speed
-    np.testing.assert_allclose(np.linalg.norm(s.a[t >= 2.0], axis=1), 1.5**2 / 1.3, atol=1e-9)
+    np.testing.assert_allclose(np.linalg.norm(s.a[full], axis=1), 1.08**2 / 1.3, atol=1e-9)
     assert np.all(np.diff(speed[t <= 2.0]) >= -1e-12)  # monotone ramp-up
+    np.testing.assert_allclose(speed[t >= 20.0], 0.0, atol=1e-12)  # ends at rest
 
 
 @pytest.mark.parametrize("name", ["spiral", "spiral_custom"])
