@@ -60,6 +60,7 @@ ConsensusPartName = Literal["position", "velocity", "angular_velocity"]
 GraphKind = Literal["complete", "ring", "line", "edges"]
 SolveMode = Literal["rti", "converged"]
 DeadlinePolicy = Literal["wait", "reuse_last", "drop"]
+ControllerKind = Literal["distributed", "centralized"]
 
 #: Number of consensus numbers per node contributed by each part (DESIGN §5).
 CONSENSUS_PART_SIZE: dict[str, int] = {"position": 3, "velocity": 3, "angular_velocity": 3}
@@ -140,7 +141,7 @@ class Obstacle:
 
 @dataclass(frozen=True)
 class ControllerConfig:
-    """DNMPC parameters (paper §III, §IV)."""
+    """Controller parameters (paper §III, §IV): the DNMPC, or the centralized MPC (8)."""
 
     horizon_steps: int = 20
     horizon_s: float = 1.0
@@ -172,6 +173,24 @@ class ControllerConfig:
     #: low-level controller closes the robot's own loop (paper §III-C). Farther
     #: away, the measurement resets the plan. 0 = always the measurement [m].
     robot_state_tolerance_m: float = 0.1
+    #: Add to each robot's acceleration setpoint the change of its cables' pull
+    #: that the reference's load acceleration needs (Newton–Euler of the load,
+    #: split over the cables by statics; see :func:`onboard.model.cable_force_change`).
+    #: The low-level integrator absorbs only the slowly varying part (the
+    #: weight share); without this a circling load drifts outward. Off for a
+    #: plant without cables (the kinematic one).
+    cable_feedforward: bool = True
+    #: Setpoints are read from the plan this far past the moment they are sent.
+    #: The autopilot holds each one until the next (1/rate_hz later) and lags
+    #: it a little; reading ahead by about a third of the period cancels most
+    #: of that (MuJoCo SITL, 30 Hz: circle RMS 17 → 7 mm) [s].
+    setpoint_lead_s: float = 0.01
+    #: Which controller flies the team: "distributed", the DNMPC of §III-B (local
+    #: problems (16), ADMM (17) with the graph neighbours), or "centralized", the
+    #: baseline: every agent solves the whole problem (8) itself from the shared
+    #: load measurement and flies its own robot's part; no consensus messages, one
+    #: solve per tick (admm_iterations, deadline_policy and the graph unused).
+    kind: ControllerKind = "distributed"
 
     @property
     def dt_s(self) -> float:
@@ -471,6 +490,8 @@ def _coerce(hint: Any, value: Any, path: str) -> Any:
         return _coerce_int(value, path)
     if hint is str:
         return _coerce_str(value, path)
+    if hint is bool:
+        return _coerce_bool(value, path)
     raise TypeError(f"unsupported configuration type {hint!r} at {path}")
 
 
@@ -553,6 +574,12 @@ def _coerce_int(value: Any, path: str) -> int:
     return int(value)
 
 
+def _coerce_bool(value: Any, path: str) -> bool:
+    if not isinstance(value, bool):
+        raise ConfigError(path, f"expected true or false, got {_kind(value)}")
+    return value
+
+
 def _coerce_str(value: Any, path: str) -> str:
     if not isinstance(value, str):
         raise ConfigError(path, f"expected a string, got {_kind(value)}")
@@ -612,6 +639,7 @@ _RANGES: dict[type, dict[str, _Range]] = {
         "converged_tol": _POSITIVE,
         "converged_max_iter": _at_least(1),
         "robot_state_tolerance_m": _NON_NEGATIVE,
+        "setpoint_lead_s": _NON_NEGATIVE,
     },
     SafetyConfig: {f.name: _POSITIVE for f in dataclasses.fields(SafetyConfig)},
     _Platform: {

@@ -5,7 +5,8 @@ circle (the intersection of the two cable spheres) parameterised by its cable
 angle α_i. This module holds the circle geometry, the geometric constraint (4),
 the velocity map / Jacobian (6), and the inverse maps used on measurements:
 α_i and ω_αi from robot and load states, and the load pose that best explains
-the robots' positions (least squares of (4)).
+the robots' positions (least squares of (4)); and the cable-force change a
+load acceleration needs (the robots' thrust feed-forward).
 
 The symbolic twins used inside the OCP are in :mod:`onboard.symbolic`.
 """
@@ -22,6 +23,9 @@ from onboard import quaternion as quat
 from onboard.config import RobotConfig, TeamConfig
 
 FloatArray = NDArray[np.float64]
+
+#: Standard gravity [m/s²] (world ENU: g = [0, 0, −GRAVITY_MPS2]).
+GRAVITY_MPS2 = 9.81
 
 
 @dataclass(frozen=True)
@@ -179,6 +183,52 @@ def load_pose_from_robots(
         if float(step @ step) < tol:
             break
     return p_load, q_load, alpha
+
+
+def load_wrench(
+    team: TeamConfig,
+    q_load: ArrayLike,
+    a_load: ArrayLike,
+    omega_body: ArrayLike,
+    omega_dot_body: ArrayLike,
+) -> FloatArray:
+    """[force; torque] the cables must apply to the load, load frame (6,).
+
+    Newton–Euler of the rigid load about its centre of mass, gravity included:
+    f = m_L R^T (a_L − g), τ = J ω̇ + ω × J ω (ω in the load frame).
+    """
+    R = quat.to_rotation_matrix(q_load)
+    J = np.diag(team.load.inertia_kgm2)
+    w, dw = np.asarray(omega_body, dtype=float), np.asarray(omega_dot_body, dtype=float)
+    a = np.asarray(a_load, dtype=float) + np.array([0.0, 0.0, GRAVITY_MPS2])
+    return np.concatenate([team.load.mass_kg * (R.T @ a), J @ dw + np.cross(w, J @ w)])
+
+
+def cable_forces(
+    team: TeamConfig, q_load: ArrayLike, robots_in_load: ArrayLike, wrench_load: ArrayLike
+) -> FloatArray:
+    """F_i: force robot i's two cables apply to the load, world frame, (N, 3) [N].
+
+    With u_k the unit vector from attachment point ^L a_k to its robot (load
+    frame, robots at ``robots_in_load`` = ^L p_i(α_i) of (4)) and t_k the
+    tensions, Σ_k t_k u_k = f and Σ_k ^L a_k × t_k u_k = τ for the
+    :func:`load_wrench` (f, τ): unique for N = 3 (six cables), least-norm over
+    the 2N tensions otherwise. The robot's cables pull it back by −F_i, so
+    its thrust has to supply F_i on top of its own m_i (a_i − g).
+    """
+    rel = np.asarray(robots_in_load, dtype=float)
+    columns, owner = [], []
+    for i, robot in enumerate(team.robots):
+        for a in robot.attach_points_m:
+            u = rel[i] - np.asarray(a, dtype=float)
+            u = u / np.linalg.norm(u)
+            columns.append(np.concatenate([u, np.cross(a, u)]))
+            owner.append((i, u))
+    tensions, *_ = np.linalg.lstsq(np.array(columns).T, np.asarray(wrench_load), rcond=None)
+    forces = np.zeros((team.n_robots, 3))
+    for (i, u), t in zip(owner, tensions, strict=True):
+        forces[i] += t * u
+    return forces @ quat.to_rotation_matrix(q_load).T
 
 
 def discretize_robot(

@@ -13,6 +13,7 @@ The expensive part (symbolic OCP, QP solver, optional C code) is built once per
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -75,6 +76,12 @@ class Mpc:
         self.layout = OcpLayout(len(robots), c.horizon_steps, len(c.obstacles))
         self.solver = shared_solver(self.layout, team_bounds(team), options or SolverOptions())
         circles = model.team_circles(team)
+        self.circles = circles
+        self._masses = np.array([r.mass_kg for r in team.robots])
+        level, zero = np.array([1.0, 0.0, 0.0, 0.0]), np.zeros(3)
+        nominal = [ci.point(c.alpha_nominal_rad) for ci in circles]
+        hanging = model.load_wrench(team, level, zero, zero, zero)
+        self._static_forces = model.cable_forces(team, level, nominal, hanging)
         L = self.layout
         P = L.params
         p = np.zeros(L.n_p)
@@ -104,7 +111,7 @@ class Mpc:
         self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
 
     # -- inputs ---------------------------------------------------------------
-    def set_state(self, load: LoadMeasurement, robots: list[RobotMeasurement]) -> None:
+    def set_state(self, load: LoadMeasurement, robots: Sequence[RobotMeasurement | None]) -> None:
         """Initial state x̂ of (8); cold-starts the guess on first use.
 
         The load is always the measurement. Each robot is its own shifted plan
@@ -112,21 +119,38 @@ class Mpc:
         low-level controller makes the robot follow the plan, and its integrator
         absorbs what the kinematic model leaves out, e.g. the cable tension);
         otherwise the measurement, which restarts the robot's plan from reality.
+
+        A robot given as ``None`` is not measured by whoever runs this problem
+        (one agent of the team solving (8) for everyone, see
+        :mod:`onboard.central`): it is always its shifted plan, and before the
+        first plan it is at rest in its nominal configuration under the measured
+        load (constraint (4) at α^d of (9)).
         """
+        if len(robots) != len(self.robots):
+            raise ValueError(f"expected {len(self.robots)} robot states, got {len(robots)}")
         tol = self.team.controller.robot_state_tolerance_m
         parts = [load.p, load.q]
         for k, r in enumerate(robots):
-            state = np.concatenate([r.p, r.v, [r.alpha]])
-            if self.w is not None and tol > 0:
-                ix = self.layout.robot_x(k)
-                planned = self.states()[0, ix : ix + 7]
-                if float(np.linalg.norm(planned[0:3] - r.p)) < tol:
-                    state = planned.copy()
+            ix = self.layout.robot_x(k)
+            planned = None if self.w is None else self.states()[0, ix : ix + 7].copy()
+            if r is None:
+                state = self.nominal_robot_state(k, load) if planned is None else planned
+            elif planned is not None and tol > 0 and np.linalg.norm(planned[0:3] - r.p) < tol:
+                state = planned
+            else:
+                state = np.concatenate([r.p, r.v, [r.alpha]])
             parts.append(state)
         x0 = np.concatenate(parts).astype(float)
         self.p[self.layout.params["x0"]] = x0
         if self.w is None:
             self.w = self._hover_guess(x0)
+
+    def nominal_robot_state(self, k: int, load: LoadMeasurement) -> FloatArray:
+        """[p, v, α] of the problem's k-th robot at rest at α^d under ``load`` (4)."""
+        alpha = self.team.controller.alpha_nominal_rad
+        circle = model.team_circles(self.team)[self.robots[k]]
+        p = model.robot_positions([circle], load.p, load.q, [alpha])[0]
+        return np.concatenate([p, np.zeros(3), [alpha]])
 
     def set_reference(self, ref: ReferenceSample) -> None:
         """Reference at nodes 0..H (H+1 samples); quaternions put in the guess's hemisphere."""
@@ -238,7 +262,37 @@ class Mpc:
         ix, iu = L.robot_x(k), L.robot_u(k)
         x, u = self.states()[h], self.inputs()[h]
         p, v, a = x[ix : ix + 3], x[ix + 3 : ix + 6], u[iu : iu + 3]
-        return p + v * s + 0.5 * a * s * s, v + a * s, a.copy()
+        a_sp = a.copy()
+        if self.team.controller.cable_feedforward:
+            a_sp = a_sp + self.cable_feedforward(h, s)[self.robots[k]]
+        return p + v * s + 0.5 * a * s * s, v + a * s, a_sp
+
+    def cable_feedforward(self, h: int, s: float) -> FloatArray:
+        """(F_i − F_i°) / m_i of every robot at time h·Δt + s of the plan, (N, 3) [m/s²].
+
+        F_i are the cable forces (:func:`onboard.model.cable_forces`) the
+        load's wrench needs with the reference's acceleration and angular
+        velocity/acceleration at that time, in the plan's load attitude and cable
+        angles (robots outside this problem: α^d); F_i° the same for the load
+        hanging still, level, at α^d. A low-level integrator holds a constant
+        share (F_i° or near it) and cannot follow the rest: on a circle it
+        rotates, in a rotation the static share moves between the robots.
+        """
+        L = self.layout
+        c = self.team.controller
+        ref = self.p[L.params["ref"]].reshape(L.horizon + 1, REF_SIZE)
+        f = s / c.dt_s
+        a_load = (1.0 - f) * ref[h, 13:16] + f * ref[h + 1, 13:16]
+        omega = (1.0 - f) * ref[h, 10:13] + f * ref[h + 1, 10:13]
+        omega_dot = (ref[h + 1, 10:13] - ref[h, 10:13]) / c.dt_s
+        x = self.states()[h]
+        alpha = np.full(self.team.n_robots, c.alpha_nominal_rad)
+        for j, i in enumerate(self.robots):
+            alpha[i] = x[L.robot_x(j) + 6]
+        rel = np.array([ci.point(float(a)) for ci, a in zip(self.circles, alpha, strict=True)])
+        wrench = model.load_wrench(self.team, x[3:7], a_load, omega, omega_dot)
+        forces = model.cable_forces(self.team, x[3:7], rel, wrench)
+        return (forces - self._static_forces) / self._masses[:, None]
 
     def _hover_guess(self, x0: FloatArray) -> FloatArray:
         L = self.layout

@@ -10,7 +10,12 @@ its start state; after ``duration_s`` it holds its final state at rest.
 A trajectory is described by a JSON-serialisable :class:`TrajectorySpec`
 (it travels over the ``reference`` topic, DESIGN §6; every agent evaluates it
 locally) and built with :func:`make_trajectory`, which validates it and fills
-in the defaults below (paper §IV unless stated otherwise).
+in the defaults below (paper §IV unless stated otherwise). Specs come from the
+network, so the builder bounds every number: each parameter (vector
+components too) has magnitude at most :data:`MAX_ABS_PARAM` (1e6) and the
+lengths, speeds, durations and periods are at least
+:data:`MIN_POSITIVE_PARAM` (1e-3); within these bounds every sample is finite
+at every finite time.
 
 Kinds and parameters (vectors are 3 floats, world frame):
 
@@ -23,12 +28,15 @@ Kinds and parameters (vectors are 3 floats, world frame):
     speed is 1.875·L/T ≈ 0.94 m/s for the paper's 5.01 m. ``yaw_rad=0``.
 ``spiral``
     Helix about the vertical axis through ``center_m=[0, 0, 0.675]`` (§IV-B.1),
-    ``radius_m=1``, climbing at ``climb_mps=0.05`` and moving at
+    ``radius_m=1.5``, climbing at ``climb_mps=0.05`` and moving at
     ``speed_mps=1.5`` (the load speed; the helix pitch is fixed, so the speed
     is exactly ``speed_mps`` times the envelope). The speed rises smoothly
     over ``ramp_s=2`` and falls back to zero over the last ``ramp_s`` of
     ``duration_s=20``. Starts at ``center_m + [radius_m, 0, 0]``, counter-
-    clockwise seen from above, ``yaw_rad=0``.
+    clockwise seen from above, ``yaw_rad=0``. The paper gives the speed, not
+    the radius; at 1 m the 2.25 m/s² centripetal acceleration needs more
+    cable tilt than the taut cables give (MuJoCo SITL: cables go slack, robots
+    up to 12 cm off their circles), at 1.5 m it is 1.5 m/s².
 ``circle``
     Fast horizontal circle (§IV-C(iii)) ``center_m=[0, 0, 0.6]``,
     ``radius_m=1.3``, ``speed_mps=1.08``: the paper's robots reach 1.5 m/s on
@@ -41,8 +49,10 @@ Kinds and parameters (vectors are 3 floats, world frame):
     (§IV-C(ii)): each Z-Y-X Euler angle is ``A·e(t)·sin(2π t / T)`` with
     ``yaw_amplitude_rad=π/2``, ``roll_amplitude_rad = pitch_amplitude_rad =
     10°``, ``yaw_period_s=12``, ``roll_period_s=6``, ``pitch_period_s=8``,
-    around ``yaw_rad=0``; ``e`` is the same smooth envelope (``ramp_s=2``,
-    ``duration_s=24``), so the motion starts and ends at rest.
+    around ``yaw_rad=0``; ``e`` is the same smooth envelope (``ramp_s=4``,
+    ``duration_s=24``), so the motion starts and ends at rest. (With a 2 s
+    ramp, A·ė adds up to 0.74 rad/s of yaw rate in the last 2 s; the MPC alone,
+    on the kinematic plant, already lags that by 5.4°.)
 
 The time scaling is one C2 quintic ``s(τ) = 10τ³ − 15τ⁴ + 6τ⁵``
 (:func:`_smoothstep`): it is the line's progress and, via
@@ -127,15 +137,37 @@ class TrajectorySpec:
 
     @classmethod
     def from_json(cls, s: str | bytes) -> TrajectorySpec:
-        """Parse :meth:`to_json` output; ``ValueError`` on bad JSON or structure."""
-        return cls.from_dict(json.loads(s))
+        """Parse :meth:`to_json` output; ``ValueError`` on bad JSON or structure.
+
+        Network input: any payload (not text, invalid UTF-8, nested too deeply,
+        integers too large for a float) gives ``ValueError``, nothing else.
+        """
+        if not isinstance(s, str | bytes | bytearray):
+            raise ValueError(f"spec: must be JSON text, got {type(s).__name__}")
+        try:
+            obj = json.loads(s)
+        except RecursionError:
+            raise ValueError("spec: not valid JSON: nested too deeply") from None
+        return cls.from_dict(obj)
+
+
+def _short(value: object) -> str:
+    """``repr(value)``, cut to 60 characters (error messages quote network input)."""
+    try:
+        text = repr(value)
+    except ValueError:  # an int too long for str() (sys.get_int_max_str_digits)
+        text = f"<{type(value).__name__}>"
+    return text if len(text) <= 60 else text[:57] + "..."
 
 
 def _normalise_value(key: str, value: object) -> ParamValue:
     def scalar(x: object) -> float:
         if isinstance(x, bool) or not isinstance(x, int | float | np.integer | np.floating):
-            raise ValueError(f"{key}: must be a number or a list of numbers, got {value!r}")
-        return float(x)
+            raise ValueError(f"{key}: must be a number or a list of numbers, got {_short(value)}")
+        try:
+            return float(x)
+        except OverflowError:  # an int beyond the float range
+            raise ValueError(f"{key}: must be finite, got an integer out of range") from None
 
     if isinstance(value, np.ndarray):
         value = value.tolist()
@@ -216,7 +248,9 @@ class _Base:
             raise ValueError(f"t: must be a scalar or 1-D, got shape {tt.shape}")
         if not np.all(np.isfinite(tt)):
             raise ValueError("t: must be finite")
-        out = self._eval(np.atleast_1d(tt))
+        # Outside [0, duration] every kind holds its start / final state: evaluating
+        # there exactly keeps far times (t ~ 1e17 s) from losing it to rounding.
+        out = self._eval(np.clip(np.atleast_1d(tt), 0.0, self._duration_s))
         if tt.ndim == 0:
             return ReferenceSample(*(x[0] for x in out))
         return ReferenceSample(*out)
@@ -324,16 +358,20 @@ _DEFAULTS: dict[str, dict[str, ParamValue | None]] = {
     "hover": {"position_m": _REQUIRED, "yaw_rad": 0.0},
     "line": {"start_m": [0.0, 0.0, 0.675], "end_m": [0.0, 5.0, 1.0], "duration_s": 10.0,
              "yaw_rad": 0.0},
-    "spiral": {"center_m": [0.0, 0.0, 0.675], "radius_m": 1.0, "climb_mps": 0.05,
+    "spiral": {"center_m": [0.0, 0.0, 0.675], "radius_m": 1.5, "climb_mps": 0.05,
                "speed_mps": 1.5, "ramp_s": 2.0, "duration_s": 20.0, "yaw_rad": 0.0},
     "circle": {"center_m": [0.0, 0.0, 0.6], "radius_m": 1.3, "speed_mps": 1.08, "ramp_s": 2.0,
                "duration_s": 20.0, "yaw_rad": 0.0},
     "yaw_rotation": {"position_m": [0.0, 0.0, 0.675], "yaw_amplitude_rad": math.pi / 2,
                      "roll_amplitude_rad": _DEG10, "pitch_amplitude_rad": _DEG10,
                      "yaw_period_s": 12.0, "roll_period_s": 6.0, "pitch_period_s": 8.0,
-                     "ramp_s": 2.0, "duration_s": 24.0, "yaw_rad": 0.0},
+                     "ramp_s": 4.0, "duration_s": 24.0, "yaw_rad": 0.0},
 }  # fmt: skip
 _VECTORS = {"position_m", "start_m", "end_m", "center_m"}
+#: Every parameter (each vector component too) is at most this in magnitude.
+MAX_ABS_PARAM = 1e6
+#: Lengths, speeds, durations and periods are at least this [m, m/s, s].
+MIN_POSITIVE_PARAM = 1e-3
 _POSITIVE = {"duration_s", "radius_m", "speed_mps", "ramp_s"} | {
     f"{n}_period_s" for n in ("roll", "pitch", "yaw")
 }
@@ -370,11 +408,15 @@ def make_trajectory(spec: TrajectorySpec) -> Trajectory:
             isinstance(value, list) and len(value) != 3
         ):
             want = "a list of 3 numbers" if key in _VECTORS else "a number"
-            raise ValueError(f"{name}: must be {want}, got {value!r}")
+            raise ValueError(f"{name}: must be {want}, got {_short(value)}")
         if not np.all(np.isfinite(value)):
-            raise ValueError(f"{name}: must be finite, got {value!r}")
+            raise ValueError(f"{name}: must be finite, got {_short(value)}")
         if key in _POSITIVE and not (isinstance(value, float) and value > 0.0):
-            raise ValueError(f"{name}: must be > 0, got {value!r}")
+            raise ValueError(f"{name}: must be > 0, got {_short(value)}")
+        if key in _POSITIVE and isinstance(value, float) and value < MIN_POSITIVE_PARAM:
+            raise ValueError(f"{name}: must be >= {MIN_POSITIVE_PARAM:g}, got {value!r}")
+        if float(np.max(np.abs(value))) > MAX_ABS_PARAM:
+            raise ValueError(f"{name}: magnitude must be <= {MAX_ABS_PARAM:g}, got {_short(value)}")
         params[key] = value
     _check_ranges(spec.kind, params)
     full = TrajectorySpec(spec.kind, params)

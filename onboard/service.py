@@ -1,8 +1,10 @@
 """The per-drone onboard service (DESIGN §1, §5–§8): asyncio around the sans-IO core.
 
 One :class:`OnboardService` per drone. It owns robot i's
-:class:`~onboard.agent.DistributedAgent`, the :class:`~onboard.mission.Mission`
-state machine and the :class:`~onboard.supervisor.Supervisor`, and drives
+:class:`~onboard.agent.DistributedAgent` (or, with ``controller.kind =
+"centralized"``, its :class:`~onboard.central.CentralizedAgent`), the
+:class:`~onboard.mission.Mission` state machine and the
+:class:`~onboard.supervisor.Supervisor`, and drives
 them from three IO ports (:mod:`onboard.ports`): the autopilot, the team bus
 and the shared clock. Per control tick k (starting at k·T on the shared clock):
 
@@ -11,7 +13,8 @@ and the shared clock. Per control tick k (starting at k·T on the shared clock):
 2. execute the mission's intent: arm / take-off ramp / DNMPC / hold / land;
 3. for the DNMPC: K ADMM iterations, each a primal step (16), one consensus
    message out, the neighbours' messages in (deadline and stale policy of
-   :mod:`onboard.exchange`), the dual update (17);
+   :mod:`onboard.exchange`), the dual update (17); the centralized baseline
+   instead solves (8) once, exchanges nothing and watches its peers' status;
 4. stream the setpoint (p, v, a from the plan at the time it applies).
 
 Status (10 Hz) and plan (5 Hz) are published beside the loop; commands
@@ -35,7 +38,7 @@ from numpy.typing import NDArray
 
 from onboard import codec, messages
 from onboard import quaternion as quat
-from onboard.agent import DistributedAgent
+from onboard.central import make_agent
 from onboard.config import TeamConfig
 from onboard.estimator import LoadEstimator, agent_measurement
 from onboard.exchange import ConsensusExchange, apply_policy
@@ -59,6 +62,8 @@ TICK_BUDGET = 0.9
 PLAN_PERIOD_S = 0.2
 #: Period of the event-loop lag probe [s].
 LAG_PROBE_S = 0.01
+#: A ``layout_mismatch`` alert stays in status this long after the last such message [s].
+LAYOUT_ALERT_S = 5.0
 
 
 @dataclass
@@ -117,10 +122,19 @@ class OnboardService:
         c = team.controller
         self.period_s = 1.0 / c.rate_hz
         self.circle = team_circles(team)[index]
-        self.agent = DistributedAgent(team, index, solver_options)
+        self.agent = make_agent(team, index, solver_options)  # controller.kind selects
+        #: Distributed mode: consensus exchange with the neighbours; centralized: none.
+        self._consensus = c.kind == "distributed"
+        log.info("agent %d: %s controller", index, c.kind)
         now = clock.time()
         self.mission = Mission(team, index, now)
-        self.supervisor = Supervisor(team.safety, self.agent.neighbours, now)
+        # a neighbour's iterations still arrive in time while its clock lags ours by less
+        skew_tolerance = TICK_BUDGET * self.period_s - c.admm_iterations * (
+            team.safety.iteration_deadline_s
+        )
+        self.supervisor = Supervisor(
+            team.safety, self.agent.neighbours, now, skew_tolerance_s=max(1e-3, skew_tolerance)
+        )
         self.estimator = LoadEstimator()
         self.lift = LiftDetector(team.safety, team.load.initial_position_m[2])
         self.exchange = ConsensusExchange(
@@ -140,6 +154,7 @@ class OnboardService:
         self._last_telemetry: VehicleTelemetry | None = None
         self._timeline: list[float] = []
         self._plan_t_s = 0.0  # wall time of node 0 of the agent's plan
+        self._layout_mismatch_s: float | None = None  # last consensus with another team hash
 
     # -- wiring -----------------------------------------------------------------
     def start_io(self) -> None:
@@ -150,11 +165,16 @@ class OnboardService:
             own = messages.mocap_key(name, f"uav{self.index}")
             self._subs.append(self.bus.subscribe(own, self._on_own_pose))
         for j in self.agent.neighbours:
-            key = messages.consensus_key(name, j)
-            self._subs.append(self.bus.subscribe(key, self._on_consensus))
+            if self._consensus:
+                key = messages.consensus_key(name, j)
+                self._subs.append(self.bus.subscribe(key, self._on_consensus))
             self._subs.append(self.bus.subscribe(messages.status_key(name, j), self._on_status))
         self._subs.append(self.bus.serve(messages.cmd_key(name, self.index), self._on_command))
         self._subs.append(self.bus.liveliness(messages.alive_key(name, self.index)))
+        for j in self.agent.neighbours:  # a neighbour whose process dies is lost at once
+            self._subs.append(
+                self.bus.watch_liveliness(messages.alive_key(name, j), self._on_presence)
+            )
 
     def stop_io(self) -> None:
         for sub in self._subs:
@@ -197,9 +217,31 @@ class OnboardService:
             log.debug("vision forward failed: %s", exc)
 
     def _on_consensus(self, key: str, payload: bytes) -> None:
+        mismatches = self.exchange.decoder.counters["layout_mismatch"]
         msg = self.exchange.on_payload(payload)
         if msg is not None:
-            self.supervisor.peer_heard(msg.agent_id, self.clock.time())
+            now = self.clock.time()
+            self.supervisor.peer_heard(msg.agent_id, now)
+            self.supervisor.peer_clock(msg.agent_id, msg.send_time_s - now, now)
+        elif self.exchange.decoder.counters["layout_mismatch"] != mismatches:
+            self._layout_mismatch_s = self.clock.time()
+
+    def _layout_alerts(self, now: float) -> tuple[str, ...]:
+        """DESIGN §6 team hash: a peer with another layout is rejected *and* reported."""
+        seen = self.exchange.decoder.last_layout_mismatch
+        t = self._layout_mismatch_s
+        if seen is None or t is None or now - t > LAYOUT_ALERT_S:
+            return ()
+        j, their = seen
+        return (
+            f"layout_mismatch: agent {j} sends team hash {their:#018x}, ours is "
+            f"{self.team_hash:#018x} (N, graph, consensus parts or H differ); rejected",
+        )
+
+    def _on_presence(self, key: str, alive: bool) -> None:
+        agent = key.rsplit("/", 1)[-1]
+        if agent.isdigit():
+            self.supervisor.peer_presence(int(agent), alive, self.clock.time())
 
     def _on_status(self, key: str, payload: bytes) -> None:
         try:
@@ -400,13 +442,16 @@ class OnboardService:
         missed_iterations = 0
         timeline: list[float] = []  # per iteration: sent, heard everyone (s after tick start)
         ok = True
-        for it in range(c.admm_iterations):
+        iterations = c.admm_iterations if self._consensus else 1  # centralized: one solve
+        for it in range(iterations):
             t0, cpu0 = time.perf_counter(), time.thread_time()
             z = agent.primal()
             solve_s += time.perf_counter() - t0
             self._blocked(cpu0)
             finite = bool(np.all(np.isfinite(z)))
             ok = ok and agent.last_info.ok and finite
+            if not self._consensus:
+                continue  # nothing to exchange: every agent solves the same problem (8)
             last = it == c.admm_iterations - 1
             self._send_consensus(tick, it, z, last)
             timeline.append(self.clock.time() - t_tick)
@@ -423,11 +468,11 @@ class OnboardService:
             agent.dual()
         self.supervisor.solve_result(ok, ok, self.clock.time())
         self.stats.solve_ms = 1e3 * solve_s
-        self.stats.iterations = c.admm_iterations
+        self.stats.iterations = iterations
         self.stats.consensus_residual_m = agent.disagreement()
         sent = ok or self.supervisor.reuse_plan(self.clock.time())
         if sent:
-            lead = self.clock.time() - t_tick
+            lead = self.clock.time() - t_tick + c.setpoint_lead_s
             p, v, a = agent.setpoint(lead)
             await self.autopilot.set_setpoint(p, v, a, self._yaw_rad)
         latency = self.clock.time() - t_tick
@@ -500,7 +545,8 @@ class OnboardService:
                 "neighbours": {str(j): z for j, z in self.agent.z_neighbours.items()},
                 "missing": list(self.exchange.stats.last_missing),
                 "missed_iterations": missed_iterations,
-                "iterations": self.team.controller.admm_iterations,
+                "iterations": self.stats.iterations,
+                "controller": self.team.controller.kind,
                 "setpoint_sent": sent,
                 "latency_s": latency_s,
                 "timeline_s": self._timeline,
@@ -559,7 +605,8 @@ class OnboardService:
                 "mocap_fresh": not self.estimator.stale(now, self.team.safety.mocap_timeout_s),
             },
             alerts=tuple(f"{f.kind.value}: {f.detail}" for f in sup.faults)
-            + tuple(f"{a.kind.value}: {a.detail}" for a in sup.alerts),
+            + tuple(f"{a.kind.value}: {a.detail}" for a in sup.alerts)
+            + self._layout_alerts(now),
             solve_ms=self.stats.solve_ms,
             admm_iterations=self.stats.iterations,
             deadline_misses=self.exchange.stats.deadline_misses,
@@ -574,12 +621,13 @@ class OnboardService:
 
     def plan(self, now: float) -> bytes:
         states = self.agent.mpc.states()
+        ix = self.agent.mpc.layout.robot_x(self.agent.mpc.robots.index(self.index))
         return messages.AgentPlan(
             agent_id=self.index,
             tick=self._tick,
             t0_s=self._tick * self.period_s,
             dt_s=self.team.controller.dt_s,
-            robot_p=states[:, 7:10],
+            robot_p=states[:, ix : ix + 3],
             load_p=states[:, 0:3],
             load_q=states[:, 3:7] / np.linalg.norm(states[:, 3:7], axis=1, keepdims=True),
         ).to_json()

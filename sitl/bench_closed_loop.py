@@ -27,7 +27,7 @@ from sitl.closed_loop import (
     metrics,
     run_closed_loop,
 )
-from sitl.kinematic import KinematicPlant
+from sitl.kinematic import KinematicPlant, cableless
 
 #: Scenario → (trajectory spec, duration [s]) of the paper's §IV runs.
 SCENARIOS: dict[str, tuple[TrajectorySpec, float]] = {
@@ -69,6 +69,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         ctl = dataclasses.replace(base.controller, admm_iterations=args.admm_iterations)
         base = dataclasses.replace(base, controller=ctl)
     team = scenario_team(base, args.scenario)
+    if args.plant == "kinematic":
+        team = cableless(team)
     spec, duration = SCENARIOS[args.scenario]
     trajectory = make_trajectory(spec)
     plant = make_plant(args.plant, team, trajectory, args.seed)

@@ -25,7 +25,7 @@ from onboard.mpc import shared_solver, team_bounds
 from onboard.reference import TrajectorySpec, make_trajectory
 from onboard.solver import OcpSolver, SolverOptions, StepInfo
 from sitl.closed_loop import CentralizedTeam, DistributedTeam, initial_plant_state, run_closed_loop
-from sitl.kinematic import KinematicPlant
+from sitl.kinematic import KinematicPlant, cableless
 
 FloatArray = NDArray[np.float64]
 
@@ -63,7 +63,7 @@ def circle_run(team: TeamConfig, controller: DistributedTeam | CentralizedTeam, 
 def bench_distributed(
     n: int, graph: str, ticks: int, options: SolverOptions, keep: bool
 ) -> tuple[dict[str, float], RecordingSolver]:
-    team = regular_team(n, graph=GraphConfig(graph))  # type: ignore[arg-type]
+    team = cableless(regular_team(n, graph=GraphConfig(graph)))  # type: ignore[arg-type]
     ctl = DistributedTeam(team, options)
     recorders = [RecordingSolver(a.mpc.solver, keep and i == 0) for i, a in enumerate(ctl.agents)]
     for agent, rec in zip(ctl.agents, recorders, strict=True):
@@ -73,7 +73,7 @@ def bench_distributed(
 
 
 def bench_centralized(n: int, ticks: int, options: SolverOptions) -> dict[str, float]:
-    team = regular_team(n)
+    team = cableless(regular_team(n))
     ctl = CentralizedTeam(team, options)
     rec = RecordingSolver(ctl.mpc.solver)
     ctl.mpc.solver = rec  # type: ignore[assignment]

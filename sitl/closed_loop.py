@@ -81,7 +81,8 @@ class DistributedTeam:
                     agent.receive(j, zs[j])  # type: ignore[arg-type]
             for i, agent in enumerate(self.agents):
                 timed(i, agent.dual)
-        setpoints = [a.setpoint(0.0) for a in self.agents]
+        lead = self.team.controller.setpoint_lead_s
+        setpoints = [a.setpoint(lead) for a in self.agents]
         residual = self.load_position_disagreement()
         ok = all(a.last_info.ok for a in self.agents)
         for i, agent in enumerate(self.agents):
@@ -112,7 +113,10 @@ class CentralizedTeam:
         self.mpc.set_state(load, robots)
         self.mpc.set_reference(ref)
         info = self.mpc.step()
-        setpoints = [self.mpc.robot_setpoint(k, 0.0) for k in range(self.team.n_robots)]
+        setpoints = [
+            self.mpc.robot_setpoint(k, self.team.controller.setpoint_lead_s)
+            for k in range(self.team.n_robots)
+        ]
         self.mpc.shift(1.0 / self.team.controller.rate_hz)
         return TickResult(setpoints, [time.perf_counter() - t0], 0.0, info.ok)
 

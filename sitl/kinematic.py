@@ -3,10 +3,14 @@
 Robots integrate their commanded accelerations exactly (double integrator
 (1)); the load pose is whatever best explains the robots' positions: the
 least-squares solution of the geometric constraint (4). It is the model the
-MPC uses, so it isolates the controller from any dynamics mismatch.
+MPC uses, so it isolates the controller from any dynamics mismatch. It has no
+cables, so the controller must not add their force to the acceleration
+setpoints: run it with :func:`cableless` teams.
 """
 
 from __future__ import annotations
+
+import dataclasses
 
 import numpy as np
 from numpy.typing import NDArray
@@ -18,12 +22,23 @@ from sitl.vehicle import Setpoint
 FloatArray = NDArray[np.float64]
 
 
+def cableless(team: TeamConfig) -> TeamConfig:
+    """``team`` with ``controller.cable_feedforward`` off, as the kinematic plant needs."""
+    ctl = dataclasses.replace(team.controller, cable_feedforward=False)
+    return dataclasses.replace(team, controller=ctl)
+
+
 class KinematicPlant:
     """N double integrators with the load pose solved from (4)."""
 
     def __init__(
         self, team: TeamConfig, p_load: FloatArray, q_load: FloatArray, alpha: FloatArray
     ) -> None:
+        if team.controller.cable_feedforward:
+            raise ValueError(
+                "controller.cable_feedforward: must be false on the kinematic plant "
+                "(it has no cables; use sitl.kinematic.cableless(team))"
+            )
         self.circles = model.team_circles(team)
         self.time_s = 0.0
         self._p_load = np.asarray(p_load, dtype=float).copy()

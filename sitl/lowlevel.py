@@ -31,11 +31,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from onboard.config import TeamConfig
+from onboard.model import GRAVITY_MPS2
 from sitl.vehicle import Setpoint, VehicleState
 
 FloatArray = NDArray[np.float64]
 
-GRAVITY_MPS2 = 9.81
 #: Default ratio max thrust / hover weight share (drone + its share of the load).
 THRUST_TO_WEIGHT = 2.5
 

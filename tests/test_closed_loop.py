@@ -17,13 +17,13 @@ from sitl.closed_loop import (
     metrics,
     run_closed_loop,
 )
-from sitl.kinematic import KinematicPlant
+from sitl.kinematic import KinematicPlant, cableless
 from tests.helpers import team
 
 
 @pytest.mark.parametrize("kind", ["distributed", "centralized"])
 def test_kinematic_circle_is_tracked(kind: str) -> None:
-    t = team(3)
+    t = cableless(team(3))
     traj = make_trajectory(TrajectorySpec("circle", {}))
     plant = KinematicPlant(t, *initial_plant_state(t, traj))
     ctl = DistributedTeam(t) if kind == "distributed" else CentralizedTeam(t)
@@ -42,7 +42,7 @@ def test_kinematic_circle_is_tracked(kind: str) -> None:
 def test_kinematic_plant_keeps_the_load_consistent_with_4() -> None:
     from onboard import model
 
-    t = team(3)
+    t = cableless(team(3))
     traj = make_trajectory(TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}))
     plant = KinematicPlant(t, *initial_plant_state(t, traj))
     from sitl.vehicle import Setpoint

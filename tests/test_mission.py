@@ -306,7 +306,8 @@ def test_tracking_ends_in_hover_at_the_final_pose() -> None:
 def test_endless_trajectory_keeps_tracking() -> None:
     f = _hover()
     now = f.step()
-    assert f.m.start(CIRCLE, now, now).ok
+    endless = TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]})  # duration_s = inf
+    assert f.m.start(endless, now, now).ok
     f.m.update(now + 1e5)
     assert f.m.mode is Mode.TRACKING
 
