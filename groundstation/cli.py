@@ -5,6 +5,11 @@
     flycrane-gs arm|takeoff|hold|land|abort --team FILE [--zenoh-config FILE] [--timeout S]
     flycrane-gs run TRAJECTORY [--param k=v ...] [--start-in S] [--force] --team FILE ...
     flycrane-gs monitor --team FILE [--zenoh-config FILE] [--once]
+    flycrane-gs certs --team FILE --out DIR [--days N] [--host [MEMBER=]HOST] [--force]
+
+``certs`` writes the team's TLS CA and member identities (and, with
+``--endpoint``, each member's Zenoh config with mutual TLS and access
+control): see :mod:`groundstation.certs`.
 
 Commands print one line per agent (``agent 0: ack (mode HOVER)``,
 ``agent 1: NACK: <reason> (mode IDLE)``, ``agent 2: no answer``).
@@ -38,7 +43,9 @@ SIMPLE_COMMANDS = ("arm", "takeoff", "hold", "land", "abort")
 def _parser() -> argparse.ArgumentParser:
     ap = argparse.ArgumentParser(
         prog="flycrane-gs",
-        description="Fly-Crane ground station: commands, monitor; record, report, plot.",
+        description=(
+            "Fly-Crane ground station: commands, monitor; record, report, plot, live; certs."
+        ),
     )
     sub = ap.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
@@ -100,6 +107,7 @@ OFFLINE_COMMANDS = {
     "report": "groundstation.report:report_main",
     "plot": "groundstation.plots:plot_main",
     "live": "groundstation.live:live_main",
+    "certs": "groundstation.certs:certs_main",
 }
 
 

@@ -17,10 +17,11 @@ import socket
 import subprocess
 import sys
 import time
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from types import TracebackType
+from typing import Protocol
 
 from onboard.config import load_team
 
@@ -58,6 +59,29 @@ class Member:
     name: str
     process: subprocess.Popen[bytes]
     log_path: Path
+    #: The command line it was started with (for :meth:`Stack.restart`).
+    argv: list[str] = field(default_factory=list)
+
+
+class StackNetwork(Protocol):
+    """Where members run and how they reach each other, instead of loopback
+    (e.g. :class:`sitl.netns.NetPlan`: one network namespace per drone)."""
+
+    def zenoh_configs(self, names: Sequence[str]) -> dict[str, dict[str, object]]:
+        """Zenoh config of each member (``sitl``, ``agent<i>``, ``gs``)."""
+        ...
+
+    def argv_prefix(self, name: str) -> list[str]:
+        """Prepended to member ``name``'s command line (e.g. ``ip netns exec NS``)."""
+        ...
+
+    def mavlink_url(self, i: int, port: int) -> str:
+        """Agent i's MAVSDK URL; the simulator sends vehicle i's MAVLink to ``port``."""
+        ...
+
+    def sitl_args(self) -> list[str]:
+        """Extra ``flycrane-sitl run`` options (where its MAVLink sockets live)."""
+        ...
 
 
 @dataclass
@@ -69,6 +93,12 @@ class Stack:
     onboard_args: Sequence[str] = ()
     sitl_args: Sequence[str] = ()
     ready_timeout_s: float = 60.0
+    #: Mutual TLS + the team's access control (``groundstation.certs``, certs in workdir/certs).
+    secure: bool = False
+    #: None: everything on loopback; else where members run (see :class:`StackNetwork`).
+    network: StackNetwork | None = None
+    #: Extra ``flycrane-onboard`` options for some agents only (by index).
+    agent_args: Mapping[int, Sequence[str]] = field(default_factory=dict)
     members: list[Member] = field(default_factory=list)
 
     def __post_init__(self) -> None:
@@ -77,12 +107,25 @@ class Stack:
         n = self.team.n_robots
         self.base_port = free_port(socket.SOCK_DGRAM, n)
         names = ["sitl", *(f"agent{i}" for i in range(n)), "gs"]
-        endpoints = {name: f"tcp/127.0.0.1:{free_port()}" for name in names}
+        scheme = "tls" if self.secure else "tcp"
+        endpoints = {name: f"{scheme}/127.0.0.1:{free_port()}" for name in names}
+        configs = {
+            name: zenoh_peer_config(endpoints[name], [e for o, e in endpoints.items() if o != name])
+            for name in names
+        }
+        if self.secure:
+            from groundstation.certs import generate_team_certs, secure_team_configs
+
+            certs = generate_team_certs(self.team, self.workdir.resolve() / "certs", force=True)
+            configs = secure_team_configs(self.team, certs, endpoints)
+        if self.network is not None:
+            if self.secure:
+                raise ValueError("Stack: secure and network cannot be combined yet")
+            configs = self.network.zenoh_configs(names)
         self.zenoh_configs: dict[str, Path] = {}
         for name in names:
-            others = [e for other, e in endpoints.items() if other != name]
             path = self.workdir / f"zenoh-{name}.json5"
-            path.write_text(json.dumps(zenoh_peer_config(endpoints[name], others), indent=2))
+            path.write_text(json.dumps(configs[name], indent=2))
             self.zenoh_configs[name] = path
 
     # -- lifecycle ----------------------------------------------------------------
@@ -106,11 +149,13 @@ class Stack:
         log_path = self.workdir / f"{name}.log"
         log = log_path.open("wb")
         env = dict(os.environ, PYTHONUNBUFFERED="1")
+        if self.network is not None:
+            argv = [*self.network.argv_prefix(name), *argv]
         proc = subprocess.Popen(
             argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
         )
         log.close()
-        member = Member(name, proc, log_path)
+        member = Member(name, proc, log_path, argv)
         self.members.append(member)
         return member
 
@@ -122,21 +167,45 @@ class Stack:
                 *(py, "-m", "sitl.cli", "run", "--team", str(self.team_file)),
                 *("--base-port", str(self.base_port)),
                 *("--zenoh-config", str(self.zenoh_configs["sitl"])),
+                *(self.network.sitl_args() if self.network is not None else ()),
                 *self.sitl_args,
             ],
         )
         self._wait_for_lines(sitl, "ready:", self.team.n_robots)
         for i in range(self.team.n_robots):
+            port = self.base_port + i
+            url = (
+                self.network.mavlink_url(i, port)
+                if self.network is not None
+                else f"udpin://127.0.0.1:{port}"
+            )
             self._spawn(
                 f"agent{i}",
                 [
                     *(py, "-m", "onboard.cli", "run", "--team", str(self.team_file)),
-                    *("--id", str(i), "--mavlink", f"udpin://127.0.0.1:{self.base_port + i}"),
+                    *("--id", str(i), "--mavlink", url),
                     *("--zenoh-config", str(self.zenoh_configs[f"agent{i}"])),
                     *("--log-dir", str(self.workdir / "logs")),
                     *self.onboard_args,
+                    *self.agent_args.get(i, ()),
                 ],
             )
+
+    def member(self, name: str) -> Member:
+        return next(m for m in self.members if m.name == name)
+
+    def restart(self, name: str) -> Member:
+        """Start member ``name`` again with its command line (it must have exited);
+        its log continues in the same file."""
+        m = self.member(name)
+        if m.process.poll() is None:
+            raise RuntimeError(f"{name} is still running")
+        with m.log_path.open("ab") as log:
+            env = dict(os.environ, PYTHONUNBUFFERED="1")
+            m.process = subprocess.Popen(
+                m.argv, stdout=log, stderr=subprocess.STDOUT, env=env, start_new_session=True
+            )
+        return m
 
     def _wait_for_lines(self, member: Member, marker: str, count: int) -> None:
         deadline = time.monotonic() + self.ready_timeout_s

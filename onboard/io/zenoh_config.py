@@ -1,15 +1,75 @@
-"""Zenoh session configuration (DESIGN §6).
+"""Zenoh session configuration (DESIGN §6; issue 7 "security").
 
-Two sources, nothing in between:
+Sources, nothing in between:
 
 - :func:`load_config` — a JSON5 file passed through unchanged (mode, endpoints,
   TLS, access control are the operator's business, not ours);
 - :func:`loopback_config` — what SITL and the tests use: a peer with explicit
   endpoints and multicast scouting off, so that nothing leaves the machine and
-  no session finds a stranger on the LAN.
+  no session finds a stranger on the LAN;
+- :func:`secure_peer_config` — the same kind of peer over mutual TLS with the
+  team's access control (below), as a JSON-ready ``dict`` to write into a
+  member's JSON5 file (``flycrane-gs certs --endpoint`` and
+  ``sitl.stack.Stack(secure=True)`` do).
 
 :func:`free_tcp_endpoint` hands tests a loopback TCP endpoint that was free a
 moment ago (the usual bind-to-port-0 race applies; it is only for tests).
+
+Secure peers
+------------
+Every member of a team — ``agent0`` … ``agent<N-1>``, ``gs`` (ground station
+and its tools), ``sitl`` (simulator or MoCap bridge) — has a key and a
+certificate from the team's CA (:mod:`groundstation.certs`) with the common
+name ``flycrane-<team>-<member>``. A secure peer
+
+- speaks TLS only (``transport/link/protocols = ["tls"]``, ``tls/`` locators),
+  with ``enable_mtls``: a session without a certificate of the team's CA is
+  refused during the handshake, in both directions (the same identity serves
+  as listener and as connector), and with ``verify_name_on_connect`` the
+  listener's certificate must name the host connected to;
+- enables Zenoh's ``access_control`` with ``default_permission = "deny"``: one
+  ACL *subject* per member (``cert_common_names``), and rules that let each
+  remote member send only what its role allows (``ingress``) and let this
+  member send only what its own role allows (``egress``). A session whose
+  certificate names no member of the team (another team, say) matches no
+  subject and may do nothing at all.
+
+Roles (keys under ``flycrane/<team>/``; "—" is nothing; :data:`ROLES`):
+
+================================= ====================== =============== =============
+Zenoh ACL message                 agent i                gs              sitl
+================================= ====================== =============== =============
+``put``                           ``agent/<i>/**``       ``reference``   ``mocap/**``,
+                                                                         ``sim/truth``
+``declare_subscriber``            ``mocap/**``,          ``**``          —
+                                  ``agent/*/consensus``,
+                                  ``agent/*/status``,
+                                  ``reference``
+``query``                         —                      ``agent/*/cmd`` —
+``declare_queryable``             ``agent/<i>/cmd``      —               —
+``reply``                         ``agent/<i>/cmd``      —               —
+``liveliness_token``              ``alive/agent/<i>``    —               —
+``declare_liveliness_subscriber`` —                      ``alive/**``    —
+``liveliness_query``              —                      ``alive/**``    —
+================================= ====================== =============== =============
+
+So only the ground station may command (query ``agent/<i>/cmd``) or announce
+the reference, only agent i may publish its consensus, status and plan, answer
+its commands and hold its presence token, and only the simulator / MoCap
+bridge may publish poses and ground truth. Enforcement is on the receiving
+side (each member's ingress rules), so a member running a modified config
+still cannot command or spoof a peer; Zenoh drops a refused message without
+telling either application. ``delete`` is allowed to nobody. Zenoh reads the
+ACL once, at session start. Presence tokens are not secret: every member
+learns which tokens exist (only agent i's own ``alive/agent/<i>`` is accepted
+from it).
+
+Zenoh 1.10 specifics (checked by experiment, ``tests/test_security.py``):
+the listener verifies client certificates against ``root_ca_certificate``
+only, but the *connecting* side also trusts the public WebPKI roots built into
+``zenoh-link-tls``; a listener with a public certificate would still match no
+ACL subject and so receive and send nothing. A Python liveliness token is
+undeclared when its object is garbage-collected.
 """
 
 from __future__ import annotations
@@ -17,14 +77,28 @@ from __future__ import annotations
 import json
 import logging
 import os
+import re
 import socket
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
 
 import zenoh
 
 logger = logging.getLogger(__name__)
 
-__all__ = ["ZenohConfigError", "free_tcp_endpoint", "load_config", "loopback_config"]
+__all__ = [
+    "ROLES",
+    "TlsIdentity",
+    "ZenohConfigError",
+    "free_tcp_endpoint",
+    "load_config",
+    "loopback_config",
+    "member_common_name",
+    "secure_peer_config",
+    "team_access_control",
+    "team_members",
+]
 
 
 class ZenohConfigError(ValueError):
@@ -84,3 +158,173 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
         s.bind((host, 0))
         port = int(s.getsockname()[1])
     return f"tcp/{host}:{port}"
+
+
+# -- secure peers (mutual TLS + access control) --------------------------------------
+
+#: What each role may send, by Zenoh ACL message name: key expressions relative to
+#: ``flycrane/<team>/``, ``{i}`` being the agent's index (see the module docstring).
+ROLES: Mapping[str, Mapping[str, tuple[str, ...]]] = {
+    "agent": {
+        "put": ("agent/{i}/**",),
+        "declare_subscriber": ("mocap/**", "agent/*/consensus", "agent/*/status", "reference"),
+        "declare_queryable": ("agent/{i}/cmd",),
+        "reply": ("agent/{i}/cmd",),
+        "liveliness_token": ("alive/agent/{i}",),
+    },
+    "gs": {
+        "put": ("reference",),
+        "declare_subscriber": ("**",),
+        "query": ("agent/*/cmd",),
+        "declare_liveliness_subscriber": ("alive/**",),
+        "liveliness_query": ("alive/**",),
+    },
+    "sitl": {
+        "put": ("mocap/**", "sim/truth"),
+    },
+}
+
+_TEAM_RE = re.compile(r"[A-Za-z0-9_-]+")
+_AGENT_RE = re.compile(r"agent(0|[1-9][0-9]*)")
+
+
+def member_common_name(team_name: str, member: str) -> str:
+    """Certificate common name of ``member`` of ``team_name``: ``flycrane-<team>-<member>``."""
+    return f"flycrane-{team_name}-{member}"
+
+
+def team_members(n_robots: int) -> list[str]:
+    """``agent0`` … ``agent<n-1>``, ``gs``, ``sitl``."""
+    return [*(f"agent{i}" for i in range(n_robots)), "gs", "sitl"]
+
+
+def _member_role(member: str, n_robots: int) -> tuple[str, dict[str, str]]:
+    if member in ("gs", "sitl"):
+        return member, {}
+    m = _AGENT_RE.fullmatch(member)
+    if m is None or int(m.group(1)) >= n_robots:
+        raise ZenohConfigError(
+            "secure_peer_config",
+            f"member: expected one of {', '.join(team_members(n_robots))}, got {member!r}",
+        )
+    return "agent", {"i": m.group(1)}
+
+
+def _role_keys(team_name: str, member: str, n_robots: int) -> dict[str, list[str]]:
+    role, fields = _member_role(member, n_robots)
+    return {
+        message: [f"flycrane/{team_name}/{k.format(**fields)}" for k in keys]
+        for message, keys in ROLES[role].items()
+    }
+
+
+def team_access_control(team_name: str, n_robots: int, member: str) -> dict[str, Any]:
+    """The ``access_control`` block of ``member``'s config (roles in the module docstring).
+
+    Subjects are the team's members, matched on their certificate common name.
+    Ingress: each remote member may send what its role allows. Egress: this
+    member sends only what its own role allows. Everything else is denied.
+    """
+    if not isinstance(team_name, str) or not _TEAM_RE.fullmatch(team_name):
+        raise ZenohConfigError(
+            "secure_peer_config", f"team name must be letters, digits, '_' or '-': {team_name!r}"
+        )
+    if isinstance(n_robots, bool) or not isinstance(n_robots, int) or n_robots < 1:
+        raise ZenohConfigError("secure_peer_config", f"n_robots: must be >= 1, got {n_robots!r}")
+    own = _role_keys(team_name, member, n_robots)
+    members = team_members(n_robots)
+    rules: list[dict[str, Any]] = [
+        {
+            "id": f"egress {member} {message}",
+            "permission": "allow",
+            "flows": ["egress"],
+            "messages": [message],
+            "key_exprs": keys,
+        }
+        for message, keys in own.items()
+    ]
+    policies: list[dict[str, Any]] = []
+    for other in members:
+        ids = [f"egress {member} {message}" for message in own]
+        for message, keys in _role_keys(team_name, other, n_robots).items():
+            rule_id = f"ingress {other} {message}"
+            rules.append(
+                {
+                    "id": rule_id,
+                    "permission": "allow",
+                    "flows": ["ingress"],
+                    "messages": [message],
+                    "key_exprs": keys,
+                }
+            )
+            ids.append(rule_id)
+        policies.append({"id": f"from {other}", "subjects": [other], "rules": ids})
+    subjects = [
+        {"id": other, "cert_common_names": [member_common_name(team_name, other)]}
+        for other in members
+    ]
+    return {
+        "enabled": True,
+        "default_permission": "deny",
+        "rules": rules,
+        "subjects": subjects,
+        "policies": policies,
+    }
+
+
+@dataclass(frozen=True)
+class TlsIdentity:
+    """One member's TLS files: the team CA certificate, its own key and certificate (PEM)."""
+
+    ca_certificate: str
+    private_key: str
+    certificate: str
+
+
+def secure_peer_config(
+    team_name: str,
+    n_robots: int,
+    member: str,
+    identity: TlsIdentity,
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    verify_name_on_connect: bool = True,
+) -> dict[str, Any]:
+    """A peer over mutual TLS with the team's access control, as a JSON-ready dict.
+
+    ``listen`` / ``connect`` are ``tls/<host>:<port>`` locators (peers route only
+    their own traffic: give every other member's listener in ``connect``);
+    multicast scouting is off. ``identity`` paths are written as given (make
+    them absolute). Raises :class:`ZenohConfigError` naming the bad argument.
+    """
+    for name, endpoints in (("listen", listen), ("connect", connect)):
+        for endpoint in endpoints:
+            if not isinstance(endpoint, str) or not endpoint.startswith("tls/"):
+                raise ZenohConfigError(
+                    "secure_peer_config", f"{name}: not a tls/ locator: {endpoint!r}"
+                )
+    for field_name in ("ca_certificate", "private_key", "certificate"):
+        value = getattr(identity, field_name)
+        if not isinstance(value, str) or not value:
+            raise ZenohConfigError(
+                "secure_peer_config", f"identity.{field_name}: expected a path, got {value!r}"
+            )
+    access_control = team_access_control(team_name, n_robots, member)
+    tls = {
+        "root_ca_certificate": identity.ca_certificate,
+        "listen_private_key": identity.private_key,
+        "listen_certificate": identity.certificate,
+        "enable_mtls": True,
+        "connect_private_key": identity.private_key,
+        "connect_certificate": identity.certificate,
+        "verify_name_on_connect": bool(verify_name_on_connect),
+    }
+    return {
+        "mode": "peer",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect)},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"protocols": ["tls"], "tls": tls}},
+        "access_control": access_control,
+    }
