@@ -97,7 +97,7 @@ def _non_reply(payload: bytes, reason: str) -> str:
     """An error reply of the bus (``{"error": ..., "key": ...}``) or a malformed reply."""
     try:
         obj = json.loads(payload)
-    except (ValueError, UnicodeDecodeError):
+    except (ValueError, RecursionError):  # RecursionError: JSON nested too deeply
         obj = None
     if isinstance(obj, dict) and isinstance(obj.get("error"), str):
         return f"error reply: {obj['error']}"

@@ -19,6 +19,10 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("bench", "physics"), "sitl.bench_physics:main", "lockstep physics real-time factor"),
     (("bench", "tracking"), "sitl.bench_tracking:main", "low-level controller tracking"),
     (("bench", "mission"), "sitl.mission:main", "full-stack flight: SITL + N onboard services"),
+    (("faults",), "sitl.faults:main", "fault matrix on the full stack (netns hosts, relay)"),
+    (("demo",), "sitl.demo:main", "fly a paper experiment on the full stack, record, report"),
+    (("bench", "scaling"), "sitl.bench_scaling:main", "N, graph and controller scaling study"),
+    (("fuzz",), "sitl.fuzz:main", "coverage-guided fuzzing of the network decoders (atheris)"),
 )
 
 

@@ -1,0 +1,295 @@
+"""``flycrane-sitl demo`` (issue 6): scoring, transfer and report pieces, then one
+short demo end to end on the full stack (SITL + three ``flycrane-onboard``
+processes + the ground-station recorder, loopback, free ports; every process is
+stopped by :class:`sitl.stack.Stack` whatever happens)."""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from groundstation import report as gs_report
+from groundstation.plots import FIGURES
+from onboard import messages
+from onboard import quaternion as quat
+from onboard.config import TEAMS_DIR, load_team
+from onboard.reference import TrajectorySpec, make_trajectory
+from sitl import demo
+from sitl.mission import line_plan, transfer_spec
+from sitl.mocap import BodyState
+
+T0 = 1_700_000_000.0
+
+
+# --- transfer ---------------------------------------------------------------------------
+
+
+def test_transfer_goes_from_the_hover_point_to_the_start_at_the_peak_speed() -> None:
+    hover = np.array([0.0, 0.0, 1.0])
+    circle = TrajectorySpec("circle", {})
+    spec = transfer_spec(hover, circle, peak_mps=0.5, min_s=3.0)
+    assert spec is not None and spec.kind == "line"
+    traj = make_trajectory(spec)
+    start = make_trajectory(circle).sample(0.0).p
+    assert np.allclose(traj.sample(0.0).p, hover)
+    assert np.allclose(traj.sample(traj.duration_s).p, start)
+    distance = float(np.linalg.norm(start - hover))
+    assert traj.duration_s == pytest.approx(1.875 * distance / 0.5)
+    speeds = np.linalg.norm(traj.sample(np.linspace(0.0, traj.duration_s, 401)).v, axis=1)
+    assert speeds.max() == pytest.approx(0.5, rel=1e-3)
+
+
+def test_short_transfer_takes_the_minimum_time_and_keeps_the_start_yaw() -> None:
+    hover = np.array([0.0, 0.0, 1.0])
+    target = TrajectorySpec("line", {"start_m": [0.0, 0.1, 1.0], "yaw_rad": 0.7})
+    spec = transfer_spec(hover, target, peak_mps=0.5, min_s=3.0)
+    assert spec is not None
+    assert spec.params["duration_s"] == 3.0 and spec.params["yaw_rad"] == pytest.approx(0.7)
+
+
+def test_no_transfer_when_the_trajectory_starts_at_the_hover_point() -> None:
+    hover = np.array([0.3, -0.2, 1.0])
+    spec = line_plan().trajectory(hover)
+    assert np.allclose(make_trajectory(spec).sample(0.0).p, hover)
+    assert transfer_spec(hover, spec, peak_mps=0.5, min_s=3.0) is None
+
+
+# --- scoring ----------------------------------------------------------------------------
+
+
+def _pose(t: float, load_p: Any, robots_p: Any, pitch_rad: float = 0.0) -> gs_report.TeamPose:
+    return gs_report.TeamPose(
+        t_s=t,
+        load_p=np.asarray(load_p, dtype=float),
+        load_q=quat.from_euler(0.0, pitch_rad, 0.0),
+        robots_p=np.asarray(robots_p, dtype=float),
+    )
+
+
+def _status(t: float, solve_ms: float, tick: int) -> messages.AgentStatus:
+    return messages.AgentStatus(
+        agent_id=0,
+        mode="TRACKING",
+        t_s=t,
+        tick=tick,
+        deadline_policy="reuse_last",
+        solve_ms=solve_ms,
+        admm_iterations=3,
+    )
+
+
+def test_scenario_figures_score_only_the_scenario_window() -> None:
+    team = demo.build_team(3, "complete", "distributed", demo.SCENARIOS["obstacle"])
+    c = np.asarray(demo.PAPER_OBSTACLE.center_m)
+    spec = demo.SCENARIOS["obstacle"].spec
+    traj = make_trajectory(spec)
+    ann = messages.ReferenceAnnouncement(trajectory=spec, start_time_s=T0)
+    far = np.tile([10.0, 10.0, 10.0], (3, 1))  # robots far from the obstacle
+    end = traj.sample(traj.duration_s).p
+    land = T0 + traj.duration_s + 3.0
+    poses = [
+        # transfer, before the window: off, pitched, a robot at the obstacle: not scored
+        _pose(T0 - 1.0, [5.0, 5.0, 5.0], [c, far[1], far[2]], pitch_rad=0.5),
+    ]
+    offset = np.array([0.02, 0.0, 0.0])
+    for k, tau in enumerate(np.linspace(0.0, traj.duration_s, 50)):
+        robots = far.copy()
+        if k == 20:
+            robots[1] = c + np.array([0.0, 0.0, 0.9])  # closest approach: 0.9 m from the centre
+        pitch = math.radians(3.0) if k == 30 else 0.0
+        poses.append(_pose(T0 + tau, traj.sample(tau).p + offset, robots, pitch))
+    # final hover: 5 cm short of the goal in the last 0.5 s before `land`; landing after
+    poses += [_pose(land - 0.4 + 0.1 * k, end - [0.0, 0.05, 0.0], far) for k in range(4)]
+    poses.append(_pose(land + 1.0, end - [0.0, 0.0, 1.0], far))
+    statuses = [_status(T0 - 2.0, 300.0, 1), _status(T0 + 1.0, 6.0, 2)]
+    statuses += [_status(T0 + 2.0, 9.0, 3), _status(T0 + traj.duration_s + 1.0, 300.0, 4)]
+
+    out = demo.scenario_figures(team, poses, statuses, ann, land, "sim/truth")
+    assert out["tracking_samples"] == 50
+    assert out["rms_pos_m"] == pytest.approx(0.02) and out["max_pos_m"] == pytest.approx(0.02)
+    assert out["min_obstacle_center_dist_m"] == pytest.approx(0.9)
+    assert out["min_obstacle_dist_m"] == pytest.approx(0.9 - demo.PAPER_OBSTACLE.radius_m)
+    assert out["peak_pitch_deviation_deg"] == pytest.approx(3.0)
+    assert out["goal_error_m"] == pytest.approx(0.05)
+    assert out["solve_ms_p50"] == pytest.approx(7.5)  # the window's statuses only
+    assert out["solve_ms_per_iteration_p50"] == pytest.approx(2.5)
+    assert out["duration_s"] == traj.duration_s
+    checks = [crit.check(out[crit.key]) for crit in demo.SCENARIOS["obstacle"].acceptance]
+    assert [ch["ok"] for ch in checks] == [False, True]  # 0.9 m < 0.98 m; 5 cm ≤ 10 cm
+
+
+def test_scenario_figures_without_obstacles_or_poses() -> None:
+    team = load_team(TEAMS_DIR / "paper3.toml")
+    ann = messages.ReferenceAnnouncement(TrajectorySpec("line", {}), T0)
+    out = demo.scenario_figures(team, [], [], ann, T0 + 20.0, None)
+    assert out["min_obstacle_center_dist_m"] is None and out["min_obstacle_dist_m"] is None
+    assert out["rms_pos_m"] is None and out["goal_error_m"] is None
+    assert out["tracking_samples"] == 0
+    assert all(not ch["ok"] for ch in (c.check(out[c.key]) for c in demo.TRACKING[:3]))
+
+
+def test_criteria_fail_on_missing_or_non_finite_values() -> None:
+    crit = demo.Criterion("rms_pos_m", "<=", 0.03)
+    assert crit.check(0.03)["ok"] and not crit.check(0.0301)["ok"]
+    assert not crit.check(None)["ok"] and not crit.check(float("nan"))["ok"]
+    assert demo.Criterion("d", ">=", 0.98).check(0.98)["ok"]
+    assert not demo.Criterion("d", ">=", 0.98).check(0.97)["ok"]
+    assert not demo.Criterion("alpha_violations", "<=", 0).check(1)["ok"]
+
+
+def test_both_controllers_ratio_and_side_by_side_table() -> None:
+    def run(controller: str, rms: float, passed: bool = True) -> dict[str, Any]:
+        return {
+            "scenario": "spiral",
+            "controller": controller,
+            "agents": 3,
+            "completed": True,
+            "passed": passed,
+            "acceptance": [],
+            "rms_pos_m": rms,
+            "solve_ms_p50": 2.0,
+        }
+
+    doc = demo.summarise_both([run("distributed", 0.030), run("centralized", 0.025)])
+    assert doc["rms_ratio"] == pytest.approx(1.2) and doc["passed"]
+    doc = demo.summarise_both([run("distributed", 0.032), run("centralized", 0.025)])
+    assert doc["rms_ratio"] == pytest.approx(1.28) and not doc["passed"]
+    assert not demo.summarise_both([run("distributed", 0.01, False), run("centralized", 0.02)])[
+        "passed"
+    ]
+    table = demo.format_runs([run("distributed", 0.030), run("centralized", 0.025)])
+    header, rms_row = table.splitlines()[:2]
+    assert header.split() == ["distributed", "centralized", "ratio"]
+    assert rms_row.split() == ["rms_pos_m", "0.03", "0.025", "1.2"]
+
+
+def test_build_team_applies_scenario_and_controller() -> None:
+    paper = load_team(TEAMS_DIR / "paper3.toml")
+    team = demo.build_team(3, "complete", "centralized", demo.SCENARIOS["obstacle"])
+    assert team.name == paper.name and team.robots == paper.robots
+    assert team.controller.obstacles == (demo.PAPER_OBSTACLE,)
+    assert team.controller.kind == "centralized"
+    ring = demo.build_team(6, "ring", "distributed", demo.SCENARIOS["circle"])
+    assert ring.n_robots == 6 and ring.graph.kind == "ring" and not ring.controller.obstacles
+    with pytest.raises(demo.DemoError, match=r"platform\.regular"):
+        demo.build_team(2, "complete", "distributed", demo.SCENARIOS["line"])
+
+
+def test_bad_agent_count_is_a_usage_error(capsys: pytest.CaptureFixture[str]) -> None:
+    from sitl.cli import main
+
+    with pytest.raises(SystemExit) as exc:
+        main(["demo", "--agents", "2", "--out", "unused"])
+    assert exc.value.code == 2
+    assert "--agents 2" in capsys.readouterr().err
+
+
+class _FakeBus:
+    def subscribe(self, key: str, handler: Any) -> None:
+        return None
+
+
+def test_progress_load_error_follows_the_started_trajectories() -> None:
+    from sitl.mission import Observer
+
+    obs = Observer(_FakeBus(), load_team(TEAMS_DIR / "paper3.toml"))
+    level = quat.from_euler(0.0, 0.0, 0.0)
+    obs.truth.append((T0, {"load": BodyState(np.array([0.0, 0.0, 1.0]), level)}))
+    assert demo.load_error_now(obs) is None  # nothing started yet
+    spec = TrajectorySpec("line", {"start_m": [0.0, 0.0, 1.0], "end_m": [0.0, 1.0, 1.0]})
+    obs.references.append(messages.ReferenceAnnouncement(spec, T0 + 1.0))
+    assert demo.load_error_now(obs) is None  # started in the future
+    obs.truth.append((T0 + 1.0, {"load": BodyState(np.array([0.0, 0.0, 1.03]), level)}))
+    assert demo.load_error_now(obs) == pytest.approx(0.03)
+    # long after the end, the reference holds the end point
+    obs.truth.append((T0 + 100.0, {"load": BodyState(np.array([0.0, 1.0, 1.0]), level)}))
+    assert demo.load_error_now(obs) == pytest.approx(0.0, abs=1e-12)
+    line = demo.progress_line(obs, T0, "line distributed")
+    assert "load error" in line and "no status yet" in line
+
+
+# --- the demo, end to end ---------------------------------------------------------------
+
+
+@pytest.mark.timeout(420)
+def test_demo_line_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    import matplotlib.image
+
+    from sitl.cli import main
+
+    out = tmp_path / "line"
+    json_path = tmp_path / "demo.json"
+    rc = main(["demo", "--scenario", "line", "--out", str(out), "--json", str(json_path)])
+    captured = capsys.readouterr()
+    doc = json.loads(json_path.read_text())
+    assert doc["completed"], (doc.get("error"), captured.err[-6000:])
+    assert rc == (0 if doc["passed"] else 1), (rc, doc["acceptance"])
+    assert doc["passed"] == all(c["ok"] for c in doc["acceptance"])
+    assert [c["figure"] for c in doc["acceptance"]] == [c.key for c in demo.TRACKING]
+    # the JSON: the report's keys, the run's description, the demo's own figures
+    keys = set(gs_report.Metrics().as_json()) | {"scenario", "agents", "graph", "controller"}
+    keys |= {"completed", "peak_pitch_deviation_deg", "goal_error_m", "reference", "files"}
+    assert keys <= set(doc), keys - set(doc)
+    assert (doc["scenario"], doc["agents"], doc["graph"], doc["controller"]) == (
+        "line",
+        3,
+        "complete",
+        "distributed",
+    )
+    # ground truth over the whole 10 s line (~100 Hz; fewer when the machine is busy)
+    assert doc["duration_s"] == 10.0 and doc["pose_source"] == "sim/truth"
+    assert doc["tracking_samples"] >= 20 * doc["duration_s"]
+    assert json.loads((out / "report.json").read_text()) == doc
+    # the report table was printed, with the acceptance lines
+    assert "rms_pos_m" in captured.out and "line / distributed / N = 3: completed" in captured.out
+    assert "load error" in captured.err  # the progress display
+    # every output file exists
+    expected = {"team.toml", "flight.mcap", "report.json", "sitl.log"}
+    expected |= {f"agent{i}.log" for i in range(3)} | {f"{name}.png" for name in FIGURES}
+    assert expected <= set(doc["files"]), expected - set(doc["files"])
+    for name in expected:
+        assert (out / name).is_file() and (out / name).stat().st_size > 0, name
+    assert any((out / "logs").iterdir())  # the agents' tick logs
+    assert load_team(out / "team.toml") == demo.build_team(
+        3, "complete", "distributed", demo.SCENARIOS["line"]
+    )
+    for name in FIGURES:
+        image = matplotlib.image.imread(out / f"{name}.png")
+        assert image.ndim == 3 and image.shape[0] > 100 and image.shape[1] > 100, name
+    # the recording is readable and gives the same figures for the same window
+    rec = gs_report.read_recording(out / "flight.mcap")
+    assert rec.complete and rec.team is not None and rec.team.name == "paper3"
+    announced = [json.loads(a.to_json()) for a in rec.references]
+    assert doc["reference"] in announced and len(announced) == 2  # transfer, then the line
+    reference = messages.ReferenceAnnouncement.from_json(json.dumps(doc["reference"]))
+    poses, source = rec.poses()
+    again = gs_report.metrics_from_samples(rec.team, poses, [reference], pose_source=source)
+    assert again.tracking_samples == doc["tracking_samples"]
+    assert again.rms_pos_m == pytest.approx(doc["rms_pos_m"])
+    assert again.max_ori_deg == pytest.approx(doc["max_ori_deg"])
+    # the scored window is the line: [0, 0, 0.675] → [0, 5, 1], after the transfer
+    assert reference.trajectory == make_trajectory(TrajectorySpec("line", {})).spec
+    assert announced[0]["trajectory"]["params"]["end_m"] == pytest.approx([0.0, 0.0, 0.675])
+
+
+def test_a_mission_that_fails_exits_2_with_a_report(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    from sitl.cli import main
+
+    def failing_flight(run: demo.Run, compile_ocp: bool, stream: Any) -> None:
+        run.out_dir.mkdir(parents=True)
+        run.error = "MissionError: take-off: agents in {0: 'TAKEOFF'} after 60.0 s"
+
+    monkeypatch.setattr(demo, "fly_run", failing_flight)
+    out = tmp_path / "out"
+    assert main(["demo", "--scenario", "circle", "--out", str(out)]) == 2
+    doc = json.loads((out / "report.json").read_text())
+    assert not doc["completed"] and not doc["passed"] and "take-off" in doc["error"]
+    assert doc["rms_pos_m"] is None and doc["files"] == ["report.json"]
+    assert "NOT completed: MissionError: take-off" in capsys.readouterr().out
