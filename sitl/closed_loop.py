@@ -64,30 +64,43 @@ class DistributedTeam:
     def tick(
         self, load: LoadMeasurement, robots: list[RobotMeasurement], ref: ReferenceSample
     ) -> TickResult:
+        """One control tick; each agent's compute is its CPU time (as if on its own core)."""
         compute = [0.0] * len(self.agents)
-
-        def timed(i: int, fn: object, *args: object) -> object:
-            t0 = time.perf_counter()
-            out = fn(*args)  # type: ignore[operator]
-            compute[i] += time.perf_counter() - t0
-            return out
-
         for i, agent in enumerate(self.agents):
-            timed(i, agent.begin_tick, load, robots[i], ref)
+            t0 = time.thread_time()
+            agent.begin_tick(load, robots[i], ref)
+            compute[i] += time.thread_time() - t0
         for _ in range(self.team.controller.admm_iterations):
-            zs = [timed(i, a.primal) for i, a in enumerate(self.agents)]
-            for agent in self.agents:
-                for j in agent.neighbours:
-                    agent.receive(j, zs[j])  # type: ignore[arg-type]
-            for i, agent in enumerate(self.agents):
-                timed(i, agent.dual)
+            self.iterate(compute)
         lead = self.team.controller.setpoint_lead_s
         setpoints = [a.setpoint(lead) for a in self.agents]
         residual = self.load_position_disagreement()
         ok = all(a.last_info.ok for a in self.agents)
         for i, agent in enumerate(self.agents):
-            timed(i, agent.end_tick, 1.0 / self.team.controller.rate_hz)
+            t0 = time.thread_time()
+            agent.end_tick(1.0 / self.team.controller.rate_hz)
+            compute[i] += time.thread_time() - t0
         return TickResult(setpoints, compute, residual, ok)
+
+    def iterate(self, compute: list[float] | None = None) -> None:
+        """One ADMM iteration of every agent: primal (16), exchange, dual (17).
+
+        Adds each agent's CPU time to ``compute[i]`` when given.
+        """
+        zs = []
+        for i, agent in enumerate(self.agents):
+            t0 = time.thread_time()
+            zs.append(agent.primal())
+            if compute is not None:
+                compute[i] += time.thread_time() - t0
+        for agent in self.agents:
+            for j in agent.neighbours:
+                agent.receive(j, zs[j])
+        for i, agent in enumerate(self.agents):
+            t0 = time.thread_time()
+            agent.dual()
+            if compute is not None:
+                compute[i] += time.thread_time() - t0
 
     def load_position_disagreement(self) -> float:
         """max over edges and nodes of ||p_L,i − p_L,j|| in the agents' plans."""
@@ -109,7 +122,7 @@ class CentralizedTeam:
     def tick(
         self, load: LoadMeasurement, robots: list[RobotMeasurement], ref: ReferenceSample
     ) -> TickResult:
-        t0 = time.perf_counter()
+        t0 = time.thread_time()
         self.mpc.set_state(load, robots)
         self.mpc.set_reference(ref)
         info = self.mpc.step()
@@ -118,7 +131,7 @@ class CentralizedTeam:
             for k in range(self.team.n_robots)
         ]
         self.mpc.shift(1.0 / self.team.controller.rate_hz)
-        return TickResult(setpoints, [time.perf_counter() - t0], 0.0, info.ok)
+        return TickResult(setpoints, [time.thread_time() - t0], 0.0, info.ok)
 
 
 def measure(
