@@ -152,6 +152,10 @@ class ControllerConfig:
     )
     alpha_min_rad: float = math.pi / 4
     alpha_max_rad: float = 2 * math.pi / 3
+    #: The plans keep α this far inside [alpha_min_rad, alpha_max_rad] (constraint
+    #: tightening of (5)), so that the robots' tracking error does not take the
+    #: real cable angles outside the bounds [rad].
+    alpha_tightening_rad: float = 0.035
     #: Desired cable angle alpha^d of (9).
     alpha_nominal_rad: float = 5 * math.pi / 12
     a_max_mps2: float = 6.0
@@ -632,6 +636,7 @@ _RANGES: dict[type, dict[str, _Range]] = {
         "alpha_min_rad": _ANGLE,
         "alpha_max_rad": _ANGLE,
         "alpha_nominal_rad": _ANGLE,
+        "alpha_tightening_rad": _NON_NEGATIVE,
         "a_max_mps2": _POSITIVE,
         "v_max_mps": _POSITIVE,
         "rate_hz": _POSITIVE,
@@ -756,6 +761,13 @@ def _check_alpha(c: ControllerConfig) -> None:
             "controller.alpha_nominal_rad",
             f"must lie in [alpha_min_rad, alpha_max_rad] = [{c.alpha_min_rad!r}, "
             f"{c.alpha_max_rad!r}], got {c.alpha_nominal_rad!r}",
+        )
+    low, high = c.alpha_min_rad + c.alpha_tightening_rad, c.alpha_max_rad - c.alpha_tightening_rad
+    if not low <= c.alpha_nominal_rad <= high:
+        raise ConfigError(
+            "controller.alpha_tightening_rad",
+            f"leaves [{low!r}, {high!r}] for the plans, which must contain "
+            f"alpha_nominal_rad = {c.alpha_nominal_rad!r}; got {c.alpha_tightening_rad!r}",
         )
 
 

@@ -41,8 +41,10 @@ def shared_solver(layout: OcpLayout, bounds: Bounds, options: SolverOptions) -> 
 
 
 def team_bounds(team: TeamConfig) -> Bounds:
+    """Bounds of (5) and the saturations, α tightened by ``alpha_tightening_rad``."""
     c = team.controller
-    return Bounds(c.alpha_min_rad, c.alpha_max_rad, c.a_max_mps2, c.v_max_mps)
+    m = c.alpha_tightening_rad
+    return Bounds(c.alpha_min_rad + m, c.alpha_max_rad - m, c.a_max_mps2, c.v_max_mps)
 
 
 @dataclass(frozen=True)

@@ -64,8 +64,10 @@ def test_acceleration_and_velocity_bounds_hold_and_are_active() -> None:
 
 
 def test_alpha_bounds_hold_and_are_active() -> None:
-    # Lifting the load 0.4 m while robots prefer not to accelerate pulls α down.
-    t = team(3, alpha_min_rad=1.2, alpha_max_rad=1.4, alpha_nominal_rad=1.3)
+    # Lifting the load 0.4 m while robots prefer not to accelerate pulls α down;
+    # the plan stops at the tightened bound α_min + alpha_tightening_rad.
+    t = team(3, alpha_min_rad=1.15, alpha_max_rad=1.45, alpha_nominal_rad=1.3,
+             alpha_tightening_rad=0.05)  # fmt: skip
     mpc = centralized_mpc(t)
     setup(mpc, t, (0, 1, 2), target=(0.0, 0.0, 1.4))
     assert mpc.converge().ok
