@@ -10,11 +10,15 @@ on ``<key>#raw`` and counted (:class:`RecorderStats`, also written as the
 ``flycrane.recorder`` metadata on close and logged).
 
 Readable after a crash: the file is written in small chunks (64 KiB), and at
-least every ``flush_interval_s`` the chunk in progress is closed and the file
-flushed (like :mod:`onboard.io.ticklog`), so a SIGKILL loses at most that much;
-:func:`groundstation.report.read_recording` reads such a torn file up to its
-last intact chunk. SIGINT / SIGTERM and ``--duration`` finish the file cleanly
-(summary and footer).
+least every ``flush_interval_s`` (0.5 s) the chunk in progress is closed, the
+file flushed and ``fsync``-ed (like :mod:`onboard.io.ticklog`), so a SIGKILL or
+a power cut loses at most that much; :func:`groundstation.report.read_recording`
+reads such a torn file up to its last intact chunk. SIGINT / SIGTERM and
+``--duration`` finish the file cleanly (summary and footer).
+
+Times: MCAP stores u64 nanoseconds. A sample's own time that is not a valid
+UNIX time in that range (negative, non-finite, past year 2554) is replaced by
+the receive time, so no payload can make a write fail.
 """
 
 from __future__ import annotations
@@ -24,8 +28,10 @@ import asyncio
 import contextlib
 import json
 import logging
+import math
 import os
 import signal
+import stat
 import time
 from collections.abc import AsyncIterator, Sequence
 from dataclasses import asdict, dataclass, field
@@ -83,12 +89,16 @@ class Recorder:
         team_source: str = "",
         chunk_size: int = DEFAULT_CHUNK_SIZE,
         flush_interval_s: float = DEFAULT_FLUSH_INTERVAL_S,
+        fsync: bool = True,
     ) -> None:
         self.path = Path(path)
         self.team = team
         self.flush_interval_s = flush_interval_s
         self.stats = RecorderStats()
         self._file: IO[bytes] = open(self.path, "wb")  # noqa: SIM115 (closed in close())
+        #: ``fsync`` at each flush, so that a power cut too loses at most one interval
+        #: (only for a regular file: ``/dev/null`` and pipes cannot be synced).
+        self.fsync = fsync and stat.S_ISREG(os.fstat(self._file.fileno()).st_mode)
         self._writer = Writer(self._file, chunk_size=chunk_size, compression=_compression())
         self._writer.start(profile="", library=LIBRARY)
         self._writer.add_metadata(
@@ -116,7 +126,7 @@ class Recorder:
         rest = split[1]
         try:
             self._dispatch(key, rest, data, now_s)
-        except (ValueError, KeyError, TypeError, IndexError, AttributeError) as exc:
+        except _UNDECODABLE as exc:
             self.stats.undecodable += 1
             if self.stats.undecodable <= 10:
                 log.warning("record: %s: undecodable sample stored raw (%s)", key, exc)
@@ -185,8 +195,12 @@ class Recorder:
                 topic=topic, message_encoding=encoding, schema_id=self._schema_id(kind)
             )
             self._channels[(topic, encoding)] = channel
-        log_ns = max(0, round(now_s * 1e9))
-        pub_ns = max(0, round(t_s * 1e9)) if t_s == t_s else log_ns
+        log_ns = _ns(now_s)
+        if log_ns is None:  # a bad receive time from the caller: the wall clock
+            log_ns = _ns(time.time()) or 0
+        pub_ns = _ns(t_s)
+        if pub_ns is None:
+            pub_ns = log_ns
         self._writer.add_message(
             channel_id=channel,
             log_time=log_ns,
@@ -203,6 +217,8 @@ class Recorder:
         if self._closed:
             return
         _flush_writer(self._writer, self._file)
+        if self.fsync:
+            os.fsync(self._file.fileno())
         self._last_flush = time.monotonic()
 
     def close(self) -> None:
@@ -223,6 +239,28 @@ class Recorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+#: What a topic's decoder may raise for a bad payload (json.loads: RecursionError
+#: for deep nesting; float(): OverflowError for huge integers).
+_UNDECODABLE = (
+    ValueError,
+    KeyError,
+    TypeError,
+    IndexError,
+    AttributeError,
+    OverflowError,
+    RecursionError,
+)
+_U64_MAX = 0xFFFF_FFFF_FFFF_FFFF
+
+
+def _ns(t_s: float) -> int | None:
+    """``t_s`` [UNIX s] as MCAP u64 nanoseconds; ``None`` if it has no such value."""
+    if not (isinstance(t_s, int | float) and math.isfinite(t_s) and t_s >= 0.0):
+        return None
+    ns = t_s * 1e9
+    return round(ns) if ns <= _U64_MAX else None  # inf > _U64_MAX too
 
 
 def _compression() -> CompressionType:

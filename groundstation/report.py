@@ -338,6 +338,11 @@ def _iter_messages(path: Path, rec: Recording) -> Iterator[tuple[Channel, Messag
                 pass
 
 
+#: What decoding a recorded payload may raise (OverflowError: ``int(1e400)``;
+#: RecursionError: JSON nested too deeply); such a message is counted, not fatal.
+_UNREADABLE = (ValueError, KeyError, TypeError, AttributeError, OverflowError, RecursionError)
+
+
 def read_recording(path: str | os.PathLike[str], team: TeamConfig | None = None) -> Recording:
     """Decode a recording (also one cut short by a crash); ``team`` overrides the file's."""
     rec = Recording(team=team)
@@ -366,7 +371,7 @@ def read_recording(path: str | os.PathLike[str], team: TeamConfig | None = None)
                 rec.statuses.append(messages.AgentStatus.from_json(msg.data))
             elif parts[0] == "agent" and len(parts) == 3 and parts[2] == "plan":
                 rec.plans.append(messages.AgentPlan.from_json(msg.data))
-        except (ValueError, KeyError, TypeError) as exc:
+        except _UNREADABLE as exc:  # any MCAP file may be read: its payloads are untrusted
             rec.unreadable += 1
             log.warning("%s: unreadable message on %s: %s", path, channel.topic, exc)
     return rec

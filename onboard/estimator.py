@@ -70,6 +70,10 @@ DUPLICATE_TOLERANCE_S = 1e-6
 #: Quaternions whose norm is outside 1 ± this are rejected (inside, normalised).
 QUATERNION_NORM_TOLERANCE = 0.05
 
+#: Estimates whose position leaves this box are refused [m] (the wire bound of
+#: positions, :data:`onboard.messages.MAX_ABS_POSITION_M`).
+MAX_ABS_POSITION_M = 1e4
+
 #: Keys of :attr:`LoadEstimator.counters`.
 COUNTER_KEYS: tuple[str, ...] = (
     "accepted",
@@ -186,7 +190,7 @@ class LoadEstimator:
             t = float(t_sample_s)
             p_arr = np.array(p, dtype=float).reshape(-1)
             q_arr = np.array(q, dtype=float).reshape(-1)
-        except (TypeError, ValueError):
+        except (TypeError, ValueError, OverflowError):  # OverflowError: int beyond float
             return self._reject("malformed")
         if p_arr.shape != (3,) or q_arr.shape != (4,):
             return self._reject("malformed")
@@ -260,9 +264,11 @@ class LoadEstimator:
     def estimate(self, t_query_s: float) -> LoadEstimate | None:
         """Load pose and twist at ``t_query_s``, or ``None``.
 
-        ``None`` when the window holds fewer than ``min_samples`` samples or
+        ``None`` when the window holds fewer than ``min_samples`` samples,
         when ``t_query_s`` is more than ``max_extrapolation_s`` away from the
-        newest sample (stale: do not control on it).
+        newest sample (stale: do not control on it), or when the propagated
+        position leaves ±:data:`MAX_ABS_POSITION_M` (samples jumping across the
+        workspace: no load moves so, and no message could carry the result).
         """
         fit = self._current_fit()
         if fit is None:
@@ -271,6 +277,8 @@ class LoadEstimator:
         if not (abs(dt) <= self.max_extrapolation_s):
             return None
         p, q = model.discretize_load(fit.p, fit.q, fit.v, fit.omega_body, dt)
+        if not float(np.max(np.abs(p))) <= MAX_ABS_POSITION_M:
+            return None
         return LoadEstimate(
             t_s=float(t_query_s),
             p=p,

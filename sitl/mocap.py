@@ -82,19 +82,59 @@ def encode_truth(
     return json.dumps(payload, separators=(",", ":")).encode("utf-8")
 
 
+#: Length of each vector of a body in the ground truth.
+_TRUTH_VECTORS: dict[str, int] = {"p": 3, "q": 4, "v": 3, "w": 3}
+
+
 def decode_truth(payload: bytes | str) -> tuple[float, float, dict[str, BodyState]]:
-    """Inverse of :func:`encode_truth` (``extra`` is dropped); raises ValueError."""
-    obj = json.loads(payload)
-    bodies = {
-        name: BodyState(
-            np.array(b["p"], dtype=float),
-            np.array(b["q"], dtype=float),
-            np.array(b["v"], dtype=float),
-            np.array(b["w"], dtype=float),
-        )
-        for name, b in obj["bodies"].items()
-    }
-    return float(obj["t"]), float(obj["sim_time_s"]), bodies
+    """Inverse of :func:`encode_truth` (``extra`` is dropped).
+
+    Network input: anything that is not a ground-truth object (wrong types,
+    missing keys, non-finite numbers, vectors of the wrong length, invalid
+    UTF-8, JSON nested too deeply) raises ``ValueError`` naming the field,
+    never another exception.
+    """
+    try:
+        obj = json.loads(payload)
+    except RecursionError:
+        raise ValueError("truth: not valid JSON: nested too deeply") from None
+    except TypeError as exc:
+        raise ValueError(f"truth: payload must be bytes or str: {exc}") from None
+    if not isinstance(obj, dict):
+        raise ValueError(f"truth: must be a JSON object, got {type(obj).__name__}")
+    t = _truth_number(obj, "t", "truth")
+    sim_time = _truth_number(obj, "sim_time_s", "truth")
+    raw_bodies = obj.get("bodies")
+    if not isinstance(raw_bodies, dict):
+        raise ValueError("truth.bodies: must be an object")
+    bodies: dict[str, BodyState] = {}
+    for name, b in raw_bodies.items():
+        where = f"truth.bodies.{name[:40]}"
+        if not isinstance(b, dict):
+            raise ValueError(f"{where}: must be an object")
+        vectors = [_truth_vector(b, k, n, where) for k, n in _TRUTH_VECTORS.items()]
+        bodies[name] = BodyState(*vectors)
+    return t, sim_time, bodies
+
+
+def _truth_number(obj: Mapping[str, Any], key: str, where: str) -> float:
+    value = obj.get(key)
+    if isinstance(value, bool) or not isinstance(value, int | float):
+        raise ValueError(f"{where}.{key}: must be a number")
+    try:
+        x = float(value)
+    except OverflowError:
+        x = math.inf
+    if not math.isfinite(x):
+        raise ValueError(f"{where}.{key}: must be finite")
+    return x
+
+
+def _truth_vector(obj: Mapping[str, Any], key: str, n: int, where: str) -> FloatArray:
+    value = obj.get(key)
+    if not isinstance(value, list) or len(value) != n:
+        raise ValueError(f"{where}.{key}: must be a list of {n} numbers")
+    return np.array([_truth_number({key: x}, key, where) for x in value], dtype=float)
 
 
 def _floats(a: ArrayLike) -> list[float]:
