@@ -87,10 +87,21 @@ class DistributedAgent:
         return self.mpc.robot_setpoint(0, t_ahead_s)
 
     def end_tick(self, dt_s: float) -> None:
-        """Shift plan, dual and consensus copies ``dt_s`` ahead (warm start)."""
+        """Shift plan and consensus copies ``dt_s`` ahead (warm start); the dual restarts at 0.
+
+        Each tick's K iterations of (16)-(17) start from q_i = 0. Carrying q_i
+        over would be a warm start too, but it buys nothing measurable (lockstep
+        MuJoCo spiral: 10.7 mm RMS with it, 10.2 mm without; consensus residual
+        2.2 vs 2.4 mm) and it makes lost or late messages costly: with a stale
+        z_j on one side of an edge the two dual steps no longer cancel, Σ_i q_i
+        drifts, and a drift that is carried over never decays — it acts as a
+        standing force on the agreed load plan (full stack at 38 % deadline
+        misses: the load held 45 cm short of the line's end). Restarted, a lost
+        message can bias one tick only.
+        """
         nodes = dt_s / self.mpc.team.controller.dt_s
         self.mpc.shift(dt_s)
-        self.q = admm.shift_nodes(self.q, nodes)
+        self.q[:] = 0.0
         if self.z is not None:
             self.z = admm.shift_nodes(self.z, nodes)
         self.z_neighbours = {j: admm.shift_nodes(z, nodes) for j, z in self.z_neighbours.items()}

@@ -251,6 +251,7 @@ class OnboardService:
             return
         if status.agent_id in self.agent.neighbours:
             self.supervisor.peer_heard(status.agent_id, self.clock.time())
+            self.supervisor.peer_mode(status.agent_id, status.mode, self.clock.time())
 
     async def _on_command(self, payload: bytes) -> bytes:
         now = self.clock.time()
@@ -320,6 +321,9 @@ class OnboardService:
         now = self.clock.time()
         lag = now - t_tick
         telemetry = self._feed_autopilot(now)
+        if telemetry is not None:  # our setpoints must still move the vehicle
+            flying = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
+            self.supervisor.vehicle(flying, telemetry.flight_mode, telemetry.t_s)
         load = self.estimator.estimate(now)
         if (
             load is not None
@@ -332,6 +336,7 @@ class OnboardService:
         intent = self.mission.update(now)
         if intent.kind is not IntentKind.RUN_DNMPC:
             self._dnmpc_active = False
+            self.supervisor.consensus_expected(False, now)
         self._blocked(cpu0)
         await self._execute(intent, telemetry, now)
         if intent.kind is IntentKind.RUN_DNMPC and telemetry is not None:
@@ -431,8 +436,9 @@ class OnboardService:
             agent.z_neighbours = {}
             agent.q[:] = 0.0
             self._dnmpc_active = True
+            self.supervisor.consensus_expected(self._consensus, now)
         elif t_tick > self._plan_t_s:
-            # warm start: move plan, duals and copies to this tick's time (ticks
+            # warm start: move plan and copies to this tick's time (ticks
             # may have been skipped on a busy machine, so never assume one period)
             agent.end_tick(t_tick - self._plan_t_s)
         self._plan_t_s = t_tick
@@ -459,6 +465,8 @@ class OnboardService:
             await self.exchange.gather(self._deadline(loop, t_tick, it), loop)
             timeline.append(self.clock.time() - t_tick)
             missing = self.exchange.record_misses()
+            fresh = [j for j in agent.neighbours if j not in missing]
+            self.supervisor.consensus_fresh(fresh, self.clock.time())
             if missing:
                 missed_iterations += 1
                 self.supervisor.deadline_missed(missing, self.clock.time())
