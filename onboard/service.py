@@ -128,6 +128,7 @@ class OnboardService:
         log.info("agent %d: %s controller", index, c.kind)
         now = clock.time()
         self.mission = Mission(team, index, now)
+        self._logged_transition: object = None
         # a neighbour's iterations still arrive in time while its clock lags ours by less
         skew_tolerance = TICK_BUDGET * self.period_s - c.admm_iterations * (
             team.safety.iteration_deadline_s
@@ -334,6 +335,7 @@ class OnboardService:
         for fault in self.supervisor.check(now):
             self.mission.fault(fault.kind, fault.detail, now)
         intent = self.mission.update(now)
+        self._log_transitions()
         if intent.kind is not IntentKind.RUN_DNMPC:
             self._dnmpc_active = False
             self.supervisor.consensus_expected(False, now)
@@ -573,6 +575,19 @@ class OnboardService:
             await asyncio.sleep(LAG_PROBE_S)
             lag = loop.time() - t0 - LAG_PROBE_S
             self.stats.loop_lag_max_s = max(self.stats.loop_lag_max_s, lag)
+
+    def _log_transitions(self) -> None:
+        """Log every mode change since the last call, with its reason (HOLD/ABORT as warnings)."""
+        history = self.mission.transitions
+        if not history or history[-1] is self._logged_transition:
+            return
+        new = list(history)
+        if self._logged_transition in new:
+            new = new[new.index(self._logged_transition) + 1 :]
+        for t in new:
+            level = logging.WARNING if t.target in (Mode.HOLD, Mode.ABORT) else logging.INFO
+            log.log(level, "%s -> %s: %s", t.source.value, t.target.value, t.reason)
+        self._logged_transition = history[-1]
 
     def _blocked(self, cpu0_s: float) -> None:
         """Account a section that ran without yielding to the loop (thread CPU time)."""
