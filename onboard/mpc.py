@@ -279,6 +279,7 @@ class Mpc:
         hanging still, level, at α^d. A low-level integrator holds a constant
         share (F_i° or near it) and cannot follow the rest: on a circle it
         rotates, in a rotation the static share moves between the robots.
+        Each robot's term is capped at m_L g / m_i.
         """
         L = self.layout
         c = self.team.controller
@@ -294,7 +295,12 @@ class Mpc:
         rel = np.array([ci.point(float(a)) for ci, a in zip(self.circles, alpha, strict=True)])
         wrench = model.load_wrench(self.team, x[3:7], a_load, omega, omega_dot)
         forces = model.cable_forces(self.team, x[3:7], rel, wrench)
-        return (forces - self._static_forces) / self._masses[:, None]
+        ff = (forces - self._static_forces) / self._masses[:, None]
+        # Near a singular cable layout the statics ask for huge opposing tensions:
+        # never ask one robot for more than the whole load's weight.
+        norm = np.linalg.norm(ff, axis=1, keepdims=True)
+        limit = self.team.load.mass_kg * model.GRAVITY_MPS2 / self._masses[:, None]
+        return np.where(norm > limit, ff * limit / np.maximum(norm, 1e-12), ff)
 
     def _hover_guess(self, x0: FloatArray) -> FloatArray:
         L = self.layout

@@ -32,7 +32,7 @@ from sitl.kinematic import KinematicPlant, cableless
 #: Scenario → (trajectory spec, duration [s]) of the paper's §IV runs.
 SCENARIOS: dict[str, tuple[TrajectorySpec, float]] = {
     "hover": (TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}), 6.0),
-    "circle": (TrajectorySpec("circle", {}), 12.0),
+    "circle": (TrajectorySpec("circle", {}), 20.0),
     "spiral": (TrajectorySpec("spiral", {}), 20.0),
     "line": (TrajectorySpec("line", {}), 12.0),
     "obstacle": (TrajectorySpec("line", {}), 12.0),
