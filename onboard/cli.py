@@ -5,6 +5,11 @@
     flycrane-onboard run --team FILE --id I [--mavlink URL] [--zenoh-config FILE]
                          [--log-dir DIR] [--no-compile]
 
+Test-only options (the fault matrix, issue 7; never on a drone in service):
+``--clock-offset-s S`` runs the service on this machine's clock shifted by S
+(a member whose clock is skewed); ``--inject FAULT`` arms a fault of
+:mod:`onboard.faults`, active from SIGUSR1 until SIGUSR2.
+
 A bad team file, id or Zenoh config refuses to start with one message naming
 the problem (exit 2). SIGINT / SIGTERM stop the service cleanly (exit 0).
 """
@@ -43,6 +48,20 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         help="send this drone's MoCap pose (mocap/uav<id>) to the autopilot as external vision",
     )
     run.add_argument("--log-level", default="INFO")
+    test = run.add_argument_group("test only (fault injection, see onboard.faults)")
+    test.add_argument(
+        "--clock-offset-s",
+        type=float,
+        default=0.0,
+        help="run on the wall clock shifted by this much (a skewed member) [s]",
+    )
+    test.add_argument(
+        "--inject",
+        action="append",
+        default=[],
+        metavar="FAULT",
+        help="arm a fault (solver-nan), active from SIGUSR1 until SIGUSR2",
+    )
     return ap.parse_args(list(argv))
 
 
@@ -76,7 +95,8 @@ async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
     # The IO adapters are imported here: the math core never needs them.
     import zenoh
 
-    from onboard.io.clock import SystemClock
+    from onboard.faults import FaultInjector
+    from onboard.io.clock import OffsetClock, SystemClock
     from onboard.io.mavsdk_autopilot import MavsdkAutopilot
     from onboard.io.sdnotify import Notifier
     from onboard.io.ticklog import TickLog
@@ -88,6 +108,12 @@ async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
         zenoh_config = load_config(args.zenoh_config) if args.zenoh_config else zenoh.Config()
     except (OSError, ValueError) as exc:
         sys.stderr.write(f"flycrane-onboard: --zenoh-config: {exc}\n")
+        return 2
+    try:
+        injector = FaultInjector(args.inject)
+        clock = OffsetClock(args.clock_offset_s) if args.clock_offset_s else SystemClock()
+    except ValueError as exc:
+        sys.stderr.write(f"flycrane-onboard: {exc}\n")
         return 2
     url = args.mavlink or f"udpin://0.0.0.0:{BASE_MAVLINK_PORT + args.id}"
     stop = asyncio.Event()
@@ -104,13 +130,22 @@ async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
             args.id,
             autopilot,
             bus,
-            SystemClock(),
+            clock,
             solver_options=SolverOptions(compile=not args.no_compile),
             tick_log=tick_log,
             notify=notifier.notify,
             forward_vision=args.forward_vision,
         )
         log.info("agent %d of team %s: mavlink %s", args.id, team.name, url)
+        if args.clock_offset_s:
+            log.warning("TEST ONLY: clock offset %+.4f s", args.clock_offset_s)
+        if injector:
+            injector.install(service.agent.mpc)
+            loop.add_signal_handler(signal.SIGUSR1, injector.set_active, True)
+            loop.add_signal_handler(signal.SIGUSR2, injector.set_active, False)
+            log.warning(
+                "TEST ONLY: armed faults %s (SIGUSR1 on, SIGUSR2 off)", list(injector.kinds)
+            )
         await service.run(stop)
     finally:
         notifier.notify(STOPPING=1)

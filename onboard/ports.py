@@ -95,6 +95,8 @@ class Autopilot(Protocol):
 SampleHandler = Callable[[str, bytes], None]
 #: Answers a query's payload with the reply payload.
 QueryHandler = Callable[[bytes], Awaitable[bytes]]
+#: Called with a liveliness token's key and whether it is alive.
+LivelinessHandler = Callable[[str, bool], None]
 
 
 class Subscription(Protocol):
@@ -121,6 +123,9 @@ class Bus(Protocol):
 
     def liveliness(self, key: str) -> Subscription:
         """Declare a liveliness token (presence) until closed."""
+
+    def watch_liveliness(self, key_expr: str, handler: LivelinessHandler) -> Subscription:
+        """Call ``handler(key, alive)`` as tokens matching ``key_expr`` appear and go."""
 
     async def close(self) -> None: ...
 

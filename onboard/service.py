@@ -155,6 +155,7 @@ class OnboardService:
         self._last_telemetry: VehicleTelemetry | None = None
         self._timeline: list[float] = []
         self._plan_t_s = 0.0  # wall time of node 0 of the agent's plan
+        self._logged_mode: Mode | None = None
         self._layout_mismatch_s: float | None = None  # last consensus with another team hash
 
     # -- wiring -----------------------------------------------------------------
@@ -335,6 +336,11 @@ class OnboardService:
         for fault in self.supervisor.check(now):
             self.mission.fault(fault.kind, fault.detail, now)
         intent = self.mission.update(now)
+        if self.mission.mode is not self._logged_mode and self.tick_log is not None:
+            self._logged_mode = self.mission.mode  # why each mode began, for post-mortems
+            self.tick_log.log(
+                "events", now, {"mode": self._logged_mode.value, "reason": self.mission.reason}
+            )
         self._log_transitions()
         if intent.kind is not IntentKind.RUN_DNMPC:
             self._dnmpc_active = False

@@ -11,10 +11,29 @@ Faults (DESIGN §8, thresholds from :class:`onboard.config.SafetyConfig`):
 ``PEER_LOST``
     A neighbour silent for strictly more than ``peer_lost_s``. A neighbour not
     heard since the supervisor started (or was :meth:`~Supervisor.reset`) gets
-    the same grace: it is lost only ``peer_lost_s`` after the start.
+    the same grace: it is lost only ``peer_lost_s`` after the start. A
+    neighbour whose presence (its Zenoh liveliness token) went away is lost at
+    once, until it is present again (:meth:`~Supervisor.peer_presence`): a
+    process that died takes its token with it as soon as its links close.
+    And while both run the DNMPC, a neighbour none of whose consensus vectors
+    made its iteration's deadline for more than ``peer_late_s`` is lost too: it
+    is heard, but too late to cooperate (a slow network or a starved peer)
+    (:meth:`~Supervisor.consensus_expected`, :meth:`~Supervisor.consensus_fresh`).
 ``MOCAP_STALE``
     No load-pose sample for strictly more than ``mocap_timeout_s`` (the same
     grace from the start applies).
+``PEER_STOPPED``
+    A neighbour reports (in its status) that it left the cooperative flight:
+    HOLD, ABORT, or CONNECTING (its autopilot link is down, the autopilot's own
+    failsafe holds its vehicle). The team carries one load: if one robot stops
+    tracking while the others go on, the cables drag it (the fault matrix
+    showed the load flipping), so everyone holds (:meth:`~Supervisor.peer_mode`).
+``AUTOPILOT``
+    While the service flies the DNMPC, its own autopilot is not in OFFBOARD
+    (its offboard-loss failsafe or a pilot took over: our setpoints no longer
+    move the vehicle) or its telemetry is older than
+    :data:`TELEMETRY_TIMEOUT_S` (the link is cut; MAVSDK itself declares the
+    link lost only after 3 s) (:meth:`~Supervisor.vehicle`).
 ``SOLVER_FAILED``
     The primal solve has been failing (error or non-finite result) for strictly
     more than ``plan_reuse_s`` since its first failure in the current run of
@@ -31,7 +50,20 @@ margin, PLAN_REUSED when a run of solver failures begins.
 Status only (no fault, DESIGN §8 "alert in status"): neighbours that missed a
 per-iteration deadline (:meth:`~Supervisor.deadline_missed`) within the last
 ``peer_lost_s`` are *late*; α_i within ``alpha_margin_rad`` of a bound of (5)
-(:meth:`~Supervisor.alpha_check`); the plan being reused.
+(:meth:`~Supervisor.alpha_check`); the plan being reused; a neighbour whose
+clock runs ahead of ours by more than the tick alignment tolerates
+(:meth:`~Supervisor.peer_clock`, CLOCK_SKEW).
+
+Clock skew (DESIGN §2, §6): tick k starts at k·T on each member's own clock,
+so a member whose clock is δ ahead runs its ticks δ early. A consensus message
+carries its send time on the sender's clock; on arrival, *lead* = send time −
+our time = (sender's offset − ours) − latency. Latency is never negative, so
+a positive lead proves the sender's clock is at least that far ahead; the
+largest lead over the last :data:`SKEW_WINDOW_S` is the estimate (only the
+member that is behind can see it). ``skew_tolerance_s`` (the service passes
+what the iteration deadlines leave: the last iteration of a neighbour δ late
+still arrives in time while δ < TICK_BUDGET·T − K·iteration_deadline_s)
+decides the alert.
 
 What counts as "heard from a neighbour" is the service's choice: any valid
 message of agent j (consensus or status) — malformed ones are dropped and
@@ -42,6 +74,7 @@ from __future__ import annotations
 
 import enum
 import math
+from collections import deque
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any
@@ -53,7 +86,9 @@ class FaultKind(enum.Enum):
     """Faults that send an airborne agent to HOLD (DESIGN §8)."""
 
     PEER_LOST = "peer_lost"
+    PEER_STOPPED = "peer_stopped"
     MOCAP_STALE = "mocap_stale"
+    AUTOPILOT = "autopilot"
     SOLVER_FAILED = "solver_failed"
 
 
@@ -63,6 +98,17 @@ class AlertKind(enum.Enum):
     PEER_LATE = "peer_late"
     ALPHA_NEAR_BOUND = "alpha_near_bound"
     PLAN_REUSED = "plan_reused"
+    CLOCK_SKEW = "clock_skew"
+
+
+#: Window of the clock-lead estimate (the largest lead seen in it) [s].
+SKEW_WINDOW_S = 1.0
+#: Modes of a neighbour that stopped flying with the team (PEER_STOPPED).
+STOPPED_MODES = frozenset({"HOLD", "ABORT", "CONNECTING"})
+#: Modes in which a neighbour runs the DNMPC (sends consensus vectors).
+DNMPC_MODES = frozenset({"HOVER", "TRACKING"})
+#: Own telemetry older than this while flying the DNMPC is a fault [s].
+TELEMETRY_TIMEOUT_S = 0.5
 
 
 @dataclass(frozen=True)
@@ -158,10 +204,33 @@ class Supervisor:
     start of every grace period.
     """
 
-    def __init__(self, safety: SafetyConfig, neighbours: tuple[int, ...], now_s: float) -> None:
+    def __init__(
+        self,
+        safety: SafetyConfig,
+        neighbours: tuple[int, ...],
+        now_s: float,
+        *,
+        skew_tolerance_s: float = math.inf,
+    ) -> None:
         if len(set(neighbours)) != len(neighbours):
             raise ValueError(f"neighbours must be distinct, got {neighbours}")
+        if not skew_tolerance_s > 0.0:
+            raise ValueError(f"skew_tolerance_s must be > 0, got {skew_tolerance_s}")
         self._safety = safety
+        self._skew_tolerance_s = skew_tolerance_s
+        #: Per neighbour: (time, lead) with decreasing leads — a sliding-window maximum.
+        self._leads: dict[int, deque[tuple[float, float]]] = {j: deque() for j in neighbours}
+        self._skewed: set[int] = set()
+        #: Neighbours whose presence went away, and when.
+        self._peer_left_s: dict[int, float] = {}
+        #: Last mode each neighbour reported, and since when it runs the DNMPC.
+        self._peer_modes: dict[int, str] = {}
+        self._peer_dnmpc_since_s: dict[int, float] = {}
+        #: Since when we run the DNMPC (None: we do not), last fresh vector per neighbour.
+        self._consensus_since_s: float | None = None
+        self._fresh_s: dict[int, float] = {}
+        #: While flying the DNMPC: the autopilot's flight mode and newest telemetry time.
+        self._vehicle: tuple[str, float] | None = None
         self._neighbours = tuple(sorted(neighbours))
         self._counters = _Counters(deadline_misses_by_peer=dict.fromkeys(self._neighbours, 0))
         self._active_faults: set[tuple[FaultKind, int | None]] = set()
@@ -197,6 +266,74 @@ class Supervisor:
             return
         self._peer_heard_s[j] = max(self._peer_heard_s[j], now_s)
         self._peers_ever_heard.add(j)
+
+    def peer_presence(self, j: int, present: bool, now_s: float) -> None:
+        """Neighbour ``j``'s presence token appeared (``present``) or went away."""
+        if j not in self._peer_heard_s:
+            return
+        if present:
+            self._peer_left_s.pop(j, None)
+        else:
+            self._peer_left_s.setdefault(j, now_s)
+
+    def peer_mode(self, j: int, mode: str, now_s: float) -> None:
+        """Neighbour ``j``'s status reports ``mode`` (PEER_STOPPED while it is stopped)."""
+        if j not in self._peer_heard_s:
+            return
+        if mode not in DNMPC_MODES:
+            self._peer_dnmpc_since_s.pop(j, None)
+        elif self._peer_modes.get(j) not in DNMPC_MODES:
+            self._peer_dnmpc_since_s[j] = now_s
+        self._peer_modes[j] = mode
+
+    def consensus_expected(self, running: bool, now_s: float) -> None:
+        """Whether we run the DNMPC now (each tick); starting again restarts the grace."""
+        if not running:
+            self._consensus_since_s = None
+        elif self._consensus_since_s is None:
+            self._consensus_since_s = now_s
+
+    def consensus_fresh(self, peers: Collection[int], now_s: float) -> None:
+        """These neighbours' vectors made this iteration's deadline."""
+        for j in peers:
+            if j in self._peer_heard_s:
+                self._fresh_s[j] = max(self._fresh_s.get(j, now_s), now_s)
+
+    def _consensus_stale_s(self, j: int, now_s: float) -> float | None:
+        """How long both of us ran the DNMPC without a fresh vector of j (None: n/a)."""
+        since = self._consensus_since_s
+        peer_since = self._peer_dnmpc_since_s.get(j)
+        if since is None or peer_since is None:
+            return None
+        return now_s - max(since, peer_since, self._fresh_s.get(j, -math.inf))
+
+    def vehicle(self, flying_dnmpc: bool, flight_mode: str, telemetry_s: float) -> None:
+        """Own autopilot, each tick: whether the DNMPC flies it, its flight mode and the
+        time of its newest telemetry (AUTOPILOT fault)."""
+        self._vehicle = (flight_mode, telemetry_s) if flying_dnmpc else None
+
+    def peer_clock(self, j: int, lead_s: float, now_s: float) -> None:
+        """A consensus message of ``j`` sent at our time ``now_s + lead_s`` (module docstring)."""
+        leads = self._leads.get(j)
+        if leads is None or not math.isfinite(lead_s):
+            return
+        while leads and leads[-1][1] <= lead_s:
+            leads.pop()
+        leads.append((now_s, lead_s))
+        while leads[0][0] < now_s - SKEW_WINDOW_S:
+            leads.popleft()
+        skewed = leads[0][1] > self._skew_tolerance_s
+        if skewed and j not in self._skewed:
+            self._counters.alerts[AlertKind.CLOCK_SKEW] += 1
+        if skewed:
+            self._skewed.add(j)
+        else:
+            self._skewed.discard(j)
+
+    def clock_lead_s(self, j: int, now_s: float) -> float | None:
+        """How far ahead ``j``'s clock is at least (largest lead in the window), or None."""
+        leads = [lead for t, lead in self._leads.get(j, ()) if t >= now_s - SKEW_WINDOW_S]
+        return max(leads) if leads else None
 
     def mocap_sample(self, now_s: float) -> None:
         """A valid load-pose sample arrived."""
@@ -264,13 +401,57 @@ class Supervisor:
         faults = []
         for j in self._neighbours:
             silent = now_s - self._peer_heard_s[j]
-            if silent > s.peer_lost_s:
+            if j in self._peer_left_s:
+                faults.append(
+                    Fault(
+                        FaultKind.PEER_LOST,
+                        f"agent {j} left {now_s - self._peer_left_s[j]:.3f} s ago "
+                        "(its liveliness token is gone)",
+                        peer=j,
+                    )
+                )
+            elif silent > s.peer_lost_s:
                 what = "silent" if j in self._peers_ever_heard else "not heard since start"
                 faults.append(
                     Fault(
                         FaultKind.PEER_LOST,
                         f"agent {j} {what} for {silent:.3f} s (peer_lost_s = {s.peer_lost_s:g})",
                         peer=j,
+                    )
+                )
+            elif (stale := self._consensus_stale_s(j, now_s)) is not None and (
+                stale > s.peer_late_s
+            ):
+                faults.append(
+                    Fault(
+                        FaultKind.PEER_LOST,
+                        f"agent {j}: no consensus vector in time for {stale:.3f} s "
+                        f"(peer_late_s = {s.peer_late_s:g})",
+                        peer=j,
+                    )
+                )
+            elif self._peer_modes.get(j) in STOPPED_MODES:
+                faults.append(
+                    Fault(
+                        FaultKind.PEER_STOPPED,
+                        f"agent {j} is in {self._peer_modes[j]}: the team holds with it",
+                        peer=j,
+                    )
+                )
+        if self._vehicle is not None:
+            flight_mode, telemetry_s = self._vehicle
+            if flight_mode != "OFFBOARD":
+                faults.append(
+                    Fault(
+                        FaultKind.AUTOPILOT, f"autopilot left OFFBOARD (flight mode {flight_mode})"
+                    )
+                )
+            elif now_s - telemetry_s > TELEMETRY_TIMEOUT_S:
+                faults.append(
+                    Fault(
+                        FaultKind.AUTOPILOT,
+                        f"no autopilot telemetry for {now_s - telemetry_s:.3f} s "
+                        f"(timeout {TELEMETRY_TIMEOUT_S:g} s)",
                     )
                 )
         age = now_s - self._mocap_s
@@ -305,6 +486,17 @@ class Supervisor:
                     f"of its bounds [{lo:.4f}, {hi:.4f}]",
                 )
             )
+        for j in self._neighbours:
+            lead = self.clock_lead_s(j, now_s)
+            if j in self._skewed and lead is not None:
+                alerts.append(
+                    Alert(
+                        AlertKind.CLOCK_SKEW,
+                        f"agent {j}'s clock is >= {1e3 * lead:.1f} ms ahead of ours (tick "
+                        f"alignment tolerates {1e3 * self._skew_tolerance_s:.1f} ms)",
+                        peer=j,
+                    )
+                )
         failing = self._failing_s(now_s)
         if failing is not None and failing <= self._safety.plan_reuse_s:
             alerts.append(
@@ -332,14 +524,16 @@ class Supervisor:
     def status(self, now_s: float) -> SupervisorStatus:
         """Snapshot at ``now_s`` (also counts fault activations, like :meth:`check`)."""
         faults = self.check(now_s)
-        lost = tuple(f.peer for f in faults if f.peer is not None)
+        lost = tuple(f.peer for f in faults if f.kind is FaultKind.PEER_LOST and f.peer is not None)
         alerts = self._alerts(now_s, lost)
         c = self._counters
         return SupervisorStatus(
             faults=tuple(faults),
             alerts=tuple(alerts),
             peers_lost=lost,
-            peers_late=tuple(a.peer for a in alerts if a.peer is not None),
+            peers_late=tuple(
+                a.peer for a in alerts if a.kind is AlertKind.PEER_LATE and a.peer is not None
+            ),
             peer_silence_s={j: now_s - t for j, t in self._peer_heard_s.items()},
             mocap_age_s=now_s - self._mocap_s,
             solver_failing_s=self._failing_s(now_s),

@@ -13,6 +13,18 @@ to that endpoint. One line per vehicle is printed on stdout when it is ready,
 e.g. ``vehicle 0 ready: sysid 1 udp 127.0.0.1:14540``. SIGINT/SIGTERM shut
 down cleanly (exit 0). Exit 2 on a bad command line or team file.
 
+MAVLink sockets bind on ``--mavlink-bind`` (default 127.0.0.1); vehicle i's
+telemetry goes to ``--mavlink-targets``' i-th host (default: the bind host),
+so the autopilots can sit on a bridge that reaches one network namespace per
+companion computer (:mod:`sitl.netns`).
+
+**Simulator control** (for fault tests, issue 7): a JSON object published on
+``flycrane/<team>/sim/control`` acts on the simulation. ``{"mocap_dropout_s": D}``
+stops every MoCap publication (load and drones; ground truth goes on) for D
+seconds of simulation time from its arrival, like a motion-capture system
+that loses its cameras. A malformed or unknown control is logged, counted and
+ignored.
+
 Timestamps: the UNIX time of a sample is the wall-clock time at start plus
 the elapsed *simulation* time, so with ``--realtime-factor`` ≠ 1 message
 stamps follow the simulation, not the wall clock.
@@ -22,6 +34,8 @@ from __future__ import annotations
 
 import argparse
 import asyncio
+import contextlib
+import json
 import logging
 import math
 import os
@@ -33,6 +47,7 @@ from typing import Any
 
 import numpy as np
 
+from onboard import messages
 from sitl.mocap import (
     BodyState,
     MocapConfig,
@@ -61,6 +76,13 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--team", required=True, help="team file (TOML)")
     p.add_argument("--realtime-factor", type=float, default=1.0, help="sim s per wall s")
     p.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT, help="UDP port of vehicle 0")
+    p.add_argument(
+        "--mavlink-bind", default="127.0.0.1", help="local address of the MAVLink sockets"
+    )
+    p.add_argument(
+        "--mavlink-targets",
+        help="comma-separated host per vehicle that its MAVLink goes to (default: the bind host)",
+    )
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: loopback peer)")
     p.add_argument("--seed", type=int, default=0, help="seed of wind gusts and MoCap noise")
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
@@ -106,6 +128,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         if not args.realtime_factor > 0:
             raise ValueError(f"--realtime-factor: must be > 0, got {args.realtime_factor}")
+        targets = args.mavlink_targets.split(",") if args.mavlink_targets else None
+        if targets is not None and not all(targets):
+            raise ValueError(f"--mavlink-targets: empty host in {args.mavlink_targets!r}")
+        args.mavlink_targets = targets
     except ValueError as exc:
         parser.error(str(exc))
 
@@ -137,7 +163,39 @@ def main(argv: Sequence[str] | None = None) -> int:
     except ValueError as exc:  # e.g. a geometry the world cannot lay out
         sys.stderr.write(f"flycrane-sitl run: {args.team}: cannot build the world: {exc}\n")
         return 2
+    if args.mavlink_targets is not None and len(args.mavlink_targets) != len(world.vehicles):
+        parser.error(
+            f"--mavlink-targets: need {len(world.vehicles)} hosts, got {len(args.mavlink_targets)}"
+        )
     return asyncio.run(_serve(world, team.name, args, autopilot_config, mocap_config, zenoh_config))
+
+
+def control_key(team_name: str) -> str:
+    """``flycrane/<team>/sim/control``: simulator controls (module docstring)."""
+    return messages.key(team_name, "sim", "control")
+
+
+#: Longest MoCap dropout a control may ask for [s].
+MAX_DROPOUT_S = 600.0
+
+
+def parse_control(payload: bytes) -> float:
+    """The ``mocap_dropout_s`` of a control payload; ``ValueError`` naming the problem."""
+    try:
+        obj = json.loads(payload)
+    except (ValueError, UnicodeDecodeError, RecursionError) as exc:
+        raise ValueError(f"sim control: not JSON: {exc}") from None
+    if not isinstance(obj, dict):
+        raise ValueError("sim control: must be a JSON object")
+    unknown = sorted(set(obj) - {"mocap_dropout_s"})
+    if unknown or "mocap_dropout_s" not in obj:
+        raise ValueError(f"sim control: expected {{'mocap_dropout_s': S}}, got keys {sorted(obj)}")
+    d = obj["mocap_dropout_s"]
+    if isinstance(d, bool) or not isinstance(d, int | float) or not 0.0 < d <= MAX_DROPOUT_S:
+        raise ValueError(
+            f"sim control.mocap_dropout_s: must be in (0, {MAX_DROPOUT_S:g}], got {d!r}"
+        )
+    return float(d)
 
 
 def _bodies(truth: Any) -> dict[str, BodyState]:
@@ -199,6 +257,21 @@ class _Outputs:
         self._stop = stop
         self._sim0, self._unix0 = float(world.time_s), time.time()
         self._last_error_s = -math.inf
+        self._sim_now_s = float(world.time_s)
+        #: Simulation time until which no MoCap sample is published (``mocap_dropout_s``).
+        self.mocap_paused_until_s = -math.inf
+        self.bad_controls = 0
+
+    def control(self, payload: bytes) -> None:
+        """A simulator control (module docstring); bad ones are logged and counted."""
+        try:
+            dropout = parse_control(payload)
+        except ValueError as exc:
+            self.bad_controls += 1
+            logger.warning("sim control refused (%d so far): %s", self.bad_controls, exc)
+            return
+        self.mocap_paused_until_s = self._sim_now_s + dropout
+        logger.info("MoCap dropout for %.3f s (sim time %.3f)", dropout, self._sim_now_s)
 
     def __call__(self, now_s: float) -> None:
         try:
@@ -215,6 +288,7 @@ class _Outputs:
                 self._stop.set()
 
     def _publish(self, now_s: float) -> None:
+        self._sim_now_s = now_s
         unix_s = self._unix0 + (now_s - self._sim0)
         cache: list[Any] = []  # world.truth() at most once per tick, only when needed
 
@@ -223,9 +297,9 @@ class _Outputs:
                 cache.append(self._world.truth())
             return cache[0]
 
-        self._publisher.publish_samples(
-            self._emulator.update(now_s, unix_s, lambda: _bodies(truth()))
-        )
+        samples = self._emulator.update(now_s, unix_s, lambda: _bodies(truth()))
+        if now_s >= self.mocap_paused_until_s:
+            self._publisher.publish_samples(samples)
         if self._truth_gate.due(now_s):
             t = truth()
             self._publisher.publish_truth(encode_truth(unix_s, now_s, _bodies(t), _truth_extra(t)))
@@ -249,7 +323,9 @@ async def _serve(
         world.vehicles,
         lambda: float(world.time_s),
         base_port=args.base_port,
+        host=args.mavlink_bind,
         config=autopilot_config,
+        targets=args.mavlink_targets,
     )
     emulator = MocapEmulator(mocap_config, np.random.default_rng(args.seed))
     viewer = _open_viewer(world) if args.viewer else None
@@ -268,12 +344,19 @@ async def _serve(
                     world, publisher, emulator, mocap_config.truth_rate_hz, viewer, stop
                 )
 
+                def on_control(sample: Any) -> None:  # Zenoh's thread → the loop
+                    loop.call_soon_threadsafe(outputs.control, bytes(sample.payload.to_bytes()))
+
+                control_sub = session.declare_subscriber(control_key(team_name), on_control)
+
                 def on_tick(now_s: float) -> None:
                     service.tick(now_s)
                     outputs(now_s)
 
                 await run_realtime(world, on_tick, stop, realtime_factor=args.realtime_factor)
             finally:
+                with contextlib.suppress(Exception):
+                    control_sub.undeclare()
                 service.close()
                 publisher.close()
     except OSError as exc:

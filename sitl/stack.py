@@ -5,6 +5,9 @@ free ports, so several stacks can run side by side. Zenoh members form a full
 mesh of explicit endpoints with multicast scouting off (DESIGN §6). Every
 process runs in its own session (process group) and is stopped on exit —
 SIGTERM first, SIGKILL after a grace period — also when the caller fails.
+With ``network`` (:class:`StackNetwork`, e.g. :class:`sitl.netns.NetPlan`) the
+members run where it says (one network namespace per drone) with its Zenoh
+configs and MAVLink addresses instead.
 """
 
 from __future__ import annotations

@@ -90,7 +90,9 @@ def test_lost_peer_recovers_and_activations_are_counted_once() -> None:
     assert _kinds(sup.check(t + 0.52)) == [(FaultKind.PEER_LOST, 3)]
     assert sup.status(t + 0.52).fault_counts == {
         "peer_lost": 2,
+        "peer_stopped": 0,
         "mocap_stale": 0,
+        "autopilot": 0,
         "solver_failed": 0,
     }
 

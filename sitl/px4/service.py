@@ -43,13 +43,20 @@ class AutopilotService:
         host: str = "127.0.0.1",
         config: AutopilotConfig | None = None,
         origin: GeodeticOrigin | None = None,
+        targets: Sequence[str] | None = None,
     ) -> None:
         if not 1 <= base_port <= 65535 - len(vehicles):
             raise ValueError(
                 f"base_port: must leave room for {len(vehicles)} ports, got {base_port}"
             )
+        if targets is not None and len(targets) != len(vehicles):
+            raise ValueError(
+                f"targets: need one host per vehicle ({len(vehicles)}), got {len(targets)}"
+            )
         self._clock = clock
         self._host = host
+        #: Per vehicle, the host its MAVLink goes to (default: ``host``, where the sockets bind).
+        self._targets = list(targets) if targets is not None else [host] * len(vehicles)
         self._base_port = base_port
         now = clock()
         self.cores = [AutopilotCore(v, config, now_s=now) for v in vehicles]
@@ -64,7 +71,7 @@ class AutopilotService:
         infos = []
         try:
             for i, endpoint in enumerate(self.endpoints):
-                target = (self._host, self._base_port + i)
+                target = (self._targets[i], self._base_port + i)
                 link = await UdpLink.open(endpoint, target, self._clock, bind_host=self._host)
                 self.links.append(link)
                 infos.append(VehicleEndpointInfo(i, endpoint.system_id, target, link.local_address))

@@ -1,0 +1,392 @@
+"""Fault handling added for the fault matrix (issue 7), and ``flycrane-sitl faults`` itself.
+
+1. The supervisor's new detections, sans IO with exact numbers: a neighbour
+   whose presence token went away, a neighbour's clock running ahead
+   (CLOCK_SKEW), a neighbour that stopped flying with the team (PEER_STOPPED),
+   our own autopilot out of OFFBOARD or silent (AUTOPILOT).
+2. The same faults on three in-process services over the memory bus (the
+   ``Team`` of ``tests/test_service.py``), plus loss on the in-process bus's
+   fault injector and the test-only solver injector of ``flycrane-onboard``.
+3. A tiny subset of the matrix through the command line: one loopback row and
+   one row on networked test hosts (skipped with the reason without root /
+   namespaces), on the line scenario.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import math
+import subprocess
+import sys
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from onboard import messages
+from onboard.config import SafetyConfig
+from onboard.faults import FaultInjector
+from onboard.io.clock import OffsetClock
+from onboard.io.memory_bus import FaultConfig
+from onboard.mission import Mode
+from onboard.service import OnboardService
+from onboard.solver import StepInfo
+from onboard.supervisor import (
+    TELEMETRY_TIMEOUT_S,
+    AlertKind,
+    FaultKind,
+    Supervisor,
+)
+from sitl import netns
+from tests.test_service import Team, run
+
+T0 = 1000.0
+SAFETY = SafetyConfig()
+
+
+def _sup(tolerance_s: float = 0.018) -> Supervisor:
+    return Supervisor(SAFETY, (1, 2), T0, skew_tolerance_s=tolerance_s)
+
+
+def _healthy(sup: Supervisor, now: float) -> None:
+    for j in sup.neighbours:
+        sup.peer_heard(j, now)
+    sup.mocap_sample(now)
+
+
+# --- 1. supervisor ---------------------------------------------------------------------
+
+
+def test_a_neighbour_that_leaves_is_lost_at_once_until_it_is_back() -> None:
+    sup = _sup()
+    _healthy(sup, T0 + 0.1)
+    sup.peer_presence(2, False, T0 + 0.11)
+    faults = sup.check(T0 + 0.12)
+    assert [(f.kind, f.peer) for f in faults] == [(FaultKind.PEER_LOST, 2)]
+    assert "liveliness token" in faults[0].detail
+    assert sup.status(T0 + 0.12).peers_lost == (2,)
+    sup.peer_presence(2, True, T0 + 0.2)  # restarted: its token is back
+    _healthy(sup, T0 + 0.2)
+    assert sup.check(T0 + 0.21) == []
+    sup.peer_presence(7, False, T0 + 0.3)  # not a neighbour: ignored
+    assert sup.check(T0 + 0.31) == []
+
+
+def test_clock_skew_alert_past_the_tolerance_only() -> None:
+    sup = _sup(tolerance_s=0.018)
+    t = T0 + 0.1
+    for k in range(30):  # a neighbour 5 ms ahead, 1 ms latency: lead 4 ms
+        _healthy(sup, t + k * 0.011)
+        sup.peer_clock(1, 0.004, t + k * 0.011)
+    status = sup.status(t + 0.33)
+    assert not [a for a in status.alerts if a.kind is AlertKind.CLOCK_SKEW]
+    for k in range(30):  # 50 ms ahead: lead 49 ms
+        now = t + 0.4 + k * 0.011
+        _healthy(sup, now)
+        sup.peer_clock(2, 0.049, now)
+    alerts = [a for a in sup.status(t + 0.73).alerts if a.kind is AlertKind.CLOCK_SKEW]
+    assert [a.peer for a in alerts] == [2]
+    assert "49.0 ms ahead" in alerts[0].detail and "18.0 ms" in alerts[0].detail
+    assert sup.status(t + 0.73).alert_counts["clock_skew"] == 1  # one activation
+    assert sup.status(t + 0.73).peers_late == ()  # skew is not lateness
+    assert sup.check(t + 0.73) == []  # an alert, not a fault: no HOLD by itself
+    # the window forgets: once the neighbour's clock is fixed the alert goes away
+    for k in range(120):
+        now = t + 0.8 + k * 0.011
+        _healthy(sup, now)
+        sup.peer_clock(2, -0.001, now)
+    assert not [a for a in sup.status(t + 2.1).alerts if a.kind is AlertKind.CLOCK_SKEW]
+    assert sup.clock_lead_s(2, t + 2.1) == pytest.approx(-0.001)
+
+
+def test_non_positive_skew_tolerance_is_refused() -> None:
+    with pytest.raises(ValueError, match="skew_tolerance_s"):
+        Supervisor(SAFETY, (1,), T0, skew_tolerance_s=0.0)
+
+
+def test_a_neighbour_in_hold_stops_the_team() -> None:
+    sup = _sup()
+    _healthy(sup, T0 + 0.1)
+    sup.peer_mode(1, "TRACKING", T0 + 0.1)
+    assert sup.check(T0 + 0.1) == []
+    for mode in ("HOLD", "CONNECTING", "ABORT"):
+        sup.peer_mode(1, mode, T0 + 0.1)
+        faults = sup.check(T0 + 0.1)
+        assert [(f.kind, f.peer) for f in faults] == [(FaultKind.PEER_STOPPED, 1)]
+        assert mode in faults[0].detail
+    assert sup.status(T0 + 0.1).peers_lost == ()  # stopped is not lost
+    sup.peer_mode(1, "HOVER", T0 + 0.1)
+    assert sup.check(T0 + 0.1) == []
+
+
+def test_a_neighbour_whose_vectors_are_always_late_is_lost() -> None:
+    sup = _sup()
+    late = SAFETY.peer_late_s
+    t = T0 + 0.1
+    sup.consensus_expected(True, t)
+    sup.peer_mode(1, "HOVER", t)
+    sup.peer_mode(2, "TAKEOFF", t)  # not running the DNMPC yet: nothing expected of it
+    steps = round((late + 0.1) / 0.01)
+    for k in range(steps + 1):  # both heard all along (late messages are heard) ...
+        now = t + k * 0.01
+        _healthy(sup, now)
+        if now <= t + 0.1 + 1e-9:
+            sup.consensus_fresh([1], now)  # ... but agent 1's last in-time vector is at t + 0.1
+    now = t + 0.1 + late
+    assert sup.check(now) == []  # peer_late_s exactly: not yet
+    _healthy(sup, now + 0.002)
+    faults = sup.check(now + 0.002)
+    assert [(f.kind, f.peer) for f in faults] == [(FaultKind.PEER_LOST, 1)]
+    assert "no consensus vector in time" in faults[0].detail
+    sup.consensus_fresh([1], now + 0.003)
+    assert sup.check(now + 0.003) == []
+    # when we stop running the DNMPC, nothing is expected any more; restarting it restarts
+    # the grace
+    sup.consensus_expected(False, now + 0.01)
+    _healthy(sup, now + 2.0)
+    assert sup.check(now + 2.0) == []
+    sup.consensus_expected(True, now + 2.0)
+    _healthy(sup, now + 2.4)
+    assert sup.check(now + 2.4) == []
+
+
+def test_own_autopilot_out_of_offboard_or_silent_while_flying() -> None:
+    sup = _sup()
+    now = T0 + 0.1
+    _healthy(sup, now)
+    sup.vehicle(True, "OFFBOARD", now)
+    assert sup.check(now) == []
+    sup.vehicle(True, "HOLD", now)  # the autopilot's failsafe took over
+    faults = sup.check(now)
+    assert [f.kind for f in faults] == [FaultKind.AUTOPILOT] and "HOLD" in faults[0].detail
+    sup.vehicle(True, "OFFBOARD", now - TELEMETRY_TIMEOUT_S + 1e-3)
+    assert sup.check(now) == []
+    sup.vehicle(True, "OFFBOARD", now - TELEMETRY_TIMEOUT_S - 1e-3)
+    assert [f.kind for f in sup.check(now)] == [FaultKind.AUTOPILOT]
+    sup.vehicle(False, "HOLD", now - 5.0)  # not flying the DNMPC: nothing to say
+    assert sup.check(now) == []
+
+
+# --- 2. services on the memory bus ------------------------------------------------------
+
+
+class SkewedTeam(Team):
+    """Agent 1 runs on the shared clock shifted by ``offset_s``."""
+
+    def __init__(self, offset_s: float) -> None:
+        super().__init__()
+        self.offset_s = offset_s
+
+    async def start(self) -> None:
+        from onboard.io.memory_bus import MemoryNetwork
+
+        self.net = MemoryNetwork()
+        self.mocap = self.net.bus("mocap")
+        for i, v in enumerate(self.vehicles):
+            clock = OffsetClock(self.offset_s, self.clock) if i == 1 else self.clock
+            s = OnboardService(self.cfg, i, v, self.net.bus(f"agent{i}"), clock)
+            s.start_io()
+            self.services.append(s)
+
+
+def _run_team(team: Team, body: Callable[[Team], Awaitable[None]]) -> None:
+    async def main() -> None:
+        try:
+            await body(team)
+        finally:
+            for s in team.services:
+                s.stop_io()
+
+    asyncio.run(main())
+
+
+def _skew_alerts(team: Team) -> list[str]:
+    return [
+        a.detail
+        for s in team.services
+        for a in s.supervisor.status(s.clock.time()).alerts
+        if a.kind is AlertKind.CLOCK_SKEW
+    ]
+
+
+@pytest.mark.parametrize(("offset_s", "alerted"), [(-0.005, False), (-0.05, True)])
+def test_clock_skew_on_the_bus(offset_s: float, alerted: bool) -> None:
+    async def body(t: Team) -> None:
+        await t.hover()  # skewed from the start: it still takes off and hovers
+        await t.step(10)
+        alerts = _skew_alerts(t)
+        assert bool(alerts) == alerted, alerts
+        if alerted:  # the agent whose clock is behind sees both others ahead
+            s1 = t.services[1]
+            status = s1.supervisor.status(s1.clock.time())
+            peers = {a.peer for a in status.alerts if a.kind is AlertKind.CLOCK_SKEW}
+            assert peers == {0, 2}
+        assert t.modes() == [Mode.HOVER] * 3
+
+    _run_team(SkewedTeam(offset_s), body)
+
+
+def test_a_neighbour_in_hold_takes_the_team_to_hold() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        cmd = messages.Command(name="hold", request_id="x1")  # only agent 0 is told to hold
+        reply = messages.CommandReply.from_json(await t.services[0]._on_command(cmd.to_json()))
+        assert reply.ok, reply
+        ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, 12, "team hold")
+        assert ticks <= 6  # the next status of agent 0 (10 Hz) and one tick
+        assert all("peer_stopped" in s.mission.reason for s in t.services[1:])
+
+    run(body)
+
+
+def test_a_neighbour_that_dies_is_lost_before_peer_lost_s() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        dead = t.services.pop(2)  # it stops ticking and publishing ...
+        await dead.bus.close()  # ... and its session goes: the token disappears
+        period = t.period
+        ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 2, 20, "peers of a dead agent")
+        assert ticks * period < t.cfg.safety.peer_lost_s / 2
+        assert all("liveliness token" in s.mission.reason for s in t.services)
+
+    run(body)
+
+
+def test_own_autopilot_failsafe_holds_the_agent_and_then_the_team() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        t.vehicles[1].mode = "HOLD"  # the autopilot's offboard-loss failsafe fired
+        await t.until(lambda: t.modes()[1] is Mode.HOLD, 3, "autopilot left offboard")
+        assert "autopilot left OFFBOARD" in t.services[1].mission.reason
+        await t.until(lambda: t.modes() == [Mode.HOLD] * 3, 12, "team hold")
+
+    run(body)
+
+
+def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        names = [f"agent{i}" for i in range(3)]
+        for a in names:
+            for b in names:
+                if a != b:
+                    t.net.set_faults(FaultConfig(loss=0.2, seed=7), sender=a, receiver=b)
+        misses0 = [s.exchange.stats.deadline_misses for s in t.services]
+        await t.step(60)
+        assert t.modes() == [Mode.HOVER] * 3
+        misses = [
+            s.exchange.stats.deadline_misses - m for s, m in zip(t.services, misses0, strict=True)
+        ]
+        assert all(m > 0 for m in misses), misses  # counted: the loss shows in status
+        lost = sum(st.lost for st in t.net.all_link_stats().values())
+        sent = sum(
+            st.sent for (a, b), st in t.net.all_link_stats().items() if a in names and b in names
+        )
+        assert 0.1 < lost / sent < 0.3
+
+    run(body)
+
+
+def test_a_network_too_slow_for_the_deadlines_holds_the_team() -> None:
+    """60 ms on every peer link: no vector ever makes its iteration's deadline, so
+    the team holds instead of running ADMM on stale copies."""
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        names = [f"agent{i}" for i in range(3)]
+        for a in names:
+            for b in names:
+                if a != b:
+                    t.net.set_faults(FaultConfig(delay_s=0.06), sender=a, receiver=b)
+        late_s = t.cfg.safety.peer_late_s
+        max_ticks = round(late_s / t.period) + 15
+        ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, max_ticks, "slow network")
+        assert ticks * t.period >= late_s  # heard all along: only the consensus check fires
+        assert all("no consensus vector in time" in s.mission.reason for s in t.services)
+
+    run(body)
+
+
+def test_solver_injector_is_off_until_activated() -> None:
+    with pytest.raises(ValueError, match="unknown fault 'nope'"):
+        FaultInjector(["nope"])
+
+    class Solver:
+        def rti_step(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+            return w + 1.0, StepInfo(True, 1, 0.0)
+
+    class Mpc:
+        solver = Solver()
+
+    mpc = Mpc()
+    inj = FaultInjector(["solver-nan"])
+    inj.install(mpc)
+    w = np.zeros(4)
+    assert np.array_equal(mpc.solver.rti_step(w, w)[0], np.ones(4))
+    inj.set_active(True)
+    out, info = mpc.solver.rti_step(w, w)
+    assert np.all(np.isnan(out)) and info.ok and inj.injected == 1
+    inj.set_active(False)
+    assert np.array_equal(mpc.solver.rti_step(w, w)[0], np.ones(4))
+    assert not FaultInjector([])  # nothing armed: nothing installed
+
+
+# --- 3. the matrix through the command line ---------------------------------------------
+
+
+def _faults(*args: str, timeout_s: float = 600) -> subprocess.CompletedProcess[str]:
+    return subprocess.run(
+        [sys.executable, "-m", "sitl.cli", "faults", *args],
+        capture_output=True, text=True, timeout=timeout_s, check=False,
+    )  # fmt: skip
+
+
+def test_cli_lists_rows_and_refuses_unknown_ones() -> None:
+    out = _faults("--list")
+    assert out.returncode == 0
+    for name in ("loss-5", "loss-20", "delay-20", "delay-50", "reorder", "kill", "mocap-0.3",
+                 "mocap-2", "mavlink-cut", "skew-5", "skew-50", "solver-nan"):  # fmt: skip
+        assert name in out.stdout
+    bad = _faults("--rows", "loss-5,nope")
+    assert bad.returncode == 2 and "'nope'" in bad.stderr
+
+
+NETNS = netns.unavailable_reason()
+
+
+@pytest.mark.timeout(600)
+def test_cli_runs_a_loopback_row_and_a_netns_row(tmp_path: Path) -> None:
+    rows = "solver-nan" if NETNS else "solver-nan,loss-5"
+    out_json = tmp_path / "faults.json"
+    run_ = _faults("--scenario", "line", "--rows", rows, "--workdir", str(tmp_path / "w"),
+                   "--json", str(out_json))  # fmt: skip
+    assert out_json.exists(), run_.stdout + run_.stderr
+    doc = json.loads(out_json.read_text())
+    by_name = {r["name"]: r for r in doc["rows"]}
+    for r in doc["rows"]:
+        assert {"fault", "expected", "observed", "pass", "rms_pos_m"} <= set(r)
+        assert "did not complete" not in r["observed"], r
+    assert doc["tried"] == len(rows.split(","))
+    assert "faults survived / tried" in run_.stdout
+
+    nan = by_name["solver-nan"]["figures"]
+    reuse = SafetyConfig().plan_reuse_s
+    # the injector fired: the victim flew its shifted plan, then held; nothing
+    # non-finite reached a peer; the others held with it (team hold)
+    assert nan["victim_hold_after_s"] is not None
+    assert reuse - 0.1 <= nan["victim_hold_after_s"] <= reuse + 0.4, nan
+    assert nan["non_finite_rejected"] == 0
+    assert set(nan["hold_after_start_s"]) == {"0", "1", "2"}
+    assert "solver_failed" in nan["alerts"] and "peer_stopped" in nan["alerts"]
+    assert math.isfinite(by_name["solver-nan"]["rms_pos_m"])
+
+    if NETNS:
+        pytest.skip(f"netns row not run: {NETNS}")
+    loss = by_name["loss-5"]
+    seen = sum(c[0] for c in loss["loss_counters"].values())
+    dropped = sum(c[1] for c in loss["loss_counters"].values())
+    assert seen > 1000 and 0.02 < dropped / seen < 0.09, loss["loss_counters"]
+    assert loss["figures"]["tracking_samples"] > 100
+    assert math.isfinite(loss["rms_pos_m"])
