@@ -107,8 +107,9 @@ SKEW_WINDOW_S = 1.0
 STOPPED_MODES = frozenset({"HOLD", "ABORT", "CONNECTING"})
 #: Modes in which a neighbour runs the DNMPC (sends consensus vectors).
 DNMPC_MODES = frozenset({"HOVER", "TRACKING"})
-#: Own telemetry older than this while flying the DNMPC is a fault [s].
-TELEMETRY_TIMEOUT_S = 0.5
+#: Own telemetry older than this while flying the DNMPC is a fault [s] (PX4 COM_OF_LOSS_T;
+#: 0.5 s sent a team on a busy machine to HOLD).
+TELEMETRY_TIMEOUT_S = 1.0
 
 
 @dataclass(frozen=True)
