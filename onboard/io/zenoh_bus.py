@@ -217,10 +217,8 @@ class ZenohBus(DeclarationOwner):
         with self._publishers_lock:
             publisher = self._publishers.get(key)
             if publisher is None:
-                # express: sent at once, not batched with later messages — the
-                # consensus exchange waits for each iteration's vectors (DESIGN §6)
                 publisher = self._session.declare_publisher(
-                    key, congestion_control=zenoh.CongestionControl.DROP, express=True
+                    key, congestion_control=zenoh.CongestionControl.DROP
                 )
                 self._publishers[key] = publisher
                 logger.debug("publisher declared on %s", key)
