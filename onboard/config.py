@@ -232,9 +232,12 @@ class SafetyConfig:
     #: link (or peer) too slow to cooperate at all, not for a busy moment [s].
     peer_late_s: float = 2.0
     #: A load pose older than this is stale → HOLD (DESIGN §8) [s].
-    mocap_timeout_s: float = 0.25
+    mocap_timeout_s: float = 0.5
     #: A failing solver may reuse the shifted previous plan this long, then HOLD [s].
     plan_reuse_s: float = 0.3
+    #: HOLD brakes the robot to a stop along its velocity at this deceleration,
+    #: then holds the stopping point (:mod:`onboard.brake`) [m/s²].
+    hold_decel_mps2: float = 1.5
     #: Time kept back for each later ADMM iteration of the tick: iteration k of K
     #: waits for the neighbours until 0.9·T − (K−1−k)·this after the tick start
     #: (DESIGN §6), so late neighbours cost the early iterations first [s].

@@ -252,6 +252,17 @@ class Mpc:
         assert self.w is not None
         return self.w[self.layout.inputs]
 
+    def predicted_load(self) -> tuple[FloatArray, FloatArray, FloatArray, FloatArray]:
+        """(p_L, q_L, v_L, ^L ω_L) of the load at node 0 of the current plan.
+
+        After :meth:`shift` this is the model's prediction (1)-(2) of the load
+        at the new tick from the last plan: what the controller flies on while
+        the load is unobserved for a moment (a MoCap gap shorter than
+        ``mocap_timeout_s``, DESIGN §8).
+        """
+        x, u = self.states()[0], self.inputs()[0]
+        return x[0:3].copy(), quat.normalize(x[3:7]), u[0:3].copy(), u[3:6].copy()
+
     def robot_setpoint(self, k: int, t_ahead_s: float) -> tuple[FloatArray, FloatArray, FloatArray]:
         """(p, v, a) of the problem's k-th robot ``t_ahead_s`` into the plan.
 

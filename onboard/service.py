@@ -38,9 +38,10 @@ from numpy.typing import NDArray
 
 from onboard import codec, messages
 from onboard import quaternion as quat
+from onboard.brake import Brake
 from onboard.central import make_agent
 from onboard.config import TeamConfig
-from onboard.estimator import LoadEstimator, agent_measurement
+from onboard.estimator import LoadEstimate, LoadEstimator, agent_measurement
 from onboard.exchange import ConsensusExchange, apply_policy
 from onboard.mission import Intent as MissionIntent
 from onboard.mission import IntentKind, LiftDetector, Mission, Mode
@@ -87,6 +88,8 @@ class TickStats:
     #: Longest stretch of the tick's own work between two awaits, in CPU time of
     #: the loop's thread (what our code holds the loop for, whatever the OS does) [s].
     block_max_s: float = 0.0
+    #: DNMPC ticks flown on the plan's prediction of the load (MoCap gap).
+    bridged_ticks: int = 0
 
     def push(self, latency_s: float, lag_s: float) -> None:
         self.latency_s.append(latency_s)
@@ -147,6 +150,9 @@ class OnboardService:
         self._subs: list[Subscription] = []
         self._executed: MissionIntent | None = None
         self._ramp: tuple[float, Trajectory] | None = None
+        #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
+        self._brake: tuple[MissionIntent, float, Brake] | None = None
+        self._announced_mode: Mode | None = None
         self._trajectory: tuple[TrajectorySpec, Trajectory] | None = None
         self._dnmpc_active = False
         self._yaw_rad = 0.0
@@ -325,7 +331,7 @@ class OnboardService:
         telemetry = self._feed_autopilot(now)
         if telemetry is not None:  # our setpoints must still move the vehicle
             flying = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
-            self.supervisor.vehicle(flying, telemetry.flight_mode, telemetry.t_s)
+            self.supervisor.vehicle(flying, telemetry.flight_mode, telemetry.t_s, now)
         load = self.estimator.estimate(now)
         if (
             load is not None
@@ -342,14 +348,15 @@ class OnboardService:
                 "events", now, {"mode": self._logged_mode.value, "reason": self.mission.reason}
             )
         self._log_transitions()
+        if self.mission.mode is not self._announced_mode:
+            self._announced_mode = self.mission.mode
+            self._publish_status(now)  # peers hear of a HOLD now, not at the next status
         if intent.kind is not IntentKind.RUN_DNMPC:
             self._dnmpc_active = False
             self.supervisor.consensus_expected(False, now)
         self._blocked(cpu0)
         await self._execute(intent, telemetry, now)
         if intent.kind is IntentKind.RUN_DNMPC and telemetry is not None:
-            if load is None:
-                return  # the supervisor turns a lasting MoCap loss into HOLD
             await self._dnmpc_tick(intent, telemetry, load, tick, t_tick)
         self.stats.push(self.clock.time() - t_tick, lag)
 
@@ -388,15 +395,25 @@ class OnboardService:
             elif kind is IntentKind.TAKEOFF_TO and telemetry is not None:
                 await self._takeoff_step(intent, telemetry, now, changed)
             elif kind is IntentKind.POSITION_HOLD and intent.target_m is not None:
-                zero = np.zeros(3)
-                await self.autopilot.set_setpoint(
-                    np.array(intent.target_m), zero, zero, self._yaw_rad
-                )
+                await self._hold_step(intent, telemetry, now)
         except AutopilotError as exc:
             log.warning("%s failed: %s", kind.value, exc)
             self._executed = None  # try again next tick
             return
         self._executed = intent
+
+    async def _hold_step(
+        self, intent: MissionIntent, telemetry: VehicleTelemetry | None, now: float
+    ) -> None:
+        """HOLD: brake to a stop from where HOLD began, then hold there (:mod:`onboard.brake`)."""
+        if self._brake is None or self._brake[0] != intent:
+            assert intent.target_m is not None
+            v0 = telemetry.velocity_mps if telemetry is not None else np.zeros(3)
+            brake = Brake.start(intent.target_m, v0, self.team.safety.hold_decel_mps2)
+            self._brake = (intent, now, brake)
+        _, t0, brake = self._brake
+        p, v, a = brake.sample(now - t0)
+        await self.autopilot.set_setpoint(p, v, a, self._yaw_rad)
 
     async def _takeoff_step(
         self, intent: MissionIntent, telemetry: VehicleTelemetry, now: float, changed: bool
@@ -422,11 +439,20 @@ class OnboardService:
         self,
         intent: MissionIntent,
         telemetry: VehicleTelemetry,
-        load: Any,
+        load: LoadEstimate | None,
         tick: int,
         t_tick: float,
     ) -> None:
+        """One DNMPC tick: measurement, K ADMM iterations (Alg. 1), setpoint.
+
+        Without a load estimate (a MoCap gap) the tick flies on the plan's
+        prediction of the load (:meth:`_bridge`); with no plan to predict
+        from, it does nothing and the supervisor turns a lasting gap into HOLD.
+        """
         c = self.team.controller
+        agent = self.agent
+        if load is None and not (self._dnmpc_active and agent.mpc.w is not None):
+            return
         spec = intent.reference
         assert spec is not None and intent.start_time_s is not None
         if self._trajectory is None or self._trajectory[0] != spec:
@@ -434,10 +460,6 @@ class OnboardService:
         trajectory = self._trajectory[1]
         now = self.clock.time()
         ref = sample_horizon(trajectory, now - intent.start_time_s, c.dt_s, c.horizon_steps + 1)
-        load_m, robot_m = agent_measurement(
-            self.circle, load, telemetry.position_m, telemetry.velocity_mps
-        )
-        agent = self.agent
         if not self._dnmpc_active:  # (re)entering: start from a clean warm start
             agent.mpc.w = None
             agent.z = None
@@ -450,6 +472,11 @@ class OnboardService:
             # may have been skipped on a busy machine, so never assume one period)
             agent.end_tick(t_tick - self._plan_t_s)
         self._plan_t_s = t_tick
+        if load is None:
+            load = self._bridge(now)
+        load_m, robot_m = agent_measurement(
+            self.circle, load, telemetry.position_m, telemetry.velocity_mps
+        )
         agent.begin_tick(load_m, robot_m, ref)
         loop = asyncio.get_running_loop()
         solve_s = 0.0
@@ -498,6 +525,20 @@ class OnboardService:
         self._log_tick(
             tick, t_tick, load_m, robot_m, ok, ref.p[0], sent, missed_iterations, latency
         )
+
+    def _bridge(self, now: float) -> LoadEstimate:
+        """The load as the shifted plan predicts it now (:meth:`Mpc.predicted_load`).
+
+        Rides a MoCap gap longer than the estimator's extrapolation but shorter
+        than ``mocap_timeout_s`` (DESIGN §8): the robots keep their own
+        measured state, the load follows the model (1)-(2). Counted in
+        ``stats.bridged_ticks``.
+        """
+        p, q, v, omega = self.agent.mpc.predicted_load()
+        newest = self.estimator.newest_time_s
+        age = now - newest if newest is not None else float("inf")
+        self.stats.bridged_ticks += 1
+        return LoadEstimate(now, p, q, v, omega, age_s=age, n_samples=0)
 
     def _deadline(self, loop: asyncio.AbstractEventLoop, t_tick: float, it: int) -> float:
         """Loop time until which iteration ``it``'s neighbour messages are awaited.
@@ -604,15 +645,21 @@ class OnboardService:
         next_plan = 0.0
         while not stop.is_set():
             now = self.clock.time()
+            self._publish_status(now)
             try:
                 name = self.team.name
-                self.bus.publish(messages.status_key(name, self.index), self.status(now))
                 if now >= next_plan and self.agent.mpc.w is not None and self._dnmpc_active:
                     self.bus.publish(messages.plan_key(name, self.index), self.plan(now))
                     next_plan = now + PLAN_PERIOD_S
             except Exception:
-                log.exception("publishing status failed")
+                log.exception("publishing the plan failed")
             await asyncio.sleep(STATUS_PERIOD_S)
+
+    def _publish_status(self, now: float) -> None:
+        try:
+            self.bus.publish(messages.status_key(self.team.name, self.index), self.status(now))
+        except Exception:
+            log.exception("publishing status failed")
 
     def status(self, now: float) -> bytes:
         sup = self.supervisor.status(now)

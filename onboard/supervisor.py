@@ -107,9 +107,11 @@ SKEW_WINDOW_S = 1.0
 STOPPED_MODES = frozenset({"HOLD", "ABORT", "CONNECTING"})
 #: Modes in which a neighbour runs the DNMPC (sends consensus vectors).
 DNMPC_MODES = frozenset({"HOVER", "TRACKING"})
-#: Own telemetry older than this while flying the DNMPC is a fault [s] (PX4 COM_OF_LOSS_T;
-#: 0.5 s sent a team on a busy machine to HOLD).
-TELEMETRY_TIMEOUT_S = 1.0
+#: Own telemetry older than this at two ticks in a row while flying the DNMPC is a
+#: fault [s]: 12 position messages at PX4's 50 Hz. Well before PX4's own
+#: offboard-loss failsafe (COM_OF_LOSS_T, 1 s), so that the team stops while the
+#: silent robot is still close to its last setpoint (issue 7, link-cut row).
+TELEMETRY_TIMEOUT_S = 0.25
 
 
 @dataclass(frozen=True)
@@ -232,6 +234,7 @@ class Supervisor:
         self._fresh_s: dict[int, float] = {}
         #: While flying the DNMPC: the autopilot's flight mode and newest telemetry time.
         self._vehicle: tuple[str, float] | None = None
+        self._telemetry_stale_reports = 0
         self._neighbours = tuple(sorted(neighbours))
         self._counters = _Counters(deadline_misses_by_peer=dict.fromkeys(self._neighbours, 0))
         self._active_faults: set[tuple[FaultKind, int | None]] = set()
@@ -308,9 +311,19 @@ class Supervisor:
             return None
         return now_s - max(since, peer_since, self._fresh_s.get(j, -math.inf))
 
-    def vehicle(self, flying_dnmpc: bool, flight_mode: str, telemetry_s: float) -> None:
-        """Own autopilot, each tick: whether the DNMPC flies it, its flight mode and the
-        time of its newest telemetry (AUTOPILOT fault)."""
+    def vehicle(
+        self, flying_dnmpc: bool, flight_mode: str, telemetry_s: float, now_s: float
+    ) -> None:
+        """Own autopilot, each tick at ``now_s``: whether the DNMPC flies it, its flight
+        mode and the time of its newest telemetry (AUTOPILOT fault).
+
+        Telemetry is *silent* when it was older than :data:`TELEMETRY_TIMEOUT_S` at
+        this report **and** at the one before: a stalled event loop runs its next
+        tick before the telemetry callbacks queued meanwhile, so one stale report
+        alone says nothing about the link.
+        """
+        stale = not (now_s - telemetry_s <= TELEMETRY_TIMEOUT_S)
+        self._telemetry_stale_reports = self._telemetry_stale_reports + 1 if stale else 0
         self._vehicle = (flight_mode, telemetry_s) if flying_dnmpc else None
 
     def peer_clock(self, j: int, lead_s: float, now_s: float) -> None:
@@ -447,7 +460,7 @@ class Supervisor:
                         FaultKind.AUTOPILOT, f"autopilot left OFFBOARD (flight mode {flight_mode})"
                     )
                 )
-            elif now_s - telemetry_s > TELEMETRY_TIMEOUT_S:
+            elif self._telemetry_stale_reports >= 2 and now_s - telemetry_s > TELEMETRY_TIMEOUT_S:
                 faults.append(
                     Fault(
                         FaultKind.AUTOPILOT,

@@ -639,7 +639,13 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
         passed = timely and f["non_finite_rejected"] == 0 and safe
     else:
         raise ValueError(f"unknown judge {row.judge!r}")
-    hold_events = [e for e in f.get("mode_changes", []) if e["mode"] == "HOLD"]
+    # the first HOLD while the row watched (not while the stack was being stopped)
+    watched = (start - TAIL_S, flight.end_s + 0.5)
+    hold_events = [
+        e
+        for e in f.get("mode_changes", [])
+        if e["mode"] == "HOLD" and watched[0] <= e["t_s"] <= watched[1]
+    ]
     if hold_events:
         words.append(f"first HOLD: {hold_events[0]['agent']}: {hold_events[0]['reason']}")
     if "stopped" in f:
@@ -779,6 +785,7 @@ def run_matrix(
         row_dir = workdir / row.name
         row_dir.mkdir(parents=True, exist_ok=True)
         base = {
+            "name": row.name,
             "fault": row.fault,
             "expected": row.expected,
             "host": row.host,
@@ -788,7 +795,6 @@ def run_matrix(
             results.append(
                 base
                 | {
-                    "name": row.name,
                     "pass": None,
                     "skipped": netns_reason,
                     "observed": f"skipped: {netns_reason}",
@@ -862,9 +868,13 @@ def _child(argv: list[str], row_dir: Path) -> dict[str, Any]:
             return {"pass": False, "observed": f"row timed out after {ROW_TIMEOUT_S:g} s"}
     if not out.exists():
         tail = (row_dir / "row.log").read_text(errors="replace")[-2000:]
+        rc = proc.returncode
+        how = f"killed by signal {-rc}" if rc < 0 else f"exited {rc}"
         return {
             "pass": False,
-            "observed": f"row process exited {proc.returncode} without a result",
+            # a row process killed from outside never ran its fault: run it again
+            "pre_fault": rc < 0,
+            "observed": f"row process {how} without a result",
             "error": tail,
         }
     result: dict[str, Any] = json.loads(out.read_text())

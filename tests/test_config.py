@@ -460,7 +460,7 @@ def test_non_mapping_document_is_rejected() -> None:
 
 def test_safety_defaults() -> None:
     s = SafetyConfig()
-    assert (s.peer_lost_s, s.mocap_timeout_s, s.plan_reuse_s) == (0.5, 0.25, 0.3)
+    assert (s.peer_lost_s, s.mocap_timeout_s, s.plan_reuse_s) == (0.5, 0.5, 0.3)
     assert s.iteration_deadline_s == 0.004
     assert (s.takeoff_height_m, s.load_settled_speed_mps, s.load_settled_s) == (1.0, 0.05, 1.0)
     assert (s.alpha_margin_rad, s.max_start_delay_s) == (0.05, 30.0)

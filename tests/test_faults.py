@@ -156,16 +156,26 @@ def test_own_autopilot_out_of_offboard_or_silent_while_flying() -> None:
     sup = _sup()
     now = T0 + 0.1
     _healthy(sup, now)
-    sup.vehicle(True, "OFFBOARD", now)
+    sup.vehicle(True, "OFFBOARD", now, now)
     assert sup.check(now) == []
-    sup.vehicle(True, "HOLD", now)  # the autopilot's failsafe took over
+    sup.vehicle(True, "HOLD", now, now)  # the autopilot's failsafe took over
     faults = sup.check(now)
     assert [f.kind for f in faults] == [FaultKind.AUTOPILOT] and "HOLD" in faults[0].detail
-    sup.vehicle(True, "OFFBOARD", now - TELEMETRY_TIMEOUT_S + 1e-3)
+    sup.vehicle(True, "OFFBOARD", now - TELEMETRY_TIMEOUT_S + 1e-3, now)
     assert sup.check(now) == []
-    sup.vehicle(True, "OFFBOARD", now - TELEMETRY_TIMEOUT_S - 1e-3)
-    assert [f.kind for f in sup.check(now)] == [FaultKind.AUTOPILOT]
-    sup.vehicle(False, "HOLD", now - 5.0)  # not flying the DNMPC: nothing to say
+    # silent at one report: maybe a stalled loop whose callbacks have not run yet
+    sup.vehicle(True, "OFFBOARD", now - TELEMETRY_TIMEOUT_S - 1e-3, now)
+    assert sup.check(now) == []
+    # fresh again at the next tick: it was the loop
+    sup.vehicle(True, "OFFBOARD", now + 0.03, now + 0.033)
+    assert sup.check(now + 0.033) == []
+    # silent at two reports in a row: the link
+    sup.vehicle(True, "OFFBOARD", now, now + TELEMETRY_TIMEOUT_S + 0.01)
+    assert sup.check(now + TELEMETRY_TIMEOUT_S + 0.01) == []
+    sup.vehicle(True, "OFFBOARD", now, now + TELEMETRY_TIMEOUT_S + 0.04)
+    faults = sup.check(now + TELEMETRY_TIMEOUT_S + 0.04)
+    assert [f.kind for f in faults] == [FaultKind.AUTOPILOT] and "telemetry" in faults[0].detail
+    sup.vehicle(False, "HOLD", now - 5.0, now)  # not flying the DNMPC: nothing to say
     assert sup.check(now) == []
 
 

@@ -23,6 +23,7 @@ from onboard import quaternion as quat
 from onboard.io.memory_bus import MemoryNetwork
 from onboard.mission import Mode
 from onboard.ports import VehicleTelemetry
+from onboard.reference import TrajectorySpec
 from onboard.service import OnboardService
 from onboard.solver import StepInfo
 from tests.helpers import team
@@ -213,21 +214,95 @@ def test_mocap_dropout_sends_the_team_to_hold() -> None:
         assert (ticks - 2) * t.period <= timeout + 0.1
         assert all("mocap_stale" in s.mission.reason for s in t.services)
         held = [v.p.copy() for v in t.vehicles]
-        await t.step(10)  # HOLD: plain position hold where the robot was
+        await t.step(10)  # HOLD from hover: stops within a tick (mm/s), then holds
         for v, p in zip(t.vehicles, held, strict=True):
-            np.testing.assert_allclose(v.p, p, atol=1e-9)
+            np.testing.assert_allclose(v.p, p, atol=1e-4)
+            assert not v.v.any()
+        rest = [v.p.copy() for v in t.vehicles]
+        await t.step(10)
+        for v, p in zip(t.vehicles, rest, strict=True):
+            np.testing.assert_allclose(v.p, p, atol=1e-12)
 
     run(body)
 
 
-def test_a_short_mocap_gap_rides_through() -> None:
+def test_a_short_mocap_gap_rides_through_on_the_plan() -> None:
+    """A 0.3 s gap (issue 7's row) outlasts the estimator's extrapolation: the
+    agents keep flying on the plan's prediction of the load, setpoints keep
+    coming, nobody leaves HOVER, and the estimate takes over again after."""
+
     async def body(t: Team) -> None:
         await t.hover()
+        gap = 0.3
+        assert t.services[0].estimator.max_extrapolation_s < gap < t.cfg.safety.mocap_timeout_s
+        sent = [v.setpoints for v in t.vehicles]
         t.mocap_on = False
-        await t.step(int(0.5 * t.cfg.safety.mocap_timeout_s / t.period))
+        await t.step(round(gap / t.period))
+        assert t.modes() == [Mode.HOVER] * 3
+        bridged = [s.stats.bridged_ticks for s in t.services]
+        # ticks past the 0.1 s extrapolation (the last sample is 10 ms old at the gap's start)
+        assert all(b >= round((gap - 0.11) / t.period) for b in bridged), bridged
+        assert all(
+            v.setpoints - n >= round(gap / t.period) - 1
+            for v, n in zip(t.vehicles, sent, strict=True)
+        )
         t.mocap_on = True
         await t.step(10)
         assert t.modes() == [Mode.HOVER] * 3
+        # the window needs min_samples fresh samples before the estimate is back
+        after = [s.stats.bridged_ticks for s in t.services]
+        limit = t.services[0].estimator.min_samples
+        assert all(0 <= a - b <= limit for a, b in zip(after, bridged, strict=True)), (
+            bridged,
+            after,
+        )
+        await t.step(5)
+        assert [s.stats.bridged_ticks for s in t.services] == after
+        assert all(np.isfinite(v.p).all() for v in t.vehicles)
+
+    run(body)
+
+
+def test_hold_while_tracking_brakes_to_a_stop_then_holds() -> None:
+    """A hold command mid-line: each robot's setpoints slow down at
+    ``safety.hold_decel_mps2`` along its velocity (never a jump to zero) and
+    come to rest at the stopping point, where they stay."""
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        p0 = t.p_load.copy()
+        spec = TrajectorySpec(
+            "line",
+            {
+                "start_m": p0.tolist(),
+                "end_m": (p0 + np.array([3.0, 0.0, 0.0])).tolist(),
+                "duration_s": 4.0,
+            },
+        )
+        start = t.clock.time() + 2 * t.period
+        assert all(r.ok for r in await t.command("start", trajectory=spec, start_time_s=start))
+        await t.step(round(2.0 / t.period))  # mid-line, near top speed
+        assert t.modes() == [Mode.TRACKING] * 3
+        v_hold = [v.v.copy() for v in t.vehicles]
+        assert min(float(np.linalg.norm(v)) for v in v_hold) > 0.5
+        assert all(r.ok for r in await t.command("hold"))
+        decel = t.cfg.safety.hold_decel_mps2
+        speeds: list[list[float]] = []
+        for _ in range(round(1.5 * 1.2 / decel / t.period)):
+            await t.step()
+            speeds.append([float(np.linalg.norm(v.v)) for v in t.vehicles])
+        assert t.modes() == [Mode.HOLD] * 3
+        sp = np.array(speeds)
+        # first HOLD tick: the speed it had, then down by decel·period a tick, to rest
+        np.testing.assert_allclose(sp[0], [np.linalg.norm(v) for v in v_hold], atol=0.2)
+        steps = np.diff(sp, axis=0)
+        assert np.all(steps <= 1e-9), steps.max()
+        assert np.all(steps >= -decel * t.period * (1 + 1e-5)), steps.min(axis=1)
+        assert np.all(sp[-1] == 0.0)
+        rest = [v.p.copy() for v in t.vehicles]
+        await t.step(10)
+        for v, p in zip(t.vehicles, rest, strict=True):
+            np.testing.assert_allclose(v.p, p, atol=1e-12)
 
     run(body)
 

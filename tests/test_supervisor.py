@@ -124,7 +124,7 @@ def test_mocap_stale_exactly_past_mocap_timeout_s() -> None:
     assert sup.check(T0 + 2.0 + SAFETY.mocap_timeout_s) == []
     faults = sup.check(T0 + 2.0 + SAFETY.mocap_timeout_s + MS)
     assert _kinds(faults) == [(FaultKind.MOCAP_STALE, None)]
-    assert "mocap_timeout_s = 0.25" in faults[0].detail
+    assert "mocap_timeout_s = 0.5" in faults[0].detail
     sup.mocap_sample(T0 + 2.3)
     assert sup.check(T0 + 2.3) == []
 
@@ -266,9 +266,11 @@ def test_reset_restarts_the_grace_periods_and_the_solver_window() -> None:
     sup.reset(T0 + 1.0)
     assert sup.check(T0 + 1.0 + SAFETY.mocap_timeout_s - MS) == []
     assert not sup.reuse_plan(T0 + 1.0)
-    assert _kinds(sup.check(T0 + 1.0 + SAFETY.mocap_timeout_s + MS)) == [
-        (FaultKind.MOCAP_STALE, None)
-    ]
+    kinds = _kinds(sup.check(T0 + 1.0 + SAFETY.mocap_timeout_s + MS))
+    assert (FaultKind.MOCAP_STALE, None) in kinds
+    # only the grace periods restarted at the reset end here (peer_lost_s may equal
+    # mocap_timeout_s); the solver window restarted too
+    assert {k for k, _ in kinds} <= {FaultKind.MOCAP_STALE, FaultKind.PEER_LOST}
     assert sup.status(T0 + 1.3).fault_counts["solver_failed"] == 1  # counters kept
 
 
