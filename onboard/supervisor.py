@@ -16,8 +16,11 @@ Faults (DESIGN §8, thresholds from :class:`onboard.config.SafetyConfig`):
     once, until it is present again (:meth:`~Supervisor.peer_presence`): a
     process that died takes its token with it as soon as its links close.
     And while both run the DNMPC, a neighbour none of whose consensus vectors
-    made its iteration's deadline for more than ``peer_late_s`` is lost too: it
-    is heard, but too late to cooperate (a slow network or a starved peer)
+    came in time for more than ``peer_late_s`` is lost too: it is heard, but
+    too late to cooperate (a slow network or a starved peer). In time is its
+    iteration's deadline, or before the end of the tick after the vector's own
+    (a 20 ms link misses every deadline of 8 ms iterations, yet its vectors are
+    at most one tick old; at 50 ms they are not)
     (:meth:`~Supervisor.consensus_expected`, :meth:`~Supervisor.consensus_fresh`).
 ``MOCAP_STALE``
     No load-pose sample for strictly more than ``mocap_timeout_s`` (the same
@@ -108,10 +111,12 @@ STOPPED_MODES = frozenset({"HOLD", "ABORT", "CONNECTING"})
 #: Modes in which a neighbour runs the DNMPC (sends consensus vectors).
 DNMPC_MODES = frozenset({"HOVER", "TRACKING"})
 #: Own telemetry older than this at two ticks in a row while flying the DNMPC is a
-#: fault [s]: 12 position messages at PX4's 50 Hz. Well before PX4's own
+#: fault [s]: 20 position messages at PX4's 50 Hz. Well before PX4's own
 #: offboard-loss failsafe (COM_OF_LOSS_T, 1 s), so that the team stops while the
-#: silent robot is still close to its last setpoint (issue 7, link-cut row).
-TELEMETRY_TIMEOUT_S = 0.25
+#: silent robot is still close to its last setpoint (issue 7, link-cut row: at
+#: 1 s the others flew on and α left its bounds); 0.25 s was seen to trip on a
+#: loaded machine (a 0.29 s telemetry gap with the link up).
+TELEMETRY_TIMEOUT_S = 0.4
 
 
 @dataclass(frozen=True)
@@ -298,7 +303,7 @@ class Supervisor:
             self._consensus_since_s = now_s
 
     def consensus_fresh(self, peers: Collection[int], now_s: float) -> None:
-        """These neighbours' vectors made this iteration's deadline."""
+        """These neighbours' vectors came in time (module docstring, PEER_LOST)."""
         for j in peers:
             if j in self._peer_heard_s:
                 self._fresh_s[j] = max(self._fresh_s.get(j, now_s), now_s)
