@@ -7,13 +7,7 @@ decoder counts it); one for a later slot (a faster neighbour) is kept until we
 get there. When a neighbour's fresh message has not arrived by the iteration's
 deadline, the configured policy decides (and the miss is counted):
 
-* ``reuse_last`` — use the newest z_j we have (shifted with the plan), for
-  at most :data:`REUSE_MAX_TICKS` ticks after the neighbour's last fresh
-  vector; older, the copy is no plan of the neighbour's (shifted past its
-  horizon it is a constant) and the neighbour is left out as with ``drop``.
-  On a 20 ms link, where nearly every vector misses its deadline, copies
-  seconds old pulled the load plan off (6 cm, 9° on the circle; 3 cm, 0.8°
-  with the cap);
+* ``reuse_last`` — use the newest z_j we have (shifted with the plan);
 * ``drop``       — leave the neighbour out of this iteration (it counts as
   agreeing, so neither the penalty nor the dual update sees it);
 * ``wait``       — keep waiting until the tick's budget ends, then as
@@ -33,9 +27,6 @@ from onboard.codec import ConsensusDecoder, ConsensusMessage
 from onboard.config import DeadlinePolicy
 
 FloatArray = NDArray[np.float64]
-
-#: ``reuse_last`` keeps a neighbour's copy this many ticks after its last fresh vector.
-REUSE_MAX_TICKS = 3
 
 
 @dataclass

@@ -42,7 +42,7 @@ from onboard.brake import Brake
 from onboard.central import make_agent
 from onboard.config import TeamConfig
 from onboard.estimator import LoadEstimate, LoadEstimator, agent_measurement
-from onboard.exchange import REUSE_MAX_TICKS, ConsensusExchange, apply_policy
+from onboard.exchange import ConsensusExchange, apply_policy
 from onboard.mission import Intent as MissionIntent
 from onboard.mission import IntentKind, LiftDetector, Mission, Mode
 from onboard.model import team_circles
@@ -153,8 +153,6 @@ class OnboardService:
         #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
         self._brake: tuple[MissionIntent, float, Brake] | None = None
         self._announced_mode: Mode | None = None
-        #: Tick of each neighbour's last fresh consensus vector.
-        self._fresh_tick: dict[int, int] = {}
         self._trajectory: tuple[TrajectorySpec, Trajectory] | None = None
         self._dnmpc_active = False
         self._yaw_rad = 0.0
@@ -233,8 +231,6 @@ class OnboardService:
             now = self.clock.time()
             self.supervisor.peer_heard(msg.agent_id, now)
             self.supervisor.peer_clock(msg.agent_id, msg.send_time_s - now, now)
-            if now <= (msg.tick + 2) * self.period_s:  # late, but at most a tick (PEER_LOST)
-                self.supervisor.consensus_fresh((msg.agent_id,), now)
         elif self.exchange.decoder.counters["layout_mismatch"] != mismatches:
             self._layout_mismatch_s = self.clock.time()
 
@@ -509,13 +505,9 @@ class OnboardService:
             if missing:
                 missed_iterations += 1
                 self.supervisor.deadline_missed(missing, self.clock.time())
-            heard = self.exchange.fresh()
-            for j in heard:
-                self._fresh_tick[j] = tick
-            agent.z_neighbours = apply_policy(c.deadline_policy, heard, missing, agent.z_neighbours)
-            for j in missing:  # a copy shifted for ticks on end is no plan of j's
-                if tick - self._fresh_tick.get(j, tick) > REUSE_MAX_TICKS:
-                    agent.z_neighbours.pop(j, None)
+            agent.z_neighbours = apply_policy(
+                c.deadline_policy, self.exchange.fresh(), missing, agent.z_neighbours
+            )
             agent.dual()
         self.supervisor.solve_result(ok, ok, self.clock.time())
         self.stats.solve_ms = 1e3 * solve_s

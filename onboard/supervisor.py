@@ -16,11 +16,8 @@ Faults (DESIGN §8, thresholds from :class:`onboard.config.SafetyConfig`):
     once, until it is present again (:meth:`~Supervisor.peer_presence`): a
     process that died takes its token with it as soon as its links close.
     And while both run the DNMPC, a neighbour none of whose consensus vectors
-    came in time for more than ``peer_late_s`` is lost too: it is heard, but
-    too late to cooperate (a slow network or a starved peer). In time is its
-    iteration's deadline, or before the end of the tick after the vector's own
-    (a 20 ms link misses every deadline of 8 ms iterations, yet its vectors are
-    at most one tick old; at 50 ms they are not)
+    made its iteration's deadline for more than ``peer_late_s`` is lost too: it
+    is heard, but too late to cooperate (a slow network or a starved peer)
     (:meth:`~Supervisor.consensus_expected`, :meth:`~Supervisor.consensus_fresh`).
 ``MOCAP_STALE``
     No load-pose sample for strictly more than ``mocap_timeout_s`` (the same
@@ -303,7 +300,7 @@ class Supervisor:
             self._consensus_since_s = now_s
 
     def consensus_fresh(self, peers: Collection[int], now_s: float) -> None:
-        """These neighbours' vectors came in time (module docstring, PEER_LOST)."""
+        """These neighbours' vectors made this iteration's deadline."""
         for j in peers:
             if j in self._peer_heard_s:
                 self._fresh_s[j] = max(self._fresh_s.get(j, now_s), now_s)

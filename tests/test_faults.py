@@ -300,21 +300,16 @@ def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
 
 
 def test_a_network_too_slow_for_the_deadlines_holds_the_team() -> None:
-    """A delay of several ticks on every peer link: no vector arrives within
-    the tick after its own, so the team holds instead of running ADMM on stale
-    copies. The bus delays in wall time; under the fault each of this team's
-    ticks takes ≥ 90 ms of it (every iteration waits its deadline out, ~30 ms),
-    so 1 s is ≥ 3 ticks on a slow machine and ≤ 11 on any (0.37 s, within
-    peer_lost_s: the neighbours stay heard)."""
+    """60 ms on every peer link: no vector ever makes its iteration's deadline, so
+    the team holds instead of running ADMM on stale copies."""
 
     async def body(t: Team) -> None:
         await t.hover()
-        delay = 1.0
         names = [f"agent{i}" for i in range(3)]
         for a in names:
             for b in names:
                 if a != b:
-                    t.net.set_faults(FaultConfig(delay_s=delay), sender=a, receiver=b)
+                    t.net.set_faults(FaultConfig(delay_s=0.06), sender=a, receiver=b)
         late_s = t.cfg.safety.peer_late_s
         max_ticks = round(late_s / t.period) + 15
         ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, max_ticks, "slow network")

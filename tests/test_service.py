@@ -18,10 +18,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import codec, messages, model
+from onboard import messages, model
 from onboard import quaternion as quat
-from onboard.exchange import REUSE_MAX_TICKS
-from onboard.io.memory_bus import FaultConfig, MemoryNetwork
+from onboard.io.memory_bus import MemoryNetwork
 from onboard.mission import Mode
 from onboard.ports import VehicleTelemetry
 from onboard.reference import TrajectorySpec
@@ -304,58 +303,6 @@ def test_hold_while_tracking_brakes_to_a_stop_then_holds() -> None:
         await t.step(10)
         for v, p in zip(t.vehicles, rest, strict=True):
             np.testing.assert_allclose(v.p, p, atol=1e-12)
-
-    run(body)
-
-
-def _late_team(t: Team, ticks_late: int) -> None:
-    """Agent 0 hears agent 1 only through vectors ``ticks_late`` ticks old."""
-    t.net.set_faults(FaultConfig(loss=1.0), sender="agent1", receiver="agent0")
-    me, peer = t.services[0], t.services[1]
-    z = peer.agent.z
-    assert z is not None
-    msg = codec.ConsensusMessage(1, me.team_hash, t.tick - ticks_late, 2, True, t.clock.time(), z)
-    me._on_consensus(messages.consensus_key(t.cfg.name, 1), codec.encode_consensus(msg))
-
-
-def test_a_neighbours_copy_is_reused_a_few_ticks_then_left_out() -> None:
-    """``reuse_last`` keeps a silent neighbour's shifted copy for REUSE_MAX_TICKS
-    ticks; older, the copy is no plan of the neighbour's and is dropped."""
-
-    async def body(t: Team) -> None:
-        await t.hover()
-        me = t.services[0]
-        assert 1 in me.agent.z_neighbours
-        t.net.set_faults(FaultConfig(loss=1.0), sender="agent1", receiver="agent0")
-        await t.step(REUSE_MAX_TICKS)
-        assert 1 in me.agent.z_neighbours  # still reused
-        await t.step(2)
-        assert 1 not in me.agent.z_neighbours and 2 in me.agent.z_neighbours
-        t.net.set_faults(None, sender="agent1", receiver="agent0")
-        await t.step(2)
-        assert 1 in me.agent.z_neighbours  # back with its first fresh vector
-
-    run(body)
-
-
-@pytest.mark.parametrize(("ticks_late", "lost"), [(1, False), (3, True)])
-def test_vectors_a_tick_late_keep_a_neighbour_in_the_team(ticks_late: int, lost: bool) -> None:
-    """PEER_LOST after ``peer_late_s`` without a vector in time: a vector that
-    arrives within the tick after its own is in time (a 20 ms link), one that
-    is three ticks old is not."""
-
-    async def body(t: Team) -> None:
-        await t.hover()
-        late_s = t.cfg.safety.peer_late_s
-        for _ in range(round((late_s + 0.5) / t.period)):
-            _late_team(t, ticks_late)
-            await t.step()
-        me = t.services[0]
-        if lost:
-            assert me.mission.mode is Mode.HOLD
-            assert "no consensus vector in time" in me.mission.reason
-        else:
-            assert t.modes() == [Mode.HOVER] * 3
 
     run(body)
 
