@@ -49,9 +49,11 @@ HOVER         ``RUN_DNMPC`` with a constant ``hover`` reference: at the lifted p
               after take-off, at the final pose of the trajectory after TRACKING.
 TRACKING      ``RUN_DNMPC(spec, start_time_s)``; → HOVER once ``start_time_s +
               duration_s`` has passed (never, for an endless trajectory).
-HOLD          ``POSITION_HOLD(target)``: plain position hold where the robot was
-              when HOLD began (``target`` is None until a position is known: send
-              nothing, the autopilot's own offboard-loss failsafe holds).
+HOLD          ``POSITION_HOLD(target)``: from where the robot was when HOLD
+              began, the service brakes it to a stop along its velocity and
+              holds there (:mod:`onboard.brake`); ``target`` is None until a
+              position is known: send nothing, the autopilot's own
+              offboard-loss failsafe holds.
 LANDING       ``LAND`` (the autopilot's land mode); → IDLE on touch-down.
 ABORT         ``LAND`` while in the air (or not known to be on the ground), then
               ``DISARM``; ``KILL`` (flight termination) instead if requested.
