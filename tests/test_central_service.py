@@ -28,7 +28,7 @@ from onboard.config import (
     team_to_dict,
 )
 from onboard.mission import Mode
-from onboard.reference import TrajectorySpec, make_trajectory
+from onboard.reference import make_trajectory
 from onboard.service import OnboardService
 from tests.helpers import hover_reference, hover_state, team
 from tests.test_service import Team, run
@@ -166,19 +166,8 @@ async def fly_line(t: Team) -> LineRun:
     sniffer = t.net.bus("sniffer")
     heard: list[str] = []
     sniffer.subscribe(messages.consensus_key(t.cfg.name, "*"), lambda k, p: heard.append(k))
-    p0 = t.p_load.copy()
-    spec = TrajectorySpec(
-        "line",
-        {
-            "start_m": p0.tolist(),
-            "end_m": (p0 + np.array([0.5, 1.0, 0.1])).tolist(),
-            "duration_s": 4.0,
-        },
-    )
+    spec, start = await t.start_line([0.5, 1.0, 0.1], 4.0)
     trajectory = make_trajectory(spec)
-    start = t.clock.time() + 2 * t.period
-    replies = await t.command("start", trajectory=spec, start_time_s=start)
-    assert all(r.ok for r in replies), replies
     run_ = LineRun(0.0, 0.0, 0)
     errors = []
     for _ in range(round((trajectory.duration_s + 1.0) / t.period)):

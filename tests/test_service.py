@@ -155,6 +155,25 @@ class Team:
             out.append(messages.CommandReply.from_json(await s._on_command(cmd.to_json())))
         return out
 
+    async def start_line(
+        self, offset_m: list[float], duration_s: float
+    ) -> tuple[TrajectorySpec, float]:
+        """Command a line from the load's position to ``offset_m`` past it, two ticks
+        from now; every agent must accept. Returns the spec and its start time."""
+        p0 = self.p_load.copy()
+        spec = TrajectorySpec(
+            "line",
+            {
+                "start_m": p0.tolist(),
+                "end_m": (p0 + np.array(offset_m)).tolist(),
+                "duration_s": duration_s,
+            },
+        )
+        start = self.clock.time() + 2 * self.period
+        replies = await self.command("start", trajectory=spec, start_time_s=start)
+        assert all(r.ok for r in replies), replies
+        return spec, start
+
     def modes(self) -> list[Mode]:
         return [s.mission.mode for s in self.services]
 
@@ -270,17 +289,7 @@ def test_hold_while_tracking_brakes_to_a_stop_then_holds() -> None:
 
     async def body(t: Team) -> None:
         await t.hover()
-        p0 = t.p_load.copy()
-        spec = TrajectorySpec(
-            "line",
-            {
-                "start_m": p0.tolist(),
-                "end_m": (p0 + np.array([3.0, 0.0, 0.0])).tolist(),
-                "duration_s": 4.0,
-            },
-        )
-        start = t.clock.time() + 2 * t.period
-        assert all(r.ok for r in await t.command("start", trajectory=spec, start_time_s=start))
+        await t.start_line([3.0, 0.0, 0.0], 4.0)
         await t.step(round(2.0 / t.period))  # mid-line, near top speed
         assert t.modes() == [Mode.TRACKING] * 3
         v_hold = [v.v.copy() for v in t.vehicles]
