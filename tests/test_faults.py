@@ -275,14 +275,20 @@ def test_own_autopilot_failsafe_holds_the_agent_and_then_the_team() -> None:
     run(body)
 
 
+def _impair_peer_links(t: Team, faults: FaultConfig) -> list[str]:
+    """Impair every link between two agents (both ways); returns the agents' bus names."""
+    names = [f"agent{i}" for i in range(3)]
+    for a in names:
+        for b in names:
+            if a != b:
+                t.net.set_faults(faults, sender=a, receiver=b)
+    return names
+
+
 def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
     async def body(t: Team) -> None:
         await t.hover()
-        names = [f"agent{i}" for i in range(3)]
-        for a in names:
-            for b in names:
-                if a != b:
-                    t.net.set_faults(FaultConfig(loss=0.2, seed=7), sender=a, receiver=b)
+        names = _impair_peer_links(t, FaultConfig(loss=0.2, seed=7))
         misses0 = [s.exchange.stats.deadline_misses for s in t.services]
         await t.step(60)
         assert t.modes() == [Mode.HOVER] * 3
@@ -305,11 +311,7 @@ def test_a_network_too_slow_for_the_deadlines_holds_the_team() -> None:
 
     async def body(t: Team) -> None:
         await t.hover()
-        names = [f"agent{i}" for i in range(3)]
-        for a in names:
-            for b in names:
-                if a != b:
-                    t.net.set_faults(FaultConfig(delay_s=0.06), sender=a, receiver=b)
+        _impair_peer_links(t, FaultConfig(delay_s=0.06))
         late_s = t.cfg.safety.peer_late_s
         max_ticks = round(late_s / t.period) + 15
         ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, max_ticks, "slow network")
