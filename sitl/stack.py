@@ -15,6 +15,7 @@ from __future__ import annotations
 import contextlib
 import json
 import os
+import random
 import signal
 import socket
 import subprocess
@@ -28,15 +29,37 @@ from typing import Protocol
 
 from onboard.config import load_team
 
+#: Where Linux allocates the source ports of outgoing connections (fallback).
+EPHEMERAL_PORTS = (32768, 60999)
+#: Ports below this are not handed out (privileged and well-known services).
+LOWEST_PORT = 10000
+
+
+def _ephemeral_ports() -> tuple[int, int]:
+    try:
+        text = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text()
+        lo, hi = (int(x) for x in text.split())
+    except (OSError, ValueError):
+        return EPHEMERAL_PORTS
+    return lo, hi
+
 
 def free_port(kind: int = socket.SOCK_STREAM, count: int = 1) -> int:
-    """First of ``count`` consecutive ports free on 127.0.0.1 for ``kind``."""
+    """First of ``count`` consecutive ports free on 127.0.0.1 for ``kind``.
+
+    Drawn at random *outside* the kernel's ephemeral range: a port the kernel
+    handed out for bind(0) lies inside it, where any outgoing connection may
+    take it as its source port between this check and the listener's bind
+    (seen in CI: "Address already in use" for a Zenoh listener).
+    """
+    lo, hi = _ephemeral_ports()
+    if lo - count > LOWEST_PORT:
+        first, last = LOWEST_PORT, lo - count
+    else:
+        first, last = hi + 1, 65536 - count
+    rng = random.SystemRandom()
     for _ in range(200):
-        with socket.socket(socket.AF_INET, kind) as s:
-            s.bind(("127.0.0.1", 0))
-            base = int(s.getsockname()[1])
-        if base + count > 65535:
-            continue
+        base = rng.randint(first, last)
         try:
             for p in range(base, base + count):
                 with socket.socket(socket.AF_INET, kind) as s:
@@ -44,7 +67,7 @@ def free_port(kind: int = socket.SOCK_STREAM, count: int = 1) -> int:
         except OSError:
             continue
         return base
-    raise RuntimeError("no free port range found on 127.0.0.1")
+    raise RuntimeError(f"no {count} free consecutive ports on 127.0.0.1 in {first}..{last}")
 
 
 def zenoh_peer_config(listen: str, connect: Sequence[str]) -> dict[str, object]:
