@@ -2,16 +2,32 @@
 
 DESIGN §6: tick k starts at k·T_ctrl on the shared clock, so every agent
 knows which tick a message belongs to. A neighbour's z_j for the current tick
-and iteration is *fresh*; one for an older slot is stale and dropped (the
-decoder counts it); one for a later slot (a faster neighbour) is kept until we
-get there. When a neighbour's fresh message has not arrived by the iteration's
-deadline, the configured policy decides (and the miss is counted):
+and iteration is *fresh*; one for a later slot (a faster neighbour) is kept
+until we get there; one for an older slot is *late* and dropped, except the
+neighbour's last iteration of the previous tick (see below). When a
+neighbour's fresh message has not arrived by the iteration's deadline, the
+miss is counted and the configured policy decides:
 
-* ``reuse_last`` — use the newest z_j we have (shifted with the plan);
+* ``reuse_last`` — use the newest z_j we have: the neighbour's late vector of
+  the previous tick's last iteration if it came since (the caller shifts it
+  by a tick), else the copy we hold (shifted with the plan);
 * ``drop``       — leave the neighbour out of this iteration (it counts as
   agreeing, so neither the penalty nor the dual update sees it);
 * ``wait``       — keep waiting until the tick's budget ends, then as
   ``reuse_last``.
+
+**Pipelining.** When the wire is slower than an iteration (20 ms delay,
+iterations ~8 ms apart) nearly every iteration misses, and copies kept only
+from vectors that made their deadlines grow seconds old. So tick k's final
+vectors (last iteration, the one each agent's plan ends the tick on) are used
+in tick k + 1 when they arrive there (:meth:`take_late`), and a neighbour
+heard that recently is *in time* (:meth:`in_time`, the supervisor's
+late-consensus rule). Nothing older is used. Measured on the full stack
+(``flycrane-sitl faults``), using *any* late vector up to a tick old instead
+went wrong twice: at 50 ms delay (vectors 1.5–2 ticks old) the load flipped
+over, and under 20 % loss and reordering, where one agent's lost message
+makes its later iterations miss the others' deadlines, mixing iterations of
+one tick took the circle to 17–30 cm errors.
 """
 
 from __future__ import annotations
@@ -41,11 +57,20 @@ class ExchangeStats:
 class ConsensusExchange:
     """Inbox of neighbour consensus vectors, keyed by (tick, iteration)."""
 
-    def __init__(self, decoder: ConsensusDecoder, neighbours: Iterable[int]) -> None:
+    def __init__(
+        self, decoder: ConsensusDecoder, neighbours: Iterable[int], iterations: int
+    ) -> None:
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
         self.decoder = decoder
+        self.iterations = iterations
         self.neighbours = tuple(neighbours)
         self.stats = ExchangeStats()
         self._inbox: dict[tuple[int, int], dict[int, ConsensusMessage]] = {}
+        #: Per neighbour: its newest late message not handed out yet.
+        self._late: dict[int, ConsensusMessage] = {}
+        #: Per neighbour: the slot of the newest message handed out (fresh or late).
+        self._used: dict[int, tuple[int, int]] = {}
         self._slot = (-1, -1)
         self._arrived = asyncio.Event()
 
@@ -56,7 +81,8 @@ class ConsensusExchange:
             return None
         slot = (msg.tick, msg.iteration)
         if slot < self._slot:
-            return msg  # for an older slot: the sender was heard, the data is useless
+            self._keep_late(msg)
+            return msg
         self._inbox.setdefault(slot, {})[msg.agent_id] = msg
         self.stats.received += 1
         if slot == self._slot:
@@ -64,17 +90,58 @@ class ConsensusExchange:
         return msg
 
     def begin(self, tick: int, iteration: int) -> None:
-        """Start waiting for (tick, iteration); forget every older slot."""
+        """Start waiting for (tick, iteration); older slots' vectors become late ones."""
         self._slot = (tick, iteration)
-        for old in [s for s in self._inbox if s < self._slot]:
-            del self._inbox[old]
+        for old in sorted(s for s in self._inbox if s < self._slot):
+            for msg in self._inbox.pop(old).values():
+                self._keep_late(msg)
         self._arrived.clear()
         if self._inbox.get(self._slot):
             self._arrived.set()
 
+    @property
+    def _window(self) -> tuple[int, int]:
+        """The oldest slot still usable now: the previous tick's last iteration."""
+        return (self._slot[0] - 1, self.iterations - 1)
+
+    def _keep_late(self, msg: ConsensusMessage) -> None:
+        slot = (msg.tick, msg.iteration)
+        j = msg.agent_id
+        if msg.iteration != self.iterations - 1:
+            return  # only a tick's final vector is pipelined into the next tick
+        held = self._late.get(j)
+        newest = self._used.get(j, (-1, -1))
+        if held is not None:
+            newest = max(newest, (held.tick, held.iteration))
+        if slot > newest:
+            self._late[j] = msg
+
     def fresh(self) -> dict[int, FloatArray]:
         """The neighbours' vectors for the current slot received so far."""
         return {j: m.z for j, m in self._inbox.get(self._slot, {}).items()}
+
+    def take_late(self) -> dict[int, ConsensusMessage]:
+        """The late vector of each neighbour with no fresh one: its previous tick's last
+        iteration, if not handed out before.
+
+        Call after :meth:`gather`; every neighbour heard in this slot (fresh or
+        late) is marked used, so an older vector arriving later is ignored.
+        """
+        for j in self._inbox.get(self._slot, {}):
+            self._used[j] = self._slot
+            self._late.pop(j, None)
+        window = self._window
+        out = {j: m for j, m in self._late.items() if (m.tick, m.iteration) >= window}
+        self._late = {}
+        for j, m in out.items():
+            self._used[j] = (m.tick, m.iteration)
+        return out
+
+    def in_time(self) -> tuple[int, ...]:
+        """Neighbours whose newest vector handed out is from the previous tick's last
+        iteration or newer."""
+        window = self._window
+        return tuple(j for j in self.neighbours if self._used.get(j, (-1, -1)) >= window)
 
     def missing(self) -> tuple[int, ...]:
         have = self._inbox.get(self._slot, {})
@@ -105,18 +172,22 @@ class ConsensusExchange:
 def apply_policy(
     policy: DeadlinePolicy,
     fresh: dict[int, FloatArray],
+    late: dict[int, FloatArray],
     missing: Iterable[int],
     known: dict[int, FloatArray],
 ) -> dict[int, FloatArray]:
     """Neighbour vectors the dual update and next primal step should use.
 
-    ``known`` is what the agent already holds (its shifted copies); the result
-    replaces it. ``drop`` removes the missing neighbours, the other policies
-    keep their last vectors.
+    ``known`` is what the agent already holds (its shifted copies), ``late``
+    the late vectors already shifted to this tick; the result replaces
+    ``known``. ``drop`` removes the missing neighbours, the other policies
+    keep the newest vector of each.
     """
     out = dict(known)
-    out.update(fresh)
     if policy == "drop":
         for j in missing:
             out.pop(j, None)
+    else:
+        out.update(late)
+    out.update(fresh)
     return out

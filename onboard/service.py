@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard import codec, messages
+from onboard import admm, codec, messages
 from onboard import quaternion as quat
 from onboard.brake import Brake
 from onboard.central import make_agent
@@ -142,7 +142,7 @@ class OnboardService:
         self.estimator = LoadEstimator()
         self.lift = LiftDetector(team.safety, team.load.initial_position_m[2])
         self.exchange = ConsensusExchange(
-            codec.ConsensusDecoder.for_agent(team, index), self.agent.neighbours
+            codec.ConsensusDecoder.for_agent(team, index), self.agent.neighbours, c.admm_iterations
         )
         self.team_hash = codec.team_hash(team)
         self.stats = TickStats()
@@ -500,13 +500,13 @@ class OnboardService:
             await self.exchange.gather(self._deadline(loop, t_tick, it), loop)
             timeline.append(self.clock.time() - t_tick)
             missing = self.exchange.record_misses()
-            fresh = [j for j in agent.neighbours if j not in missing]
-            self.supervisor.consensus_fresh(fresh, self.clock.time())
+            late = self._shift_late(tick)
+            self.supervisor.consensus_fresh(self.exchange.in_time(), self.clock.time())
             if missing:
                 missed_iterations += 1
                 self.supervisor.deadline_missed(missing, self.clock.time())
             agent.z_neighbours = apply_policy(
-                c.deadline_policy, self.exchange.fresh(), missing, agent.z_neighbours
+                c.deadline_policy, self.exchange.fresh(), late, missing, agent.z_neighbours
             )
             agent.dual()
         self.supervisor.solve_result(ok, ok, self.clock.time())
@@ -525,6 +525,15 @@ class OnboardService:
         self._log_tick(
             tick, t_tick, load_m, robot_m, ok, ref.p[0], sent, missed_iterations, latency
         )
+
+    def _shift_late(self, tick: int) -> dict[int, FloatArray]:
+        """The neighbours' late vectors (:meth:`ConsensusExchange.take_late`), each
+        shifted from its tick to ``tick`` like the plan (:func:`admm.shift_nodes`)."""
+        nodes_per_tick = self.period_s / self.team.controller.dt_s
+        return {
+            j: admm.shift_nodes(m.z, (tick - m.tick) * nodes_per_tick)
+            for j, m in self.exchange.take_late().items()
+        }
 
     def _bridge(self, now: float) -> LoadEstimate:
         """The load as the shifted plan predicts it now (:meth:`Mpc.predicted_load`).

@@ -16,8 +16,10 @@ Faults (DESIGN §8, thresholds from :class:`onboard.config.SafetyConfig`):
     once, until it is present again (:meth:`~Supervisor.peer_presence`): a
     process that died takes its token with it as soon as its links close.
     And while both run the DNMPC, a neighbour none of whose consensus vectors
-    made its iteration's deadline for more than ``peer_late_s`` is lost too: it
-    is heard, but too late to cooperate (a slow network or a starved peer)
+    was *in time* for more than ``peer_late_s`` is lost too: it is heard, but
+    too late to cooperate (a slow network or a starved peer). The exchange
+    decides what is in time: the previous tick's last iteration or newer (the
+    consensus pipelines late vectors into the next tick, :mod:`onboard.exchange`)
     (:meth:`~Supervisor.consensus_expected`, :meth:`~Supervisor.consensus_fresh`).
 ``MOCAP_STALE``
     No load-pose sample for strictly more than ``mocap_timeout_s`` (the same
@@ -300,7 +302,7 @@ class Supervisor:
             self._consensus_since_s = now_s
 
     def consensus_fresh(self, peers: Collection[int], now_s: float) -> None:
-        """These neighbours' vectors made this iteration's deadline."""
+        """These neighbours' newest vectors are in time (see PEER_LOST above)."""
         for j in peers:
             if j in self._peer_heard_s:
                 self._fresh_s[j] = max(self._fresh_s.get(j, now_s), now_s)

@@ -1,8 +1,9 @@
-"""Consensus inbox (onboard.exchange): fresh slots, late vectors dropped, the policies."""
+"""Consensus inbox (onboard.exchange): fresh slots, the newest late vector kept, the policies."""
 
 from __future__ import annotations
 
 import numpy as np
+import pytest
 
 from onboard.codec import ConsensusDecoder, ConsensusMessage, encode_consensus
 from onboard.exchange import ConsensusExchange, apply_policy
@@ -11,7 +12,7 @@ H, NZ, HASH = 4, 3, 0xABC
 
 
 def _exchange() -> ConsensusExchange:
-    return ConsensusExchange(ConsensusDecoder(HASH, H, NZ, 3, allowed_senders=(1, 2)), (1, 2))
+    return ConsensusExchange(ConsensusDecoder(HASH, H, NZ, 3, allowed_senders=(1, 2)), (1, 2), 3)
 
 
 def _z(value: float) -> np.ndarray:
@@ -35,20 +36,75 @@ def test_fresh_is_only_the_current_slot() -> None:
     np.testing.assert_array_equal(ex.fresh()[2], _z(200.0))
 
 
-def test_older_slots_are_dropped_and_the_sender_still_heard() -> None:
+def test_the_previous_ticks_last_vector_is_pipelined_other_late_ones_dropped() -> None:
     ex = _exchange()
     ex.begin(10, 1)
-    _send(ex, 1, 10, 0, 1.0)  # late: its iteration is over
+    _send(ex, 1, 10, 0, 1.0)  # late within the tick: dropped
+    _send(ex, 2, 9, 2, 2.0)  # tick 9's last iteration: used in tick 10
     assert ex.fresh() == {}
     assert ex.missing() == (1, 2)
-    assert ex.record_misses() == (1, 2)
+    assert ex.record_misses() == (1, 2)  # both still missed this iteration
     assert ex.stats.deadline_misses == 1 and ex.stats.by_peer_misses == {1: 1, 2: 1}
+    late = ex.take_late()
+    assert set(late) == {2} and (late[2].tick, late[2].iteration) == (9, 2)
+    np.testing.assert_array_equal(late[2].z, _z(2.0))
+    assert ex.in_time() == (2,)
+    assert ex.take_late() == {}  # handed out once
+
+
+def test_only_the_newest_late_vector_counts() -> None:
+    ex = _exchange()
+    ex.begin(10, 2)
+    _send(ex, 1, 9, 2, 2.0)
+    _send(ex, 1, 9, 1, 1.0)  # reordered on the wire: older than the one held
+    assert ex.take_late()[1].iteration == 2
+    _send(ex, 1, 9, 0, 0.0)  # older than the one handed out
+    assert ex.take_late() == {}
+
+
+def test_a_fresh_vector_supersedes_late_ones() -> None:
+    ex = _exchange()
+    ex.begin(10, 1)
+    _send(ex, 2, 10, 0, 1.0)
+    _send(ex, 2, 10, 1, 5.0)
+    assert ex.take_late() == {}
+    assert ex.in_time() == (2,)
+    _send(ex, 2, 10, 0, 1.0)  # a duplicate of an older slot, after the fresh one
+    assert ex.take_late() == {}
+
+
+def test_skipped_slots_become_late_vectors() -> None:
+    ex = _exchange()
+    ex.begin(10, 0)
+    _send(ex, 1, 11, 2, 3.0)  # a faster neighbour
+    ex.begin(12, 0)  # we skipped tick 11
+    late = ex.take_late()
+    assert (late[1].tick, late[1].iteration) == (11, 2)
+
+
+def test_vectors_older_than_the_last_tick_are_not_used_nor_in_time() -> None:
+    ex = _exchange()
+    ex.begin(10, 0)
+    _send(ex, 1, 9, 1, 1.0)  # older than tick 9's last iteration
+    _send(ex, 2, 9, 2, 2.0)  # tick 9's last iteration: still usable
+    assert set(ex.take_late()) == {2}
+    assert ex.in_time() == (2,)
+    ex.begin(11, 0)  # a tick later, tick 9's vector is too old as well
+    assert ex.take_late() == {} and ex.in_time() == ()
+
+
+def test_exchange_needs_an_iteration() -> None:
+    with pytest.raises(ValueError, match="iterations must be >= 1"):
+        ConsensusExchange(ConsensusDecoder(HASH, H, NZ, 3), (1,), 0)
 
 
 def test_policies_on_top_of_fresh_and_late() -> None:
     known = {1: _z(0.0), 2: _z(0.0)}
     fresh = {2: _z(2.0)}
-    kept = apply_policy("reuse_last", fresh, (1,), known)
+    late = {1: _z(1.0)}
+    kept = apply_policy("reuse_last", fresh, {}, (1,), known)
     np.testing.assert_array_equal(kept[1], _z(0.0))
     np.testing.assert_array_equal(kept[2], _z(2.0))
-    assert set(apply_policy("drop", fresh, (1,), known)) == {2}
+    newest = apply_policy("wait", fresh, late, (1,), known)
+    np.testing.assert_array_equal(newest[1], _z(1.0))
+    assert set(apply_policy("drop", fresh, late, (1,), known)) == {2}

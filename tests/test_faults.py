@@ -305,13 +305,38 @@ def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
     run(body)
 
 
-def test_a_network_too_slow_for_the_deadlines_holds_the_team() -> None:
-    """60 ms on every peer link: no vector ever makes its iteration's deadline, so
-    the team holds instead of running ADMM on stale copies."""
+def test_a_wire_slower_than_an_iteration_pipelines_the_consensus() -> None:
+    """40 ms on every peer link: every vector misses its iteration's deadline, but
+    tick k's last vectors arrive within tick k + 1 and are flown on there, so the
+    team keeps flying past ``peer_late_s`` (it used to hold) and reports the misses.
+
+    (In lockstep the clock stands still during a tick while the deadlines run in
+    loop time, so a tick whose iterations all miss lasts about 80 ms of loop time:
+    the delays here are relative to that, not to T.)"""
 
     async def body(t: Team) -> None:
         await t.hover()
-        _impair_peer_links(t, FaultConfig(delay_s=0.06))
+        _impair_peer_links(t, FaultConfig(delay_s=0.04))
+        misses0 = [s.stats.missed_iterations for s in t.services]
+        n = round(1.5 * t.cfg.safety.peer_late_s / t.period)
+        await t.step(n)
+        assert t.modes() == [Mode.HOVER] * 3
+        for s, m0 in zip(t.services, misses0, strict=True):
+            assert s.stats.missed_iterations - m0 >= 3 * (n - 2)  # every iteration missed
+            assert s.exchange.in_time() == s.agent.neighbours  # ... yet flown on in time
+            assert s.stats.consensus_residual_m < 0.01
+
+    run(body)
+
+
+def test_a_network_too_slow_for_the_deadlines_holds_the_team() -> None:
+    """300 ms on every peer link (several lockstep ticks, see above): every vector
+    is older than the previous tick's last one when it arrives, so the team holds
+    instead of running ADMM on stale copies."""
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        _impair_peer_links(t, FaultConfig(delay_s=0.3))
         late_s = t.cfg.safety.peer_late_s
         max_ticks = round(late_s / t.period) + 15
         ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, max_ticks, "slow network")
