@@ -18,16 +18,24 @@ miss is counted and the configured policy decides:
 
 **Pipelining.** When the wire is slower than an iteration (20 ms delay,
 iterations ~8 ms apart) nearly every iteration misses, and copies kept only
-from vectors that made their deadlines grow seconds old. So tick k's final
-vectors (last iteration, the one each agent's plan ends the tick on) are used
-in tick k + 1 when they arrive there (:meth:`take_late`), and a neighbour
-heard that recently is *in time* (:meth:`in_time`, the supervisor's
-late-consensus rule). Nothing older is used. Measured on the full stack
-(``flycrane-sitl faults``), using *any* late vector up to a tick old instead
-went wrong twice: at 50 ms delay (vectors 1.5–2 ticks old) the load flipped
-over, and under 20 % loss and reordering, where one agent's lost message
-makes its later iterations miss the others' deadlines, mixing iterations of
-one tick took the circle to 17–30 cm errors.
+from vectors that made their deadlines grow seconds old. So once a
+neighbour's link is *slow* — none of its vectors made its deadline for
+:data:`SLOW_LINK_TICKS` ticks — its final vector of tick k (last iteration,
+the one its plan ends the tick on) is used in tick k + 1 when it arrives there
+(:meth:`take_late`); the first fresh vector ends that. A neighbour heard from
+tick k's last iteration on is *in time* at k + 1 (:meth:`in_time`, the
+supervisor's late-consensus rule). Nothing older is used.
+
+Why so narrow (each measured on the full stack, ``flycrane-sitl faults``, circle):
+
+* using any late vector up to a tick old: at 50 ms delay (vectors 1.5–2 ticks
+  old) the load flipped over;
+* using every neighbour's late final vector whenever it had no fresh one: under
+  20 % loss with the machine loaded, one agent's cable angle drifted to its
+  bound over ~5 s and the load flipped (2 of 9 runs, against 0 of 5 without
+  pipelining). A neighbour that still makes some deadlines keeps the copy of
+  its last fresh vector, as before; with the slow-link rule 4 of 4 such runs
+  tracked at 1.1–1.3 cm RMS.
 """
 
 from __future__ import annotations
@@ -43,6 +51,10 @@ from onboard.codec import ConsensusDecoder, ConsensusMessage
 from onboard.config import DeadlinePolicy
 
 FloatArray = NDArray[np.float64]
+
+#: A neighbour's link is *slow* (its final vectors are pipelined into the next
+#: tick) once none of its vectors made its deadline for this many ticks.
+SLOW_LINK_TICKS = 3
 
 
 @dataclass
@@ -71,6 +83,10 @@ class ConsensusExchange:
         self._late: dict[int, ConsensusMessage] = {}
         #: Per neighbour: the slot of the newest message handed out (fresh or late).
         self._used: dict[int, tuple[int, int]] = {}
+        #: Per neighbour: the newest slot heard (any valid message), and the last
+        #: tick in which one of its vectors was fresh.
+        self._heard: dict[int, tuple[int, int]] = {}
+        self._fresh_tick: dict[int, int] = {}
         self._slot = (-1, -1)
         self._arrived = asyncio.Event()
 
@@ -80,6 +96,7 @@ class ConsensusExchange:
         if msg is None or msg.agent_id not in self.neighbours:
             return None
         slot = (msg.tick, msg.iteration)
+        self._heard[msg.agent_id] = max(slot, self._heard.get(msg.agent_id, (-1, -1)))
         if slot < self._slot:
             self._keep_late(msg)
             return msg
@@ -122,26 +139,32 @@ class ConsensusExchange:
 
     def take_late(self) -> dict[int, ConsensusMessage]:
         """The late vector of each neighbour with no fresh one: its previous tick's last
-        iteration, if not handed out before.
+        iteration, if not handed out before and if none of the neighbour's vectors
+        of that tick and the :data:`SLOW_LINK_TICKS` − 1 before was fresh.
 
         Call after :meth:`gather`; every neighbour heard in this slot (fresh or
         late) is marked used, so an older vector arriving later is ignored.
         """
         for j in self._inbox.get(self._slot, {}):
             self._used[j] = self._slot
+            self._fresh_tick[j] = self._slot[0]
             self._late.pop(j, None)
         window = self._window
-        out = {j: m for j, m in self._late.items() if (m.tick, m.iteration) >= window}
+        out = {
+            j: m
+            for j, m in self._late.items()
+            if (m.tick, m.iteration) >= window
+            and m.tick - self._fresh_tick.get(j, -SLOW_LINK_TICKS) >= SLOW_LINK_TICKS
+        }
         self._late = {}
         for j, m in out.items():
             self._used[j] = (m.tick, m.iteration)
         return out
 
     def in_time(self) -> tuple[int, ...]:
-        """Neighbours whose newest vector handed out is from the previous tick's last
-        iteration or newer."""
+        """Neighbours heard from the previous tick's last iteration on (or newer)."""
         window = self._window
-        return tuple(j for j in self.neighbours if self._used.get(j, (-1, -1)) >= window)
+        return tuple(j for j in self.neighbours if self._heard.get(j, (-1, -1)) >= window)
 
     def missing(self) -> tuple[int, ...]:
         have = self._inbox.get(self._slot, {})

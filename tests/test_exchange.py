@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from onboard.codec import ConsensusDecoder, ConsensusMessage, encode_consensus
-from onboard.exchange import ConsensusExchange, apply_policy
+from onboard.exchange import SLOW_LINK_TICKS, ConsensusExchange, apply_policy
 
 H, NZ, HASH = 4, 3, 0xABC
 
@@ -48,8 +48,35 @@ def test_the_previous_ticks_last_vector_is_pipelined_other_late_ones_dropped() -
     late = ex.take_late()
     assert set(late) == {2} and (late[2].tick, late[2].iteration) == (9, 2)
     np.testing.assert_array_equal(late[2].z, _z(2.0))
-    assert ex.in_time() == (2,)
+    assert ex.in_time() == (1, 2)  # both heard within the last tick
     assert ex.take_late() == {}  # handed out once
+
+
+def test_a_neighbour_fresh_in_a_tick_keeps_its_copy_from_then() -> None:
+    ex = _exchange()
+    ex.begin(9, 1)
+    _send(ex, 1, 9, 1, 1.0)  # in time for its iteration
+    assert set(ex.fresh()) == {1}
+    assert ex.take_late() == {}
+    ex.begin(9, 2)
+    ex.begin(10, 0)
+    _send(ex, 1, 9, 2, 2.0)  # tick 9's last one, late: not pipelined ...
+    assert ex.take_late() == {}
+    assert ex.in_time() == (1,)  # ... but agent 1 is in time
+
+
+def test_a_link_is_pipelined_after_slow_link_ticks_without_a_fresh_vector() -> None:
+    ex = _exchange()
+    ex.begin(9, 0)
+    _send(ex, 1, 9, 0, 0.0)
+    ex.take_late()  # agent 1 fresh in tick 9
+    handed = {}
+    for tick in range(10, 10 + SLOW_LINK_TICKS + 1):
+        ex.begin(tick, 0)
+        _send(ex, 1, tick - 1, 2, float(tick))  # every later vector late
+        handed[tick] = set(ex.take_late())
+    assert all(handed[t] == set() for t in range(10, 10 + SLOW_LINK_TICKS))
+    assert handed[10 + SLOW_LINK_TICKS] == {1}
 
 
 def test_only_the_newest_late_vector_counts() -> None:
