@@ -226,10 +226,11 @@ class SafetyConfig:
 
     #: A neighbour silent for longer than this is lost → HOLD (DESIGN §8) [s].
     peer_lost_s: float = 0.5
-    #: A neighbour that is heard but none of whose consensus vectors made its
-    #: iteration's deadline for this long is lost too (DESIGN §8). The duals
-    #: restart each tick, so late vectors only blur the agreement; this is for a
-    #: link (or peer) too slow to cooperate at all, not for a busy moment [s].
+    #: A neighbour that is heard but none of whose consensus vectors was in time
+    #: (from the previous tick's last iteration on, :mod:`onboard.exchange`) for
+    #: this long is lost too (DESIGN §8). The duals restart each tick, so late
+    #: vectors only blur the agreement; this is for a link (or peer) too slow to
+    #: cooperate at all, not for a busy moment [s].
     peer_late_s: float = 2.0
     #: A load pose older than this is stale → HOLD (DESIGN §8) [s].
     mocap_timeout_s: float = 0.5

@@ -30,10 +30,10 @@ Why so narrow (each measured on the full stack, ``flycrane-sitl faults``, circle
 
 * using any late vector up to a tick old: at 50 ms delay (vectors 1.5–2 ticks
   old) the load flipped over;
-* using every neighbour's late final vector whenever it had no fresh one: under
-  20 % loss with the machine loaded, one agent's cable angle drifted to its
-  bound over ~5 s and the load flipped (2 of 9 runs, against 0 of 5 without
-  pipelining). A neighbour that still makes some deadlines keeps the copy of
+* using a neighbour's late final vector whenever it had no fresh one (in the
+  iteration, or in the whole tick): under 20 % loss with the machine loaded,
+  one agent's cable angle drifted to its bound over ~5 s and the load flipped
+  (2 of 9 runs, against 0 of 5 without pipelining). A neighbour that still makes some deadlines keeps the copy of
   its last fresh vector, as before; with the slow-link rule 4 of 4 such runs
   tracked at 1.1–1.3 cm RMS.
 """
