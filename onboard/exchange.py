@@ -33,9 +33,9 @@ Why so narrow (each measured on the full stack, ``flycrane-sitl faults``, circle
 * using a neighbour's late final vector whenever it had no fresh one (in the
   iteration, or in the whole tick): under 20 % loss with the machine loaded,
   one agent's cable angle drifted to its bound over ~5 s and the load flipped
-  (2 of 9 runs, against 0 of 5 without pipelining). A neighbour that still makes some deadlines keeps the copy of
-  its last fresh vector, as before; with the slow-link rule 4 of 4 such runs
-  tracked at 1.1–1.3 cm RMS.
+  (2 of 9 runs, against 0 of 5 without pipelining). A neighbour that still
+  makes some deadlines keeps the copy of its last fresh vector, as before;
+  with the slow-link rule 4 of 4 such runs tracked at 1.1–1.3 cm RMS.
 """
 
 from __future__ import annotations
