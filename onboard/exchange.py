@@ -35,7 +35,7 @@ Why so narrow (each measured on the full stack, ``flycrane-sitl faults``, circle
   one agent's cable angle drifted to its bound over ~5 s and the load flipped
   (2 of 9 runs, against 0 of 5 without pipelining). A neighbour that still
   makes some deadlines keeps the copy of its last fresh vector, as before;
-  with the slow-link rule 4 of 4 such runs tracked at 1.1–1.3 cm RMS.
+  with the slow-link rule 8 of 8 such runs tracked at 1.1–1.3 cm RMS.
 """
 
 from __future__ import annotations
