@@ -3,14 +3,14 @@
 DESIGN §6: tick k starts at k·T_ctrl on the shared clock, so every agent
 knows which tick a message belongs to. A neighbour's z_j for the current tick
 and iteration is *fresh*; one for a later slot (a faster neighbour) is kept
-until we get there; one for an older slot is *late* and dropped, except the
-neighbour's last iteration of the previous tick (see below). When a
+until we get there; one for an older slot is *late* and dropped, except a
+slow link's last iteration of the previous tick (see below). When a
 neighbour's fresh message has not arrived by the iteration's deadline, the
 miss is counted and the configured policy decides:
 
-* ``reuse_last`` — use the newest z_j we have: the neighbour's late vector of
-  the previous tick's last iteration if it came since (the caller shifts it
-  by a tick), else the copy we hold (shifted with the plan);
+* ``reuse_last`` — use the newest z_j we have: on a slow link, the neighbour's
+  late vector of the previous tick's last iteration if it came since (the
+  caller shifts it by a tick), else the copy we hold (shifted with the plan);
 * ``drop``       — leave the neighbour out of this iteration (it counts as
   agreeing, so neither the penalty nor the dual update sees it);
 * ``wait``       — keep waiting until the tick's budget ends, then as

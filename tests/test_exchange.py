@@ -1,4 +1,4 @@
-"""Consensus inbox (onboard.exchange): fresh slots, the newest late vector kept, the policies."""
+"""Consensus inbox (onboard.exchange): fresh slots, slow links pipelined, in time, the policies."""
 
 from __future__ import annotations
 
