@@ -122,10 +122,10 @@ class ConsensusExchange:
         return (self._slot[0] - 1, self.iterations - 1)
 
     def _keep_late(self, msg: ConsensusMessage) -> None:
-        slot = (msg.tick, msg.iteration)
-        j = msg.agent_id
         if msg.iteration != self.iterations - 1:
             return  # only a tick's final vector is pipelined into the next tick
+        slot = (msg.tick, msg.iteration)
+        j = msg.agent_id
         held = self._late.get(j)
         newest = self._used.get(j, (-1, -1))
         if held is not None:

@@ -18,8 +18,9 @@ Faults (DESIGN §8, thresholds from :class:`onboard.config.SafetyConfig`):
     And while both run the DNMPC, a neighbour none of whose consensus vectors
     was *in time* for more than ``peer_late_s`` is lost too: it is heard, but
     too late to cooperate (a slow network or a starved peer). The exchange
-    decides what is in time: the previous tick's last iteration or newer (the
-    consensus pipelines late vectors into the next tick, :mod:`onboard.exchange`)
+    decides what is in time: heard from the previous tick's last iteration on
+    (a slow link's final vectors are flown on in the next tick,
+    :mod:`onboard.exchange`)
     (:meth:`~Supervisor.consensus_expected`, :meth:`~Supervisor.consensus_fresh`).
 ``MOCAP_STALE``
     No load-pose sample for strictly more than ``mocap_timeout_s`` (the same
