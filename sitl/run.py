@@ -27,7 +27,9 @@ ignored.
 
 Timestamps: the UNIX time of a sample is the wall-clock time at start plus
 the elapsed *simulation* time, so with ``--realtime-factor`` ≠ 1 message
-stamps follow the simulation, not the wall clock.
+stamps follow the simulation, not the wall clock. When the simulation falls
+behind real time (a starved machine) the missing time is dropped, and the
+stamps jump with it: at factor 1 they stay on the wall clock.
 """
 
 from __future__ import annotations
@@ -48,6 +50,7 @@ from typing import Any
 import numpy as np
 
 from onboard import messages
+from onboard.io.zenoh_config import config_or_local
 from sitl.mocap import (
     BodyState,
     MocapConfig,
@@ -55,8 +58,6 @@ from sitl.mocap import (
     RateGate,
     ZenohMocapPublisher,
     encode_truth,
-    load_zenoh_config,
-    loopback_zenoh_config,
 )
 from sitl.px4.autopilot import AutopilotConfig
 from sitl.px4.realtime import run_realtime
@@ -64,7 +65,6 @@ from sitl.px4.service import DEFAULT_BASE_PORT, AutopilotService
 
 logger = logging.getLogger(__name__)
 
-DEFAULT_ZENOH_LISTEN = "tcp/127.0.0.1:7447"
 VIEWER_RATE_HZ = 30.0
 
 
@@ -150,10 +150,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         )
         return 2
     try:
-        if args.zenoh_config:
-            zenoh_config = load_zenoh_config(args.zenoh_config)
-        else:
-            zenoh_config = loopback_zenoh_config(listen=[DEFAULT_ZENOH_LISTEN])
+        zenoh_config = config_or_local(args.zenoh_config, hub=True)
     except Exception as exc:  # zenoh.ZError and file errors
         sys.stderr.write(f"flycrane-sitl run: --zenoh-config: {exc}\n")
         return 2
@@ -262,6 +259,11 @@ class _Outputs:
         self.mocap_paused_until_s = -math.inf
         self.bad_controls = 0
 
+    def skip(self, dropped_sim_s: float) -> None:
+        """The simulation dropped this much time (it fell behind real time): the stamps
+        jump with it, so that they keep following the wall clock."""
+        self._unix0 += dropped_sim_s
+
     def control(self, payload: bytes) -> None:
         """A simulator control (module docstring); bad ones are logged and counted."""
         try:
@@ -353,7 +355,13 @@ async def _serve(
                     service.tick(now_s)
                     outputs(now_s)
 
-                await run_realtime(world, on_tick, stop, realtime_factor=args.realtime_factor)
+                await run_realtime(
+                    world,
+                    on_tick,
+                    stop,
+                    realtime_factor=args.realtime_factor,
+                    on_skip=outputs.skip,
+                )
             finally:
                 with contextlib.suppress(Exception):
                     control_sub.undeclare()

@@ -34,6 +34,12 @@ class Plant(Protocol):
         """Advance ``n_steps`` physics steps."""
 
 
+#: The simulation drops time once it is this far behind real time [sim s]: its
+#: MoCap stamps follow it, and the onboard estimator extrapolates a capture by at
+#: most 0.1 s, so a world that lags by more is one the agents cannot fly on.
+MAX_LAG_S = 0.05
+
+
 async def run_realtime(
     plant: Plant,
     on_tick: Callable[[float], None],
@@ -41,13 +47,16 @@ async def run_realtime(
     *,
     realtime_factor: float = 1.0,
     tick_hz: float = 250.0,
-    max_lag_s: float = 0.25,
+    max_lag_s: float = MAX_LAG_S,
     clock: Callable[[], float] = time.monotonic,
+    on_skip: Callable[[float], None] | None = None,
 ) -> None:
     """Step ``plant`` so that sim time follows ``realtime_factor`` × wall time, until ``stop``.
 
     If the plant cannot keep up by more than ``max_lag_s`` (sim seconds), the
-    missing time is dropped (with a warning) rather than caught up in a burst.
+    missing time is dropped (with a warning) rather than caught up in a burst:
+    the simulation resumes one step later, and ``on_skip(dropped_sim_s)`` lets
+    whoever maps sim time to wall time (the MoCap stamps) move on with it.
     """
     if not (math.isfinite(realtime_factor) and realtime_factor > 0.0):
         raise ValueError(f"realtime_factor: must be > 0, got {realtime_factor!r}")
@@ -68,9 +77,12 @@ async def run_realtime(
             if now - last_warning > 5.0:
                 logger.warning("simulation %.3f s behind real time; dropping it", lag)
                 last_warning = now
-            sim0 += lag - dt
+            dropped = lag - dt
+            sim0 -= dropped
             target = sim0 + realtime_factor * (now - wall0)
             lag = target - plant.time_s
+            if on_skip is not None:
+                on_skip(dropped)
         n_steps = math.floor(lag / dt + 1e-9)
         if n_steps > 0:
             plant.step(n_steps)
@@ -86,5 +98,5 @@ async def run_realtime(
         "ran %.2f sim s in %.2f wall s (%.2f sim s dropped)",
         plant.time_s - sim0_start,
         clock() - wall0,
-        sim0 - sim0_start,
+        sim0_start - sim0,
     )
