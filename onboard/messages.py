@@ -285,6 +285,9 @@ def _kind(value: Any) -> str:
 
 
 def _is_number(x: Any) -> bool:
+    t = type(x)
+    if t is float or t is int:  # the common case, first (bool is not int here)
+        return True
     return not isinstance(x, bool | np.bool_) and isinstance(
         x, int | float | np.integer | np.floating
     )
@@ -354,6 +357,40 @@ def _nested_numbers(value: Any, shape: tuple[int | None, ...], where: str) -> No
         _nested_numbers(item, shape[1:], where)
 
 
+def _small_vector(
+    value: Any, where: str, n: int, max_abs: float | None = None
+) -> list[float] | None:
+    """``value`` as n finite Python floats, checked without numpy (small-array numpy
+    calls cost microseconds each, and a pose sample arrives 120 times a second);
+    None when ``value`` is not a flat list, tuple or array of n numbers (the
+    general path then says exactly what is wrong)."""
+    if isinstance(value, np.ndarray):
+        if value.shape != (n,) or value.dtype.kind not in "iuf":
+            return None
+        items = value.tolist()
+    elif isinstance(value, list | tuple) and len(value) == n:
+        if not all(_is_number(x) for x in value):
+            return None
+        items = list(value)
+    else:
+        return None
+    try:
+        out = [float(x) for x in items]
+    except OverflowError:
+        raise MessageError(f"{where}: must be finite") from None
+    if not all(math.isfinite(x) for x in out):
+        raise MessageError(f"{where}: must be finite")
+    if max_abs is not None and any(abs(x) > max_abs for x in out):
+        raise MessageError(f"{where}: entries must be within ±{max_abs:g}")
+    return out
+
+
+def _readonly(values: list[float]) -> FloatArray:
+    arr = np.array(values, dtype=np.float64)
+    arr.flags.writeable = False
+    return arr
+
+
 def _array(
     value: Any, where: str, shape: tuple[int | None, ...], max_abs: float | None = None
 ) -> FloatArray:
@@ -361,6 +398,10 @@ def _array(
 
     ``None`` in ``shape`` is any length ≥ 1 (only the first axis may be free).
     """
+    if len(shape) == 1 and shape[0] is not None and shape[0] <= 8:
+        small = _small_vector(value, where, shape[0], max_abs)
+        if small is not None:
+            return _readonly(small)
     if isinstance(value, np.ndarray):
         if value.dtype.kind not in "iuf":
             raise MessageError(f"{where}: must hold numbers, got dtype {value.dtype}")
@@ -393,6 +434,15 @@ def _positions(value: Any, where: str, shape: tuple[int | None, ...] = (3,)) -> 
 
 def _quaternions(value: Any, where: str, shape: tuple[int | None, ...] = (4,)) -> FloatArray:
     """Unit quaternions (last axis), normalised if within the tolerance of unit norm."""
+    if shape == (4,) and (small := _small_vector(value, where, 4)) is not None:
+        norm1 = math.sqrt(sum(x * x for x in small))
+        if not abs(norm1 - 1.0) <= QUATERNION_NORM_TOLERANCE:
+            raise MessageError(
+                f"{where}: not a unit quaternion (norm off by up to {abs(norm1 - 1.0):.3g})"
+            )
+        if abs(norm1 - 1.0) <= _UNIT_EXACT:
+            return _readonly(small)
+        return _readonly([x / norm1 for x in small])
     q = _array(value, where, shape)
     with np.errstate(over="ignore"):  # huge finite entries: inf norm, refused below
         norm = np.linalg.norm(q, axis=-1, keepdims=True)
@@ -511,12 +561,17 @@ class _JsonMessage:
 
     _KIND: ClassVar[str] = "message"
     _JSON_KEYS: ClassVar[Mapping[str, str]] = {}
+    _wire_keys_cache: ClassVar[dict[str, str]]
 
     @classmethod
     def _wire_keys(cls) -> dict[str, str]:
-        """JSON key → field name, in field order."""
-        names = [f.name for f in dataclasses.fields(cast(Any, cls))]
-        return {cls._JSON_KEYS.get(n, n): n for n in names}
+        """JSON key → field name, in field order (computed once per class)."""
+        cached: dict[str, str] | None = cls.__dict__.get("_wire_keys_cache")
+        if cached is None:
+            names = [f.name for f in dataclasses.fields(cast(Any, cls))]
+            cached = {cls._JSON_KEYS.get(n, n): n for n in names}
+            cls._wire_keys_cache = cached
+        return cached
 
     def _to_obj(self) -> dict[str, Any]:
         return {k: _plain(getattr(self, n)) for k, n in self._wire_keys().items()}
@@ -618,11 +673,31 @@ class AgentStatus(_JsonMessage):
     alpha_rad: float | None = None
     load_p: FloatArray | None = None
     load_q: FloatArray | None = None
+    #: Whether the autopilot reports armed (None: not known).
+    armed: bool | None = None
+    #: Why the current mode began.
+    reason: str = ""
+    #: The last team command this agent accepted (pending or carried out) and its
+    #: request id; the others act on a team command once every status shows its id.
+    command: str = ""
+    command_id: str = ""
+    #: Distance to the closest other robot of the team [m] (None: not known).
+    nearest_robot_m: float | None = None
 
     def __post_init__(self) -> None:
         w = self._where
         self._set("agent_id", _int(self.agent_id, w("agent_id"), _U16_MAX))
         self._set("mode", _choice(self.mode, w("mode"), MODES))
+        if self.armed is not None:
+            self._set("armed", _bool(self.armed, w("armed")))
+        self._set("reason", _text(self.reason, w("reason"), MAX_TEXT_CHARS))
+        if self.command not in ("", *COMMANDS):
+            raise MessageError(f"{w('command')}: must be '' or one of {list(COMMANDS)}")
+        self._set("command_id", _text(self.command_id, w("command_id"), MAX_ID_CHARS))
+        if self.nearest_robot_m is not None:
+            self._set(
+                "nearest_robot_m", _float(self.nearest_robot_m, w("nearest_robot_m"), low=0.0)
+            )
         self._set("t_s", _float(self.t_s, w("t_s"), low=0.0))
         self._set("tick", _int(self.tick, w("tick")))
         self._set(

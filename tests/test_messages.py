@@ -61,6 +61,11 @@ VALID: dict[type, dict[str, Any]] = {
         "alpha_rad": 1.31,
         "load_p": [0.0, 0.3, 1.0],
         "load_q": [1.0, 0.0, 0.0, 0.0],
+        "armed": True,
+        "reason": "start command: line at 1700000002.000",
+        "command": "start",
+        "command_id": "gs-42",
+        "nearest_robot_m": 0.87,
     },
     AgentPlan: {"agent_id": 0, "tick": 10, "t0_s": T0, "dt_s": 0.05, **_plan_rows()},
     Command: {
@@ -241,7 +246,10 @@ NON_FINITE = [float("nan"), float("inf"), float("-inf")]
 
 
 #: Keys whose value may be ``null``.
-NULLABLE = {(AgentStatus, k) for k in ("robot_p", "robot_v", "alpha_rad", "load_p", "load_q")}
+NULLABLE = {
+    (AgentStatus, k)
+    for k in ("robot_p", "robot_v", "alpha_rad", "load_p", "load_q", "armed", "nearest_robot_m")
+}
 
 
 def _bad_values(cls: type, key: str, value: Any) -> list[Any]:

@@ -189,6 +189,7 @@ class MavlinkEndpoint:
         self._rx = mavlink.MAVLink(None)
         self._rx.robust_parsing = True
         self._streams = {mid: _Stream(hz) for mid, hz in DEFAULT_RATES_HZ.items()}
+        self._ned_now: sim_frames.NedState | None = None
         self._builders: dict[int, Callable[[float], Any]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -228,6 +229,7 @@ class MavlinkEndpoint:
 
     def handle_datagram(self, data: bytes, now_s: float) -> list[bytes]:
         """Parse one UDP datagram; return the replies (ACKs, requested messages…)."""
+        self._ned_now = None
         self.stats.datagrams += 1
         try:
             messages = self._rx.parse_buffer(data) or []
@@ -245,6 +247,7 @@ class MavlinkEndpoint:
 
     def poll(self, now_s: float) -> list[bytes]:
         """Telemetry that is due at ``now_s``, plus pending status texts."""
+        self._ned_now = None  # the state changed since the last poll
         out: list[bytes] = []
         for message_id, stream in self._streams.items():
             if stream.rate_hz <= 0.0:
@@ -536,7 +539,11 @@ class MavlinkEndpoint:
         return int(max(0.0, now_s - self._boot_s) * 1e6)
 
     def _ned(self) -> sim_frames.NedState:
-        return sim_frames.state_to_ned(self.core.vehicle.state())
+        """The vehicle's state in NED, converted once per :meth:`poll` (several telemetry
+        messages of one poll read it)."""
+        if self._ned_now is None:
+            self._ned_now = sim_frames.state_to_ned(self.core.vehicle.state())
+        return self._ned_now
 
     def _heartbeat(self, now_s: float) -> Any:
         armed = self.core.armed
