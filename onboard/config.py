@@ -106,19 +106,26 @@ class LoadConfig:
 
 @dataclass(frozen=True)
 class Weights:
-    """Diagonal cost weights of (9)-(10); paper §IV values by default."""
+    """Diagonal cost weights of (9)-(10); paper §IV values by default, except P_α.
+
+    P_α and P_αT are 1 (the paper: 0.01). The cable angles are the formation's
+    internal motion, which moves the robots and not the load; at 0.01 its
+    restoring cost is 2·10⁴ times weaker than the load's, so after a
+    disturbance the formation drifts for tens of seconds while the load tracks
+    (docs: design, "The formation's own motion").
+    """
 
     p: Vec3 = (200.0, 200.0, 200.0)
     q: Vec3 = (200.0, 200.0, 200.0)
     v: Vec3 = (8.0, 8.0, 8.0)
     omega: Vec3 = (0.1, 0.1, 0.1)
-    alpha: float = 0.01
+    alpha: float = 1.0
     omega_alpha: float = 0.01
     u: Vec3 = (1.0, 1.0, 1.0)
     #: Terminal weights P_pT, P_qT, P_alphaT of (10).
     p_terminal: Vec3 = (200.0, 200.0, 200.0)
     q_terminal: Vec3 = (200.0, 200.0, 200.0)
-    alpha_terminal: float = 0.01
+    alpha_terminal: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -158,6 +165,11 @@ class ControllerConfig:
     alpha_tightening_rad: float = 0.035
     #: Desired cable angle alpha^d of (9).
     alpha_nominal_rad: float = 5 * math.pi / 12
+    #: No plan brings two robots closer than this: from ``SEPARATION_LEAD_S`` ahead
+    #: on, each robot's α is capped so that it keeps this distance from every other
+    #: robot at that robot's current cable angle (:mod:`onboard.formation`). At least
+    #: ``safety.min_separation_m``; 0 = no cap [m].
+    min_separation_m: float = 0.6
     a_max_mps2: float = 6.0
     v_max_mps: float = 3.0
     obstacles: tuple[Obstacle, ...] = ()
@@ -249,10 +261,23 @@ class SafetyConfig:
     load_settled_speed_mps: float = 0.05
     #: ... for this long (DESIGN §7: the team is ready when the load is settled) [s].
     load_settled_s: float = 1.0
-    #: Status alerts when α_i comes within this of a bound of (5) [rad].
+    #: Status alerts when α_i comes within this of a bound of (5); α_i beyond a bound
+    #: by more than this → HOLD [rad].
     alpha_margin_rad: float = 0.05
+    #: Two robots closer than this (MoCap, or a peer's reported position) → HOLD [m].
+    min_separation_m: float = 0.5
     #: A ``start`` whose start time is further in the future than this is refused [s].
     max_start_delay_s: float = 30.0
+    #: A ``start`` whose trajectory begins farther than this from the measured load
+    #: is refused: the ground station flies a transfer there first [m] ...
+    max_start_offset_m: float = 0.15
+    #: ... or turned from the load's attitude by more than this [deg].
+    max_start_turn_deg: float = 10.0
+    #: A team command (arm, takeoff, start, land) is carried out only once every
+    #: agent has accepted it; one not accepted by all within this is dropped, and
+    #: an agent not where the team is this long after a team transition stops the
+    #: others (TAKEOFF: they land; HOVER, TRACKING: HOLD; ARMED: disarm) [s].
+    team_agree_s: float = 1.0
 
 
 @dataclass(frozen=True)
@@ -654,6 +679,7 @@ _RANGES: dict[type, dict[str, _Range]] = {
         "converged_max_iter": _at_least(1),
         "robot_state_tolerance_m": _NON_NEGATIVE,
         "setpoint_lead_s": _NON_NEGATIVE,
+        "min_separation_m": _NON_NEGATIVE,
     },
     SafetyConfig: {f.name: _POSITIVE for f in dataclasses.fields(SafetyConfig)},
     _Platform: {
@@ -860,6 +886,12 @@ def _check_safety(s: SafetyConfig, c: ControllerConfig) -> None:
             "safety.plan_reuse_s",
             f"must be < horizon_s = {c.horizon_s!r} (the shifted plan runs out), "
             f"got {s.plan_reuse_s!r}",
+        )
+    if 0.0 < c.min_separation_m < s.min_separation_m:
+        raise ConfigError(
+            "controller.min_separation_m",
+            f"must be 0 (no cap) or >= safety.min_separation_m = {s.min_separation_m!r} "
+            f"(plans closer than the HOLD guard would hold the team), got {c.min_separation_m!r}",
         )
     half_band = (c.alpha_max_rad - c.alpha_min_rad) / 2.0
     if not s.alpha_margin_rad < half_band:

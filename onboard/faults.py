@@ -78,10 +78,10 @@ class _NanSolver:
         self._injector.injected += 1
         return np.full_like(np.asarray(w, dtype=float), np.nan), StepInfo(True, 1, float("nan"))
 
-    def rti_step(self, w: Any, p: Any) -> tuple[Any, StepInfo]:
+    def rti_step(self, w: Any, p: Any, *args: Any) -> tuple[Any, StepInfo]:
         if self._injector.active:
             return self._nan(w)
-        result: tuple[Any, StepInfo] = self._inner.rti_step(w, p)
+        result: tuple[Any, StepInfo] = self._inner.rti_step(w, p, *args)
         return result
 
     def solve(self, w: Any, p: Any, *args: Any, **kwargs: Any) -> tuple[Any, StepInfo]:

@@ -13,13 +13,14 @@ The expensive part (symbolic OCP, QP solver, optional C code) is built once per
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+import math
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard import model
+from onboard import formation, model
 from onboard import quaternion as quat
 from onboard.config import TeamConfig
 from onboard.ocp import REF_SIZE, Z_FULL, OcpLayout, build_ocp, weight_vector
@@ -30,6 +31,11 @@ FloatArray = NDArray[np.float64]
 
 
 _SOLVERS: dict[str, OcpSolver] = {}
+
+#: The separation cap on α (``controller.min_separation_m``) applies from this far
+#: into the plan on: a formation that is already too tight gets this long to open
+#: up instead of an infeasible first step [s].
+SEPARATION_LEAD_S = 0.25
 
 
 def shared_solver(layout: OcpLayout, bounds: Bounds, options: SolverOptions) -> OcpSolver:
@@ -111,6 +117,17 @@ class Mpc:
         self.p = p
         self.w: FloatArray | None = None
         self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
+        bounds = team_bounds(team)
+        sep = c.min_separation_m
+        #: Per robot of the problem: the robots that can come within min_separation_m.
+        self._close = (
+            formation.close_robots(circles, bounds.alpha_min_rad, bounds.alpha_max_rad, sep)
+            if sep > 0
+            else tuple(() for _ in circles)
+        )
+        #: Last known α of robots outside this problem (robot index → rad).
+        self.formation: dict[int, float] = {}
+        self._lead_node = min(L.horizon, max(1, math.ceil(SEPARATION_LEAD_S / c.dt_s - 1e-9)))
 
     # -- inputs ---------------------------------------------------------------
     def set_state(self, load: LoadMeasurement, robots: Sequence[RobotMeasurement | None]) -> None:
@@ -154,6 +171,50 @@ class Mpc:
         p = model.robot_positions([circle], load.p, load.q, [alpha])[0]
         return np.concatenate([p, np.zeros(3), [alpha]])
 
+    def set_formation(self, alphas: Mapping[int, float]) -> None:
+        """The current cable angles of robots outside this problem (e.g. from MoCap).
+
+        They cap this problem's α's (:meth:`alpha_ceilings`); a robot never
+        reported is taken at α^d.
+        """
+        self.formation.update(
+            (int(j), float(a)) for j, a in alphas.items() if math.isfinite(float(a))
+        )
+
+    def alpha_ceilings(self) -> FloatArray:
+        """Per robot of the problem, the largest α that keeps ``controller.min_separation_m``
+        from every robot near it (:func:`onboard.formation.alpha_ceiling`).
+
+        The other robots are at their current angle: node 0 of this problem for
+        its own robots, :attr:`formation` (or α^d) for the rest.
+        """
+        c = self.team.controller
+        x0 = self.p[self.layout.params["x0"]]
+        own = {i: float(x0[self.layout.robot_x(k) + 6]) for k, i in enumerate(self.robots)}
+        out = np.empty(len(self.robots))
+        for k, i in enumerate(self.robots):
+            hi = float(self.solver.ubw[self.solver.alpha_index(1, k)])
+            lo = float(self.solver.lbw[self.solver.alpha_index(1, k)])
+            others = [
+                (self.circles[j], own.get(j, self.formation.get(j, c.alpha_nominal_rad)))
+                for j in self._close[i]
+            ]
+            out[k] = max(
+                lo, formation.alpha_ceiling(self.circles[i], others, c.min_separation_m, lo, hi)
+            )
+        return out
+
+    def _upper_bounds(self) -> FloatArray | None:
+        """The solver's upper bounds with the α ceilings from the lead node on (None: none)."""
+        if not any(self._close[i] for i in self.robots):
+            return None
+        ubw = self.solver.ubw.copy()
+        for k, ceiling in enumerate(self.alpha_ceilings()):
+            for h in range(self._lead_node, self.layout.horizon + 1):
+                i = self.solver.alpha_index(h, k)
+                ubw[i] = min(ubw[i], ceiling)
+        return ubw
+
     def set_reference(self, ref: ReferenceSample) -> None:
         """Reference at nodes 0..H (H+1 samples); quaternions put in the guess's hemisphere."""
         L = self.layout
@@ -190,12 +251,12 @@ class Mpc:
 
     def rti(self) -> StepInfo:
         assert self.w is not None, "set_state first"
-        w, info = self.solver.rti_step(self.w, self.p)
+        w, info = self.solver.rti_step(self.w, self.p, self._upper_bounds())
         return self._accept(w, info)
 
     def converge(self, tol: float = 1e-8, max_iter: int = 100) -> StepInfo:
         assert self.w is not None, "set_state first"
-        w, info = self.solver.solve(self.w, self.p, tol, max_iter)
+        w, info = self.solver.solve(self.w, self.p, tol, max_iter, self._upper_bounds())
         return self._accept(w, info)
 
     def _accept(self, w: FloatArray, info: StepInfo) -> StepInfo:

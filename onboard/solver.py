@@ -97,7 +97,7 @@ class OcpSolver:
         self.ubw = np.full(L.n_w, np.inf)
         for h in range(1, L.horizon + 1):
             for k in range(L.n_robots):
-                i = L.x_index(h) + L.robot_x(k) + 6
+                i = self.alpha_index(h, k)
                 self.lbw[i], self.ubw[i] = bounds.alpha_min_rad, bounds.alpha_max_rad
         self._x0_idx = L.states[0]
         # node 0 is pinned: rti_step sets it to x0, and its step is zero
@@ -132,8 +132,19 @@ class OcpSolver:
             opts,
         )
 
-    def rti_step(self, w: FloatArray, p: FloatArray) -> tuple[FloatArray, StepInfo]:
-        """One SQP step from ``w`` (node 0 is reset to the parameter x0 first)."""
+    def alpha_index(self, h: int, k: int) -> int:
+        """Offset in w of robot k's α at node h."""
+        L = self.layout
+        return L.x_index(h) + L.robot_x(k) + 6
+
+    def rti_step(
+        self, w: FloatArray, p: FloatArray, ubw: FloatArray | None = None
+    ) -> tuple[FloatArray, StepInfo]:
+        """One SQP step from ``w`` (node 0 is reset to the parameter x0 first).
+
+        ``ubw`` replaces the upper bounds of w for this step (default: the
+        configured ones, :attr:`ubw`; :meth:`onboard.mpc.Mpc.set_formation` lowers α's).
+        """
         L = self.layout
         w = np.array(w, dtype=float)
         w[self._x0_idx] = p[L.params["x0"]]
@@ -146,7 +157,7 @@ class OcpSolver:
             lba=self.lbg - g,
             uba=self.ubg - g,
             lbx=self._step_bound(self.lbw, w),
-            ubx=self._step_bound(self.ubw, w),
+            ubx=self._step_bound(self.ubw if ubw is None else ubw, w),
         )
         stats = self._qp.stats()
         dw = np.asarray(sol["x"]).ravel()
@@ -162,7 +173,12 @@ class OcpSolver:
         return out
 
     def solve(
-        self, w: FloatArray, p: FloatArray, tol: float = 1e-8, max_iter: int = 100
+        self,
+        w: FloatArray,
+        p: FloatArray,
+        tol: float = 1e-8,
+        max_iter: int = 100,
+        ubw: FloatArray | None = None,
     ) -> tuple[FloatArray, StepInfo]:
         """Solve the NLP to ``tol`` with IPOPT, warm-started at ``w`` (converged mode).
 
@@ -175,7 +191,8 @@ class OcpSolver:
         w = np.array(w, dtype=float)
         x0 = p[L.params["x0"]]
         w[self._x0_idx] = x0
-        lbw, ubw = self.lbw.copy(), self.ubw.copy()
+        lbw = self.lbw.copy()
+        ubw = (self.ubw if ubw is None else ubw).copy()
         lbw[self._x0_idx] = x0
         ubw[self._x0_idx] = x0
         nlp = self._ipopt(tol, max_iter)

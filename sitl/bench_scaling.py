@@ -124,8 +124,7 @@ def agreement_trace(
     memo |= {id(a.mpc.solver): a.mpc.solver for a in team.agents}
     probe = copy.copy(team)
     probe.agents = copy.deepcopy(team.agents, memo)
-    for agent, robot in zip(probe.agents, robots, strict=True):
-        agent.begin_tick(load, robot, ref)
+    probe.begin(load, robots, ref)
     trace: list[float] = []
     while len(trace) < cap and (not trace or trace[-1] > tol_m):
         probe.iterate()

@@ -30,21 +30,32 @@ from sitl.kinematic import KinematicPlant, cableless
 FloatArray = NDArray[np.float64]
 
 
+#: One recorded RTI call: the guess, the parameters and the upper bounds it had.
+Call = tuple[FloatArray, FloatArray, FloatArray | None]
+
+
 class RecordingSolver:
-    """Times every RTI step of the wrapped solver; optionally keeps its inputs."""
+    """Times every RTI step of the wrapped solver; optionally keeps its inputs.
+
+    Everything else (bounds, layout, indices) is the wrapped solver's.
+    """
 
     def __init__(self, inner: OcpSolver, keep_calls: bool = False) -> None:
         self.inner = inner
-        self.layout = inner.layout
         self.times_s: list[float] = []
-        self.calls: list[tuple[FloatArray, FloatArray]] = []
+        self.calls: list[Call] = []
         self.keep_calls = keep_calls
 
-    def rti_step(self, w: FloatArray, p: FloatArray) -> tuple[FloatArray, StepInfo]:
+    def __getattr__(self, name: str) -> Any:
+        return getattr(self.inner, name)
+
+    def rti_step(
+        self, w: FloatArray, p: FloatArray, ubw: FloatArray | None = None
+    ) -> tuple[FloatArray, StepInfo]:
         if self.keep_calls:
-            self.calls.append((w.copy(), p.copy()))
+            self.calls.append((w.copy(), p.copy(), None if ubw is None else ubw.copy()))
         t0 = time.perf_counter()
-        out = self.inner.rti_step(w, p)
+        out = self.inner.rti_step(w, p, ubw)
         self.times_s.append(time.perf_counter() - t0)
         return out
 
@@ -81,15 +92,13 @@ def bench_centralized(n: int, ticks: int, options: SolverOptions) -> dict[str, f
     return stats_ms(rec.times_s)
 
 
-def replay(
-    solver: OcpSolver, calls: list[tuple[FloatArray, FloatArray]], u0_ref: list[FloatArray]
-) -> dict[str, Any]:
+def replay(solver: OcpSolver, calls: list[Call], u0_ref: list[FloatArray]) -> dict[str, Any]:
     """Time ``solver`` on recorded calls; largest u0 deviation from the references."""
     times, errs, failures = [], [], 0
     u0 = solver.layout.inputs[0]
-    for (w, p), ref in zip(calls, u0_ref, strict=True):
+    for (w, p, ubw), ref in zip(calls, u0_ref, strict=True):
         t0 = time.perf_counter()
-        w_new, info = solver.rti_step(w, p)
+        w_new, info = solver.rti_step(w, p, ubw)
         times.append(time.perf_counter() - t0)
         failures += 0 if info.ok else 1
         errs.append(float(np.max(np.abs(w_new[u0] - ref))))
@@ -97,14 +106,14 @@ def replay(
 
 
 def converged_references(
-    solver: OcpSolver, calls: list[tuple[FloatArray, FloatArray]]
+    solver: OcpSolver, calls: list[Call]
 ) -> tuple[list[FloatArray], list[float]]:
     """IPOPT to convergence on every recorded call: u0 and the time it took."""
     u0 = solver.layout.inputs[0]
     refs, times = [], []
-    for w, p in calls:
+    for w, p, ubw in calls:
         t0 = time.perf_counter()
-        w_opt, info = solver.solve(w, p, tol=1e-10, max_iter=200)
+        w_opt, info = solver.solve(w, p, tol=1e-10, max_iter=200, ubw=ubw)
         times.append(time.perf_counter() - t0)
         if not info.ok:
             raise RuntimeError(f"IPOPT failed on a recorded problem: {info.message}")

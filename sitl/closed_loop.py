@@ -66,10 +66,7 @@ class DistributedTeam:
     ) -> TickResult:
         """One control tick; each agent's compute is its CPU time (as if on its own core)."""
         compute = [0.0] * len(self.agents)
-        for i, agent in enumerate(self.agents):
-            t0 = time.thread_time()
-            agent.begin_tick(load, robots[i], ref)
-            compute[i] += time.thread_time() - t0
+        self.begin(load, robots, ref, compute)
         for _ in range(self.team.controller.admm_iterations):
             self.iterate(compute)
         lead = self.team.controller.setpoint_lead_s
@@ -81,6 +78,25 @@ class DistributedTeam:
             agent.end_tick(1.0 / self.team.controller.rate_hz)
             compute[i] += time.thread_time() - t0
         return TickResult(setpoints, compute, residual, ok)
+
+    def begin(
+        self,
+        load: LoadMeasurement,
+        robots: list[RobotMeasurement],
+        ref: ReferenceSample,
+        compute: list[float] | None = None,
+    ) -> None:
+        """Every agent's ``begin_tick``, each given the others' measured cable angles
+        (its plan's separation cap, :meth:`onboard.mpc.Mpc.set_formation`).
+
+        Adds each agent's CPU time to ``compute[i]`` when given.
+        """
+        for i, agent in enumerate(self.agents):
+            t0 = time.thread_time()
+            agent.mpc.set_formation({j: r.alpha for j, r in enumerate(robots) if j != i})
+            agent.begin_tick(load, robots[i], ref)
+            if compute is not None:
+                compute[i] += time.thread_time() - t0
 
     def iterate(self, compute: list[float] | None = None) -> None:
         """One ADMM iteration of every agent: primal (16), exchange, dual (17).

@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard.config import Obstacle
+from onboard.config import Obstacle, Weights
 from onboard.mpc import centralized_mpc, local_mpc
 from tests.helpers import setup, team
 
@@ -64,10 +64,12 @@ def test_acceleration_and_velocity_bounds_hold_and_are_active() -> None:
 
 
 def test_alpha_bounds_hold_and_are_active() -> None:
-    # Lifting the load 0.4 m while robots prefer not to accelerate pulls α down;
-    # the plan stops at the tightened bound α_min + alpha_tightening_rad.
+    # Lifting the load 0.4 m while robots prefer not to accelerate pulls α down
+    # (with the paper's weak α weight); the plan stops at the tightened bound
+    # α_min + alpha_tightening_rad.
+    weak = Weights(alpha=0.01, alpha_terminal=0.01)
     t = team(3, alpha_min_rad=1.15, alpha_max_rad=1.45, alpha_nominal_rad=1.3,
-             alpha_tightening_rad=0.05)  # fmt: skip
+             alpha_tightening_rad=0.05, weights=weak)  # fmt: skip
     mpc = centralized_mpc(t)
     setup(mpc, t, (0, 1, 2), target=(0.0, 0.0, 1.4))
     assert mpc.converge().ok

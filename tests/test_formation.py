@@ -1,0 +1,101 @@
+"""Formation geometry (onboard.formation) and the plans' separation cap (onboard.mpc)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from onboard import formation, model
+from onboard.config import TEAMS_DIR, ConfigError, load_team, regular_team, validate_team
+from onboard.mpc import LoadMeasurement, RobotMeasurement, local_mpc
+from onboard.reference import TrajectorySpec, make_trajectory, sample_horizon
+
+TEAM = load_team(TEAMS_DIR / "paper3.toml")
+C = TEAM.controller
+CIRCLES = model.team_circles(TEAM)
+
+
+def test_the_paper_bounds_alone_let_two_robots_touch() -> None:
+    # why the cap exists: angles inside (5) put two robots a few centimetres apart
+    a, b = CIRCLES[0].point(1.8), CIRCLES[1].point(1.8)
+    assert np.linalg.norm(a - b) < 0.05
+    nominal = [c.point(C.alpha_nominal_rad) for c in CIRCLES]
+    assert formation.min_separation(nominal) == pytest.approx(0.886, abs=1e-3)
+
+
+def test_alpha_ceiling_keeps_the_distance_and_is_the_largest_such_angle() -> None:
+    others = [(CIRCLES[1], C.alpha_nominal_rad), (CIRCLES[2], C.alpha_nominal_rad)]
+    d = 0.6
+    top = formation.alpha_ceiling(CIRCLES[0], others, d, C.alpha_min_rad, C.alpha_max_rad)
+    assert C.alpha_nominal_rad < top < C.alpha_max_rad
+    for alpha in np.linspace(C.alpha_min_rad, top, 50):
+        p = CIRCLES[0].point(alpha)
+        assert min(np.linalg.norm(p - o.point(a)) for o, a in others) >= d - 1e-6
+    beyond = CIRCLES[0].point(top + 0.01)
+    assert min(np.linalg.norm(beyond - o.point(a)) for o, a in others) < d
+    # nobody near: the bound of (5); too tight already: the lower bound
+    assert formation.alpha_ceiling(CIRCLES[0], [], d, 0.8, 2.0) == 2.0
+    assert formation.alpha_ceiling(CIRCLES[0], others, 5.0, 0.8, 2.0) == 0.8
+
+
+def test_close_robots_are_the_platform_neighbours() -> None:
+    assert formation.close_robots(CIRCLES, C.alpha_min_rad, C.alpha_max_rad, 0.6) == (
+        (1, 2),
+        (0, 2),
+        (0, 1),
+    )
+    hex6 = regular_team(6, name="h")
+    close = formation.close_robots(model.team_circles(hex6), C.alpha_min_rad, C.alpha_max_rad, 0.6)
+    # over the hexagon every robot can lean in far enough to meet every other one
+    assert close == tuple(tuple(j for j in range(6) if j != i) for i in range(6))
+    far = formation.close_robots(model.team_circles(hex6), C.alpha_min_rad, 1.4, 0.6)
+    assert far == ((), (), (), (), (), ())  # leaning out, nobody comes within 0.6 m
+
+
+def test_robot_positions_keep_the_newest_and_forget_the_stale() -> None:
+    r = formation.RobotPositions(3, max_age_s=0.5)
+    r.update(0, [0.0, 0.0, 1.0], 10.0)
+    r.update(1, [0.8, 0.0, 1.0], 10.0)
+    r.update(1, [9.0, 9.0, 9.0], 9.0)  # older news: ignored
+    r.update(2, [float("nan"), 0.0, 0.0], 10.0)  # not finite: ignored
+    r.update(7, [0.0, 0.0, 0.0], 10.0)  # no such robot: ignored
+    assert r.closest(10.2) == pytest.approx((0.8, 0, 1))
+    r.update(2, [0.0, 0.3, 1.0], 10.4)
+    assert r.closest(10.6) is None or r.closest(10.6)[1:] != (0, 1)
+    assert r.closest(10.6) is None  # robots 0 and 1 are 0.6 s old: unknown
+    assert set(r.fresh(10.45)) == {0, 1, 2}
+
+
+def test_no_plan_brings_a_robot_closer_than_min_separation() -> None:
+    # robot 0 alone, the others leaning in towards it: its plan stops its α short of them
+    others = {1: 1.75, 2: 1.75}
+    mpc = local_mpc(TEAM, 0)
+    mpc.set_formation(others)
+    load = LoadMeasurement(np.array([0.0, 0.0, 1.0]), np.array([1.0, 0.0, 0.0, 0.0]))
+    alpha0 = C.alpha_nominal_rad
+    p0 = model.robot_positions([CIRCLES[0]], load.p, load.q, [alpha0])[0]
+    mpc.set_state(load, [RobotMeasurement(p0, np.zeros(3), alpha0)])
+    # hovering where it is: at α^d robot 0 would be closer than min_separation_m to them
+    hover = make_trajectory(TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}))
+    mpc.set_reference(sample_horizon(hover, 0.0, C.dt_s, C.horizon_steps + 1))
+    for _ in range(15):
+        assert mpc.rti().ok
+    alphas = mpc.states()[mpc._lead_node :, mpc.layout.robot_x(0) + 6]
+    for a in alphas:
+        gap = min(
+            np.linalg.norm(CIRCLES[0].point(a) - CIRCLES[j].point(b)) for j, b in others.items()
+        )
+        assert gap >= C.min_separation_m - 1e-3
+    # without the others' angles known they count as nominal, and the cap is looser
+    free = local_mpc(dataclasses.replace(TEAM, name="free"), 0)
+    assert free.alpha_ceilings()[0] >= mpc.alpha_ceilings()[0]
+
+
+def test_plan_separation_must_not_be_below_the_hold_guard() -> None:
+    bad = dataclasses.replace(TEAM.controller, min_separation_m=0.4)
+    with pytest.raises(ConfigError, match=r"controller\.min_separation_m"):
+        validate_team(dataclasses.replace(TEAM, controller=bad))
+    off = dataclasses.replace(TEAM.controller, min_separation_m=0.0)
+    validate_team(dataclasses.replace(TEAM, controller=off))
