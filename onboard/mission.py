@@ -101,7 +101,6 @@ from __future__ import annotations
 import enum
 import math
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -109,9 +108,10 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from onboard import quaternion as quat
+from onboard.agreement import Proposal, TeamAgreement, TeamExpectation, Verdict
 from onboard.config import SafetyConfig, TeamConfig, Vec3
 from onboard.model import robot_positions, team_circles
-from onboard.reference import TrajectorySpec, make_trajectory
+from onboard.reference import Trajectory, TrajectorySpec, make_trajectory
 from onboard.supervisor import FaultKind
 
 #: Default time the autopilot has to report armed after ``arm`` [s].
@@ -137,8 +137,9 @@ class Mode(enum.Enum):
 
 #: Modes in which the vehicle is (meant to be) flying.
 AIRBORNE_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD, Mode.LANDING})
-#: Modes a fault sends to HOLD (DESIGN §8).
-FAULT_HOLD_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING})
+#: Modes a fault sends to HOLD (DESIGN §8); a fault in TAKEOFF gives the take-off up
+#: (LANDING), in ARMED it disarms (IDLE): the team never lifts the load short-handed.
+FAULT_HOLD_MODES = frozenset({Mode.HOVER, Mode.TRACKING})
 
 
 class Command(enum.Enum):
@@ -150,6 +151,14 @@ class Command(enum.Enum):
     HOLD = "hold"
     LAND = "land"
     ABORT = "abort"
+
+
+#: Commands that change how the team flies: carried out only once every agent of
+#: the team has accepted them (:mod:`onboard.agreement`).
+TEAM_COMMANDS = frozenset({Command.ARM, Command.TAKEOFF, Command.START, Command.LAND})
+#: Modes from which ``land`` acts at once, without waiting for the team: the take-off
+#: is being given up, or the formation has already stopped.
+LAND_AT_ONCE_MODES = frozenset({Mode.TAKEOFF, Mode.HOLD})
 
 
 class IntentKind(enum.Enum):
@@ -303,6 +312,11 @@ class LiftDetector:
         self._calm_since_s = None
 
 
+def _agents(ids: tuple[int, ...]) -> str:
+    """``agent 2`` / ``agents 1, 2``."""
+    return ("agent " if len(ids) == 1 else "agents ") + ", ".join(map(str, ids))
+
+
 def _vec3(p: ArrayLike) -> Vec3:
     x, y, z = (float(c) for c in np.asarray(p, dtype=float).reshape(3))
     return (x, y, z)
@@ -361,6 +375,13 @@ class Mission:
         self._faults_received = 0
         self._commands_refused = 0
 
+        self._team = tuple(j for j in range(team.n_robots) if j != index)
+        self._agreement = TeamAgreement(self._team, team.safety.team_agree_s)
+        #: The newest measured load pose (p, q), for the start checks.
+        self._load: tuple[np.ndarray, np.ndarray] | None = None
+        #: The last team command that was dropped, why, and when.
+        self._notice: tuple[str, float] | None = None
+
     # --- queries --------------------------------------------------------------
 
     @property
@@ -382,6 +403,46 @@ class Mission:
     def transitions(self) -> tuple[Transition, ...]:
         """The last :data:`HISTORY_LENGTH` mode changes, oldest first."""
         return tuple(self._transitions)
+
+    @property
+    def team_command(self) -> tuple[str, str]:
+        """The last team command accepted (pending or carried out): (name, request id)."""
+        return self._agreement.accepted
+
+    @property
+    def pending_command(self) -> Proposal | None:
+        """The team command accepted and waiting for the others, if any."""
+        return self._agreement.pending
+
+    def notice(self, now_s: float, keep_s: float = 5.0) -> str | None:
+        """Why the last team command was dropped, for ``keep_s`` after it was."""
+        if self._notice is None or now_s - self._notice[1] > keep_s:
+            return None
+        return self._notice[0]
+
+    def team_expectation(self) -> TeamExpectation | None:
+        """Where the other agents must be while we are in this mode (see TeamExpectation).
+
+        ARMED: armed with us (IDLE while joining); TAKEOFF: taking off or
+        hovering (ARMED while joining); HOVER, TRACKING: in the formation
+        (TAKEOFF while joining). None in the other modes: nothing flies together.
+        """
+        mode = self._mode
+        grace = self._safety.team_agree_s
+        cid = self._agreement.accepted[1]
+        if mode is Mode.ARMED:
+            return TeamExpectation(
+                frozenset({"ARMED", "TAKEOFF"}), frozenset({"IDLE"}), self._since_s, grace, cid
+            )
+        if mode is Mode.TAKEOFF:
+            return TeamExpectation(
+                frozenset({"TAKEOFF", "HOVER"}), frozenset({"ARMED"}), self._since_s, grace, cid
+            )
+        if mode in (Mode.HOVER, Mode.TRACKING):
+            return TeamExpectation(
+                frozenset({"HOVER", "TRACKING"}), frozenset({"TAKEOFF"}), self._since_s, grace, cid
+            )
+        return None
 
     @property
     def takeoff_target_m(self) -> Vec3:
@@ -442,58 +503,90 @@ class Mission:
         spec: TrajectorySpec | None = None,
         start_time_s: float | None = None,
         kill: bool = False,
+        request_id: str = "",
     ) -> Reply:
-        """Dispatch a command by name (as it comes from the queryable); unknown → nack."""
+        """Dispatch a command by name (as it comes from the queryable); unknown → nack.
+
+        With a ``request_id`` (the ground station's, one per team command), a
+        command of :data:`TEAM_COMMANDS` is checked now but carried out only
+        once every other agent has accepted the same id (:mod:`onboard.agreement`);
+        without one it is carried out at once (tests, a single agent).
+        """
         try:
             cmd = Command(name)
         except ValueError:
             known = ", ".join(c.value for c in Command)
             return self._refuse(f"unknown command {name!r}; expected one of {known}")
-        if cmd is Command.START:
-            if spec is None or start_time_s is None:
-                return self._refuse("start needs a trajectory spec and a start time")
-            return self.start(spec, start_time_s, now_s)
+        if cmd is Command.START and (spec is None or start_time_s is None):
+            return self._refuse("start needs a trajectory spec and a start time")
         if cmd is Command.ABORT:
             return self.abort(now_s, kill=kill)
-        handlers: dict[Command, Callable[[float], Reply]] = {
-            Command.ARM: self.arm,
-            Command.TAKEOFF: self.takeoff,
-            Command.HOLD: self.hold,
-            Command.LAND: self.land,
-        }
-        return handlers[cmd](now_s)
+        if cmd is Command.HOLD:
+            return self.hold(now_s)
+        check = self._check(cmd, now_s, spec, start_time_s)
+        if check is not None:
+            return check
+        immediate = cmd is Command.LAND and self._mode in LAND_AT_ONCE_MODES
+        if not request_id or immediate:
+            if request_id:  # carried out alone: the status still shows which command it was
+                self._agreement.cancel()
+                self._agreement.accepted = (cmd.value, request_id)
+            return self._act(cmd, now_s, spec, start_time_s)
+        if self._agreement.accepted[1] == request_id:
+            return Reply(True, f"{cmd.value} already accepted")
+        args: tuple[tuple[str, Any], ...] = (("spec", spec), ("start_time_s", start_time_s))
+        self._agreement.propose(Proposal(cmd.value, request_id, now_s, args))
+        self._advance(now_s)
+        waiting = self._agreement.waiting_for()
+        if self._agreement.pending is None:  # everyone had accepted already: carried out
+            return Reply(True, f"{cmd.value}: the team agreed")
+        return Reply(
+            True, f"{cmd.value} accepted; carried out once {_agents(waiting)} accepted it too"
+        )
 
-    def arm(self, now_s: float) -> Reply:
-        """IDLE → ARMED (or leave a finished ABORT): the service arms the vehicle."""
+    def _check(
+        self,
+        cmd: Command,
+        now_s: float,
+        spec: TrajectorySpec | None,
+        start_time_s: float | None,
+    ) -> Reply | None:
+        """Refusal (or the ack of a repeat) of a command in the current state; None: go."""
         mode = self._mode
-        if mode is Mode.ARMED:
-            return Reply(True, "already ARMED")
+        if cmd is Command.ARM:
+            if mode is Mode.ARMED:
+                return Reply(True, "already ARMED")
+            if mode is Mode.ABORT:
+                if not (self._in_air is False and self._armed is False):
+                    return self._refuse(
+                        "abort in progress: arm only once the vehicle is on the ground and disarmed"
+                    )
+            elif mode is not Mode.IDLE:
+                return self._refuse_in("arm", "IDLE")
+            if self._in_air:
+                return self._refuse("the autopilot reports the vehicle in the air")
+            return None
+        if cmd is Command.TAKEOFF:
+            if mode is Mode.TAKEOFF:
+                return Reply(True, "already in TAKEOFF")
+            if mode is not Mode.ARMED:
+                return self._refuse_in("takeoff", "ARMED")
+            if not self._armed_seen:
+                return self._refuse("the autopilot has not reported armed yet")
+            return None
+        if cmd is Command.START:
+            assert spec is not None and start_time_s is not None
+            return self._check_start(spec, start_time_s, now_s)
+        assert cmd is Command.LAND
+        if mode is Mode.LANDING:
+            return Reply(True, "already LANDING")
         if mode is Mode.ABORT:
-            if not (self._in_air is False and self._armed is False):
-                return self._refuse(
-                    "abort in progress: arm only once the vehicle is on the ground and disarmed"
-                )
-        elif mode is not Mode.IDLE:
-            return self._refuse_in("arm", "IDLE")
-        if self._in_air:
-            return self._refuse("the autopilot reports the vehicle in the air")
-        self._enter(Mode.ARMED, now_s, "arm command")
-        self._armed_seen = bool(self._armed)
-        return Reply(True, "arming")
+            return self._refuse("abort in progress: it already lands the vehicle")
+        if mode not in AIRBORNE_MODES:
+            return self._refuse_in("land", "an airborne mode")
+        return None
 
-    def takeoff(self, now_s: float) -> Reply:
-        """ARMED → TAKEOFF: fly to the nominal configuration over the lifted load."""
-        if self._mode is Mode.TAKEOFF:
-            return Reply(True, "already in TAKEOFF")
-        if self._mode is not Mode.ARMED:
-            return self._refuse_in("takeoff", "ARMED")
-        if not self._armed_seen:
-            return self._refuse("the autopilot has not reported armed yet")
-        self._enter(Mode.TAKEOFF, now_s, "takeoff command")
-        return Reply(True, "taking off")
-
-    def start(self, spec: TrajectorySpec, start_time_s: float, now_s: float) -> Reply:
-        """HOVER → TRACKING on ``spec`` from ``start_time_s`` (shared clock)."""
+    def _check_start(self, spec: TrajectorySpec, start_time_s: float, now_s: float) -> Reply | None:
         if self._mode is not Mode.HOVER:
             return self._refuse_in("start", "HOVER")
         if not math.isfinite(start_time_s):
@@ -513,11 +606,65 @@ class Mission:
             trajectory = make_trajectory(spec)
         except ValueError as exc:
             return self._refuse(f"bad trajectory: {exc}")
-        self._reference = trajectory.spec
-        self._reference_start_s = start_time_s
-        self._reference_end_s = start_time_s + trajectory.duration_s
-        self._enter(Mode.TRACKING, now_s, f"start command: {spec.kind} at {start_time_s:.3f}")
-        return Reply(True, f"tracking {spec.kind} from {start_time_s:.3f}")
+        return self._check_start_pose(trajectory)
+
+    def _check_start_pose(self, trajectory: Trajectory) -> Reply | None:
+        """A reference must start where the load is (within ``safety.max_start_offset_m``)."""
+        if self._load is None:
+            return self._refuse("no load pose measured: cannot check where the trajectory starts")
+        start = trajectory.sample(0.0)
+        offset = float(np.linalg.norm(np.asarray(start.p) - self._load[0]))
+        limit = self._safety.max_start_offset_m
+        if offset > limit:
+            return self._refuse(
+                f"trajectory starts {offset:.2f} m from the load (max_start_offset_m = "
+                f"{limit:g}): fly a transfer to its start first"
+            )
+        turn = math.degrees(quat.angle_between(start.q, self._load[1]))
+        if turn > self._safety.max_start_turn_deg:
+            return self._refuse(
+                f"trajectory starts turned {turn:.1f} deg from the load (max_start_turn_deg = "
+                f"{self._safety.max_start_turn_deg:g})"
+            )
+        return None
+
+    def _act(
+        self,
+        cmd: Command,
+        now_s: float,
+        spec: TrajectorySpec | None,
+        start_time_s: float | None,
+    ) -> Reply:
+        """Carry out a command whose :meth:`_check` passed."""
+        if cmd is Command.ARM:
+            self._enter(Mode.ARMED, now_s, "arm command")
+            self._armed_seen = bool(self._armed)
+            return Reply(True, "arming")
+        if cmd is Command.TAKEOFF:
+            self._enter(Mode.TAKEOFF, now_s, "takeoff command")
+            return Reply(True, "taking off")
+        if cmd is Command.START:
+            assert spec is not None and start_time_s is not None
+            trajectory = make_trajectory(spec)
+            self._reference = trajectory.spec
+            self._reference_start_s = start_time_s
+            self._reference_end_s = start_time_s + trajectory.duration_s
+            self._enter(Mode.TRACKING, now_s, f"start command: {spec.kind} at {start_time_s:.3f}")
+            return Reply(True, f"tracking {spec.kind} from {start_time_s:.3f}")
+        self._enter(Mode.LANDING, now_s, "land command")
+        return Reply(True, "landing")
+
+    def arm(self, now_s: float) -> Reply:
+        """IDLE → ARMED (or leave a finished ABORT): the service arms the vehicle."""
+        return self.command(Command.ARM, now_s)
+
+    def takeoff(self, now_s: float) -> Reply:
+        """ARMED → TAKEOFF: fly to the nominal configuration over the lifted load."""
+        return self.command(Command.TAKEOFF, now_s)
+
+    def start(self, spec: TrajectorySpec, start_time_s: float, now_s: float) -> Reply:
+        """HOVER → TRACKING on ``spec`` from ``start_time_s`` (shared clock)."""
+        return self.command(Command.START, now_s, spec=spec, start_time_s=start_time_s)
 
     def hold(self, now_s: float) -> Reply:
         """TAKEOFF, HOVER, TRACKING, LANDING → HOLD (plain position hold)."""
@@ -532,14 +679,7 @@ class Mission:
 
     def land(self, now_s: float) -> Reply:
         """TAKEOFF, HOVER, TRACKING, HOLD → LANDING."""
-        if self._mode is Mode.LANDING:
-            return Reply(True, "already LANDING")
-        if self._mode is Mode.ABORT:
-            return self._refuse("abort in progress: it already lands the vehicle")
-        if self._mode not in AIRBORNE_MODES:
-            return self._refuse_in("land", "an airborne mode")
-        self._enter(Mode.LANDING, now_s, "land command")
-        return Reply(True, "landing")
+        return self.command(Command.LAND, now_s)
 
     def abort(self, now_s: float, *, kill: bool = False) -> Reply:
         """Any mode → ABORT: land at once if airborne, disarm on the ground.
@@ -616,6 +756,22 @@ class Mission:
             self._hold_target = p
         self._advance(now_s)
 
+    def peer_command(self, j: int, command_id: str, now_s: float) -> None:
+        """Agent ``j``'s status shows ``command_id`` as its last accepted team command."""
+        self._agreement.peer(j, command_id)
+        self._advance(now_s)
+
+    def load_pose(self, p: ArrayLike, q: ArrayLike) -> None:
+        """The newest measured load pose (world ENU, [w, x, y, z]), for the start checks."""
+        pv, qv = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+        if (
+            pv.shape == (3,)
+            and qv.shape == (4,)
+            and np.all(np.isfinite(pv))
+            and np.all(np.isfinite(qv))
+        ):
+            self._load = (pv, qv)
+
     def load_lifted_and_settled(self, now_s: float) -> None:
         """TAKEOFF is complete (:class:`LiftDetector`): → HOVER at the lifted pose."""
         self._advance(now_s)
@@ -623,11 +779,16 @@ class Mission:
             self._enter_hover(self._lifted_hover, now_s, "load lifted and settled")
 
     def fault(self, kind: FaultKind, detail: str, now_s: float) -> None:
-        """A fault from the supervisor (DESIGN §8): TAKEOFF, HOVER, TRACKING → HOLD."""
+        """A fault from the supervisor (DESIGN §8): HOVER, TRACKING → HOLD; TAKEOFF →
+        LANDING (the take-off is given up where the robot is); ARMED → IDLE (disarm)."""
         self._advance(now_s)
         self._last_fault = (kind, detail, now_s)
         self._faults_received += 1
-        if self._mode in FAULT_HOLD_MODES:
+        if self._mode is Mode.TAKEOFF:
+            self._enter(Mode.LANDING, now_s, f"take-off given up: fault {kind.value}: {detail}")
+        elif self._mode is Mode.ARMED:
+            self._enter(Mode.IDLE, now_s, f"disarming: fault {kind.value}: {detail}")
+        elif self._mode in FAULT_HOLD_MODES:
             self._enter_hold(now_s, f"fault {kind.value}: {detail}")
 
     def update(self, now_s: float) -> Intent:
@@ -639,6 +800,7 @@ class Mission:
 
     def _advance(self, now_s: float) -> None:
         """Transitions that follow from the current flags and time."""
+        self._settle_agreement(now_s)
         mode = self._mode
         on_ground = self._in_air is False
         if mode is Mode.ARMED:
@@ -657,6 +819,33 @@ class Mission:
                 self._enter(Mode.IDLE, now_s, f"on the ground and disarmed in {mode.value}")
             elif mode is Mode.TRACKING and now_s >= self._reference_end_s:
                 self._enter_hover(self._final_hover(), now_s, "trajectory finished")
+
+    def _settle_agreement(self, now_s: float) -> None:
+        """Carry out the pending team command once the team agrees; drop it if it expired
+        or can no longer be carried out."""
+        verdict = self._agreement.poll(now_s)
+        if verdict in (Verdict.NONE, Verdict.WAIT):
+            return
+        p = self._agreement.pending
+        assert p is not None
+        if verdict is Verdict.EXPIRED:
+            waiting = _agents(self._agreement.waiting_for())
+            self._agreement.cancel()
+            limit = self._agreement.timeout_s
+            self._drop(p, now_s, f"{waiting} did not accept it within team_agree_s = {limit:g} s")
+            return
+        cmd = Command(p.command)
+        spec, start = p.arg("spec"), p.arg("start_time_s")
+        check = self._check(cmd, now_s, spec, start)
+        if check is not None:
+            self._agreement.cancel()
+            self._drop(p, now_s, check.reason)
+            return
+        self._agreement.done()
+        self._act(cmd, now_s, spec, start)
+
+    def _drop(self, p: Proposal, now_s: float, why: str) -> None:
+        self._notice = (f"{p.command} ({p.request_id}) dropped: {why}", now_s)
 
     def _final_hover(self) -> TrajectorySpec:
         """Hover at the final pose of the current (finite) trajectory."""

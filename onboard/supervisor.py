@@ -82,6 +82,7 @@ from collections.abc import Collection, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
+from onboard.agreement import TeamExpectation
 from onboard.config import SafetyConfig
 
 
@@ -93,6 +94,8 @@ class FaultKind(enum.Enum):
     MOCAP_STALE = "mocap_stale"
     AUTOPILOT = "autopilot"
     SOLVER_FAILED = "solver_failed"
+    SEPARATION = "separation"
+    ALPHA_BOUND = "alpha_bound"
 
 
 class AlertKind(enum.Enum):
@@ -219,9 +222,12 @@ class Supervisor:
         now_s: float,
         *,
         skew_tolerance_s: float = math.inf,
+        team: tuple[int, ...] | None = None,
     ) -> None:
         if len(set(neighbours)) != len(neighbours):
             raise ValueError(f"neighbours must be distinct, got {neighbours}")
+        if team is not None and not set(neighbours) <= set(team):
+            raise ValueError(f"neighbours {neighbours} must be members of the team {team}")
         if not skew_tolerance_s > 0.0:
             raise ValueError(f"skew_tolerance_s must be > 0, got {skew_tolerance_s}")
         self._safety = safety
@@ -241,14 +247,21 @@ class Supervisor:
         self._vehicle: tuple[str, float] | None = None
         self._telemetry_stale_reports = 0
         self._neighbours = tuple(sorted(neighbours))
+        #: Every other agent of the team (neighbours or not): all of them fly the load.
+        self._team = tuple(sorted(team if team is not None else neighbours))
         self._counters = _Counters(deadline_misses_by_peer=dict.fromkeys(self._neighbours, 0))
         self._active_faults: set[tuple[FaultKind, int | None]] = set()
         self._alpha: float | None = None
         self._alpha_bounds: tuple[float, float] = (-math.inf, math.inf)
+        #: Where the others must be (the mission's expectation), their accepted command ids.
+        self._expectation: TeamExpectation | None = None
+        self._peer_command_ids: dict[int, str] = {}
+        #: Closest pair of robots (distance, i, j), when known.
+        self._separation: tuple[float, int, int] | None = None
         self._start(now_s)
 
     def _start(self, now_s: float) -> None:
-        self._peer_heard_s: dict[int, float] = dict.fromkeys(self._neighbours, now_s)
+        self._peer_heard_s: dict[int, float] = dict.fromkeys(self._team, now_s)
         self._peers_ever_heard: set[int] = set()
         self._peer_late_s: dict[int, float] = {}
         self._mocap_s = now_s
@@ -258,6 +271,11 @@ class Supervisor:
     def neighbours(self) -> tuple[int, ...]:
         """N_i, sorted."""
         return self._neighbours
+
+    @property
+    def team(self) -> tuple[int, ...]:
+        """Every other agent of the team, sorted."""
+        return self._team
 
     def reset(self, now_s: float) -> None:
         """Start over at ``now_s``: new grace periods, no solver failure run; counters kept.
@@ -269,7 +287,8 @@ class Supervisor:
     # --- inputs ---------------------------------------------------------------
 
     def peer_heard(self, j: int, now_s: float) -> None:
-        """A valid message of agent ``j`` arrived; non-neighbours are counted and ignored."""
+        """A valid message of agent ``j`` arrived; agents outside the team are counted and
+        ignored."""
         if j not in self._peer_heard_s:
             self._counters.unknown_peer_messages += 1
             return
@@ -277,7 +296,7 @@ class Supervisor:
         self._peers_ever_heard.add(j)
 
     def peer_presence(self, j: int, present: bool, now_s: float) -> None:
-        """Neighbour ``j``'s presence token appeared (``present``) or went away."""
+        """Team member ``j``'s presence token appeared (``present``) or went away."""
         if j not in self._peer_heard_s:
             return
         if present:
@@ -285,15 +304,40 @@ class Supervisor:
         else:
             self._peer_left_s.setdefault(j, now_s)
 
-    def peer_mode(self, j: int, mode: str, now_s: float) -> None:
-        """Neighbour ``j``'s status reports ``mode`` (PEER_STOPPED while it is stopped)."""
+    def peer_mode(self, j: int, mode: str, now_s: float, command_id: str = "") -> None:
+        """Team member ``j``'s status reports ``mode`` and its last accepted team command
+        (PEER_STOPPED while it is not where :meth:`expect_team` says)."""
         if j not in self._peer_heard_s:
             return
+        self._peer_command_ids[j] = command_id
         if mode not in DNMPC_MODES:
             self._peer_dnmpc_since_s.pop(j, None)
         elif self._peer_modes.get(j) not in DNMPC_MODES:
             self._peer_dnmpc_since_s[j] = now_s
         self._peer_modes[j] = mode
+
+    def expect_team(self, expectation: TeamExpectation | None) -> None:
+        """Where the other agents must be now (the mission's, each tick); None: anywhere."""
+        self._expectation = expectation
+
+    def separation(self, closest: tuple[float, int, int] | None) -> None:
+        """The closest two robots of the team right now (distance [m], i, j), or None
+        when unknown or irrelevant (on the ground): SEPARATION below
+        ``safety.min_separation_m``."""
+        self._separation = closest
+
+    def _stopped(self, j: int, now_s: float) -> str | None:
+        """Why team member ``j`` is not flying with us (PEER_STOPPED), or None."""
+        e = self._expectation
+        mode = self._peer_modes.get(j)
+        if e is None or mode is None or mode in e.modes:
+            return None
+        young = now_s - e.since_s <= e.grace_s
+        if young and (
+            mode in e.joining or (e.command_id and self._peer_command_ids.get(j) == e.command_id)
+        ):
+            return None
+        return f"agent {j} is in {mode}, not with the team ({'/'.join(sorted(e.modes))})"
 
     def consensus_expected(self, running: bool, now_s: float) -> None:
         """Whether we run the DNMPC now (each tick); starting again restarts the grace."""
@@ -383,19 +427,29 @@ class Supervisor:
                     self._counters.alerts[AlertKind.PEER_LATE] += 1
                 self._peer_late_s[j] = now_s
 
-    def alpha_check(self, alpha: float, bounds: tuple[float, float]) -> bool:
+    def alpha_check(self, alpha: float | None, bounds: tuple[float, float]) -> bool:
         """Whether α_i is within ``alpha_margin_rad`` of (or beyond) a bound of (5).
 
         ``bounds`` is (α_min, α_max). A non-finite α counts as near. The
-        latest call sets the ALPHA_NEAR_BOUND alert.
+        latest call sets the ALPHA_NEAR_BOUND alert, and the ALPHA_BOUND fault
+        while α is beyond a bound by more than ``alpha_margin_rad``. None: α is
+        not meaningful now (cables not carrying the load): neither.
         """
         was_near = self._alpha_near()
-        self._alpha = float(alpha)
+        self._alpha = None if alpha is None else float(alpha)
         self._alpha_bounds = bounds
         near = self._alpha_near()
         if near and not was_near:
             self._counters.alerts[AlertKind.ALPHA_NEAR_BOUND] += 1
         return near
+
+    def _alpha_out(self) -> bool:
+        if self._alpha is None:
+            return False
+        lo, hi = self._alpha_bounds
+        margin = self._safety.alpha_margin_rad
+        a = self._alpha
+        return not math.isfinite(a) or a < lo - margin or a > hi + margin
 
     def _alpha_near(self) -> bool:
         if self._alpha is None:
@@ -418,7 +472,7 @@ class Supervisor:
     def _faults(self, now_s: float) -> list[Fault]:
         s = self._safety
         faults = []
-        for j in self._neighbours:
+        for j in self._team:
             silent = now_s - self._peer_heard_s[j]
             if j in self._peer_left_s:
                 faults.append(
@@ -438,8 +492,10 @@ class Supervisor:
                         peer=j,
                     )
                 )
-            elif (stale := self._consensus_stale_s(j, now_s)) is not None and (
-                stale > s.peer_late_s
+            elif (
+                j in self._leads
+                and (stale := self._consensus_stale_s(j, now_s)) is not None
+                and stale > s.peer_late_s
             ):
                 faults.append(
                     Fault(
@@ -449,14 +505,8 @@ class Supervisor:
                         peer=j,
                     )
                 )
-            elif self._peer_modes.get(j) in STOPPED_MODES:
-                faults.append(
-                    Fault(
-                        FaultKind.PEER_STOPPED,
-                        f"agent {j} is in {self._peer_modes[j]}: the team holds with it",
-                        peer=j,
-                    )
-                )
+            elif (why := self._stopped(j, now_s)) is not None:
+                faults.append(Fault(FaultKind.PEER_STOPPED, why, peer=j))
         if self._vehicle is not None:
             flight_mode, telemetry_s = self._vehicle
             if flight_mode != "OFFBOARD":
@@ -473,6 +523,24 @@ class Supervisor:
                         f"(timeout {TELEMETRY_TIMEOUT_S:g} s)",
                     )
                 )
+        if self._separation is not None and not self._separation[0] >= s.min_separation_m:
+            d, i, j = self._separation
+            faults.append(
+                Fault(
+                    FaultKind.SEPARATION,
+                    f"robots {i} and {j} are {d:.2f} m apart (min_separation_m = "
+                    f"{s.min_separation_m:g})",
+                )
+            )
+        if self._alpha_out():
+            lo, hi = self._alpha_bounds
+            faults.append(
+                Fault(
+                    FaultKind.ALPHA_BOUND,
+                    f"alpha = {self._alpha:.3f} rad is outside [{lo:.3f}, {hi:.3f}] by more "
+                    f"than alpha_margin_rad = {s.alpha_margin_rad:g}",
+                )
+            )
         age = now_s - self._mocap_s
         if age > s.mocap_timeout_s:
             faults.append(

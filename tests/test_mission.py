@@ -11,6 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
+from onboard import quaternion as quat
 from onboard.config import SafetyConfig, regular_team
 from onboard.mission import (
     AIRBORNE_MODES,
@@ -84,6 +85,7 @@ def _takeoff() -> Flight:
 def _hover() -> Flight:
     f = _takeoff()
     f.m.load_lifted_and_settled(f.step())
+    f.m.load_pose([0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0])  # where LINE starts
     return f
 
 
@@ -237,6 +239,8 @@ def test_nominal_mission() -> None:
     assert m.intent == Intent(IntentKind.RUN_DNMPC, reference=hover, start_time_s=T0 + 8)
 
     start = T0 + 12
+    assert not m.start(LINE, start, T0 + 10).ok  # where is the load? it must be measured
+    m.load_pose([0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0])
     assert m.start(LINE, start, T0 + 10).ok
     assert m.mode is Mode.TRACKING
     full = make_trajectory(LINE).spec
@@ -291,6 +295,7 @@ def test_takeoff_targets_are_the_nominal_configuration_over_the_lifted_load() ->
 def test_tracking_ends_in_hover_at_the_final_pose() -> None:
     spec = TrajectorySpec("yaw_rotation", {"position_m": [0.5, 0.0, 1.2], "yaw_rad": 0.3})
     f = _hover()
+    f.m.load_pose([0.5, 0.0, 1.2], quat.from_euler(0.0, 0.0, 0.3))
     start = f.t + 0.5
     assert f.m.start(spec, start, f.step()).ok
     end = start + make_trajectory(spec).duration_s
@@ -316,6 +321,7 @@ def test_hover_after_tracking_accepts_a_new_start() -> None:
     f = _tracking()
     f.m.update(f.t + 60.0)
     assert f.m.mode is Mode.HOVER
+    f.m.load_pose(make_trajectory(CIRCLE).sample(0.0).p, [1.0, 0.0, 0.0, 0.0])
     assert f.m.start(CIRCLE, f.t + 60.0, f.t + 60.0).ok
 
 
@@ -398,7 +404,23 @@ def test_fault_does_not_interrupt_hold_landing_or_abort(mode: Mode) -> None:
     assert f.m.status().faults_received == 1
 
 
-@pytest.mark.parametrize("mode", [Mode.CONNECTING, Mode.IDLE, Mode.ARMED])
+@pytest.mark.parametrize("kind", list(FaultKind))
+def test_fault_in_takeoff_gives_the_takeoff_up(kind: FaultKind) -> None:
+    f = REACH[Mode.TAKEOFF]()
+    f.m.fault(kind, "detail", f.step())
+    assert f.m.mode is Mode.LANDING and f.m.intent == Intent(IntentKind.LAND)
+    assert f.m.reason == f"take-off given up: fault {kind.value}: detail"
+
+
+@pytest.mark.parametrize("kind", list(FaultKind))
+def test_fault_when_armed_disarms(kind: FaultKind) -> None:
+    f = REACH[Mode.ARMED]()
+    f.m.fault(kind, "detail", f.step())
+    assert f.m.mode is Mode.IDLE and f.m.intent == Intent(IntentKind.DISARM)
+    assert f.m.status().last_fault == (kind, "detail", f.t)
+
+
+@pytest.mark.parametrize("mode", [Mode.CONNECTING, Mode.IDLE])
 @pytest.mark.parametrize("kind", list(FaultKind))
 def test_fault_on_the_ground_is_recorded_only(mode: Mode, kind: FaultKind) -> None:
     f = REACH[mode]()

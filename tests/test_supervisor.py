@@ -7,6 +7,7 @@ import math
 
 import pytest
 
+from onboard.agreement import TeamExpectation
 from onboard.config import SafetyConfig
 from onboard.supervisor import AlertKind, Fault, FaultKind, Supervisor
 
@@ -94,6 +95,8 @@ def test_lost_peer_recovers_and_activations_are_counted_once() -> None:
         "mocap_stale": 0,
         "autopilot": 0,
         "solver_failed": 0,
+        "separation": 0,
+        "alpha_bound": 0,
     }
 
 
@@ -285,3 +288,79 @@ def test_thresholds_come_from_the_config() -> None:
         (FaultKind.SOLVER_FAILED, None),
     ]
     assert (FaultKind.PEER_LOST, 1) in _kinds(sup.check(T0 + 2.0 + MS))
+
+
+# --------------------------------------------------------------------------
+# The team flies together; the formation guards
+# --------------------------------------------------------------------------
+
+
+def _expect(modes: set[str], joining: set[str], since: float, cid: str = "") -> TeamExpectation:
+    return TeamExpectation(frozenset(modes), frozenset(joining), since, 1.0, cid)
+
+
+def test_team_members_outside_the_graph_are_watched_too() -> None:
+    sup = Supervisor(SAFETY, (1,), T0, team=(1, 2))  # a line graph: 2 is no neighbour of 0
+    t = T0 + SAFETY.peer_lost_s + MS
+    sup.peer_heard(1, t)
+    sup.mocap_sample(t)
+    assert _kinds(sup.check(t)) == [(FaultKind.PEER_LOST, 2)]
+    with pytest.raises(ValueError, match="members of the team"):
+        Supervisor(SAFETY, (1, 3), T0, team=(1, 2))
+
+
+def test_a_peer_not_where_the_team_is_stops_it_after_the_joining_grace() -> None:
+    sup = _sup()
+    _feed_all(sup, T0 + 1.0)
+    sup.expect_team(_expect({"HOVER", "TRACKING"}, {"TAKEOFF"}, T0 + 1.0))
+    sup.peer_mode(1, "HOVER", T0 + 1.0)
+    sup.peer_mode(2, "TAKEOFF", T0 + 1.0)  # still settling its take-off: joining
+    assert sup.check(T0 + 1.5) == []
+    _feed_all(sup, T0 + 2.0)
+    faults = sup.check(T0 + 2.0 + MS)  # past the grace: the DNMPC never runs a robot short
+    assert _kinds(faults) == [(FaultKind.PEER_STOPPED, 2)] and "TAKEOFF" in faults[0].detail
+    sup.peer_mode(2, "LANDING", T0 + 2.0)
+    assert _kinds(sup.check(T0 + 2.0)) == [(FaultKind.PEER_STOPPED, 2)]
+
+
+def test_a_peer_acting_on_the_same_team_command_is_not_stopped() -> None:
+    sup = _sup()
+    _feed_all(sup, T0 + 1.0)
+    sup.expect_team(_expect({"HOVER", "TRACKING"}, {"TAKEOFF"}, T0 + 1.0, cid="land-7"))
+    sup.peer_mode(1, "LANDING", T0 + 1.0, "land-7")  # it agreed a moment before us
+    sup.peer_mode(2, "HOVER", T0 + 1.0, "land-7")
+    assert sup.check(T0 + 1.2) == []
+    sup.peer_mode(1, "LANDING", T0 + 1.0, "other")
+    assert _kinds(sup.check(T0 + 1.2)) == [(FaultKind.PEER_STOPPED, 1)]
+    sup.expect_team(None)  # e.g. we are landing ourselves: anything goes
+    assert sup.check(T0 + 1.2) == []
+
+
+def test_two_robots_too_close_is_a_fault_until_they_part() -> None:
+    sup = _sup()
+    _feed_all(sup, T0 + 1.0)
+    sup.separation((SAFETY.min_separation_m + MS, 0, 1))
+    assert sup.check(T0 + 1.0) == []
+    sup.separation((SAFETY.min_separation_m - MS, 0, 2))
+    faults = sup.check(T0 + 1.0)
+    assert _kinds(faults) == [(FaultKind.SEPARATION, None)]
+    assert "robots 0 and 2" in faults[0].detail
+    sup.separation(None)  # on the ground: not judged
+    assert sup.check(T0 + 1.0) == []
+
+
+def test_alpha_beyond_its_bound_by_the_margin_is_a_fault() -> None:
+    sup = _sup()
+    _feed_all(sup, T0 + 1.0)
+    lo, hi = BOUNDS
+    m = SAFETY.alpha_margin_rad
+    sup.alpha_check(hi + m - MS, BOUNDS)
+    assert sup.check(T0 + 1.0) == []  # near (an alert), not out
+    sup.alpha_check(hi + m + MS, BOUNDS)
+    assert _kinds(sup.check(T0 + 1.0)) == [(FaultKind.ALPHA_BOUND, None)]
+    sup.alpha_check(lo - m - MS, BOUNDS)
+    assert _kinds(sup.check(T0 + 1.0)) == [(FaultKind.ALPHA_BOUND, None)]
+    sup.alpha_check(float("nan"), BOUNDS)
+    assert _kinds(sup.check(T0 + 1.0)) == [(FaultKind.ALPHA_BOUND, None)]
+    sup.alpha_check(None, BOUNDS)  # the cables carry nothing yet: not judged
+    assert sup.check(T0 + 1.0) == []
