@@ -39,7 +39,11 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     run.add_argument("--team", required=True, help="team TOML file")
     run.add_argument("--id", type=int, required=True, help="robot index 0..N-1")
     run.add_argument("--mavlink", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+id)")
-    run.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: Zenoh's defaults)")
+    run.add_argument(
+        "--zenoh-config",
+        help="Zenoh JSON5 config (default: loopback, connect to the simulator's "
+        "tcp/127.0.0.1:7447; a real team's come from flycrane-gs certs)",
+    )
     run.add_argument("--log-dir", help="directory for the onboard MCAP tick log")
     run.add_argument("--no-compile", action="store_true", help="do not compile the OCP to C")
     run.add_argument(
@@ -93,19 +97,17 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
     # The IO adapters are imported here: the math core never needs them.
-    import zenoh
-
     from onboard.faults import FaultInjector
     from onboard.io.clock import OffsetClock, SystemClock
     from onboard.io.mavsdk_autopilot import MavsdkAutopilot
     from onboard.io.sdnotify import Notifier
     from onboard.io.ticklog import TickLog
     from onboard.io.zenoh_bus import ZenohBus
-    from onboard.io.zenoh_config import load_config
+    from onboard.io.zenoh_config import config_or_local
     from onboard.service import OnboardService
 
     try:
-        zenoh_config = load_config(args.zenoh_config) if args.zenoh_config else zenoh.Config()
+        zenoh_config = config_or_local(args.zenoh_config)
     except (OSError, ValueError) as exc:
         sys.stderr.write(f"flycrane-onboard: --zenoh-config: {exc}\n")
         return 2

@@ -121,6 +121,10 @@ class Bus(Protocol):
     async def query(self, key_expr: str, payload: bytes, timeout_s: float) -> list[bytes]:
         """Ask every queryable matching ``key_expr``; their replies."""
 
+    async def wait_serving(self, key: str, timeout_s: float) -> bool:
+        """Wait until a queryable for ``key`` is known to this member; False after
+        ``timeout_s``."""
+
     def liveliness(self, key: str) -> Subscription:
         """Declare a liveliness token (presence) until closed."""
 

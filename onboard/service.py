@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard import admm, codec, messages
+from onboard import admm, codec, formation, messages
 from onboard import quaternion as quat
 from onboard.brake import Brake
 from onboard.central import make_agent
@@ -65,6 +65,11 @@ PLAN_PERIOD_S = 0.2
 LAG_PROBE_S = 0.01
 #: A ``layout_mismatch`` alert stays in status this long after the last such message [s].
 LAYOUT_ALERT_S = 5.0
+#: A robot position (a peer's status) older than this is not used by the formation
+#: guards and the separation cap [s].
+POSITION_MAX_AGE_S = 0.5
+#: Modes in which the formation guards (separation, α) act.
+GUARDED_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING})
 
 
 @dataclass
@@ -136,9 +141,17 @@ class OnboardService:
         skew_tolerance = TICK_BUDGET * self.period_s - c.admm_iterations * (
             team.safety.iteration_deadline_s
         )
+        self._team = tuple(j for j in range(team.n_robots) if j != index)
         self.supervisor = Supervisor(
-            team.safety, self.agent.neighbours, now, skew_tolerance_s=max(1e-3, skew_tolerance)
+            team.safety,
+            self.agent.neighbours,
+            now,
+            skew_tolerance_s=max(1e-3, skew_tolerance),
+            team=self._team,
         )
+        self.circles = team_circles(team)
+        #: Where every robot is: own autopilot, the others' statuses (10 Hz).
+        self.positions = formation.RobotPositions(team.n_robots, POSITION_MAX_AGE_S)
         self.estimator = LoadEstimator()
         self.lift = LiftDetector(team.safety, team.load.initial_position_m[2])
         self.exchange = ConsensusExchange(
@@ -152,7 +165,7 @@ class OnboardService:
         self._ramp: tuple[float, Trajectory] | None = None
         #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
         self._brake: tuple[MissionIntent, float, Brake] | None = None
-        self._announced_mode: Mode | None = None
+        self._announced: tuple[Mode, tuple[str, str]] | None = None
         self._trajectory: tuple[TrajectorySpec, Trajectory] | None = None
         self._dnmpc_active = False
         self._yaw_rad = 0.0
@@ -172,14 +185,15 @@ class OnboardService:
         if self.forward_vision:
             own = messages.mocap_key(name, f"uav{self.index}")
             self._subs.append(self.bus.subscribe(own, self._on_own_pose))
-        for j in self.agent.neighbours:
-            if self._consensus:
+        if self._consensus:
+            for j in self.agent.neighbours:
                 key = messages.consensus_key(name, j)
                 self._subs.append(self.bus.subscribe(key, self._on_consensus))
+        for j in self._team:  # every agent: the team flies together or not at all
             self._subs.append(self.bus.subscribe(messages.status_key(name, j), self._on_status))
         self._subs.append(self.bus.serve(messages.cmd_key(name, self.index), self._on_command))
         self._subs.append(self.bus.liveliness(messages.alive_key(name, self.index)))
-        for j in self.agent.neighbours:  # a neighbour whose process dies is lost at once
+        for j in self._team:  # an agent whose process dies is lost at once
             self._subs.append(
                 self.bus.watch_liveliness(messages.alive_key(name, j), self._on_presence)
             )
@@ -202,7 +216,12 @@ class OnboardService:
             self._count_bad("mocap")
             return
         now = self.clock.time()
-        if self.estimator.add(sample.t_s, sample.p, sample.q, now):
+        accepted = self.estimator.add(sample.t_s, sample.p, sample.q, now)
+        # fresh for the MOCAP_STALE rule only if it can be flown on: captured no longer
+        # ago than the estimator extrapolates (a MoCap clock or a simulator that lags
+        # behind ours would otherwise keep a team "fresh" that flies on the plan's
+        # prediction of the load, open loop, for as long as it lasts)
+        if accepted and now - sample.t_s <= self.estimator.max_extrapolation_s:
             self.supervisor.mocap_sample(now)
 
     def _on_own_pose(self, key: str, payload: bytes) -> None:
@@ -212,6 +231,9 @@ class OnboardService:
         except messages.MessageError:
             self._count_bad("mocap")
             return
+        self._forward_vision(sample)
+
+    def _forward_vision(self, sample: messages.PoseSample) -> None:
         if not self._connected or len(self._vision_tasks) > 4:
             return  # never queue up stale poses behind a slow link
         task = asyncio.ensure_future(self._send_vision(sample))
@@ -257,9 +279,14 @@ class OnboardService:
         except messages.MessageError:
             self._count_bad("status")
             return
-        if status.agent_id in self.agent.neighbours:
-            self.supervisor.peer_heard(status.agent_id, self.clock.time())
-            self.supervisor.peer_mode(status.agent_id, status.mode, self.clock.time())
+        j = status.agent_id
+        if j in self._team:
+            now = self.clock.time()
+            self.supervisor.peer_heard(j, now)
+            self.supervisor.peer_mode(j, status.mode, now, status.command_id)
+            self.mission.peer_command(j, status.command_id, now)
+            if status.robot_p is not None:
+                self.positions.update(j, status.robot_p, status.t_s)
 
     async def _on_command(self, payload: bytes) -> bytes:
         now = self.clock.time()
@@ -270,8 +297,13 @@ class OnboardService:
             reply = messages.CommandReply(False, f"bad command: {exc}", self.mission.mode.value, "")
             return reply.to_json()
         result = self.mission.command(
-            cmd.name, now, spec=cmd.trajectory, start_time_s=cmd.start_time_s
+            cmd.name,
+            now,
+            spec=cmd.trajectory,
+            start_time_s=cmd.start_time_s,
+            request_id=cmd.request_id,
         )
+        self._announce(now)  # the peers must see what we accepted now, not at the next status
         if self.tick_log is not None:
             self.tick_log.log("events", now, {"command": cmd.name, "ok": result.ok})
         reason = result.reason or ("ok" if result.ok else "refused")
@@ -333,12 +365,16 @@ class OnboardService:
             flying = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
             self.supervisor.vehicle(flying, telemetry.flight_mode, telemetry.t_s, now)
         load = self.estimator.estimate(now)
+        if load is not None:
+            self.mission.load_pose(load.p, load.q)
         if (
             load is not None
             and self.mission.mode is Mode.TAKEOFF
             and self.lift.sample(load.p, load.v, now)
         ):
             self.mission.load_lifted_and_settled(now)
+        self._guard_formation(telemetry, load, now)
+        self.supervisor.expect_team(self.mission.team_expectation())
         for fault in self.supervisor.check(now):
             self.mission.fault(fault.kind, fault.detail, now)
         intent = self.mission.update(now)
@@ -348,9 +384,7 @@ class OnboardService:
                 "events", now, {"mode": self._logged_mode.value, "reason": self.mission.reason}
             )
         self._log_transitions()
-        if self.mission.mode is not self._announced_mode:
-            self._announced_mode = self.mission.mode
-            self._publish_status(now)  # peers hear of a HOLD now, not at the next status
+        self._announce(now)
         if intent.kind is not IntentKind.RUN_DNMPC:
             self._dnmpc_active = False
             self.supervisor.consensus_expected(False, now)
@@ -359,6 +393,54 @@ class OnboardService:
         if intent.kind is IntentKind.RUN_DNMPC and telemetry is not None:
             await self._dnmpc_tick(intent, telemetry, load, tick, t_tick)
         self.stats.push(self.clock.time() - t_tick, lag)
+
+    def _announce(self, now: float) -> None:
+        """Publish the status at once when the mode or the accepted team command changed:
+        the peers hear of a HOLD, or of a command to agree on, now, not at the next status."""
+        state = (self.mission.mode, self.mission.team_command)
+        if state != self._announced:
+            self._announced = state
+            self._publish_status(now)
+
+    def _guard_formation(
+        self, telemetry: VehicleTelemetry | None, load: LoadEstimate | None, now: float
+    ) -> None:
+        """Feed the formation guards (separation, α) and the OCP's separation cap.
+
+        Own position from the autopilot, the others' from their status (10 Hz;
+        subscribing to every robot's 120 Hz MoCap would cost each agent a tenth
+        of a core in decoding, :class:`onboard.formation.RobotPositions`); α from
+        the load estimate. Outside the guarded modes (on the ground,
+        landing, holding) neither guard acts.
+        """
+        if telemetry is not None:
+            self.positions.update(self.index, telemetry.position_m, telemetry.t_s)
+        guarded = self.mission.mode in GUARDED_MODES
+        closest = self.positions.closest(now)
+        self.supervisor.separation(closest if guarded else None)
+        alpha = None
+        flying_dnmpc = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
+        if load is not None and telemetry is not None and flying_dnmpc:
+            alpha = agent_measurement(
+                self.circle, load, telemetry.position_m, telemetry.velocity_mps
+            )[1].alpha
+            R = quat.to_rotation_matrix(load.q)
+            self.agent.mpc.set_formation(
+                {
+                    j: self.circles[j].angle(R.T @ (p - load.p))
+                    for j, p in self.positions.fresh(now).items()
+                    if j != self.index
+                }
+            )
+        c = self.team.controller
+        self.supervisor.alpha_check(alpha, (c.alpha_min_rad, c.alpha_max_rad))
+
+    def _nearest_robot_m(self, now: float) -> float | None:
+        fresh = self.positions.fresh(now)
+        own = fresh.pop(self.index, None)
+        if own is None or not fresh:
+            return None
+        return min(float(np.linalg.norm(p - own)) for p in fresh.values())
 
     def _feed_autopilot(self, now: float) -> VehicleTelemetry | None:
         connected = self.autopilot.connected
@@ -687,11 +769,12 @@ class OnboardService:
             deadline_policy=self.team.controller.deadline_policy,
             health={
                 "autopilot": self._connected,
-                "mocap_fresh": not self.estimator.stale(now, self.team.safety.mocap_timeout_s),
+                "mocap_fresh": load is not None,  # a load estimate to fly on
             },
             alerts=tuple(f"{f.kind.value}: {f.detail}" for f in sup.faults)
             + tuple(f"{a.kind.value}: {a.detail}" for a in sup.alerts)
-            + self._layout_alerts(now),
+            + self._layout_alerts(now)
+            + self._team_notices(now),
             solve_ms=self.stats.solve_ms,
             admm_iterations=self.stats.iterations,
             deadline_misses=self.exchange.stats.deadline_misses,
@@ -702,7 +785,17 @@ class OnboardService:
             alpha_rad=alpha,
             load_p=None if load is None else load.p,
             load_q=None if load is None else load.q,
+            armed=None if tel is None else tel.armed,
+            reason=self.mission.reason[: messages.MAX_TEXT_CHARS],
+            command=self.mission.team_command[0],
+            command_id=self.mission.team_command[1],
+            nearest_robot_m=self._nearest_robot_m(now),
         ).to_json()
+
+    def _team_notices(self, now: float) -> tuple[str, ...]:
+        """A team command dropped lately (not accepted by every agent in time)."""
+        notice = self.mission.notice(now)
+        return () if notice is None else (f"team_command: {notice}"[: messages.MAX_TEXT_CHARS],)
 
     def plan(self, now: float) -> bytes:
         states = self.agent.mpc.states()

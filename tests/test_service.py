@@ -148,11 +148,22 @@ class Team:
             await asyncio.sleep(0.002)  # let the bus deliver
             await asyncio.gather(*(s.tick(self.tick, t) for s in self.services))
 
-    async def command(self, name: str, **kw: Any) -> list[messages.CommandReply]:
+    async def command(
+        self,
+        name: str,
+        *,
+        only: tuple[int, ...] | None = None,
+        request_id: str | None = None,
+        **kw: Any,
+    ) -> list[messages.CommandReply]:
+        """``name`` to every agent (or ``only`` these) with one request id, as the ground
+        station sends a team command (each agent acts once every other one accepted it)."""
+        rid = request_id or uuid.uuid4().hex[:8]
+        cmd = messages.Command(name=name, request_id=rid, **kw)  # type: ignore[arg-type]
         out = []
         for s in self.services:
-            cmd = messages.Command(name=name, request_id=uuid.uuid4().hex[:8], **kw)  # type: ignore[arg-type]
-            out.append(messages.CommandReply.from_json(await s._on_command(cmd.to_json())))
+            if only is None or s.index in only:
+                out.append(messages.CommandReply.from_json(await s._on_command(cmd.to_json())))
         return out
 
     async def start_line(
@@ -323,9 +334,12 @@ def test_non_finite_solver_output_reuses_the_plan_then_holds() -> None:
         inner = broken.solver
 
         class NanSolver:
-            layout = inner.layout
+            def __getattr__(self, name: str) -> Any:  # bounds, layout: the real solver's
+                return getattr(inner, name)
 
-            def rti_step(self, w: np.ndarray, p: np.ndarray) -> tuple[np.ndarray, StepInfo]:
+            def rti_step(
+                self, w: np.ndarray, p: np.ndarray, *_: Any
+            ) -> tuple[np.ndarray, StepInfo]:
                 return np.full_like(w, np.nan), StepInfo(True, 1, float("nan"))
 
         broken.solver = NanSolver()  # type: ignore[assignment]

@@ -790,6 +790,18 @@ class MemoryBus(DeclarationOwner):
 
         return self._declare("server", key, undeclare)
 
+    async def wait_serving(self, key: str, timeout_s: float) -> bool:
+        """Wait until some member serves ``key`` (False after ``timeout_s``)."""
+        self._check_open()
+        validate_key_expr(key, concrete=True)
+        loop = asyncio.get_running_loop()
+        deadline = loop.time() + timeout_s
+        while not self._network._servers(key):
+            if loop.time() >= deadline:
+                return False
+            await asyncio.sleep(0.01)
+        return True
+
     async def query(self, key_expr: str, payload: bytes, timeout_s: float) -> list[bytes]:
         """Payloads of every reply (error replies included) within ``timeout_s``."""
         return [r.payload for r in await self.query_replies(key_expr, payload, timeout_s)]

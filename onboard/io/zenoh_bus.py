@@ -51,7 +51,7 @@ import threading
 from collections.abc import Generator
 from dataclasses import dataclass, field
 from types import TracebackType
-from typing import TYPE_CHECKING, Any
+from typing import TYPE_CHECKING, Any, cast
 
 import zenoh
 
@@ -88,6 +88,8 @@ DEFAULT_QUERY_WORKERS = 8
 ERROR_ENCODING = "application/json"
 #: Extra time granted to a ``session.get`` past its own timeout before we stop waiting [s].
 QUERY_GRACE_S = 1.0
+#: How often :meth:`ZenohBus.wait_serving` looks at the querier's matching status [s].
+SERVING_POLL_S = 0.02
 
 
 @dataclass(eq=False)
@@ -344,6 +346,24 @@ class ZenohBus(DeclarationOwner):
             self._reply_pool.submit(send)
         except RuntimeError:  # pool shut down (closing): finish here, it is quick
             send()
+
+    async def wait_serving(self, key: str, timeout_s: float) -> bool:
+        """Wait until this session knows a queryable for ``key`` (a querier's matching
+        status); False after ``timeout_s``. A fresh session learns of its peers'
+        queryables a moment after it opens: a query sent before reaches nobody."""
+        self._check_open()
+        validate_key_expr(key, concrete=True)
+        querier = self._session.declare_querier(key)
+        try:
+            deadline = self._loop.time() + timeout_s
+            # the stubs of zenoh 1.10 type matching_status as bool; it is a MatchingStatus
+            while not cast(Any, querier.matching_status).matching:
+                if self._loop.time() >= deadline:
+                    return False
+                await asyncio.sleep(SERVING_POLL_S)
+            return True
+        finally:
+            querier.undeclare()
 
     async def query(self, key_expr: str, payload: bytes, timeout_s: float) -> list[bytes]:
         """Payloads of every reply (error replies included, see :meth:`query_replies`)."""

@@ -2,6 +2,14 @@
 
 Sources, nothing in between:
 
+- :func:`local_config` — what every flycrane process uses without
+  ``--zenoh-config``: one machine, loopback only. The simulator listens on
+  :data:`LOCAL_HUB` (``tcp/127.0.0.1:7447``); every other process (onboard
+  services, ground-station commands) listens on a free loopback port and
+  connects to the hub, and Zenoh's gossip then links every pair directly (a
+  link between two agents outlives the hub). Multicast scouting is off, so
+  nothing leaves the machine. A process started before the hub keeps trying
+  to reach it. A real team's configs come from ``flycrane-gs certs``;
 - :func:`load_config` — a JSON5 file passed through unchanged (mode, endpoints,
   TLS, access control are the operator's business, not ours);
 - :func:`loopback_config` — what SITL and the tests use: a peer with explicit
@@ -88,11 +96,13 @@ import zenoh
 logger = logging.getLogger(__name__)
 
 __all__ = [
+    "LOCAL_HUB",
     "ROLES",
     "TlsIdentity",
     "ZenohConfigError",
     "free_tcp_endpoint",
     "load_config",
+    "local_config",
     "loopback_config",
     "member_common_name",
     "secure_peer_config",
@@ -128,6 +138,26 @@ def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> 
     conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
     conf.insert_json5("scouting/multicast/enabled", "false")
     return conf
+
+
+#: The default rendezvous on one machine: the simulator listens here (:func:`local_config`).
+LOCAL_HUB = "tcp/127.0.0.1:7447"
+
+
+def local_config(*, hub: bool = False) -> zenoh.Config:
+    """The default session of every flycrane process on one machine (module docstring).
+
+    ``hub``: listen on :data:`LOCAL_HUB` (the simulator); otherwise listen on a
+    free loopback port and connect to it.
+    """
+    if hub:
+        return loopback_config(listen=[LOCAL_HUB])
+    return loopback_config(listen=["tcp/127.0.0.1:0"], connect=[LOCAL_HUB])
+
+
+def config_or_local(path: str | os.PathLike[str] | None, *, hub: bool = False) -> zenoh.Config:
+    """:func:`load_config` of ``path`` when one is given, else :func:`local_config`."""
+    return load_config(path) if path else local_config(hub=hub)
 
 
 def load_config(path: str | os.PathLike[str]) -> zenoh.Config:

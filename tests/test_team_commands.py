@@ -1,0 +1,119 @@
+"""Team commands in process (three services on the memory bus): all or nothing.
+
+The operator-flow failures this guards against: one agent not getting or not
+carrying out ``takeoff`` while the others lift the load without it; a robot
+dropping out during the take-off while the others go on.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from onboard.mission import Mode
+from onboard.ports import AutopilotError
+from tests.test_service import KinematicVehicle, Team, run
+
+pytestmark = pytest.mark.timeout(180)
+
+
+class RefusingVehicle(KinematicVehicle):
+    """An autopilot that refuses to arm (as PX4 does with a failing pre-arm check)."""
+
+    async def arm(self) -> None:
+        raise AutopilotError("arm", "COMMAND_DENIED")
+
+
+async def _armed(t: Team) -> None:
+    await t.start()
+    await t.step()
+    assert all(r.ok for r in await t.command("arm"))
+    await t.until(lambda: all(v.armed for v in t.vehicles), 10, "arming")
+    await t.step()
+
+
+def test_agents_act_only_together_and_a_late_one_joins() -> None:
+    """A command sent to two agents only: they accept and wait; nothing moves. The
+    third accepting it later (a retry, within team_agree_s) completes the agreement."""
+
+    async def body(t: Team) -> None:
+        await t.start()
+        await t.step()
+        first = await t.command("arm", only=(0, 1))
+        assert all(r.ok and "carried out once agents" in r.reason for r in first), first
+        assert all("2 accepted it too" in r.reason for r in first), first
+        await t.step(5)
+        assert t.modes() == [Mode.IDLE] * 3 and not any(v.armed for v in t.vehicles)
+        rid = t.services[0].mission.team_command[1]
+        late = await t.command("arm", only=(2,), request_id=rid)
+        assert late[0].ok
+        await t.until(lambda: all(v.armed for v in t.vehicles), 10, "arming together")
+
+    run(body)
+
+
+def test_a_command_half_received_is_dropped_by_everyone() -> None:
+    async def body(t: Team) -> None:
+        await _armed(t)
+        await t.command("takeoff", only=(0, 1))  # agent 2 never hears it
+        agree = t.cfg.safety.team_agree_s
+        await t.step(round(1.5 * agree / t.period))
+        assert t.modes() == [Mode.ARMED] * 3
+        assert all(not v.in_air and v.setpoints == 0 for v in t.vehicles)
+        dropped = [s.mission.notice(t.clock.time()) for s in t.services[:2]]
+        assert all(n is not None and "agent 2 did not accept" in n for n in dropped), dropped
+
+    run(body)
+
+
+def test_an_autopilot_refusing_to_arm_lifts_nobody() -> None:
+    async def body(t: Team) -> None:
+        v = t.vehicles[2]
+        t.vehicles[2] = RefusingVehicle(v.p, t.clock)
+        await t.start()
+        await t.step()
+        assert all(r.ok for r in await t.command("arm"))
+        # agent 2 gives up after its arm timeout; the others see it IDLE and disarm
+        await t.until(lambda: t.modes()[2] is Mode.IDLE, 30 * 8, "agent 2 gives up arming")
+        await t.until(lambda: t.modes() == [Mode.IDLE] * 3, 30 * 3, "the others disarm")
+        assert not any(x.armed for x in t.vehicles)
+        replies = await t.command("takeoff")
+        assert not any(r.ok for r in replies)
+        await t.step(30)
+        assert all(not x.in_air and x.setpoints == 0 for x in t.vehicles)
+
+    run(body)
+
+
+def test_a_robot_dropping_out_of_the_takeoff_makes_the_others_land() -> None:
+    async def body(t: Team) -> None:
+        await _armed(t)
+        assert all(r.ok for r in await t.command("takeoff"))
+        await t.until(lambda: t.modes() == [Mode.TAKEOFF] * 3, 10, "take-off")
+        await t.step(10)  # climbing, the cables not yet taut
+        t.vehicles[1].armed = False  # PX4 disarmed robot 1 (a failsafe, a pilot, a crash)
+        t.vehicles[1].in_air = False
+        await t.until(
+            lambda: t.modes()[0] is Mode.LANDING and t.modes()[2] is Mode.LANDING,
+            round(1.5 / t.period),
+            "the others give the take-off up",
+        )
+        for s in (t.services[0], t.services[2]):
+            assert "take-off given up" in s.mission.reason
+        heights = [float(x.p[2]) for x in t.vehicles]
+        assert max(heights) < 1.0, heights  # well before the load (1 m lift) hangs from them
+
+    run(body)
+
+
+def test_two_robots_too_close_hold_the_team() -> None:
+    async def body(t: Team) -> None:
+        await t.hover()
+        # robot 1 is reported right beside robot 0 (its status): the guard trips
+        gap = 0.5 * t.cfg.safety.min_separation_m
+        t.vehicles[1].p = t.vehicles[0].p + np.array([gap, 0.0, 0.0])
+        await t.until(lambda: all(m is Mode.HOLD for m in t.modes()), 20, "separation guard")
+        reasons = [s.mission.reason for s in t.services]
+        assert any("separation" in r for r in reasons), reasons
+
+    run(body)
