@@ -2,10 +2,26 @@
 
 ::
 
-    flycrane-gs arm|takeoff|hold|land|abort --team FILE [--zenoh-config FILE] [--timeout S]
-    flycrane-gs run TRAJECTORY [--param k=v ...] [--start-in S] [--force] --team FILE ...
+    flycrane-gs launch --team FILE [--zenoh-config FILE] [--timeout S]
+    flycrane-gs run TRAJECTORY [--param k=v ...] [--start-in S] [--no-wait] [--force] --team FILE
+    flycrane-gs land --team FILE ...
+    flycrane-gs arm|takeoff|hold|abort --team FILE [--zenoh-config FILE] [--timeout S]
     flycrane-gs monitor --team FILE [--zenoh-config FILE] [--once]
     flycrane-gs certs --team FILE --out DIR [--days N] [--host [MEMBER=]HOST] [--force]
+
+Every command first waits (up to ``--timeout``) until it sees each agent — its
+liveliness token and its command queryable — and names an agent it never saw
+as absent. ``launch``, ``run``, ``land``, ``arm`` and ``takeoff`` are *team
+commands*: every agent gets the same request id and acts only once every agent
+has accepted it (``onboard.agreement``), so the team never splits; they go to
+nobody while an agent is absent, and they wait until the team has done them
+(:mod:`groundstation.flight`). ``hold`` and ``abort`` go to every agent that
+is there and act at once.
+
+Without ``--zenoh-config`` every command joins the local default session
+(``onboard.io.zenoh_config.local_config``: the simulator's
+``tcp/127.0.0.1:7447``), as ``flycrane-sitl run`` and ``flycrane-onboard run``
+do.
 
 ``certs`` writes the team's TLS CA and member identities (and, with
 ``--endpoint``, each member's Zenoh config with mutual TLS and access
@@ -14,9 +30,11 @@ control): see :mod:`groundstation.certs`.
 Commands print one line per agent (``agent 0: ack (mode HOVER)``,
 ``agent 1: NACK: <reason> (mode IDLE)``, ``agent 2: no answer``).
 
-Exit status: 0 every agent acked; 1 an agent refused or did not answer,
-``run`` found the team not ready, or the Zenoh session could not be opened;
-2 bad usage (arguments, trajectory parameters, team or Zenoh config).
+Exit status: 0 every agent acked (team commands: and the team carried it
+out); 1 an agent refused, was absent or did not answer, the team did not carry
+the command out, ``run`` found the team not ready, or the Zenoh session could
+not be opened; 2 bad usage (arguments, trajectory parameters, team or Zenoh
+config).
 """
 
 from __future__ import annotations
@@ -26,7 +44,6 @@ import asyncio
 import contextlib
 import importlib
 import sys
-import time
 from collections.abc import Sequence
 from typing import Any
 
@@ -37,7 +54,15 @@ EXIT_OK = 0
 EXIT_REFUSED = 1
 EXIT_USAGE = 2
 
-SIMPLE_COMMANDS = ("arm", "takeoff", "hold", "land", "abort")
+#: Commands sent to every agent that is there, answered ack / nack, carried out at once.
+SIMPLE_COMMANDS = ("hold", "abort")
+#: Team commands with no arguments, and the procedure each runs.
+TEAM_COMMANDS = {
+    "launch": "arm every drone, wait until all are armed, take off together, hover",
+    "land": "land the team and wait until every drone is on the ground and disarmed",
+    "arm": "arm every drone (a team command: all or none)",
+    "takeoff": "take off together with the load (a team command: all or none)",
+}
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -52,7 +77,9 @@ def _parser() -> argparse.ArgumentParser:
     def common(p: argparse.ArgumentParser) -> None:
         p.add_argument("--team", required=True, metavar="FILE", help="team TOML file")
         p.add_argument(
-            "--zenoh-config", metavar="FILE", help="Zenoh JSON5 config (default: Zenoh's defaults)"
+            "--zenoh-config",
+            metavar="FILE",
+            help="Zenoh JSON5 config (default: loopback, the simulator's tcp/127.0.0.1:7447)",
         )
 
     def timeout(p: argparse.ArgumentParser) -> None:
@@ -61,11 +88,16 @@ def _parser() -> argparse.ArgumentParser:
             type=float,
             default=commands.DEFAULT_TIMEOUT_S,
             metavar="S",
-            help=f"seconds each agent has to answer (default {commands.DEFAULT_TIMEOUT_S:g})",
+            help="seconds each agent has to be seen and to answer "
+            f"(default {commands.DEFAULT_TIMEOUT_S:g})",
         )
 
     for name in SIMPLE_COMMANDS:
-        p = sub.add_parser(name, help=f"send '{name}' to every agent")
+        p = sub.add_parser(name, help=f"send '{name}' to every agent (acts at once)")
+        common(p)
+        timeout(p)
+    for name, what in TEAM_COMMANDS.items():
+        p = sub.add_parser(name, help=what)
         common(p)
         timeout(p)
 
@@ -91,6 +123,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     run.add_argument(
         "--force", action="store_true", help="start even if the team is not hovering healthy"
+    )
+    run.add_argument(
+        "--no-wait",
+        action="store_true",
+        help="return once the trajectory has started (default: wait until its end)",
     )
     common(run)
     timeout(run)
@@ -156,11 +193,9 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 
 def _zenoh_config(path: str | None) -> Any:
-    import zenoh
+    from onboard.io.zenoh_config import config_or_local
 
-    from onboard.io.zenoh_config import load_config
-
-    return load_config(path) if path else zenoh.Config()
+    return config_or_local(path)
 
 
 async def _run(args: argparse.Namespace, team: TeamConfig, config: Any) -> int:
@@ -173,31 +208,49 @@ async def _run(args: argparse.Namespace, team: TeamConfig, config: Any) -> int:
             with contextlib.suppress(asyncio.CancelledError):
                 await run_monitor(bus, team, once=args.once)
             return EXIT_OK
-        if args.command == "run":
-            return await _start(bus, team, args)
-        answers = await commands.send_command(bus, team, args.command, timeout_s=args.timeout)
-        return _report(answers)
+        if args.command in SIMPLE_COMMANDS:
+            answers = await commands.send_command(bus, team, args.command, timeout_s=args.timeout)
+            return _report(answers)
+        return await _fly(bus, team, args)
 
 
-async def _start(bus: Any, team: TeamConfig, args: argparse.Namespace) -> int:
-    statuses = await commands.collect_statuses(bus, team)
-    problems = commands.readiness_problems(team, statuses)
-    if problems:
-        if not args.force:
-            _err("run refused: the team is not hovering with healthy links (--force overrides):")
-            for p in problems:
-                _err(f"  {p}")
-            return EXIT_REFUSED
-        _err("run: --force, starting despite:")
-        for p in problems:
-            _err(f"  {p}")
-    start_time_s = time.time() + args.start_in
-    answers = await commands.start_trajectory(
-        bus, team, args.spec, start_time_s, timeout_s=args.timeout
-    )
-    code = _report(answers)
-    print(f"start {args.spec.to_json()} at {start_time_s:.3f} (in {args.start_in:g} s)")
-    return code
+async def _fly(bus: Any, team: TeamConfig, args: argparse.Namespace) -> int:
+    """A team command or procedure of :mod:`groundstation.flight`, reported as it goes."""
+    from groundstation import flight
+
+    watch = flight.TeamWatch(bus, team)
+    try:
+        if args.command == "launch":
+            await flight.launch(bus, watch, say=print)
+        elif args.command == "land":
+            await flight.land(bus, watch, say=print)
+        elif args.command == "run":
+            await flight.run_trajectory(
+                bus,
+                watch,
+                args.spec,
+                start_in_s=args.start_in,
+                wait_end=not args.no_wait,
+                force=args.force,
+                say=print,
+            )
+        else:
+            done = {"arm": ("ARMED", "TAKEOFF"), "takeoff": ("TAKEOFF", "HOVER")}[args.command]
+            await watch.heard_all(args.timeout)
+            await flight.team_command(
+                bus,
+                watch,
+                args.command,
+                lambda s: s.mode in done,
+                timeout_s=args.timeout,
+                say=print,
+            )
+    except flight.FlightError as exc:
+        _err(str(exc))
+        return EXIT_REFUSED
+    finally:
+        watch.close()
+    return EXIT_OK
 
 
 def _report(answers: Sequence[commands.AgentAnswer]) -> int:

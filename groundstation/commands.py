@@ -16,6 +16,7 @@ and SITL, :class:`onboard.io.memory_bus.MemoryBus` in unit tests.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import re
 import time
@@ -29,8 +30,11 @@ from onboard.config import TeamConfig
 from onboard.ports import Bus
 from onboard.reference import ParamValue, TrajectorySpec, make_trajectory
 
-#: Default time an agent has to answer one command query [s].
+#: Default time an agent has to be seen and to answer one command query [s].
 DEFAULT_TIMEOUT_S: Final = 3.0
+#: Commands carried out only once every agent accepted them (onboard.mission.TEAM_COMMANDS):
+#: they are sent to nobody unless every agent of the team is present.
+TEAM_COMMANDS: Final = frozenset({"arm", "takeoff", "start", "land"})
 #: How long ``run`` listens to statuses before deciding whether the team is ready [s].
 STATUS_WINDOW_S: Final = 0.5
 #: Default delay between sending ``start`` and the trajectory's t = 0 [s].
@@ -104,6 +108,57 @@ def _non_reply(payload: bytes, reason: str) -> str:
     return f"malformed reply: {reason}"
 
 
+def new_request_id() -> str:
+    """A fresh request id: one per team command, the same for every agent."""
+    return uuid.uuid4().hex[:12]
+
+
+async def wait_for_agents(
+    bus: Bus, team: TeamConfig, ids: Collection[int], timeout_s: float
+) -> dict[int, str]:
+    """Wait (up to ``timeout_s``) until every agent in ``ids`` is seen: its liveliness
+    token ``alive/agent/<i>`` and its command queryable ``agent/<i>/cmd``.
+
+    A fresh Zenoh session learns of the team a moment after it opens; a query
+    sent before reaches nobody. Returns, for each agent not seen in time, what
+    was missing (empty: every agent is there).
+    """
+    wanted = set(ids)
+    alive: set[int] = set()
+    everyone = asyncio.Event()
+
+    def on_token(key: str, present: bool) -> None:
+        tail = key.rsplit("/", 1)[-1]
+        if not tail.isdigit():
+            return
+        (alive.add if present else alive.discard)(int(tail))
+        if wanted <= alive:
+            everyone.set()
+
+    loop = asyncio.get_running_loop()
+    start = loop.time()
+    watch = bus.watch_liveliness(messages.alive_key(team.name, "*"), on_token)
+    try:
+        serving = await asyncio.gather(
+            *(bus.wait_serving(messages.cmd_key(team.name, i), timeout_s) for i in sorted(wanted))
+        )
+        if not wanted <= alive:
+            with contextlib.suppress(TimeoutError):
+                await asyncio.wait_for(everyone.wait(), max(0.0, start + timeout_s - loop.time()))
+    finally:
+        watch.close()
+    waited = loop.time() - start
+    missing: dict[int, str] = {}
+    for i, served in zip(sorted(wanted), serving, strict=True):
+        gone = [
+            *([] if i in alive else ["no liveliness token"]),
+            *([] if served else ["no command queryable"]),
+        ]
+        if gone:
+            missing[i] = f"absent: {' and '.join(gone)} seen in {waited:.1f} s"
+    return missing
+
+
 async def ask_agent(
     bus: Bus,
     team: TeamConfig,
@@ -113,9 +168,10 @@ async def ask_agent(
     trajectory: TrajectorySpec | None = None,
     start_time_s: float | None = None,
     timeout_s: float = DEFAULT_TIMEOUT_S,
+    request_id: str | None = None,
 ) -> AgentAnswer:
     """Send command ``name`` to one agent and wait up to ``timeout_s`` for its reply."""
-    request_id = uuid.uuid4().hex[:12]
+    request_id = request_id or new_request_id()
     cmd = messages.Command(
         name=cast(messages.CommandName, name),  # checked by Command itself
         request_id=request_id,
@@ -127,7 +183,7 @@ async def ask_agent(
     except (OSError, RuntimeError) as exc:  # bus closed or transport failure
         return AgentAnswer(agent_id, name, problem=f"query failed: {exc}")
     if not replies:
-        return AgentAnswer(agent_id, name, problem="no answer")
+        return AgentAnswer(agent_id, name, problem=f"no answer within {timeout_s:g} s")
     answers = [decode_reply(agent_id, name, request_id, p) for p in replies]
     # a readable reply wins over an error reply from a stale or duplicate server
     return next((a for a in answers if a.reply is not None), answers[0])
@@ -143,13 +199,19 @@ async def send_command(
     timeout_s: float = DEFAULT_TIMEOUT_S,
     retry_s: float = 0.0,
     agents: Collection[int] | None = None,
+    request_id: str | None = None,
 ) -> list[AgentAnswer]:
     """Ask every agent (or ``agents``) at once; one answer per agent, sorted by id.
 
-    With ``retry_s`` > 0, agents that did not ack are asked again (only them)
-    every 0.25 s until they do or ``retry_s`` has passed — e.g. ``takeoff``
-    right after ``arm``, refused until the autopilot reports armed.
-    ``ValueError`` for an unknown command name or a bad ``start`` argument.
+    First waits (up to ``timeout_s``) until it sees each agent
+    (:func:`wait_for_agents`). A team command (:data:`TEAM_COMMANDS`) goes to
+    nobody unless every addressed agent is there (the agents would wait for the
+    absent one and drop it); ``hold`` and ``abort`` go to every agent that is.
+    Every agent gets the same ``request_id`` (a new one by default): it is how
+    the agents agree on a team command. With ``retry_s`` > 0, agents that did
+    not ack are asked again (only them, same id) every 0.25 s until they do or
+    ``retry_s`` has passed. ``ValueError`` for an unknown command name or a bad
+    ``start`` argument.
     """
     if name not in messages.COMMANDS:
         raise ValueError(f"unknown command {name!r}; expected one of {list(messages.COMMANDS)}")
@@ -161,9 +223,18 @@ async def send_command(
         trajectory=trajectory,
         start_time_s=start_time_s,
     )
+    rid = request_id or new_request_id()
+    absent = await wait_for_agents(bus, team, ids, timeout_s)
+    result: dict[int, AgentAnswer] = {
+        i: AgentAnswer(i, name, problem=why) for i, why in absent.items()
+    }
+    if absent and name in TEAM_COMMANDS:
+        who = ", ".join(map(str, sorted(absent)))
+        for i in ids:
+            result.setdefault(i, AgentAnswer(i, name, problem=f"not sent: agent {who} absent"))
+        return [result[i] for i in ids]
     deadline = time.monotonic() + retry_s
-    result: dict[int, AgentAnswer] = {}
-    pending = ids
+    pending = [i for i in ids if i not in absent]
     while True:
         answers = await asyncio.gather(
             *(
@@ -175,6 +246,7 @@ async def send_command(
                     trajectory=trajectory,
                     start_time_s=start_time_s,
                     timeout_s=timeout_s,
+                    request_id=rid,
                 )
                 for i in pending
             )

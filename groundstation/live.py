@@ -250,7 +250,10 @@ def live_main(argv: Sequence[str]) -> int:
     """
     ap = argparse.ArgumentParser(prog="flycrane-gs live", description=__doc__.split("\n")[0])
     ap.add_argument("--team", required=True, help="team TOML file")
-    ap.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: Zenoh's defaults)")
+    ap.add_argument(
+        "--zenoh-config",
+        help="Zenoh JSON5 config (default: loopback, the simulator's tcp/127.0.0.1:7447)",
+    )
     ap.add_argument("--host", default=DEFAULT_HOST, help=f"bind address (default {DEFAULT_HOST})")
     ap.add_argument("--port", type=int, default=DEFAULT_PORT, help=f"default {DEFAULT_PORT}")
     ap.add_argument("--duration", type=float, default=None, help="stop after S seconds")

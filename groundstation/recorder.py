@@ -315,7 +315,10 @@ def record_main(argv: Sequence[str]) -> int:
     ap.add_argument("-o", "--output", required=True, help="MCAP file to write")
     ap.add_argument("--duration", type=float, default=None, help="stop after S seconds")
     ap.add_argument("--team", required=True, help="team TOML file")
-    ap.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: Zenoh's defaults)")
+    ap.add_argument(
+        "--zenoh-config",
+        help="Zenoh JSON5 config (default: loopback, the simulator's tcp/127.0.0.1:7447)",
+    )
     args = ap.parse_args(list(argv))
     team = load_team(args.team)
     toml_text = Path(args.team).read_text(encoding="utf-8")
@@ -336,12 +339,10 @@ async def _record_cli(args: argparse.Namespace, team: TeamConfig, toml_text: str
 @contextlib.asynccontextmanager
 async def team_bus(zenoh_config: str | None) -> AsyncIterator[tuple[Bus, asyncio.Event]]:
     """A Zenoh session for a listening CLI, and an event set by SIGINT / SIGTERM."""
-    import zenoh
-
     from onboard.io.zenoh_bus import ZenohBus
-    from onboard.io.zenoh_config import load_config
+    from onboard.io.zenoh_config import config_or_local
 
-    config = load_config(zenoh_config) if zenoh_config else zenoh.Config()
+    config = config_or_local(zenoh_config)
     stop = asyncio.Event()
     loop = asyncio.get_running_loop()
     for sig in (signal.SIGINT, signal.SIGTERM):

@@ -38,6 +38,13 @@ Load pose (``rms_pos_m``, ``max_pos_m``, ``rms_ori_deg``, ``max_ori_deg``)
     missed its deadline). Pairs where a counter goes backwards (an agent
     restarted) are skipped. ``null`` without such pairs.
 
+``min_separation_m``, ``flight_alpha_min_rad``, ``flight_alpha_max_rad``
+    The formation over the whole *carrying* flight, not only the tracking
+    window: every pose sample with the load lifted (at least half of
+    ``safety.takeoff_height_m`` above its resting height). The smallest distance
+    between two robots, and the range of the cable angles. A formation that
+    collapses while the load tracks shows here, not in the load figures.
+
 JSON keys are those above plus ``tracking_samples``, ``alpha_min_rad``,
 ``alpha_max_rad``, ``consensus_residual_p50_m``, ``consensus_residual_max_m``
 (over the same statuses as the solve times) and ``pose_source``
@@ -64,7 +71,7 @@ from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
 from groundstation import schemas
-from onboard import messages, model
+from onboard import formation, messages, model
 from onboard import quaternion as quat
 from onboard.config import TeamConfig, load_team, team_from_dict
 from onboard.reference import ReferenceSample, Trajectory, make_trajectory
@@ -81,6 +88,7 @@ METRIC_KEYS = (
     "rms_ori_deg",
     "max_ori_deg",
     "alpha_violations",
+    "min_separation_m",
     "min_obstacle_dist_m",
     "solve_ms_p50",
     "solve_ms_p99",
@@ -117,6 +125,9 @@ class Metrics:
     tracking_samples: int = 0
     alpha_min_rad: float = NAN
     alpha_max_rad: float = NAN
+    min_separation_m: float = NAN
+    flight_alpha_min_rad: float = NAN
+    flight_alpha_max_rad: float = NAN
     consensus_residual_p50_m: float = NAN
     consensus_residual_max_m: float = NAN
     pose_source: str | None = None
@@ -200,7 +211,15 @@ def metrics_from_samples(
     ori: list[float] = []
     alphas: list[FloatArray] = []
     clearance: list[float] = []
+    lifted_z = team.load.initial_position_m[2] + 0.5 * team.safety.takeoff_height_m
+    separation: list[float] = []
+    flight_alphas: list[FloatArray] = []
     for pose in poses:
+        if float(pose.load_p[2]) >= lifted_z:
+            separation.append(formation.min_separation(pose.robots_p))
+            flight_alphas.append(
+                model.cable_angles(circles, pose.load_p, pose.load_q, pose.robots_p)
+            )
         ref = active.at(pose.t_s)
         if ref is None:
             continue
@@ -221,6 +240,10 @@ def metrics_from_samples(
         m.alpha_max_rad = float(a.max())
         m.alpha_violations = int(np.sum((a < c.alpha_min_rad) | (a > c.alpha_max_rad)))
         m.tracking_samples = len(pos)
+    if separation:
+        m.min_separation_m = float(np.min(separation))
+        fa = np.array(flight_alphas)
+        m.flight_alpha_min_rad, m.flight_alpha_max_rad = float(fa.min()), float(fa.max())
     if c.obstacles:
         m.min_obstacle_dist_m = min(clearance) if clearance else NAN
     all_statuses = list(statuses)

@@ -257,27 +257,6 @@ class Flight:
     notes: dict[str, Any] = field(default_factory=dict)
 
 
-def _observer_class() -> Any:
-    from sitl.mission import Observer
-
-    class Recording(Observer):
-        """The mission observer, keeping every status with its arrival time."""
-
-        def __init__(self, bus: Any, team: TeamConfig) -> None:
-            self.history: list[tuple[float, messages.AgentStatus]] = []
-            super().__init__(bus, team)
-
-        def _on_status(self, key: str, payload: bytes) -> None:
-            try:
-                s = messages.AgentStatus.from_json(payload)
-            except messages.MessageError:
-                return
-            self.history.append((time.time(), s))
-            self.status[s.agent_id] = s
-
-    return Recording
-
-
 async def _sleep_until(t_s: float) -> None:
     await asyncio.sleep(max(0.0, t_s - time.time()))
 
@@ -317,26 +296,23 @@ class RowContext:
 
 async def fly_row(row: Row, scenario: str, stack: Any, ctx: RowContext) -> Flight:
     """Fly ``row`` on a running stack; returns what was seen (MissionError if a step fails)."""
+    from groundstation import flight as gs_flight
     from onboard.io.zenoh_bus import ZenohBus
     from onboard.io.zenoh_config import load_config
     from sitl.demo import SCENARIOS
-    from sitl.mission import MissionError, transfer_spec
+    from sitl.mission import MissionError, Observer
 
     team = stack.team
     flight = Flight()
     async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
-        obs = _observer_class()(bus, team)
+        obs = Observer(bus, team)
         ctx.obs = obs
         flight.statuses, flight.truth = obs.history, obs.truth
         await obs.wait_modes({"IDLE"}, 120.0, "start-up")
-        await obs.command("arm")
-        await obs.command("takeoff", retry_s=5.0)
-        await obs.wait_modes({"HOVER"}, 60.0, "take-off")
+        await gs_flight.launch(bus, obs.watch)
         flight.hover_s = time.time()
         try:
-            await _scenario(
-                row, scenario, obs, ctx, flight, SCENARIOS[scenario].spec, transfer_spec
-            )
+            await _scenario(row, scenario, obs, ctx, flight, SCENARIOS[scenario].spec)
         except MissionError as exc:
             if row.judge not in SKEW_JUDGES:
                 raise
@@ -363,20 +339,26 @@ async def _scenario(
     ctx: RowContext,
     flight: Flight,
     spec: Any,
-    transfer_spec: Any,
 ) -> None:
     """Hover, transfer to the scenario's start, settle, fly it with the fault."""
+    from groundstation import flight as gs_flight
+
     await asyncio.sleep(3.0)
-    transfer = transfer_spec(obs.load_position(), spec, 0.5, 3.0)
+    transfer = gs_flight.transfer_spec(
+        obs.load_position(), spec, gs_flight.TRANSFER_PEAK_MPS, gs_flight.TRANSFER_MIN_S
+    )
     if transfer is not None:
-        await obs.follow(await obs.start(transfer, 1.0), "the transfer")
-        await asyncio.sleep(3.0)
+        await gs_flight.follow(
+            obs.watch, await gs_flight.start(obs.bus, obs.watch, transfer, 1.0), "the transfer"
+        )
+        await asyncio.sleep(gs_flight.SETTLE_S)
     start_in = 1.0
     if row.host == "netns":  # the network is bad from the scenario's start
         ctx.impair(True)
         flight.fault_s = time.time()
         start_in = 0.5
-    ref = await obs.start(spec, start_in)
+    ref = await gs_flight.start(obs.bus, obs.watch, spec, start_in)
+    obs.references.append(ref)
     ctx.scenario_started = True
     flight.reference = ref
     end = ref.start_time_s + make_trajectory(spec).duration_s

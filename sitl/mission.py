@@ -1,20 +1,18 @@
-"""The paper's flights, end to end on the full stack (DESIGN §7; issues: onboard service, demo).
+"""The paper's flights, end to end on the full stack (docs/design.md §7).
 
-``arm → takeoff (lifts the load) → hover → [transfer to the trajectory's start →
-settle] → the trajectory → hover → land``, commanded over Zenoh exactly as a
-ground station would (``agent/<i>/cmd`` queries through
-:mod:`groundstation.commands`; each ``start`` also publishes its
-:class:`~onboard.messages.ReferenceAnnouncement`), judged against the
+``launch (arm → take-off lifts the load → hover) → hover → run (transfer to the
+trajectory's start → settle → the trajectory) → hover → land``, flown through
+the ground station's own procedures (:mod:`groundstation.flight`: the same
+code as ``flycrane-gs launch``, ``run`` and ``land``), judged against the
 simulator's ground truth (``sim/truth``) with :mod:`groundstation.report`.
 
 :func:`fly_mission` is the one implementation: a :class:`FlightPlan` says what
 to fly between take-off and landing. Its trajectory is built from the load's
 hover position after take-off — the bench's line starts there, the demo's
-scenarios (:mod:`sitl.demo`) are in the paper's absolute coordinates. When the
-trajectory starts elsewhere, the team first flies a minimum-jerk ``line``
-transfer to its start pose and hovers ``settle_s`` there. :func:`fly` flies
-the bench's line on a :class:`~sitl.stack.Stack` (``flycrane-sitl bench
-mission``, the full-stack test) and adds the tick-log figures.
+scenarios (:mod:`sitl.demo`) are in the paper's absolute coordinates and get
+the transfer ``flycrane-gs run`` flies. :func:`fly` flies the bench's line on a
+:class:`~sitl.stack.Stack` (``flycrane-sitl bench mission``, the full-stack
+test) and adds the tick-log figures.
 """
 
 from __future__ import annotations
@@ -33,11 +31,11 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from groundstation import commands, report
+from groundstation import flight as gs_flight
+from groundstation import report
 from onboard import messages
-from onboard import quaternion as quat
 from onboard.config import TEAMS_DIR, TeamConfig
-from onboard.reference import TrajectorySpec, make_trajectory
+from onboard.reference import TrajectorySpec
 from sitl.mocap import decode_truth
 from sitl.stack import Stack
 
@@ -45,12 +43,9 @@ FloatArray = NDArray[np.float64]
 
 #: The paper's line (§IV-B2, Fig. 6): [0, 0, 0.675] → [0, 5, 1], from the hover point.
 LINE_DELTA_M = (0.0, 5.0, 0.325)
-#: A trajectory starting closer than this to the hover point needs no transfer [m].
-TRANSFER_TOLERANCE_M = 0.01
 
-
-class MissionError(RuntimeError):
-    """A step of the mission did not happen (with the agents' modes)."""
+#: A step of the mission did not happen (with the agents' modes and reasons).
+MissionError = gs_flight.FlightError
 
 
 @dataclass(frozen=True)
@@ -63,12 +58,8 @@ class FlightPlan:
     trajectory: Callable[[FloatArray], TrajectorySpec]
     #: Hover after take-off, before anything else [s].
     hover_s: float = 3.0
-    #: Peak speed of the transfer's minimum-jerk line (1.875 · length / duration) [m/s].
-    transfer_peak_mps: float = 0.5
-    #: Shortest transfer [s].
-    transfer_min_s: float = 3.0
     #: Hover at the trajectory's start after a transfer [s].
-    settle_s: float = 3.0
+    settle_s: float = gs_flight.SETTLE_S
     #: Hover after the trajectory, before landing [s].
     final_hover_s: float = 2.0
     #: Delay between each ``start`` command and the trajectory's t = 0 [s].
@@ -85,35 +76,6 @@ def line_plan(delta_m: Sequence[float] = LINE_DELTA_M) -> FlightPlan:
         )
 
     return FlightPlan("line", line)
-
-
-def transfer_spec(
-    hover_m: FloatArray, target: TrajectorySpec, peak_mps: float, min_s: float
-) -> TrajectorySpec | None:
-    """Minimum-jerk ``line`` from ``hover_m`` to ``target``'s start pose, or ``None`` if close.
-
-    The duration makes the peak speed ``peak_mps`` (at least ``min_s``); the yaw
-    is the start's. ``ValueError`` if the target starts tilted (a line cannot
-    get there) — every trajectory of :mod:`onboard.reference` starts level.
-    """
-    start = make_trajectory(target).sample(0.0)
-    roll, pitch, yaw = quat.to_euler(start.q)
-    if max(abs(roll), abs(pitch)) > 1e-6:
-        raise ValueError(f"{target.kind}: starts tilted (roll {roll}, pitch {pitch}); no transfer")
-    end = np.asarray(start.p, dtype=float)
-    distance = float(np.linalg.norm(end - hover_m))
-    if distance < TRANSFER_TOLERANCE_M:
-        return None
-    duration = max(min_s, 1.875 * distance / peak_mps)
-    return TrajectorySpec(
-        "line",
-        {
-            "start_m": np.asarray(hover_m, dtype=float).tolist(),
-            "end_m": end.tolist(),
-            "duration_s": duration,
-            "yaw_rad": float(yaw),
-        },
-    )
 
 
 @dataclass
@@ -140,6 +102,7 @@ class MissionResult:
     alpha_min_rad: float = float("nan")
     alpha_max_rad: float = float("nan")
     alpha_violations: int = 0
+    min_separation_m: float = float("nan")
     landed_disarmed: bool = False
     deadline_miss_ratio: float = float("nan")
     setpoint_latency_p99_ms: float = float("nan")
@@ -157,26 +120,27 @@ class MissionResult:
 
 
 class Observer:
-    """Ground-station side: statuses, truth, commands, and the mission's phase."""
+    """Ground-station side: the team's statuses (every one, with its arrival time), the
+    simulator's ground truth, the trajectories started, and the mission's phase."""
 
     def __init__(self, bus: Any, team: TeamConfig) -> None:
         self.bus = bus
         self.team = team
-        self.status: dict[int, messages.AgentStatus] = {}
+        self.watch = gs_flight.TeamWatch(bus, team, keep_history=True)
         self.truth: list[tuple[float, dict[str, Any]]] = []
         #: Announcements of the trajectories started so far, in order.
         self.references: list[messages.ReferenceAnnouncement] = []
         self.phase = "start-up"
         self.phase_since_s = time.time()
-        bus.subscribe(messages.status_key(team.name, "*"), self._on_status)
         bus.subscribe(messages.truth_key(team.name), self._on_truth)
 
-    def _on_status(self, key: str, payload: bytes) -> None:
-        try:
-            s = messages.AgentStatus.from_json(payload)
-        except messages.MessageError:
-            return
-        self.status[s.agent_id] = s
+    @property
+    def status(self) -> dict[int, messages.AgentStatus]:
+        return self.watch.statuses
+
+    @property
+    def history(self) -> list[tuple[float, messages.AgentStatus]]:
+        return self.watch.history
 
     def _on_truth(self, key: str, payload: bytes) -> None:
         try:
@@ -188,8 +152,11 @@ class Observer:
     def set_phase(self, phase: str) -> None:
         self.phase, self.phase_since_s = phase, time.time()
 
+    def say(self, line: str) -> None:
+        """What the ground station's procedures report; the demo shows its own progress."""
+
     def modes(self) -> dict[int, str]:
-        return {i: s.mode for i, s in sorted(self.status.items())}
+        return self.watch.modes()
 
     def load_position(self, samples: int = 30) -> FloatArray:
         """Mean ground-truth load position over the last ``samples`` samples."""
@@ -199,41 +166,10 @@ class Observer:
         return np.asarray(np.mean(recent, axis=0), dtype=float)
 
     async def wait_modes(self, wanted: set[str], timeout_s: float, what: str) -> None:
-        deadline = time.monotonic() + timeout_s
         n = self.team.n_robots
-        while not (len(self.status) == n and all(m in wanted for m in self.modes().values())):
-            if time.monotonic() > deadline:
-                raise MissionError(f"{what}: agents in {self.modes()} after {timeout_s} s")
-            await asyncio.sleep(0.1)
-
-    async def command(
-        self, name: str, retry_s: float = 0.0, **kw: Any
-    ) -> list[commands.AgentAnswer]:
-        """Ask every agent (the ground station's code); raises unless all acknowledged."""
-        answers = await commands.send_command(self.bus, self.team, name, retry_s=retry_s, **kw)
-        if not commands.all_acked(answers):
-            refused = [a.line() for a in answers if not a.ok]
-            raise MissionError(f"{name} refused: {refused}")
-        return answers
-
-    async def start(
-        self, spec: TrajectorySpec, start_in_s: float
-    ) -> messages.ReferenceAnnouncement:
-        """``start`` on every agent and the reference announcement; raises unless all acked."""
-        start = time.time() + start_in_s
-        answers = await commands.start_trajectory(self.bus, self.team, spec, start)
-        if not commands.all_acked(answers):
-            refused = [a.line() for a in answers if not a.ok]
-            raise MissionError(f"start {spec.kind} refused: {refused}")
-        announcement = messages.ReferenceAnnouncement(trajectory=spec, start_time_s=start)
-        self.references.append(announcement)
-        return announcement
-
-    async def follow(self, announcement: messages.ReferenceAnnouncement, what: str) -> None:
-        """Wait until the announced trajectory has ended and every agent hovers again."""
-        end = announcement.start_time_s + make_trajectory(announcement.trajectory).duration_s
-        await asyncio.sleep(max(0.0, end - time.time()) + 0.5)
-        await self.wait_modes({"HOVER"}, 10.0, f"end of {what}")
+        await self.watch.until(
+            lambda s: len(s) == n and all(x.mode in wanted for x in s.values()), timeout_s, what
+        )
 
 
 async def fly_mission(
@@ -246,38 +182,37 @@ async def fly_mission(
     """
     flight = FlightLog() if flight is None else flight
     await obs.wait_modes({"IDLE"}, 120.0, "start-up")
-    obs.set_phase("arm")
-    await obs.command("arm")
-    # take-off is refused until the autopilot reports armed: retry briefly
-    obs.set_phase("take-off")
-    await obs.command("takeoff", retry_s=5.0)
+    obs.set_phase("launch")
+    await gs_flight.launch(obs.bus, obs.watch, say=obs.say)
     flight.commands += ["arm", "takeoff"]
-    await obs.wait_modes({"HOVER"}, 60.0, "take-off")
     obs.set_phase("hover")
     await asyncio.sleep(plan.hover_s)
     hover = obs.load_position()
     flight.hover_m = hover.tolist()
     spec = plan.trajectory(hover)
-    transfer = transfer_spec(hover, spec, plan.transfer_peak_mps, plan.transfer_min_s)
-    if transfer is not None:
-        obs.set_phase("transfer")
-        flight.transfer = await obs.start(transfer, plan.start_in_s)
-        flight.commands.append("start")
-        await obs.follow(flight.transfer, "the transfer")
-        obs.set_phase("settle")
-        await asyncio.sleep(plan.settle_s)
     obs.set_phase(plan.name)
-    flight.trajectory = await obs.start(spec, plan.start_in_s)
-    flight.commands.append("start")
-    await obs.follow(flight.trajectory, f"the {plan.name}")
-    flight.trajectory_done_s = time.time()
+    run = gs_flight.RunLog()
+    try:
+        await gs_flight.run_trajectory(
+            obs.bus,
+            obs.watch,
+            spec,
+            start_in_s=plan.start_in_s,
+            settle_s=plan.settle_s,
+            say=_phases(obs, plan.name),
+            log=run,
+        )
+    finally:
+        flight.transfer, flight.trajectory = run.transfer, run.trajectory
+        obs.references += [a for a in (run.transfer, run.trajectory) if a is not None]
+        flight.commands += ["start"] * ((run.transfer is not None) + (run.trajectory is not None))
+    flight.trajectory_done_s = run.done_s
     obs.set_phase("hover")
     await asyncio.sleep(plan.final_hover_s)
     obs.set_phase("landing")
     flight.land_s = time.time()
-    await obs.command("land")
+    await gs_flight.land(obs.bus, obs.watch, say=obs.say)
     flight.commands.append("land")
-    await obs.wait_modes({"IDLE"}, 40.0, "landing")
     await asyncio.sleep(1.0)
     truth_end = obs.truth[-1][1] if obs.truth else {}
     flight.landed_disarmed = all(m == "IDLE" for m in obs.modes().values()) and all(
@@ -286,6 +221,21 @@ async def fly_mission(
     )
     obs.set_phase("done")
     return flight
+
+
+def _phases(obs: Observer, name: str) -> Callable[[str], None]:
+    """Follow ``run_trajectory``'s steps in the observer's phase (for the progress line)."""
+
+    def say(line: str) -> None:
+        obs.say(line)
+        if line.startswith("transfer:"):
+            obs.set_phase("transfer")
+        elif line.startswith("settling"):
+            obs.set_phase("settle")
+        elif line.startswith(f"{name}:") or line.startswith("start:"):
+            obs.set_phase(name)
+
+    return say
 
 
 async def fly(stack: Stack, line_delta_m: Sequence[float] = LINE_DELTA_M) -> MissionResult:
@@ -325,6 +275,7 @@ def tracking(
     result.rms_ori_deg, result.max_ori_deg = m.rms_ori_deg, m.max_ori_deg
     result.alpha_min_rad, result.alpha_max_rad = m.alpha_min_rad, m.alpha_max_rad
     result.alpha_violations = m.alpha_violations
+    result.min_separation_m = m.min_separation_m
     result.tracking_samples = m.tracking_samples
 
 

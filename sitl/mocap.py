@@ -38,7 +38,6 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from onboard import quaternion as quat
-from onboard.io.zenoh_config import load_config, loopback_config
 from onboard.messages import PoseSample, mocap_key, truth_key
 
 FloatArray = NDArray[np.float64]
@@ -264,11 +263,6 @@ class RateGate:
 
 
 # --- Zenoh IO ---------------------------------------------------------------------------
-
-
-#: Kept for this module's users; the one implementation is :mod:`onboard.io.zenoh_config`.
-loopback_zenoh_config = loopback_config
-load_zenoh_config = load_config
 
 
 class ZenohMocapPublisher:

@@ -908,10 +908,3 @@ def test_load_config_errors_name_the_file(tmp_path: Path) -> None:
     broken.write_text("{ mode: ")
     with pytest.raises(ValueError, match=re.escape(str(broken))):
         load_config(broken)
-
-
-def test_sitl_mocap_keeps_its_config_helpers() -> None:
-    from sitl import mocap
-
-    assert mocap.loopback_zenoh_config is loopback_config
-    assert mocap.load_zenoh_config is load_config

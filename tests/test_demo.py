@@ -14,13 +14,14 @@ import numpy as np
 import pytest
 
 from groundstation import report as gs_report
+from groundstation.flight import transfer_spec
 from groundstation.plots import FIGURES
 from onboard import messages
 from onboard import quaternion as quat
 from onboard.config import TEAMS_DIR, load_team
 from onboard.reference import TrajectorySpec, make_trajectory
 from sitl import demo
-from sitl.mission import line_plan, transfer_spec
+from sitl.mission import line_plan
 from sitl.mocap import BodyState
 
 T0 = 1_700_000_000.0

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from onboard import quaternion as quat
+from onboard.io.zenoh_config import loopback_config
 from onboard.messages import PoseSample
 from sitl.mocap import (
     BodyState,
@@ -22,7 +23,6 @@ from sitl.mocap import (
     ZenohMocapPublisher,
     decode_truth,
     encode_truth,
-    loopback_zenoh_config,
 )
 
 pytestmark = pytest.mark.timeout(30)
@@ -134,8 +134,8 @@ def test_samples_and_truth_over_zenoh(tcp_port: int) -> None:
             if len(received) == 3 and all(len(v) >= 20 for v in received.values()):
                 done.set()
 
-    pub_conf = loopback_zenoh_config(listen=[endpoint])
-    sub_conf = loopback_zenoh_config(connect=[endpoint])
+    pub_conf = loopback_config(listen=[endpoint])
+    sub_conf = loopback_config(connect=[endpoint])
     with zenoh.open(pub_conf) as pub_session, zenoh.open(sub_conf) as sub_session:
         sub = sub_session.declare_subscriber("flycrane/team_a/**", on_sample)
         publisher = ZenohMocapPublisher(pub_session, "team_a", ["load", "uav0"])

@@ -30,8 +30,9 @@ os.environ.setdefault("MAVLINK20", "1")
 from pymavlink import mavutil
 
 from onboard import frames
+from onboard.io.zenoh_config import loopback_config
 from onboard.messages import PoseSample
-from sitl.mocap import decode_truth, loopback_zenoh_config
+from sitl.mocap import decode_truth
 from tests.conftest import free_tcp_port, free_udp_port
 from tests.test_px4_mavsdk import connected, wait_for
 
@@ -184,7 +185,7 @@ def test_mavsdk_flies_the_mujoco_drone_and_failsafe_holds(sitl_process: RunningS
         with lock:
             mocap.append(PoseSample.from_json(sample.payload.to_bytes()))
 
-    with zenoh.open(loopback_zenoh_config(connect=[sitl_process.zenoh_endpoint])) as session:
+    with zenoh.open(loopback_config(connect=[sitl_process.zenoh_endpoint])) as session:
         sub = session.declare_subscriber("flycrane/paper3/mocap/uav0", on_mocap)
         try:
             target_ned = asyncio.run(fly())
@@ -255,7 +256,7 @@ def test_mocap_and_truth_are_published(sitl_process: RunningSitl) -> None:
             if len(truths) > 50 and all(len(samples.get(b, [])) > 60 for b in ("load", "uav2")):
                 got.set()
 
-    conf = loopback_zenoh_config(connect=[sitl_process.zenoh_endpoint])
+    conf = loopback_config(connect=[sitl_process.zenoh_endpoint])
     with zenoh.open(conf) as session:
         subs = [session.declare_subscriber("flycrane/paper3/**", on_sample)]
         try:
