@@ -18,6 +18,7 @@ Layout (cells separated by ``|``)::
     agent | mode  | age  | links       | solve ms | iter | resid m | miss | position m | alpha [..]
     0     | HOVER | 0.1s | 1:ok 2:LOST | 12.3     | 10   | 1.2e-03 | 4    | +0.00 ...  | 1.050 !
     team | load +0.00 +0.00 +0.68 rpy +0.0 +0.0 +0.0 deg (mocap) | ref line t=3.2 s of 10.0 | err
+    formation | separation min 0.87 m (0-1) | alpha 1.301..1.318 rad
     alerts:
       agent 0: peer_lost: agent 2 silent for 0.600 s (peer_lost_s = 0.5)
     malformed: status 3 (last: status.tick: must be an integer, got ...)
@@ -321,6 +322,32 @@ def team_cells(view: TeamView, now_s: float) -> list[str]:
     return ["team", load_cell, ref_cell, err_cell]
 
 
+def formation_cells(view: TeamView, now_s: float) -> list[str]:
+    """The formation row: the closest two robots (from the agents' reported positions)
+    and the range of their cable angles, over the agents heard lately."""
+    fresh = {
+        i: a.status
+        for i, a in view.agents.items()
+        if a.status is not None and not view.silent(i, now_s)
+    }
+    positions = {i: s.robot_p for i, s in fresh.items() if s.robot_p is not None}
+    closest: tuple[float, int, int] | None = None
+    ids = sorted(positions)
+    for k, i in enumerate(ids):
+        for j in ids[k + 1 :]:
+            d = float(np.linalg.norm(positions[i] - positions[j]))
+            if closest is None or d < closest[0]:
+                closest = (d, i, j)
+    sep = "separation -"
+    if closest is not None:
+        d, i, j = closest
+        low = " LOW" if d < view.team.safety.min_separation_m else ""
+        sep = f"separation min {d:.2f} m ({i}-{j}){low}"
+    alphas = [s.alpha_rad for s in fresh.values() if s.alpha_rad is not None]
+    alpha = f"alpha {min(alphas):.3f}..{max(alphas):.3f} rad" if alphas else "alpha -"
+    return ["formation", sep, alpha]
+
+
 def render(view: TeamView, now_s: float, width: int = 120) -> str:
     """The whole view as plain text (no escapes), every line cut to ``width`` characters."""
     lines = [
@@ -331,6 +358,7 @@ def render(view: TeamView, now_s: float, width: int = 120) -> str:
     ]
     lines += [_row(agent_cells(view, i, now_s)) for i in sorted(view.agents)]
     lines.append(" | ".join(team_cells(view, now_s)))
+    lines.append(" | ".join(formation_cells(view, now_s)))
     alerts = view.alerts(now_s)
     lines.append(f"alerts: {len(alerts) or 'none'}")
     lines += [f"  {a}" for a in alerts[:MAX_ALERT_LINES]]

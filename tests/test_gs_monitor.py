@@ -224,3 +224,18 @@ def test_live_loop_redraws_and_survives_malformed_peers(team: TeamConfig) -> Non
     last = frames[-1]
     assert "malformed: status 6" in last
     assert re.search(r"^0 +\| HOVER ", last.replace("\r\n", "\n"), re.MULTILINE), last
+
+
+def test_the_formation_row_shows_the_closest_robots_and_the_alpha_range(team: TeamConfig) -> None:
+    view = TeamView(team)
+    feed(view, status(0, robot_p=np.array([0.0, 0.0, 2.0]), alpha_rad=1.30), NOW)
+    feed(view, status(1, robot_p=np.array([0.3, 0.0, 2.0]), alpha_rad=1.45), NOW)
+    feed(view, status(2, robot_p=np.array([2.0, 0.0, 2.0]), alpha_rad=1.31), NOW)
+    cells = rows(render(view, NOW))["formation"]
+    assert cells[1] == "separation min 0.30 m (0-1) LOW"  # below safety.min_separation_m
+    assert cells[2] == "alpha 1.300..1.450 rad"
+    far = TeamView(team)
+    for i in range(3):
+        feed(far, status(i, robot_p=np.array([float(i), 0.0, 2.0])), NOW)
+    assert rows(render(far, NOW))["formation"][1] == "separation min 1.00 m (0-1)"
+    assert rows(render(TeamView(team), NOW))["formation"][1:] == ["separation -", "alpha -"]
