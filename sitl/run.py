@@ -18,12 +18,15 @@ telemetry goes to ``--mavlink-targets``' i-th host (default: the bind host),
 so the autopilots can sit on a bridge that reaches one network namespace per
 companion computer (:mod:`sitl.netns`).
 
-**Simulator control** (for fault tests, issue 7): a JSON object published on
-``flycrane/<team>/sim/control`` acts on the simulation. ``{"mocap_dropout_s": D}``
-stops every MoCap publication (load and drones; ground truth goes on) for D
-seconds of simulation time from its arrival, like a motion-capture system
-that loses its cameras. A malformed or unknown control is logged, counted and
-ignored.
+**Simulator control** (for fault and formation tests): a JSON object published
+on ``flycrane/<team>/sim/control`` acts on the simulation (:class:`MocapDropout`,
+:class:`Push`, :class:`SensorFault`). ``{"mocap_dropout_s": D}`` stops every
+MoCap publication (load and drones; ground truth goes on) for D seconds of
+simulation time from its arrival, like a motion-capture system that loses its
+cameras; ``{"push": {"vehicle": I, "dv_mps": [x, y, z]}}`` kicks drone I;
+``{"sensor_fault": {"vehicle": I, "sensor": "gyro", "faulty": true}}`` fails a
+sensor of autopilot I, so that its pre-arm checks refuse arming as PX4's do. A
+malformed or unknown control is logged, counted and ignored.
 
 Timestamps: the UNIX time of a sample is the wall-clock time at start plus
 the elapsed *simulation* time, so with ``--realtime-factor`` ≠ 1 message
@@ -45,6 +48,7 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -59,7 +63,7 @@ from sitl.mocap import (
     ZenohMocapPublisher,
     encode_truth,
 )
-from sitl.px4.autopilot import AutopilotConfig
+from sitl.px4.autopilot import SENSORS, AutopilotConfig
 from sitl.px4.realtime import run_realtime
 from sitl.px4.service import DEFAULT_BASE_PORT, AutopilotService
 
@@ -174,25 +178,87 @@ def control_key(team_name: str) -> str:
 
 #: Longest MoCap dropout a control may ask for [s].
 MAX_DROPOUT_S = 600.0
+#: Largest velocity change a ``push`` may give a drone [m/s].
+MAX_PUSH_MPS = 5.0
 
 
-def parse_control(payload: bytes) -> float:
-    """The ``mocap_dropout_s`` of a control payload; ``ValueError`` naming the problem."""
+@dataclass(frozen=True)
+class MocapDropout:
+    """``{"mocap_dropout_s": D}``: no MoCap publication for D s of simulation time."""
+
+    seconds: float
+
+
+@dataclass(frozen=True)
+class Push:
+    """``{"push": {"vehicle": I, "dv_mps": [x, y, z]}}``: an impulse on drone I."""
+
+    vehicle: int
+    dv_mps: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class SensorFault:
+    """``{"sensor_fault": {"vehicle": I, "sensor": S, "faulty": B}}``: autopilot I's sensor
+    S (gyro, accel, mag, position) fails (its pre-arm checks refuse arming) or recovers."""
+
+    vehicle: int
+    sensor: str
+    faulty: bool
+
+
+SimControl = MocapDropout | Push | SensorFault
+
+
+def _vehicle(obj: dict[str, Any], where: str, n_vehicles: int) -> int:
+    v = obj.get("vehicle")
+    if isinstance(v, bool) or not isinstance(v, int) or not 0 <= v < n_vehicles:
+        raise ValueError(f"{where}.vehicle: must be an integer in 0..{n_vehicles - 1}, got {v!r}")
+    return v
+
+
+def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
+    """A simulator control (module docstring); ``ValueError`` naming the problem."""
     try:
         obj = json.loads(payload)
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise ValueError(f"sim control: not JSON: {exc}") from None
-    if not isinstance(obj, dict):
-        raise ValueError("sim control: must be a JSON object")
-    unknown = sorted(set(obj) - {"mocap_dropout_s"})
-    if unknown or "mocap_dropout_s" not in obj:
-        raise ValueError(f"sim control: expected {{'mocap_dropout_s': S}}, got keys {sorted(obj)}")
-    d = obj["mocap_dropout_s"]
-    if isinstance(d, bool) or not isinstance(d, int | float) or not 0.0 < d <= MAX_DROPOUT_S:
+    if not isinstance(obj, dict) or len(obj) != 1:
         raise ValueError(
-            f"sim control.mocap_dropout_s: must be in (0, {MAX_DROPOUT_S:g}], got {d!r}"
+            "sim control: must be a JSON object with one of the keys "
+            "'mocap_dropout_s', 'push', 'sensor_fault'"
         )
-    return float(d)
+    ((kind, value),) = obj.items()
+    where = f"sim control.{kind}"
+    if kind == "mocap_dropout_s":
+        d = value
+        if isinstance(d, bool) or not isinstance(d, int | float) or not 0.0 < d <= MAX_DROPOUT_S:
+            raise ValueError(f"{where}: must be in (0, {MAX_DROPOUT_S:g}], got {d!r}")
+        return MocapDropout(float(d))
+    if kind not in ("push", "sensor_fault") or not isinstance(value, dict):
+        raise ValueError(
+            f"sim control: unknown control {kind!r} (or not an object); expected "
+            "'mocap_dropout_s', 'push' or 'sensor_fault'"
+        )
+    vehicle = _vehicle(value, where, n_vehicles)
+    if kind == "push":
+        dv = value.get("dv_mps")
+        if not (
+            isinstance(dv, list)
+            and len(dv) == 3
+            and all(not isinstance(x, bool) and isinstance(x, int | float) for x in dv)
+            and all(math.isfinite(x) for x in dv)
+        ):
+            raise ValueError(f"{where}.dv_mps: must be 3 finite numbers, got {dv!r}")
+        if math.dist(dv, (0.0, 0.0, 0.0)) > MAX_PUSH_MPS:
+            raise ValueError(f"{where}.dv_mps: at most {MAX_PUSH_MPS:g} m/s, got {dv!r}")
+        return Push(vehicle, (float(dv[0]), float(dv[1]), float(dv[2])))
+    sensor, faulty = value.get("sensor"), value.get("faulty")
+    if sensor not in SENSORS:
+        raise ValueError(f"{where}.sensor: must be one of {list(SENSORS)}, got {sensor!r}")
+    if not isinstance(faulty, bool):
+        raise ValueError(f"{where}.faulty: must be true or false, got {faulty!r}")
+    return SensorFault(vehicle, sensor, faulty)
 
 
 def _bodies(truth: Any) -> dict[str, BodyState]:
@@ -244,8 +310,11 @@ class _Outputs:
         truth_rate_hz: float,
         viewer: Any,
         stop: asyncio.Event,
+        cores: Sequence[Any] = (),
     ) -> None:
         self._world = world
+        #: The autopilots (sensor faults).
+        self._cores = list(cores)
         self._publisher = publisher
         self._emulator = emulator
         self._truth_gate = RateGate(truth_rate_hz)
@@ -267,13 +336,21 @@ class _Outputs:
     def control(self, payload: bytes) -> None:
         """A simulator control (module docstring); bad ones are logged and counted."""
         try:
-            dropout = parse_control(payload)
+            ctl = parse_control(payload, len(self._world.vehicles))
         except ValueError as exc:
             self.bad_controls += 1
             logger.warning("sim control refused (%d so far): %s", self.bad_controls, exc)
             return
-        self.mocap_paused_until_s = self._sim_now_s + dropout
-        logger.info("MoCap dropout for %.3f s (sim time %.3f)", dropout, self._sim_now_s)
+        if isinstance(ctl, MocapDropout):
+            self.mocap_paused_until_s = self._sim_now_s + ctl.seconds
+            logger.info("MoCap dropout for %.3f s (sim time %.3f)", ctl.seconds, self._sim_now_s)
+        elif isinstance(ctl, Push):
+            self._world.push(ctl.vehicle, ctl.dv_mps)
+            logger.info("vehicle %d pushed by %s m/s", ctl.vehicle, list(ctl.dv_mps))
+        else:
+            self._cores[ctl.vehicle].inject_fault(ctl.sensor, ctl.faulty)
+            state = "faulty" if ctl.faulty else "healthy"
+            logger.info("vehicle %d: sensor %s %s", ctl.vehicle, ctl.sensor, state)
 
     def __call__(self, now_s: float) -> None:
         try:
@@ -343,7 +420,13 @@ async def _serve(
                         flush=True,
                     )
                 outputs = _Outputs(
-                    world, publisher, emulator, mocap_config.truth_rate_hz, viewer, stop
+                    world,
+                    publisher,
+                    emulator,
+                    mocap_config.truth_rate_hz,
+                    viewer,
+                    stop,
+                    cores=service.cores,
                 )
 
                 def on_control(sample: Any) -> None:  # Zenoh's thread → the loop

@@ -32,7 +32,7 @@ from dataclasses import dataclass, replace
 
 import mujoco
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from onboard import quaternion as quat
 from onboard.config import RobotConfig, TeamConfig, Vec3
@@ -537,6 +537,16 @@ class DronePlant:
             body_rates_radps=d.qvel[va + 3 : va + 6].copy(),
             on_ground=bool(p[2] < DRONE_REST_HEIGHT_M + ON_GROUND_TOLERANCE_M),
         )
+
+    def push(self, i: int, dv_mps: ArrayLike) -> None:
+        """An impulse on drone ``i``: its velocity changes by ``dv_mps`` (world ENU) at once
+        (a gust, a bump; the kick of the formation tests)."""
+        dv = np.asarray(dv_mps, dtype=float).reshape(3)
+        if not np.all(np.isfinite(dv)):
+            raise ValueError(f"push: dv_mps must be finite, got {dv_mps!r}")
+        adr = self._drone_qvel[i]
+        self.data.qvel[adr : adr + 3] += dv
+        mujoco.mj_forward(self.model, self.data)
 
     def rotor_thrusts(self) -> FloatArray:
         """Actual (lagged) rotor thrusts (N, 4) [N]."""

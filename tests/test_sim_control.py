@@ -1,0 +1,59 @@
+"""Simulator controls (sitl.run.parse_control): every kind parsed, bad ones named."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from sitl.run import MocapDropout, Push, SensorFault, parse_control
+
+
+def _parse(obj: object, n: int = 3) -> object:
+    return parse_control(json.dumps(obj).encode(), n)
+
+
+def test_every_control_kind_is_parsed() -> None:
+    assert _parse({"mocap_dropout_s": 2}) == MocapDropout(2.0)
+    assert _parse({"push": {"vehicle": 1, "dv_mps": [1, 0, 0.5]}}) == Push(1, (1.0, 0.0, 0.5))
+    fault = {"sensor_fault": {"vehicle": 2, "sensor": "gyro", "faulty": True}}
+    assert _parse(fault) == SensorFault(2, "gyro", True)
+
+
+@pytest.mark.parametrize(
+    ("obj", "match"),
+    [
+        ([1], "one of the keys"),
+        ({"mocap_dropout_s": 1, "push": {}}, "one of the keys"),
+        ({"mocap_dropout_s": 0}, r"mocap_dropout_s: must be in"),
+        ({"warp": {"vehicle": 0}}, "unknown control 'warp'"),
+        (
+            {"push": {"vehicle": 3, "dv_mps": [0, 0, 0]}},
+            r"push\.vehicle: must be an integer in 0..2",
+        ),
+        ({"push": {"vehicle": True, "dv_mps": [0, 0, 0]}}, r"push\.vehicle"),
+        ({"push": {"vehicle": 0, "dv_mps": [0, 0]}}, r"push\.dv_mps: must be 3 finite"),
+        ({"push": {"vehicle": 0, "dv_mps": [9, 0, 0]}}, r"push\.dv_mps: at most 5"),
+        ({"sensor_fault": {"vehicle": 0, "sensor": "sonar", "faulty": True}}, r"sensor: must"),
+        ({"sensor_fault": {"vehicle": 0, "sensor": "gyro", "faulty": 1}}, r"faulty: must"),
+    ],
+)
+def test_bad_controls_are_refused_with_the_key(obj: object, match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        _parse(obj)
+    with pytest.raises(ValueError, match="not JSON"):
+        parse_control(b"{", 3)
+
+
+def test_a_push_changes_the_drones_velocity_at_once() -> None:
+    from onboard.config import TEAMS_DIR, load_team
+    from sitl.world import World
+
+    world = World(load_team(TEAMS_DIR / "paper3.toml"))
+    before = world.vehicle_state(1).velocity_mps
+    world.push(1, [0.5, -0.2, 0.1])
+    np.testing.assert_allclose(world.vehicle_state(1).velocity_mps - before, [0.5, -0.2, 0.1])
+    np.testing.assert_allclose(world.vehicle_state(0).velocity_mps, 0.0, atol=1e-12)
+    with pytest.raises(ValueError, match="finite"):
+        world.push(0, [float("nan"), 0.0, 0.0])
