@@ -217,18 +217,30 @@ def cable_forces(
     its thrust has to supply F_i on top of its own m_i (a_i − g).
     """
     rel = np.asarray(robots_in_load, dtype=float)
-    columns, owner = [], []
-    for i, robot in enumerate(team.robots):
-        for a in robot.attach_points_m:
-            u = rel[i] - np.asarray(a, dtype=float)
-            u = u / np.linalg.norm(u)
-            columns.append(np.concatenate([u, np.cross(a, u)]))
-            owner.append((i, u))
-    tensions, *_ = np.linalg.lstsq(np.array(columns).T, np.asarray(wrench_load), rcond=None)
-    forces = np.zeros((team.n_robots, 3))
-    for (i, u), t in zip(owner, tensions, strict=True):
-        forces[i] += t * u
-    return forces @ quat.to_rotation_matrix(q_load).T
+    # cable k = 2 i + c: attachment point c of robot i (every robot has two), all at once
+    attach = np.array([a for robot in team.robots for a in robot.attach_points_m], dtype=float)
+    u = np.repeat(rel, 2, axis=0) - attach
+    u /= np.linalg.norm(u, axis=1, keepdims=True)
+    a0, a1, a2 = attach[:, 0], attach[:, 1], attach[:, 2]
+    u0, u1, u2 = u[:, 0], u[:, 1], u[:, 2]
+    moment = np.stack([a1 * u2 - a2 * u1, a2 * u0 - a0 * u2, a0 * u1 - a1 * u0], axis=1)
+    columns = np.hstack([u, moment])  # [u_k; ^L a_k × u_k] (np.cross costs 4x more)
+    tensions = _tensions(columns.T, np.asarray(wrench_load, dtype=float))
+    forces = (tensions[:, None] * u).reshape(team.n_robots, 2, 3).sum(axis=1)
+    return np.asarray(forces @ quat.to_rotation_matrix(q_load).T, dtype=float)
+
+
+def _tensions(a: FloatArray, wrench: FloatArray) -> FloatArray:
+    """The cable tensions of :func:`cable_forces`: solved directly when the six equations
+    have six unknowns (N = 3; several times cheaper than least squares, run every
+    tick), least-norm otherwise or when the layout is singular."""
+    if a.shape[0] == a.shape[1]:
+        try:
+            return np.asarray(np.linalg.solve(a, wrench), dtype=float)
+        except np.linalg.LinAlgError:
+            pass
+    tensions, *_ = np.linalg.lstsq(a, wrench, rcond=None)
+    return np.asarray(tensions, dtype=float)
 
 
 def discretize_robot(
