@@ -363,6 +363,11 @@ async def run_trajectory(
         raise FlightError("run refused: the team is not hovering healthy: " + "; ".join(problems))
     for p in problems:
         say(f"--force: starting despite {p}")
+    await watch.until(
+        lambda s: any(x.load_p is not None for x in s.values()),
+        commands.DEFAULT_TIMEOUT_S,
+        "waiting for a load pose from the agents",
+    )
     load_p, _ = watch.load_pose()
     transfer = transfer_spec(load_p, spec, TRANSFER_PEAK_MPS, TRANSFER_MIN_S)
     if transfer is not None:

@@ -41,6 +41,7 @@ import numpy as np
 from onboard import messages
 from onboard import quaternion as quat
 from onboard.config import TeamConfig
+from onboard.formation import RobotPositions
 from onboard.ports import Bus, Subscription
 from onboard.reference import Trajectory, make_trajectory
 
@@ -323,21 +324,19 @@ def team_cells(view: TeamView, now_s: float) -> list[str]:
 
 
 def formation_cells(view: TeamView, now_s: float) -> list[str]:
-    """The formation row: the closest two robots (from the agents' reported positions)
-    and the range of their cable angles, over the agents heard lately."""
+    """The formation row: the closest two robots (the agents' reported positions, carried
+    to now along their velocities, as the agents' own guard does) and the range of
+    their cable angles, over the agents heard lately."""
     fresh = {
         i: a.status
         for i, a in view.agents.items()
         if a.status is not None and not view.silent(i, now_s)
     }
-    positions = {i: s.robot_p for i, s in fresh.items() if s.robot_p is not None}
-    closest: tuple[float, int, int] | None = None
-    ids = sorted(positions)
-    for k, i in enumerate(ids):
-        for j in ids[k + 1 :]:
-            d = float(np.linalg.norm(positions[i] - positions[j]))
-            if closest is None or d < closest[0]:
-                closest = (d, i, j)
+    positions = RobotPositions(view.team.n_robots, view.silent_after_s)
+    for i, s in fresh.items():
+        if s.robot_p is not None:
+            positions.update(i, s.robot_p, s.t_s, s.robot_v)
+    closest = positions.closest(max((s.t_s for s in fresh.values()), default=now_s))
     sep = "separation -"
     if closest is not None:
         d, i, j = closest

@@ -17,6 +17,7 @@ supervisor, the report and the monitor watch.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import numpy as np
@@ -27,9 +28,9 @@ from onboard.model import CableCircle
 FloatArray = NDArray[np.float64]
 
 #: Cable angles sampled over [α_min, α_max] by :func:`alpha_ceiling` and :func:`close_robots`.
-SAMPLES = 241
-#: Bisection steps of :func:`alpha_ceiling` between two samples (5 mrad / 2^8 ≈ 0.02 mrad).
-BISECTIONS = 8
+SAMPLES = 61
+#: Bisection steps of :func:`alpha_ceiling` between two samples (22 mrad / 2^10 ≈ 0.02 mrad).
+BISECTIONS = 10
 
 
 def min_separation(positions_m: ArrayLike) -> float:
@@ -77,15 +78,15 @@ def alpha_ceiling(
     (its circle and current α) for every angle from α_min up to it.
 
     α_min when even that is too close (the formation is already too tight on
-    that side); α_max when no other robot is ever that close.
+    that side); α_max when no other robot is ever that close. Called once per
+    robot and tick: sampled with numpy, the crossing bisected in plain floats.
     """
     if not others:
         return alpha_max
     alphas = np.linspace(alpha_min, alpha_max, SAMPLES)
     arc = _arc(circle, alphas)
-    gap = np.full(SAMPLES, np.inf)
-    for other, alpha_j in others:
-        gap = np.minimum(gap, np.linalg.norm(arc - other.point(alpha_j), axis=1))
+    points = np.array([o.point(a) for o, a in others])
+    gap = np.sqrt(((arc[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
     bad = np.flatnonzero(gap < distance_m)
     if bad.size == 0:
         return alpha_max
@@ -93,12 +94,21 @@ def alpha_ceiling(
     if k == 0:
         return alpha_min
     # bisect the crossing between the last good sample and the first bad one; the good end
-    points = [o.point(a) for o, a in others]
+    c, e, f, r = circle.center.tolist(), circle.e.tolist(), circle.f.tolist(), circle.radius
+    others_xyz = points.tolist()
+    d2 = distance_m * distance_m
+
+    def clear(alpha: float) -> bool:
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        p = [c[m] + r * (ca * e[m] + sa * f[m]) for m in range(3)]
+        return all(
+            (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2 >= d2 for q in others_xyz
+        )
+
     good, bad_alpha = float(alphas[k - 1]), float(alphas[k])
     for _ in range(BISECTIONS):
         mid = 0.5 * (good + bad_alpha)
-        p = circle.point(mid)
-        if min(float(np.linalg.norm(p - q)) for q in points) >= distance_m:
+        if clear(mid):
             good = mid
         else:
             bad_alpha = mid
@@ -109,6 +119,9 @@ class RobotPositions:
     """The newest known position of every robot of the team, from whichever source is newest
     (the own autopilot, a peer's status), for the formation guards.
 
+    A position is carried to the time asked for along its velocity when one is
+    known (a status is up to a tenth of a second old, and robots flying side by
+    side at 1.5 m/s would otherwise look 15 cm closer or farther than they are).
     A position older than ``max_age_s`` is not used: a robot nobody has seen
     lately is left out of :meth:`closest` rather than judged where it was.
     """
@@ -116,20 +129,30 @@ class RobotPositions:
     def __init__(self, n_robots: int, max_age_s: float) -> None:
         self._n = n_robots
         self._max_age_s = max_age_s
-        self._latest: dict[int, tuple[float, FloatArray]] = {}
+        self._latest: dict[int, tuple[float, FloatArray, FloatArray]] = {}
 
-    def update(self, j: int, position_m: ArrayLike, t_s: float) -> None:
-        """Robot ``j`` was at ``position_m`` at time ``t_s`` (older news than held is ignored)."""
+    def update(
+        self, j: int, position_m: ArrayLike, t_s: float, velocity_mps: ArrayLike | None = None
+    ) -> None:
+        """Robot ``j`` was at ``position_m`` (moving at ``velocity_mps``) at time ``t_s``;
+        older news than held, a robot outside the team and non-finite values are ignored."""
         p = np.asarray(position_m, dtype=float)
-        if not (0 <= j < self._n) or p.shape != (3,) or not np.all(np.isfinite(p)):
+        v = np.zeros(3) if velocity_mps is None else np.asarray(velocity_mps, dtype=float)
+        if not (0 <= j < self._n) or p.shape != (3,) or v.shape != (3,):
+            return
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and math.isfinite(t_s)):
             return
         held = self._latest.get(j)
         if held is None or t_s >= held[0]:
-            self._latest[j] = (t_s, p)
+            self._latest[j] = (t_s, p, v)
 
     def fresh(self, now_s: float) -> dict[int, FloatArray]:
-        """Robot → position, for the positions no older than ``max_age_s``."""
-        return {j: p for j, (t, p) in self._latest.items() if now_s - t <= self._max_age_s}
+        """Robot → position at ``now_s``, for the positions no older than ``max_age_s``."""
+        return {
+            j: p + v * (now_s - t)
+            for j, (t, p, v) in self._latest.items()
+            if now_s - t <= self._max_age_s
+        }
 
     def closest(self, now_s: float) -> tuple[float, int, int] | None:
         """(distance, i, j) of the closest two robots with fresh positions (None: < 2 known)."""

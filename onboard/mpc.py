@@ -127,6 +127,8 @@ class Mpc:
         )
         #: Last known α of robots outside this problem (robot index → rad).
         self.formation: dict[int, float] = {}
+        #: The upper bounds with this tick's α ceilings (computed once per state).
+        self._ubw: FloatArray | None = None
         self._lead_node = min(L.horizon, max(1, math.ceil(SEPARATION_LEAD_S / c.dt_s - 1e-9)))
 
     # -- inputs ---------------------------------------------------------------
@@ -161,6 +163,7 @@ class Mpc:
             parts.append(state)
         x0 = np.concatenate(parts).astype(float)
         self.p[self.layout.params["x0"]] = x0
+        self._ubw = None
         if self.w is None:
             self.w = self._hover_guess(x0)
 
@@ -180,6 +183,7 @@ class Mpc:
         self.formation.update(
             (int(j), float(a)) for j, a in alphas.items() if math.isfinite(float(a))
         )
+        self._ubw = None
 
     def alpha_ceilings(self) -> FloatArray:
         """Per robot of the problem, the largest α that keeps ``controller.min_separation_m``
@@ -205,14 +209,21 @@ class Mpc:
         return out
 
     def _upper_bounds(self) -> FloatArray | None:
-        """The solver's upper bounds with the α ceilings from the lead node on (None: none)."""
+        """The solver's upper bounds with the α ceilings from the lead node on (None: none).
+
+        The ceilings depend on node 0 and the others' angles only, so one computation
+        serves every ADMM iteration of a tick.
+        """
         if not any(self._close[i] for i in self.robots):
             return None
+        if self._ubw is not None:
+            return self._ubw
         ubw = self.solver.ubw.copy()
         for k, ceiling in enumerate(self.alpha_ceilings()):
             for h in range(self._lead_node, self.layout.horizon + 1):
                 i = self.solver.alpha_index(h, k)
                 ubw[i] = min(ubw[i], ceiling)
+        self._ubw = ubw
         return ubw
 
     def set_reference(self, ref: ReferenceSample) -> None:

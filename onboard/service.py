@@ -286,7 +286,7 @@ class OnboardService:
             self.supervisor.peer_mode(j, status.mode, now, status.command_id)
             self.mission.peer_command(j, status.command_id, now)
             if status.robot_p is not None:
-                self.positions.update(j, status.robot_p, status.t_s)
+                self.positions.update(j, status.robot_p, status.t_s, status.robot_v)
 
     async def _on_command(self, payload: bytes) -> bytes:
         now = self.clock.time()
@@ -414,7 +414,9 @@ class OnboardService:
         landing, holding) neither guard acts.
         """
         if telemetry is not None:
-            self.positions.update(self.index, telemetry.position_m, telemetry.t_s)
+            self.positions.update(
+                self.index, telemetry.position_m, telemetry.t_s, telemetry.velocity_mps
+            )
         guarded = self.mission.mode in GUARDED_MODES
         closest = self.positions.closest(now)
         self.supervisor.separation(closest if guarded else None)
@@ -769,7 +771,8 @@ class OnboardService:
             deadline_policy=self.team.controller.deadline_policy,
             health={
                 "autopilot": self._connected,
-                "mocap_fresh": load is not None,  # a load estimate to fly on
+                # a usable load pose within mocap_timeout_s (the MOCAP_STALE rule)
+                "mocap_fresh": sup.mocap_age_s <= self.team.safety.mocap_timeout_s,
             },
             alerts=tuple(f"{f.kind.value}: {f.detail}" for f in sup.faults)
             + tuple(f"{a.kind.value}: {a.detail}" for a in sup.alerts)

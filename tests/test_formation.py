@@ -99,3 +99,15 @@ def test_plan_separation_must_not_be_below_the_hold_guard() -> None:
         validate_team(dataclasses.replace(TEAM, controller=bad))
     off = dataclasses.replace(TEAM.controller, min_separation_m=0.0)
     validate_team(dataclasses.replace(TEAM, controller=off))
+
+
+def test_positions_are_carried_to_now_along_their_velocity() -> None:
+    # two robots flying side by side at 1.5 m/s, 0.886 m apart; one heard 0.2 s ago
+    r = formation.RobotPositions(3, max_age_s=0.5)
+    v = np.array([1.5, 0.0, 0.0])
+    r.update(0, [3.0, 0.0, 2.0], 10.0, v)
+    r.update(1, [3.0 - 0.3, 0.886, 2.0], 9.8, v)  # where it was 0.2 s ago
+    d, i, j = r.closest(10.0)  # type: ignore[misc]
+    assert (i, j) == (0, 1) and d == pytest.approx(0.886)
+    r.update(2, [0.0, 0.0, 0.0], 10.0, [float("inf"), 0.0, 0.0])  # non-finite: ignored
+    assert set(r.fresh(10.0)) == {0, 1}
