@@ -122,8 +122,9 @@ class TeamExpectation:
 
     ``modes``: where they belong; ``joining``: where they may still be for
     ``grace_s`` after ``since_s`` (they act on the agreed command a moment later
-    than we did); a peer whose status shows ``command_id`` (the team command we
-    accepted last) is acting on it too and is tolerated as well.
+    than we did); a peer whose status shows ``command_id`` — the team command we
+    accepted and have not carried out yet ("" when none is pending) — is acting
+    on it a moment before us and is tolerated as well.
     """
 
     modes: frozenset[str]

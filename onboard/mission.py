@@ -426,10 +426,13 @@ class Mission:
         ARMED: armed with us (IDLE while joining); TAKEOFF: taking off or
         hovering (ARMED while joining); HOVER, TRACKING: in the formation
         (TAKEOFF while joining). None in the other modes: nothing flies together.
+        A peer already acting on the team command we accepted and have not
+        carried out yet (it saw the agreement first) is tolerated too.
         """
         mode = self._mode
         grace = self._safety.team_agree_s
-        cid = self._agreement.accepted[1]
+        pending = self._agreement.pending
+        cid = "" if pending is None else pending.request_id
         if mode is Mode.ARMED:
             return TeamExpectation(
                 frozenset({"ARMED", "TAKEOFF"}), frozenset({"IDLE"}), self._since_s, grace, cid
@@ -525,6 +528,9 @@ class Mission:
             return self.hold(now_s)
         check = self._check(cmd, now_s, spec, start_time_s)
         if check is not None:
+            if check.ok and request_id:  # a repeat of what is in effect: it is carried out
+                self._agreement.cancel()
+                self._agreement.accepted = (cmd.value, request_id)
             return check
         immediate = cmd is Command.LAND and self._mode in LAND_AT_ONCE_MODES
         if not request_id or immediate:

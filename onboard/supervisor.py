@@ -332,11 +332,10 @@ class Supervisor:
         mode = self._peer_modes.get(j)
         if e is None or mode is None or mode in e.modes:
             return None
-        young = now_s - e.since_s <= e.grace_s
-        if young and (
-            mode in e.joining or (e.command_id and self._peer_command_ids.get(j) == e.command_id)
-        ):
-            return None
+        if mode in e.joining and now_s - e.since_s <= e.grace_s:
+            return None  # a moment behind us in carrying out the command we acted on
+        if e.command_id and self._peer_command_ids.get(j) == e.command_id:
+            return None  # a moment ahead of us in carrying out the one we will act on
         return f"agent {j} is in {mode}, not with the team ({'/'.join(sorted(e.modes))})"
 
     def consensus_expected(self, running: bool, now_s: float) -> None:

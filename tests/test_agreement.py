@@ -194,7 +194,11 @@ def test_team_expectation_follows_the_mode() -> None:
     _others_accept(m, "a1", T0 + 1.1)
     e = m.team_expectation()
     assert e is not None and e.modes == {"ARMED", "TAKEOFF"} and e.joining == {"IDLE"}
-    assert e.command_id == "a1" and e.grace_s == AGREE
+    assert e.command_id == "" and e.grace_s == AGREE  # nothing pending: no one ahead of us
+    m.armed(True, T0 + 1.2)
+    assert m.command("takeoff", T0 + 1.3, request_id="t1").ok
+    e = m.team_expectation()
+    assert e is not None and e.command_id == "t1"  # a peer already in TAKEOFF is fine
     h = _hovering()
     e = h.team_expectation()
     assert e is not None and e.modes == {"HOVER", "TRACKING"} and e.joining == {"TAKEOFF"}

@@ -26,6 +26,7 @@ import numpy as np
 import pytest
 
 from onboard import messages
+from onboard.agreement import TeamExpectation
 from onboard.config import SafetyConfig
 from onboard.faults import FaultInjector
 from onboard.io.clock import OffsetClock
@@ -109,6 +110,9 @@ def test_non_positive_skew_tolerance_is_refused() -> None:
 def test_a_neighbour_in_hold_stops_the_team() -> None:
     sup = _sup()
     _healthy(sup, T0 + 0.1)
+    # we fly the DNMPC: everyone must be in HOVER or TRACKING (the mission's expectation)
+    formation = frozenset({"HOVER", "TRACKING"})
+    sup.expect_team(TeamExpectation(formation, frozenset({"TAKEOFF"}), T0, 1.0, ""))
     sup.peer_mode(1, "TRACKING", T0 + 0.1)
     assert sup.check(T0 + 0.1) == []
     for mode in ("HOLD", "CONNECTING", "ABORT"):
