@@ -551,3 +551,43 @@ def describe(plan: NetPlan) -> dict[str, Any]:
         "hub": plan.hub_ip,
         "relay": plan.relay_ip,
     }
+
+
+class IsolatedHost:
+    """Context manager: one network namespace with only its own loopback up.
+
+    Processes started with :meth:`argv` there see a machine of their own: the
+    default ports of the README's commands (Zenoh ``tcp/127.0.0.1:7447``, MAVLink
+    14540+i) cannot collide with another run, nor reach anything outside. On exit
+    whatever still runs inside is killed and the namespace deleted, also on failure.
+    """
+
+    __test__ = False
+
+    def __init__(self) -> None:
+        self.name = f"fc{os.getpid()}x{random.randrange(1 << 16):04x}-h"
+
+    def __enter__(self) -> IsolatedHost:
+        remove_stale()
+        _run(["ip", "netns", "add", self.name])
+        try:
+            _run(["ip", "-n", self.name, "link", "set", "lo", "up"])
+        except BaseException:
+            self.__exit__(None, None, None)
+            raise
+        return self
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        with contextlib.suppress(Exception):
+            _kill_inside(self.name)
+        with contextlib.suppress(Exception):
+            _run(["ip", "netns", "del", self.name], check=False)
+
+    def argv(self, *command: str) -> list[str]:
+        """``command`` run inside the namespace."""
+        return ["ip", "netns", "exec", self.name, *command]

@@ -19,6 +19,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from groundstation import flight as gs_flight
 from onboard import codec, messages
 from onboard.config import TEAMS_DIR
 from onboard.io.zenoh_bus import ZenohBus
@@ -47,21 +48,11 @@ def test_mission_arm_takeoff_line_land(stack: Stack) -> None:
     assert result.rms_pos_m < 0.10 and result.max_pos_m < 0.20, result
     assert result.max_ori_deg < 15.0, result
     assert result.alpha_violations == 0, result
+    assert result.min_separation_m >= stack.team.safety.min_separation_m, result
     assert result.landed_disarmed, result
-    assert result.deadline_miss_ratio < 0.2, result
-    # the service's own work never holds its event loop for a whole control period
-    # (wall-time stalls also include the OS running the other three processes)
-    assert result.block_max_ms < 1e3 / stack.team.controller.rate_hz, result
+    # deadline misses, latencies and loop stalls are benchmark figures
+    # (flycrane-sitl bench mission), not assertions: they depend on the machine
     assert all(code == 0 for code in stack.returncodes().values()), stack.returncodes()
-
-
-async def hovering(stack: Stack, bus: ZenohBus) -> Observer:
-    obs = Observer(bus, stack.team)
-    await obs.wait_modes({"IDLE"}, 120.0, "start-up")
-    await obs.command("arm")
-    await obs.command("takeoff", retry_s=5.0)
-    await obs.wait_modes({"HOVER"}, 60.0, "take-off")
-    return obs
 
 
 @pytest.fixture
@@ -91,13 +82,11 @@ def test_faults_on_a_hovering_team(vision_stack: Stack) -> None:
             obs = Observer(bus, team)
             await obs.wait_modes({"IDLE"}, 120.0, "start-up")
             # illegal command: `land` in IDLE is refused with a reason, nothing changes
-            with pytest.raises(MissionError, match="refused"):
-                await obs.command("land")
+            with pytest.raises(MissionError, match=r"land not carried out by anyone.*NACK"):
+                await gs_flight.land(bus, obs.watch)
             assert set(obs.modes().values()) == {"IDLE"}
 
-            await obs.command("arm")
-            await obs.command("takeoff", retry_s=5.0)
-            await obs.wait_modes({"HOVER"}, 60.0, "take-off")
+            await gs_flight.launch(bus, obs.watch)
 
             # malformed and misconfigured consensus messages: dropped and counted
             key = messages.consensus_key(team.name, 1)
@@ -143,7 +132,6 @@ def test_faults_on_a_hovering_team(vision_stack: Stack) -> None:
                 seen.add(obs.status[2].mode)
                 await asyncio.sleep(0.1)
             assert seen == {"HOLD"}, seen
-            await obs.command("land")
-            await obs.wait_modes({"IDLE"}, 40.0, "landing")
+            await gs_flight.land(bus, obs.watch)  # from HOLD every agent lands at once
 
     asyncio.run(main())

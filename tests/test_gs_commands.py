@@ -60,19 +60,21 @@ def test_illegal_command_is_nacked_with_reason(
     stack: Stack, capsys: pytest.CaptureFixture[str]
 ) -> None:
     code = main(gs(stack, "land"))
-    out = capsys.readouterr().out.splitlines()
+    captured = capsys.readouterr()
+    out = captured.out.splitlines()
     assert code != 0
     assert len(out) == 3, out
     for i, line in enumerate(out):
         assert re.fullmatch(rf"agent {i}: NACK: .+ \(mode IDLE\)", line), line
         assert "land" in line  # the reason names the refused command
+    assert "land not carried out by anyone" in captured.err
 
 
 def test_run_refused_when_not_hovering(stack: Stack, capsys: pytest.CaptureFixture[str]) -> None:
     code = main(gs(stack, "run", "line", "--param", "duration_s=5"))
     captured = capsys.readouterr()
     assert code == 1
-    assert "run refused" in captured.err
+    assert "run refused: the team is not hovering healthy" in captured.err
     for i in range(3):
         assert f"agent {i}: in IDLE, not HOVER" in captured.err
     assert captured.out == ""  # nothing was sent
@@ -89,22 +91,44 @@ def test_run_with_a_bad_parameter_is_a_usage_error(
     assert "unknown trajectory kind" in capsys.readouterr().err
 
 
-def test_agent_that_does_not_exist_gives_no_answer(stack: Stack) -> None:
-    async def ask() -> list[commands.AgentAnswer]:
+def test_an_absent_agent_is_named_and_a_team_command_goes_to_nobody(stack: Stack) -> None:
+    async def ask(name: str, agents: list[int]) -> list[commands.AgentAnswer]:
         async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
             return await commands.send_command(
-                bus, load_team(TEAM), "hold", agents=[7], timeout_s=1.0
+                bus, load_team(TEAM), name, agents=agents, timeout_s=1.0
             )
 
-    (answer,) = asyncio.run(ask())
-    assert not answer.ok and answer.line() == "agent 7: no answer"
+    (answer,) = asyncio.run(ask("hold", [7]))
+    assert not answer.ok
+    assert answer.line() == (
+        "agent 7: absent: no liveliness token and no command queryable seen in 1.0 s"
+    )
+    answers = asyncio.run(ask("arm", [0, 1, 7]))
+    assert [a.line() for a in answers[:2]] == [
+        f"agent {i}: not sent: agent 7 absent" for i in (0, 1)
+    ]
+    assert "absent" in answers[2].line()
+
+
+def test_commands_right_after_each_other_reach_every_agent(
+    stack: Stack, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """Each command is a fresh process (a fresh Zenoh session): it waits until it sees
+    every agent before it speaks, so none is missed while discovery goes on."""
+    for _ in range(10):
+        assert main(gs(stack, "hold")) == 1  # refused (IDLE) but answered by everyone
+        out = capsys.readouterr().out.splitlines()
+        assert len(out) == 3 and all(": NACK: hold is only accepted in" in x for x in out), out
 
 
 def test_arm_is_acked_by_every_agent(stack: Stack, capsys: pytest.CaptureFixture[str]) -> None:
     code = main(gs(stack, "arm"))
     out = capsys.readouterr().out.splitlines()
-    assert out == [f"agent {i}: ack (mode ARMED)" for i in range(3)]
-    assert code == 0
+    assert code == 0, out
+    assert all(
+        re.fullmatch(rf"agent {i}: ack \(mode (IDLE|ARMED)\)", x) for i, x in enumerate(out[:3])
+    )
+    assert out[3:] == ["arm: carried out by every agent"]
     # repeating it is acknowledged (a retry after a lost reply), hold is illegal in ARMED
     assert main(gs(stack, "arm")) == 0
     capsys.readouterr()
@@ -155,7 +179,7 @@ def test_takeoff_run_and_monitor_on_a_hovering_team(
     code, announced = asyncio.run(hover_then_run())
     out = capsys.readouterr().out.splitlines()
     assert code == 0, out
-    assert out[:3] == [f"agent {i}: ack (mode TRACKING)" for i in range(3)]
+    assert "start: carried out by every agent" in out, out
     assert len(announced) == 1
     ref = messages.ReferenceAnnouncement.from_json(announced[0])
     assert ref.trajectory.kind == "hover" and ref.start_time_s > time.time() - 5.0

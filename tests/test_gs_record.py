@@ -11,7 +11,6 @@ from __future__ import annotations
 import asyncio
 import dataclasses
 import json
-import time
 from pathlib import Path
 
 import numpy as np
@@ -214,6 +213,7 @@ def test_foxglove_pose_round_trip() -> None:
 
 @pytest.mark.timeout(240)
 def test_record_report_on_a_hovering_sitl_team(tmp_path: Path) -> None:
+    from groundstation import flight as gs_flight
     from onboard.io.zenoh_bus import ZenohBus
     from onboard.io.zenoh_config import load_config
     from sitl.mission import Observer
@@ -229,15 +229,10 @@ def test_record_report_on_a_hovering_sitl_team(tmp_path: Path) -> None:
             stop = asyncio.Event()
             task = asyncio.create_task(record(bus, recorder, stop=stop))
             await obs.wait_modes({"IDLE"}, 120.0, "start-up")
-            await obs.command("arm")
-            await obs.command("takeoff", retry_s=5.0)
-            await obs.wait_modes({"HOVER"}, 60.0, "take-off")
+            await gs_flight.launch(bus, obs.watch)
             hover = np.mean([b["load"].p for _, b in obs.truth[-30:]], axis=0)
             spec = TrajectorySpec("hover", {"position_m": hover.tolist()})
-            start = time.time() + 0.5
-            announcement = messages.ReferenceAnnouncement(spec, start)
-            await obs.command("start", trajectory=spec, start_time_s=start)
-            bus.publish(messages.reference_key(team.name), announcement.to_json())
+            announcement = await gs_flight.start(bus, obs.watch, spec, 0.5)
             await asyncio.sleep(6.0)
             stop.set()
             await task

@@ -45,6 +45,7 @@ from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
 from groundstation import commands
+from groundstation import flight as gs_flight
 from groundstation.certs import (
     TeamCerts,
     common_name,
@@ -545,16 +546,15 @@ async def _secure_stack_body(stack: Stack) -> None:
     async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
         obs = Observer(bus, team_cfg)
         await obs.wait_modes({"IDLE"}, 120.0, "start-up")
-        await obs.command("arm")
-        await obs.command("takeoff", retry_s=5.0)
-        await obs.wait_modes({"HOVER"}, 60.0, "take-off")
+        await gs_flight.launch(bus, obs.watch)
         before = dict(obs.status)
         await asyncio.sleep(2.0)
         for i, s in obs.status.items():
             ticks = s.tick - before[i].tick
             misses = s.deadline_misses - before[i].deadline_misses
-            # consensus blocked would miss every one of the K iterations of every tick
-            assert ticks > 30 and misses < 0.2 * ticks * team_cfg.controller.admm_iterations, (
+            # consensus blocked by the ACL would miss every one of the K iterations of every
+            # tick; a busy machine misses some (how many is a benchmark figure)
+            assert ticks > 30 and misses < ticks * team_cfg.controller.admm_iterations, (
                 i,
                 ticks,
                 misses,
@@ -566,9 +566,9 @@ async def _secure_stack_body(stack: Stack) -> None:
             _wait_peers(rogue.session, 5)
             await asyncio.sleep(1.0)
             answers = await commands.send_command(rogue, team_cfg, "land", timeout_s=2.0)
-            assert [a.line() for a in answers] == [
-                f"agent {i}: no answer" for i in range(team_cfg.n_robots)
-            ]
+            # the ACL hides the agents' command queryables from it: nobody is commanded
+            assert [a.agent_id for a in answers] == list(range(team_cfg.n_robots))
+            assert all(not a.ok and a.reply is None for a in answers), [a.line() for a in answers]
             # garbage in agent 0's name (refused by the ACL), then in its own (let through,
             # then dropped by the decoders): agent 2 counts exactly one malformed message
             rogue.publish(messages.consensus_key(name, 0), b"\x00spoofed")

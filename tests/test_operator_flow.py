@@ -1,0 +1,148 @@
+"""The README's flight typed by hand: exactly its commands, separate processes, default options.
+
+``flycrane-sitl run``, three ``flycrane-onboard run``, then ``flycrane-gs launch``,
+``run circle``, ``land`` — each with nothing but ``--team`` (and ``--id``), as the
+README tells an operator, while ``flycrane-gs record`` keeps the simulator's
+ground truth. Judged from that truth with ``flycrane-gs report``: robots never
+closer than 0.5 m, α inside its bounds, the circle within the demo's acceptance,
+every drone landed and disarmed.
+
+Default options means fixed default ports (Zenoh 7447, MAVLink 14540+i): the
+whole flight runs in a network namespace of its own (:class:`sitl.netns.IsolatedHost`),
+so it can neither collide with another run nor reach anything outside. Needs
+root and iproute2 (``.ci/bootstrap`` installs it); skipped with the reason
+otherwise. Every process is killed when the test ends, failed or not.
+"""
+
+from __future__ import annotations
+
+import json
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from onboard.config import load_team
+from sitl import netns
+
+pytestmark = pytest.mark.timeout(900)
+
+ROOT = Path(__file__).resolve().parents[1]
+TEAM = "onboard/teams/paper3.toml"
+BIN = Path(sys.executable).parent
+#: The demo's acceptance for the circle (sitl.demo.TRACKING).
+ACCEPTANCE = {"rms_pos_m": 0.03, "max_pos_m": 0.06, "max_ori_deg": 5.0}
+
+
+class Flight:
+    """The processes of one hand-typed flight inside an isolated host, with their logs."""
+
+    def __init__(self, host: netns.IsolatedHost, workdir: Path) -> None:
+        self.host = host
+        self.workdir = workdir
+        self.background: list[tuple[str, subprocess.Popen[bytes]]] = []
+
+    def start(self, name: str, *command: str) -> subprocess.Popen[bytes]:
+        log = (self.workdir / f"{name}.log").open("wb")
+        proc = subprocess.Popen(
+            self.host.argv(str(BIN / command[0]), *command[1:]),
+            cwd=ROOT,
+            stdout=log,
+            stderr=subprocess.STDOUT,
+        )
+        self.background.append((name, proc))
+        return proc
+
+    def run(self, *command: str, timeout_s: float = 300.0) -> subprocess.CompletedProcess[str]:
+        return subprocess.run(
+            self.host.argv(str(BIN / command[0]), *command[1:]),
+            cwd=ROOT,
+            capture_output=True,
+            text=True,
+            timeout=timeout_s,
+            check=False,
+        )
+
+    def logs(self) -> str:
+        parts = []
+        for name, _ in self.background:
+            text = (self.workdir / f"{name}.log").read_text(errors="replace")
+            parts.append(f"--- {name} ---\n{text[-3000:]}")
+        return "\n".join(parts)
+
+    def stop(self) -> None:
+        for _, proc in self.background:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGINT)
+        for _, proc in self.background:
+            try:
+                proc.wait(timeout=10.0)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+
+
+@pytest.fixture
+def flight(tmp_path: Path) -> Iterator[Flight]:
+    reason = netns.unavailable_reason()
+    if reason is not None:
+        pytest.skip(reason)
+    with netns.IsolatedHost() as host:
+        f = Flight(host, tmp_path)
+        try:
+            yield f
+        except BaseException:
+            print(f.logs())
+            raise
+        finally:
+            f.stop()
+
+
+def _wait_until_idle(f: Flight, timeout_s: float) -> None:
+    """What the operator does: watch the monitor until every agent is IDLE (the agents
+    compile their OCP to C at start-up)."""
+    deadline = time.monotonic() + timeout_s
+    frame = ""
+    while time.monotonic() < deadline:
+        frame = f.run("flycrane-gs", "monitor", "--team", TEAM, "--once", timeout_s=30).stdout
+        rows = [line for line in frame.splitlines() if line[:1].isdigit()]
+        if len(rows) == 3 and all("| IDLE " in r for r in rows):
+            return
+        time.sleep(2.0)
+    raise AssertionError(f"agents not IDLE after {timeout_s} s:\n{frame}\n{f.logs()}")
+
+
+def test_the_readme_flight_by_hand_is_safe(flight: Flight) -> None:
+    f = flight
+    f.start("sitl", "flycrane-sitl", "run", "--team", TEAM)
+    for i in range(3):
+        f.start(f"agent{i}", "flycrane-onboard", "run", "--team", TEAM, "--id", str(i))
+    _wait_until_idle(f, 300.0)
+    recording = f.workdir / "flight.mcap"
+    recorder = f.start("record", "flycrane-gs", "record", "-o", str(recording), "--team", TEAM)
+    time.sleep(2.0)
+
+    for step in (("launch",), ("run", "circle"), ("land",)):
+        done = f.run("flycrane-gs", *step, "--team", TEAM)
+        assert done.returncode == 0, f"{step}: {done.stdout}\n{done.stderr}\n{f.logs()}"
+    landed = f.run("flycrane-gs", "monitor", "--team", TEAM, "--once", timeout_s=30).stdout
+    assert sum("| IDLE " in line for line in landed.splitlines()) == 3, landed
+
+    recorder.send_signal(signal.SIGINT)
+    recorder.wait(timeout=20.0)
+    out = f.workdir / "report.json"
+    rep = f.run("flycrane-gs", "report", str(recording), "--json", str(out), timeout_s=120)
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    m = json.loads(out.read_text())
+    assert m["pose_source"] == "sim/truth"
+    assert m["tracking_samples"] > 1000  # the transfer, the circle
+    for key, limit in ACCEPTANCE.items():
+        assert m[key] <= limit, (key, m)
+    assert m["alpha_violations"] == 0, m
+    assert m["min_separation_m"] >= 0.5, m
+    c = load_team(ROOT / TEAM).controller  # the flight's α stayed inside (5) all along
+    assert c.alpha_min_rad <= m["flight_alpha_min_rad"], m
+    assert m["flight_alpha_max_rad"] <= c.alpha_max_rad, m
