@@ -13,7 +13,7 @@ Every command first waits (up to ``--timeout``) until it sees each agent — its
 liveliness token and its command queryable — and names an agent it never saw
 as absent. ``launch``, ``run``, ``land``, ``arm`` and ``takeoff`` are *team
 commands*: every agent gets the same request id and acts only once every agent
-has accepted it (``onboard.agreement``), so the team never splits; they go to
+has accepted it (``onboard.control.agreement``), so the team never splits; they go to
 nobody while an agent is absent, and they wait until the team has done them
 (:mod:`groundstation.flight`). ``hold`` and ``abort`` go to every agent that
 is there and act at once.
@@ -105,7 +105,7 @@ def _parser() -> argparse.ArgumentParser:
     run.add_argument(
         "trajectory",
         metavar="TRAJECTORY",
-        help="trajectory kind (hover, line, spiral, circle, yaw_rotation; see onboard.reference)",
+        help="trajectory kind (hover, line, spiral, circle, yaw_rotation; onboard.core.reference)",
     )
     run.add_argument(
         "--param",
@@ -199,7 +199,7 @@ def _zenoh_config(path: str | None) -> Any:
 
 
 async def _run(args: argparse.Namespace, team: TeamConfig, config: Any) -> int:
-    from onboard.io.zenoh_bus import ZenohBus
+    from onboard.io.bus.zenoh import ZenohBus
 
     async with ZenohBus.open(config) as bus:
         if args.command == "monitor":

@@ -1,16 +1,16 @@
 """Mission commands of the ground station (DESIGN §6–§7), as reusable async functions.
 
 Every command is a query on each agent's ``agent/<i>/cmd`` queryable; each
-agent answers with a :class:`~onboard.messages.CommandReply` (ack, or nack with
+agent answers with a :class:`~onboard.protocol.messages.CommandReply` (ack, or nack with
 a reason). :func:`send_command` gathers one :class:`AgentAnswer` per agent —
 ack, nack, an error reply, a malformed reply or no answer at all — and never
 raises for what an agent says. :func:`start_trajectory` sends ``start`` with a
-common start time and publishes the :class:`~onboard.messages.ReferenceAnnouncement`.
+common start time and publishes the :class:`~onboard.protocol.messages.ReferenceAnnouncement`.
 :func:`readiness_problems` is the pre-flight check of ``flycrane-gs run``.
 
 The functions only need a bus with ``query``, ``publish`` and ``subscribe``
-(:class:`onboard.ports.Bus`): :class:`onboard.io.zenoh_bus.ZenohBus` in flight
-and SITL, :class:`onboard.io.memory_bus.MemoryBus` in unit tests.
+(:class:`onboard.io.ports.Bus`): :class:`onboard.io.bus.zenoh.ZenohBus` in flight
+and SITL, :class:`onboard.io.bus.memory.MemoryBus` in unit tests.
 """
 
 from __future__ import annotations
@@ -25,14 +25,14 @@ from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Final, cast
 
-from onboard import messages
 from onboard.config import TeamConfig
-from onboard.ports import Bus
-from onboard.reference import ParamValue, TrajectorySpec, make_trajectory
+from onboard.core.reference import ParamValue, TrajectorySpec, make_trajectory
+from onboard.io.ports import Bus
+from onboard.protocol import messages
 
 #: Default time an agent has to be seen and to answer one command query [s].
 DEFAULT_TIMEOUT_S: Final = 3.0
-#: Commands carried out only once every agent accepted them (onboard.mission.TEAM_COMMANDS):
+#: Commands carried out only once every agent accepted them (onboard.control.mission.TEAM_COMMANDS):
 #: they are sent to nobody unless every agent of the team is present.
 TEAM_COMMANDS: Final = frozenset({"arm", "takeoff", "start", "land"})
 #: How long ``run`` listens to statuses before deciding whether the team is ready [s].
@@ -343,7 +343,7 @@ async def start_trajectory(
     timeout_s: float = DEFAULT_TIMEOUT_S,
 ) -> list[AgentAnswer]:
     """Send ``start`` (``spec``, common ``start_time_s``) to every agent, then publish
-    the :class:`~onboard.messages.ReferenceAnnouncement` on ``reference`` when at
+    the :class:`~onboard.protocol.messages.ReferenceAnnouncement` on ``reference`` when at
     least one agent acked (what the acking agents now fly)."""
     answers = await send_command(
         bus, team, "start", trajectory=spec, start_time_s=start_time_s, timeout_s=timeout_s

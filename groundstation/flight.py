@@ -1,12 +1,12 @@
 """The operator's flight procedures: launch, run a trajectory, land (docs/design.md §7).
 
 These are what ``flycrane-gs launch``, ``run`` and ``land`` do, and what the
-SITL demo and the fault campaign fly through (:mod:`sitl.mission`), so that
+SITL demo and the fault campaign fly through (:mod:`sitl.testbed.mission`), so that
 the demo's flight is the operator's flight.
 
 Each procedure sends team commands (:func:`team_command`: one request id for
 every agent, carried out only once every agent accepted it, see
-:mod:`onboard.agreement`) and then watches the agents' statuses
+:mod:`onboard.control.agreement`) and then watches the agents' statuses
 (:class:`TeamWatch`) until the team has done it — or says which agent did
 not, and why (its mode and the reason it gave). Nothing here retries a
 command on its own: a team that did not do what it was asked is reported, and
@@ -37,11 +37,11 @@ import numpy as np
 from numpy.typing import NDArray
 
 from groundstation import commands
-from onboard import messages
-from onboard import quaternion as quat
 from onboard.config import TeamConfig
-from onboard.ports import Bus
-from onboard.reference import TrajectorySpec, make_trajectory
+from onboard.core import quaternion as quat
+from onboard.core.reference import TrajectorySpec, make_trajectory
+from onboard.io.ports import Bus
+from onboard.protocol import messages
 
 FloatArray = NDArray[np.float64]
 
@@ -261,7 +261,7 @@ def transfer_spec(
 
     The duration makes the peak speed ``peak_mps`` (at least ``min_s``); the yaw
     is the start's. ``ValueError`` if the target starts tilted (a line cannot
-    get there) — every trajectory of :mod:`onboard.reference` starts level.
+    get there) — every trajectory of :mod:`onboard.core.reference` starts level.
     """
     start = make_trajectory(target).sample(0.0)
     roll, pitch, yaw = quat.to_euler(start.q)

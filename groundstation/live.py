@@ -40,7 +40,7 @@ from mcap.writer import Writer
 from groundstation import schemas
 from groundstation.recorder import Recorder, RecorderStats, record, team_bus
 from onboard.config import TeamConfig, load_team
-from onboard.ports import Bus
+from onboard.io.ports import Bus
 
 log = logging.getLogger(__name__)
 

@@ -38,12 +38,12 @@ from typing import Final, TextIO
 
 import numpy as np
 
-from onboard import messages
-from onboard import quaternion as quat
 from onboard.config import TeamConfig
-from onboard.formation import RobotPositions
-from onboard.ports import Bus, Subscription
-from onboard.reference import Trajectory, make_trajectory
+from onboard.core import quaternion as quat
+from onboard.core.formation import RobotPositions
+from onboard.core.reference import Trajectory, make_trajectory
+from onboard.io.ports import Bus, Subscription
+from onboard.protocol import messages
 
 #: An agent not heard for longer than this is SILENT [s].
 SILENT_AFTER_S: Final = 1.0

@@ -26,9 +26,9 @@ from typing import Any
 import numpy as np
 
 from groundstation.report import ActiveReference, Recording, read_recording
-from onboard import model
-from onboard import quaternion as quat
 from onboard.config import load_team
+from onboard.core import model
+from onboard.core import quaternion as quat
 
 FIGURES = (
     "load_position",

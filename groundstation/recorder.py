@@ -11,7 +11,7 @@ on ``<key>#raw`` and counted (:class:`RecorderStats`, also written as the
 
 Readable after a crash: the file is written in small chunks (64 KiB), and at
 least every ``flush_interval_s`` (0.5 s) the chunk in progress is closed, the
-file flushed and ``fsync``-ed (like :mod:`onboard.io.ticklog`), so a SIGKILL or
+file flushed and ``fsync``-ed (like :mod:`onboard.io.mcap`), so a SIGKILL or
 a power cut loses at most that much; :func:`groundstation.report.read_recording`
 reads such a torn file up to its last intact chunk. SIGINT / SIGTERM and
 ``--duration`` finish the file cleanly (summary and footer).
@@ -41,10 +41,10 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from groundstation import schemas
-from onboard import messages
 from onboard.config import TeamConfig, load_team
-from onboard.io.ticklog import _flush_writer
-from onboard.ports import Bus, Subscription
+from onboard.io.mcap import _flush_writer
+from onboard.io.ports import Bus, Subscription
+from onboard.protocol import messages
 
 log = logging.getLogger(__name__)
 
@@ -339,7 +339,7 @@ async def _record_cli(args: argparse.Namespace, team: TeamConfig, toml_text: str
 @contextlib.asynccontextmanager
 async def team_bus(zenoh_config: str | None) -> AsyncIterator[tuple[Bus, asyncio.Event]]:
     """A Zenoh session for a listening CLI, and an event set by SIGINT / SIGTERM."""
-    from onboard.io.zenoh_bus import ZenohBus
+    from onboard.io.bus.zenoh import ZenohBus
     from onboard.io.zenoh_config import config_or_local
 
     config = config_or_local(zenoh_config)

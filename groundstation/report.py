@@ -1,11 +1,11 @@
 """``flycrane-gs report``: a flight's metrics from a recording (issue 5, deliverable 5).
 
 The figures are computed by :func:`metrics_from_samples`, a pure function that
-``sitl.mission`` can share, so that the SITL bench and a report of a recording
+``sitl.testbed.mission`` can share, so that the SITL bench and a report of a recording
 of the same flight agree. Definitions:
 
 Tracking window
-    The reference is the newest :class:`~onboard.messages.ReferenceAnnouncement`
+    The reference is the newest :class:`~onboard.protocol.messages.ReferenceAnnouncement`
     (``reference`` key) whose ``start_time_s`` is ≤ t; a pose at time t is in the
     window when ``0 ≤ t − start_time_s ≤ duration_s`` of that trajectory (hover
     and circle: unbounded). Poses before the first start, or after a finite
@@ -13,13 +13,13 @@ Tracking window
     any announcement there is no window: the pose figures are ``null``.
 Load pose (``rms_pos_m``, ``max_pos_m``, ``rms_ori_deg``, ``max_ori_deg``)
     |p_L − p_ref| and the rotation angle between q_L and q_ref
-    (:func:`onboard.quaternion.angle_between`), RMS and max over the window.
+    (:func:`onboard.core.quaternion.angle_between`), RMS and max over the window.
     The load pose is ``sim/truth`` when the recording has it, else
     ``mocap/load`` (robots: ``mocap/uav<i>``, the newest sample ≤ the load
     sample's time; load samples before every robot has been seen are skipped).
 ``alpha_violations``
     Number of (pose sample, robot) pairs in the window whose α_i
-    (:func:`onboard.model.cable_angles` from the load and robot poses) is
+    (:func:`onboard.core.model.cable_angles` from the load and robot poses) is
     outside ``[controller.alpha_min_rad, controller.alpha_max_rad]``.
 ``min_obstacle_dist_m``
     Smallest |p_i − c| − radius over robots, obstacles and window samples: the
@@ -71,10 +71,11 @@ from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
 from groundstation import schemas
-from onboard import formation, messages, model
-from onboard import quaternion as quat
 from onboard.config import TeamConfig, load_team, team_from_dict
-from onboard.reference import ReferenceSample, Trajectory, make_trajectory
+from onboard.core import formation, model
+from onboard.core import quaternion as quat
+from onboard.core.reference import ReferenceSample, Trajectory, make_trajectory
+from onboard.protocol import messages
 from sitl.mocap import decode_truth
 
 FloatArray = NDArray[np.float64]

@@ -16,7 +16,7 @@ key (after ``flycrane/<t>/``)  message encoding      schema       payload
 ``reference``                  ``json``              jsonschema   :class:`ReferenceAnnouncement`
 ``sim/truth``                  ``json``              jsonschema   ground truth (:mod:`sitl.mocap`)
 ``agent/<i>/consensus``        ``flycrane.           none (id 0)  the binary consensus message
-                               consensus.v1``                     of DESIGN §6 (onboard.codec)
+                               consensus.v1``                     of docs/design.md §6 (codec)
 any other JSON object          ``json``              permissive   as sent
 anything else                  ``flycrane.raw``      none (id 0)  the bytes as received
 =============================  ====================  ===========  ============================
@@ -131,12 +131,12 @@ _NULLABLE_QUAT = {"anyOf": [_QUAT, {"type": "null"}]}
 _SPEC = {
     "type": "object",
     "properties": {"kind": {"type": "string"}, "params": {"type": "object"}},
-    "description": "onboard.reference.TrajectorySpec",
+    "description": "onboard.core.reference.TrajectorySpec",
 }
 
 STATUS_SCHEMA: Final = _object(
     "flycrane.AgentStatus",
-    "agent/<i>/status (onboard.messages.AgentStatus)",
+    "agent/<i>/status (onboard.protocol.messages.AgentStatus)",
     {
         "agent_id": {"type": "integer"},
         "mode": {"type": "string"},
@@ -160,7 +160,7 @@ STATUS_SCHEMA: Final = _object(
 
 PLAN_SCHEMA: Final = _object(
     "flycrane.AgentPlan",
-    "agent/<i>/plan (onboard.messages.AgentPlan)",
+    "agent/<i>/plan (onboard.protocol.messages.AgentPlan)",
     {
         "agent_id": {"type": "integer"},
         "tick": {"type": "integer"},
@@ -174,7 +174,7 @@ PLAN_SCHEMA: Final = _object(
 
 REFERENCE_SCHEMA: Final = _object(
     "flycrane.ReferenceAnnouncement",
-    "reference (onboard.messages.ReferenceAnnouncement)",
+    "reference (onboard.protocol.messages.ReferenceAnnouncement)",
     {"trajectory": _SPEC, "start_time_s": _NUM},
 )
 

@@ -8,7 +8,7 @@
 Test-only options (the fault matrix, issue 7; never on a drone in service):
 ``--clock-offset-s S`` runs the service on this machine's clock shifted by S
 (a member whose clock is skewed); ``--inject FAULT`` arms a fault of
-:mod:`onboard.faults`, active from SIGUSR1 until SIGUSR2.
+:mod:`onboard.inject`, active from SIGUSR1 until SIGUSR2.
 
 A bad team file, id or Zenoh config refuses to start with one message naming
 the problem (exit 2). SIGINT / SIGTERM stop the service cleanly (exit 0).
@@ -24,7 +24,7 @@ import sys
 from collections.abc import Sequence
 
 from onboard.config import ConfigError, TeamConfig, load_team
-from onboard.solver import SolverOptions
+from onboard.core.solver import SolverOptions
 
 log = logging.getLogger("flycrane.onboard")
 
@@ -52,7 +52,7 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         help="send this drone's MoCap pose (mocap/uav<id>) to the autopilot as external vision",
     )
     run.add_argument("--log-level", default="INFO")
-    test = run.add_argument_group("test only (fault injection, see onboard.faults)")
+    test = run.add_argument_group("test only (fault injection, see onboard.inject)")
     test.add_argument(
         "--clock-offset-s",
         type=float,
@@ -97,12 +97,12 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
     # The IO adapters are imported here: the math core never needs them.
-    from onboard.faults import FaultInjector
+    from onboard.inject import FaultInjector
+    from onboard.io.bus.zenoh import ZenohBus
     from onboard.io.clock import OffsetClock, SystemClock
     from onboard.io.mavsdk_autopilot import MavsdkAutopilot
+    from onboard.io.mcap import TickLog
     from onboard.io.sdnotify import Notifier
-    from onboard.io.ticklog import TickLog
-    from onboard.io.zenoh_bus import ZenohBus
     from onboard.io.zenoh_config import config_or_local
     from onboard.service import OnboardService
 

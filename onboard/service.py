@@ -1,11 +1,11 @@
 """The per-drone onboard service (DESIGN §1, §5–§8): asyncio around the sans-IO core.
 
 One :class:`OnboardService` per drone. It owns robot i's
-:class:`~onboard.agent.DistributedAgent` (or, with ``controller.kind =
-"centralized"``, its :class:`~onboard.central.CentralizedAgent`), the
-:class:`~onboard.mission.Mission` state machine and the
-:class:`~onboard.supervisor.Supervisor`, and drives
-them from three IO ports (:mod:`onboard.ports`): the autopilot, the team bus
+:class:`~onboard.control.agent.DistributedAgent` (or, with ``controller.kind =
+"centralized"``, its :class:`~onboard.control.central.CentralizedAgent`), the
+:class:`~onboard.control.mission.Mission` state machine and the
+:class:`~onboard.control.supervisor.Supervisor`, and drives
+them from three IO ports (:mod:`onboard.io.ports`): the autopilot, the team bus
 and the shared clock. Per control tick k (starting at k·T on the shared clock):
 
 1. read the newest autopilot telemetry and the load estimate (MoCap, latency
@@ -13,7 +13,7 @@ and the shared clock. Per control tick k (starting at k·T on the shared clock):
 2. execute the mission's intent: arm / take-off ramp / DNMPC / hold / land;
 3. for the DNMPC: K ADMM iterations, each a primal step (16), one consensus
    message out, the neighbours' messages in (deadline and stale policy of
-   :mod:`onboard.exchange`), the dual update (17); the centralized baseline
+   :mod:`onboard.control.exchange`), the dual update (17); the centralized baseline
    instead solves (8) once, exchanges nothing and watches its peers' status;
 4. stream the setpoint (p, v, a from the plan at the time it applies).
 
@@ -36,20 +36,21 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard import admm, codec, formation, messages
-from onboard import quaternion as quat
-from onboard.brake import Brake
-from onboard.central import make_agent
 from onboard.config import TeamConfig
-from onboard.estimator import LoadEstimate, LoadEstimator, agent_measurement
-from onboard.exchange import ConsensusExchange, apply_policy
-from onboard.mission import Intent as MissionIntent
-from onboard.mission import IntentKind, LiftDetector, Mission, Mode
-from onboard.model import team_circles
-from onboard.ports import Autopilot, AutopilotError, Bus, Clock, Subscription, VehicleTelemetry
-from onboard.reference import Trajectory, TrajectorySpec, make_trajectory, sample_horizon
-from onboard.solver import SolverOptions
-from onboard.supervisor import Supervisor
+from onboard.control.central import make_agent
+from onboard.control.exchange import ConsensusExchange, apply_policy
+from onboard.control.mission import Intent as MissionIntent
+from onboard.control.mission import IntentKind, LiftDetector, Mission, Mode
+from onboard.control.supervisor import Supervisor
+from onboard.core import admm, formation
+from onboard.core import quaternion as quat
+from onboard.core.brake import Brake
+from onboard.core.estimator import LoadEstimate, LoadEstimator, agent_measurement
+from onboard.core.model import team_circles
+from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory, sample_horizon
+from onboard.core.solver import SolverOptions
+from onboard.io.ports import Autopilot, AutopilotError, Bus, Clock, Subscription, VehicleTelemetry
+from onboard.protocol import codec, messages
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -409,7 +410,7 @@ class OnboardService:
 
         Own position from the autopilot, the others' from their status (10 Hz;
         subscribing to every robot's 120 Hz MoCap would cost each agent a tenth
-        of a core in decoding, :class:`onboard.formation.RobotPositions`); α from
+        of a core in decoding, :class:`onboard.core.formation.RobotPositions`); α from
         the load estimate. Outside the guarded modes (on the ground,
         landing, holding) neither guard acts.
         """
@@ -489,7 +490,7 @@ class OnboardService:
     async def _hold_step(
         self, intent: MissionIntent, telemetry: VehicleTelemetry | None, now: float
     ) -> None:
-        """HOLD: brake to a stop from where HOLD began, then hold there (:mod:`onboard.brake`)."""
+        """HOLD: brake to a stop from where HOLD began, then hold there (onboard.core.brake)."""
         if self._brake is None or self._brake[0] != intent:
             assert intent.target_m is not None
             v0 = telemetry.velocity_mps if telemetry is not None else np.zeros(3)

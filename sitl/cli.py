@@ -14,15 +14,39 @@ from collections.abc import Sequence
 #: (words, "module:function", help)
 COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     (("run",), "sitl.run:main", "run the MuJoCo world with fake PX4 autopilots and MoCap"),
-    (("bench", "solver"), "sitl.bench_solver:main", "time the local and centralized OCP"),
-    (("bench", "closed-loop"), "sitl.bench_closed_loop:main", "closed-loop tracking figures"),
-    (("bench", "physics"), "sitl.bench_physics:main", "lockstep physics real-time factor"),
-    (("bench", "tracking"), "sitl.bench_tracking:main", "low-level controller tracking"),
-    (("bench", "mission"), "sitl.mission:main", "full-stack flight: SITL + N onboard services"),
-    (("faults",), "sitl.faults:main", "fault matrix on the full stack (netns hosts, relay)"),
-    (("demo",), "sitl.demo:main", "fly a paper experiment on the full stack, record, report"),
-    (("bench", "scaling"), "sitl.bench_scaling:main", "N, graph and controller scaling study"),
-    (("fuzz",), "sitl.fuzz:main", "coverage-guided fuzzing of the network decoders (atheris)"),
+    (("bench", "solver"), "sitl.testbed.bench.solver:main", "time the local and centralized OCP"),
+    (
+        ("bench", "closed-loop"),
+        "sitl.testbed.bench.closed_loop:main",
+        "closed-loop tracking figures",
+    ),
+    (("bench", "physics"), "sitl.testbed.bench.physics:main", "lockstep physics real-time factor"),
+    (("bench", "tracking"), "sitl.testbed.bench.tracking:main", "low-level controller tracking"),
+    (
+        ("bench", "mission"),
+        "sitl.testbed.mission:main",
+        "full-stack flight: SITL + N onboard services",
+    ),
+    (
+        ("faults",),
+        "sitl.testbed.campaign:main",
+        "fault matrix on the full stack (netns hosts, relay)",
+    ),
+    (
+        ("demo",),
+        "sitl.testbed.demo:main",
+        "fly a paper experiment on the full stack, record, report",
+    ),
+    (
+        ("bench", "scaling"),
+        "sitl.testbed.bench.scaling:main",
+        "N, graph and controller scaling study",
+    ),
+    (
+        ("fuzz",),
+        "sitl.testbed.fuzz:main",
+        "coverage-guided fuzzing of the network decoders (atheris)",
+    ),
 )
 
 

@@ -8,7 +8,7 @@ Topics, under ``flycrane/<team>/``:
   Gaussian noise (seeded :class:`numpy.random.Generator`) and dropouts.
 - ``sim/truth`` — the ground-truth world state at ~100 Hz.
 
-Pose samples are :class:`onboard.messages.PoseSample` (``{"t", "p", "q"}``
+Pose samples are :class:`onboard.protocol.messages.PoseSample` (``{"t", "p", "q"}``
 JSON; the format is documented there). In SITL ``t`` is the wall-clock time
 that corresponds to the simulation instant of the capture.
 
@@ -37,8 +37,8 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from onboard import quaternion as quat
-from onboard.messages import PoseSample, mocap_key, truth_key
+from onboard.core import quaternion as quat
+from onboard.protocol.messages import PoseSample, mocap_key, truth_key
 
 FloatArray = NDArray[np.float64]
 logger = logging.getLogger(__name__)

@@ -16,7 +16,7 @@ down cleanly (exit 0). Exit 2 on a bad command line or team file.
 MAVLink sockets bind on ``--mavlink-bind`` (default 127.0.0.1); vehicle i's
 telemetry goes to ``--mavlink-targets``' i-th host (default: the bind host),
 so the autopilots can sit on a bridge that reaches one network namespace per
-companion computer (:mod:`sitl.netns`).
+companion computer (:mod:`sitl.testbed.netns`).
 
 **Simulator control** (for fault and formation tests): a JSON object published
 on ``flycrane/<team>/sim/control`` acts on the simulation (:class:`MocapDropout`,
@@ -53,8 +53,8 @@ from typing import Any
 
 import numpy as np
 
-from onboard import messages
 from onboard.io.zenoh_config import config_or_local
+from onboard.protocol import messages
 from sitl.mocap import (
     BodyState,
     MocapConfig,
@@ -147,10 +147,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write(f"flycrane-sitl run: {args.team}: {exc}\n")
         return 2
     try:
-        from sitl.world import World
+        from sitl.plants.world import World
     except ImportError as exc:
         sys.stderr.write(
-            f"flycrane-sitl run: the MuJoCo world (sitl.world) is unavailable: {exc}\n"
+            f"flycrane-sitl run: the MuJoCo world (sitl.plants.world) is unavailable: {exc}\n"
         )
         return 2
     try:
@@ -262,7 +262,7 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
 
 
 def _bodies(truth: Any) -> dict[str, BodyState]:
-    """Pose and twist of the load and of every drone from :meth:`sitl.world.World.truth`."""
+    """Pose and twist of the load and of every drone from :meth:`sitl.plants.world.World.truth`."""
     bodies = {
         "load": BodyState(
             truth.load_position_m,

@@ -1,7 +1,7 @@
 """Shared test fixtures: free loopback ports, a point-mass stand-in vehicle, and
 an in-process fake-PX4 SITL running on a background event loop.
 
-The point mass is a **test double** of :class:`sitl.vehicle.SimVehicle`, used
+The point mass is a **test double** of :class:`sitl.plants.vehicle.SimVehicle`, used
 only to exercise the autopilot protocol before (and independently of) the
 MuJoCo world: a double integrator that tracks setpoints with a PD law, on the
 ground when z ≤ 0.
@@ -22,9 +22,9 @@ from typing import Any, TypeVar
 import numpy as np
 import pytest
 
-from onboard.quaternion import from_rotation_matrix
-from sitl.stack import free_port
-from sitl.vehicle import Setpoint, VehicleState
+from onboard.core.quaternion import from_rotation_matrix
+from sitl.plants.vehicle import Setpoint, VehicleState
+from sitl.testbed.stack import free_port
 
 T = TypeVar("T")
 GRAVITY_MPS2 = 9.81

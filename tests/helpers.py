@@ -6,11 +6,11 @@ import dataclasses
 
 import numpy as np
 
-from onboard import model
-from onboard import quaternion as quat
 from onboard.config import ControllerConfig, TeamConfig, regular_team
-from onboard.mpc import LoadMeasurement, Mpc, RobotMeasurement
-from onboard.reference import TrajectorySpec, make_trajectory, sample_horizon
+from onboard.core import model
+from onboard.core import quaternion as quat
+from onboard.core.mpc import LoadMeasurement, Mpc, RobotMeasurement
+from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
 
 
 def team(n: int = 3, **controller: object) -> TeamConfig:

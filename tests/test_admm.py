@@ -7,11 +7,11 @@ import dataclasses
 import numpy as np
 import pytest
 
-from onboard import admm
-from onboard import quaternion as quat
-from onboard.agent import DistributedAgent
 from onboard.config import ConsensusPart, GraphConfig
-from onboard.mpc import centralized_mpc
+from onboard.control.agent import DistributedAgent
+from onboard.core import admm
+from onboard.core import quaternion as quat
+from onboard.core.mpc import centralized_mpc
 from tests.helpers import hover_reference, hover_state, team
 
 RNG = np.random.default_rng(11)

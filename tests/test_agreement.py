@@ -1,14 +1,14 @@
-"""All-or-nothing team commands (onboard.agreement, onboard.mission): nobody acts alone."""
+"""All-or-nothing team commands (onboard.control.agreement, .mission): nobody acts alone."""
 
 from __future__ import annotations
 
 import pytest
 
-from onboard.agreement import Proposal, TeamAgreement, Verdict
 from onboard.config import regular_team
-from onboard.mission import Mission, Mode
-from onboard.reference import TrajectorySpec
-from onboard.supervisor import FaultKind
+from onboard.control.agreement import Proposal, TeamAgreement, Verdict
+from onboard.control.mission import Mission, Mode
+from onboard.control.supervisor import FaultKind
+from onboard.core.reference import TrajectorySpec
 
 TEAM = regular_team(3, name="t")
 T0 = 1000.0

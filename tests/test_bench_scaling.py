@@ -10,18 +10,18 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard import model
-from onboard.reference import TrajectorySpec, make_trajectory, sample_horizon
-from sitl import bench_scaling as bs
+from onboard.core import model
+from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
 from sitl import cli
-from sitl.closed_loop import (
+from sitl.plants.kinematic import KinematicPlant, cableless
+from sitl.testbed.bench import scaling as bs
+from sitl.testbed.closed_loop import (
     ClosedLoopLog,
     DistributedTeam,
     initial_plant_state,
     measure,
     run_closed_loop,
 )
-from sitl.kinematic import KinematicPlant, cableless
 from tests.helpers import team
 
 PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"

@@ -1,4 +1,4 @@
-"""HOLD's braking stop (onboard.brake): kinematics, edge cases, bad input."""
+"""HOLD's braking stop (onboard.core.brake): kinematics, edge cases, bad input."""
 
 from __future__ import annotations
 
@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from onboard.brake import Brake
+from onboard.core.brake import Brake
 
 
 def test_stops_along_its_velocity_at_the_deceleration() -> None:

@@ -1,4 +1,4 @@
-"""The team bus (onboard.ports.Bus): one contract suite over ZenohBus and MemoryBus.
+"""The team bus (onboard.io.ports.Bus): one contract suite over ZenohBus and MemoryBus.
 
 Zenoh sessions are loopback peers on free ports with multicast scouting off, a
 full mesh (each listens on its own endpoint and connects to the earlier ones).
@@ -28,8 +28,7 @@ from typing import Any, TypeVar
 import pytest
 import zenoh
 
-from onboard.io.clock import OffsetClock, SystemClock
-from onboard.io.memory_bus import (
+from onboard.io.bus.memory import (
     BusClosedError,
     FaultConfig,
     MemoryBus,
@@ -37,7 +36,8 @@ from onboard.io.memory_bus import (
     key_expr_includes,
     validate_key_expr,
 )
-from onboard.io.zenoh_bus import ZenohBus
+from onboard.io.bus.zenoh import ZenohBus
+from onboard.io.clock import OffsetClock, SystemClock
 from onboard.io.zenoh_config import (
     ZenohConfigError,
     free_tcp_endpoint,

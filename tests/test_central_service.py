@@ -1,6 +1,6 @@
 """The centralized baseline (8) in the onboard service: ``controller.kind = "centralized"``.
 
-Config validation, the cold start of :class:`onboard.central.CentralizedAgent`, and
+Config validation, the cold start of :class:`onboard.control.central.CentralizedAgent`, and
 three services in process (the in-memory bus, manual clock and kinematic vehicles
 of ``tests/test_service.py``): they hover and track a short line with identical
 plans and no consensus traffic, and a silent peer sends them to HOLD.
@@ -16,8 +16,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import messages
-from onboard.central import CentralizedAgent, make_agent
 from onboard.config import (
     ConfigError,
     ControllerKind,
@@ -27,8 +25,10 @@ from onboard.config import (
     team_from_dict,
     team_to_dict,
 )
-from onboard.mission import Mode
-from onboard.reference import make_trajectory
+from onboard.control.central import CentralizedAgent, make_agent
+from onboard.control.mission import Mode
+from onboard.core.reference import make_trajectory
+from onboard.protocol import messages
 from onboard.service import OnboardService
 from tests.helpers import hover_reference, hover_state, team
 from tests.test_service import Team, run

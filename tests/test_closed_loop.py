@@ -8,16 +8,16 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard.reference import TrajectorySpec, make_trajectory
+from onboard.core.reference import TrajectorySpec, make_trajectory
 from sitl import cli
-from sitl.closed_loop import (
+from sitl.plants.kinematic import KinematicPlant, cableless
+from sitl.testbed.closed_loop import (
     CentralizedTeam,
     DistributedTeam,
     initial_plant_state,
     metrics,
     run_closed_loop,
 )
-from sitl.kinematic import KinematicPlant, cableless
 from tests.helpers import team
 
 
@@ -40,12 +40,12 @@ def test_kinematic_circle_is_tracked(kind: str) -> None:
 
 
 def test_kinematic_plant_keeps_the_load_consistent_with_4() -> None:
-    from onboard import model
+    from onboard.core import model
 
     t = cableless(team(3))
     traj = make_trajectory(TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}))
     plant = KinematicPlant(t, *initial_plant_state(t, traj))
-    from sitl.vehicle import Setpoint
+    from sitl.plants.vehicle import Setpoint
 
     for i, a in enumerate([[0.5, 0, 0], [0.5, 0, 0], [0.5, 0, 0]]):
         plant.command(i, Setpoint(acceleration_mps2=np.array(a, dtype=float)))

@@ -1,4 +1,4 @@
-"""Tests of onboard.codec: the binary consensus message of DESIGN §6 (version 1)."""
+"""Tests of onboard.protocol.codec: the binary consensus message of DESIGN §6 (version 1)."""
 
 from __future__ import annotations
 
@@ -14,8 +14,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import codec
-from onboard.codec import (
+from onboard.config import (
+    ConsensusPart,
+    ControllerConfig,
+    GraphConfig,
+    TeamConfig,
+    regular_team,
+)
+from onboard.protocol import codec
+from onboard.protocol.codec import (
     HEADER_SIZE,
     REJECT_REASONS,
     ConsensusDecoder,
@@ -23,13 +30,6 @@ from onboard.codec import (
     encode_consensus,
     team_hash,
     team_layout_bytes,
-)
-from onboard.config import (
-    ConsensusPart,
-    ControllerConfig,
-    GraphConfig,
-    TeamConfig,
-    regular_team,
 )
 
 #: team_hash(regular_team(3)): the paper's team (complete graph, p + ω parts, H = 20).
@@ -220,7 +220,7 @@ def test_team_hash_paper_team_is_pinned(team: TeamConfig) -> None:
 
 
 def test_team_hash_is_stable_across_processes(team: TeamConfig) -> None:
-    code = "from onboard.config import regular_team; from onboard.codec import team_hash; "
+    code = "from onboard.config import regular_team; from onboard.protocol.codec import team_hash; "
     code += "print(team_hash(regular_team(3)))"
     root = Path(__file__).resolve().parents[1]
     outs = set()

@@ -13,7 +13,6 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import graph as g
 from onboard.config import (
     TEAMS_DIR,
     ConfigError,
@@ -36,7 +35,8 @@ from onboard.config import (
     team_to_dict,
     validate_team,
 )
-from onboard.model import cable_circle
+from onboard.config import graph as g
+from onboard.core.model import cable_circle
 
 # --------------------------------------------------------------------------
 # Defaults (paper §IV)
@@ -328,7 +328,7 @@ REJECTIONS = [
     _at("admm-zero", "controller.admm_iterations", 0, "must be >= 1"),
     _at("a-max-zero", "controller.a_max_mps2", 0.0, "must be > 0"),
     _at("v-max-negative", "controller.v_max_mps", -3, "must be > 0"),
-    # Unreachable attachment geometry (onboard.model.cable_circle).
+    # Unreachable attachment geometry (onboard.core.model.cable_circle).
     _at("short-cables", "robots[1].cable_lengths_m", [0.2, 0.2], "cannot both be taut"),
     _at("unequal-cables", "robots[0].cable_lengths_m", [0.1, 1.1], "cannot both be taut"),
     _at("coincident", "robots[1].attach_points_m", [[0.5, 0, 0], [0.5, 0, 0]], "coincide"),

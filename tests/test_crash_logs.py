@@ -1,9 +1,9 @@
 """No data lost (issue 7, deliverable 5): MCAP logs stay readable after SIGKILL or a power cut.
 
 Both writers close the chunk in progress, flush and ``fsync`` at least every
-0.5 s (:mod:`onboard.io.ticklog` from its background thread,
+0.5 s (:mod:`onboard.io.mcap` from its background thread,
 :class:`groundstation.recorder.Recorder` from ``write`` / the record loop);
-both readers (:func:`onboard.io.ticklog.read_records`,
+both readers (:func:`onboard.io.mcap.read_records`,
 :func:`groundstation.report.read_recording`) read a file without summary or
 footer sequentially and stop cleanly at a torn tail.
 
@@ -36,9 +36,9 @@ from hypothesis import strategies as st
 
 from groundstation.recorder import Recorder
 from groundstation.report import read_recording
-from onboard import messages
 from onboard.config import regular_team
-from onboard.io.ticklog import TickLog, log_files, read_records
+from onboard.io.mcap import TickLog, log_files, read_records
+from onboard.protocol import messages
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -58,7 +58,7 @@ CUTS = settings(
 TICKLOG_WRITER = textwrap.dedent(
     """
     import sys, time
-    from onboard.io.ticklog import TickLog
+    from onboard.io.mcap import TickLog
     log = TickLog(sys.argv[1], prefix="agent0")  # defaults: 0.5 s flush, fsync
     k = 0
     while True:
@@ -75,10 +75,10 @@ RECORDER_WRITER = textwrap.dedent(
     import sys, time
     import numpy as np
     from groundstation.recorder import Recorder
-    from onboard import messages
+    from onboard.protocol import messages
     from pathlib import Path
     from onboard.config import load_team
-    toml = Path("onboard/teams/paper3.toml")
+    toml = Path("onboard/config/teams/paper3.toml")
     team = load_team(toml)
     # defaults: 64 KiB chunks, 0.5 s flush, fsync
     rec = Recorder(sys.argv[1], team, team_toml=toml.read_text(), team_source=str(toml))

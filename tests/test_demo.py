@@ -1,7 +1,7 @@
 """``flycrane-sitl demo`` (issue 6): scoring, transfer and report pieces, then one
 short demo end to end on the full stack (SITL + three ``flycrane-onboard``
 processes + the ground-station recorder, loopback, free ports; every process is
-stopped by :class:`sitl.stack.Stack` whatever happens)."""
+stopped by :class:`sitl.testbed.stack.Stack` whatever happens)."""
 
 from __future__ import annotations
 
@@ -16,13 +16,13 @@ import pytest
 from groundstation import report as gs_report
 from groundstation.flight import transfer_spec
 from groundstation.plots import FIGURES
-from onboard import messages
-from onboard import quaternion as quat
 from onboard.config import TEAMS_DIR, load_team
-from onboard.reference import TrajectorySpec, make_trajectory
-from sitl import demo
-from sitl.mission import line_plan
+from onboard.core import quaternion as quat
+from onboard.core.reference import TrajectorySpec, make_trajectory
+from onboard.protocol import messages
 from sitl.mocap import BodyState
+from sitl.testbed import demo
+from sitl.testbed.mission import line_plan
 
 T0 = 1_700_000_000.0
 
@@ -196,7 +196,7 @@ class _FakeBus:
 
 
 def test_progress_load_error_follows_the_started_trajectories() -> None:
-    from sitl.mission import Observer
+    from sitl.testbed.mission import Observer
 
     obs = Observer(_FakeBus(), load_team(TEAMS_DIR / "paper3.toml"))
     level = quat.from_euler(0.0, 0.0, 0.0)

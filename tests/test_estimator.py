@@ -1,4 +1,4 @@
-"""Load-state estimator and cable state (onboard.estimator; DESIGN §3, §6, §8)."""
+"""Load-state estimator and cable state (onboard.core.estimator; DESIGN §3, §6, §8)."""
 
 from __future__ import annotations
 
@@ -7,12 +7,12 @@ from collections.abc import Callable
 import numpy as np
 import pytest
 
-from onboard import model
-from onboard import quaternion as quat
 from onboard.config import regular_team
-from onboard.estimator import COUNTER_KEYS, LoadEstimate, LoadEstimator, cable_state
-from onboard.mpc import LoadMeasurement, RobotMeasurement
-from onboard.quaternion import log_map
+from onboard.core import model
+from onboard.core import quaternion as quat
+from onboard.core.estimator import COUNTER_KEYS, LoadEstimate, LoadEstimator, cable_state
+from onboard.core.mpc import LoadMeasurement, RobotMeasurement
+from onboard.core.quaternion import log_map
 
 #: UNIX epoch times, as on the wire: the fit must not lose precision on them.
 T0 = 1.7e9
@@ -394,7 +394,7 @@ def test_cable_state_is_exact_for_consistent_states(n: int) -> None:
 
 
 def test_agent_measurement_returns_the_controller_types() -> None:
-    from onboard.estimator import agent_measurement
+    from onboard.core.estimator import agent_measurement
 
     team = regular_team(3)
     circles = model.team_circles(team)
@@ -430,12 +430,12 @@ def test_estimate_feeds_cable_state_end_to_end() -> None:
 
 
 def test_the_estimator_stays_in_the_math_core() -> None:
-    """DESIGN §10: onboard.estimator imports no asyncio, MAVSDK or Zenoh."""
+    """DESIGN §10: onboard.core.estimator imports no asyncio, MAVSDK or Zenoh."""
     import subprocess
     import sys
 
     code = (
-        "import sys, onboard.estimator; "
+        "import sys, onboard.core.estimator; "
         "print(sorted(m for m in ('asyncio', 'mavsdk', 'zenoh') if m in sys.modules))"
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)

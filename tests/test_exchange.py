@@ -1,12 +1,12 @@
-"""Consensus inbox (onboard.exchange): fresh slots, slow links pipelined, in time, the policies."""
+"""Consensus inbox (onboard.control.exchange): fresh slots, slow links, in time, the policies."""
 
 from __future__ import annotations
 
 import numpy as np
 import pytest
 
-from onboard.codec import ConsensusDecoder, ConsensusMessage, encode_consensus
-from onboard.exchange import SLOW_LINK_TICKS, ConsensusExchange, apply_policy
+from onboard.control.exchange import SLOW_LINK_TICKS, ConsensusExchange, apply_policy
+from onboard.protocol.codec import ConsensusDecoder, ConsensusMessage, encode_consensus
 
 H, NZ, HASH = 4, 3, 0xABC
 

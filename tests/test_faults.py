@@ -25,22 +25,22 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from onboard import messages
-from onboard.agreement import TeamExpectation
 from onboard.config import SafetyConfig
-from onboard.faults import FaultInjector
-from onboard.io.clock import OffsetClock
-from onboard.io.memory_bus import FaultConfig
-from onboard.mission import Mode
-from onboard.service import OnboardService
-from onboard.solver import StepInfo
-from onboard.supervisor import (
+from onboard.control.agreement import TeamExpectation
+from onboard.control.mission import Mode
+from onboard.control.supervisor import (
     TELEMETRY_TIMEOUT_S,
     AlertKind,
     FaultKind,
     Supervisor,
 )
-from sitl import netns
+from onboard.core.solver import StepInfo
+from onboard.inject import FaultInjector
+from onboard.io.bus.memory import FaultConfig
+from onboard.io.clock import OffsetClock
+from onboard.protocol import messages
+from onboard.service import OnboardService
+from sitl.testbed import netns
 from tests.test_service import Team, run
 
 T0 = 1000.0
@@ -194,7 +194,7 @@ class SkewedTeam(Team):
         self.offset_s = offset_s
 
     async def start(self) -> None:
-        from onboard.io.memory_bus import MemoryNetwork
+        from onboard.io.bus.memory import MemoryNetwork
 
         self.net = MemoryNetwork()
         self.mocap = self.net.bus("mocap")

@@ -5,10 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard import model
-from onboard import quaternion as quat
-from onboard.mpc import centralized_mpc, local_mpc
-from onboard.reference import TrajectorySpec, make_trajectory, sample_horizon
+from onboard.core import model
+from onboard.core import quaternion as quat
+from onboard.core.mpc import centralized_mpc, local_mpc
+from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
 from tests.helpers import hover_reference, hover_state, team
 
 LEVEL = np.array([1.0, 0.0, 0.0, 0.0])

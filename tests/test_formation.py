@@ -1,4 +1,4 @@
-"""Formation geometry (onboard.formation) and the plans' separation cap (onboard.mpc)."""
+"""Formation geometry (onboard.core.formation) and the plans' separation cap (onboard.core.mpc)."""
 
 from __future__ import annotations
 
@@ -7,10 +7,10 @@ import dataclasses
 import numpy as np
 import pytest
 
-from onboard import formation, model
 from onboard.config import TEAMS_DIR, ConfigError, load_team, regular_team, validate_team
-from onboard.mpc import LoadMeasurement, RobotMeasurement, local_mpc
-from onboard.reference import TrajectorySpec, make_trajectory, sample_horizon
+from onboard.core import formation, model
+from onboard.core.mpc import LoadMeasurement, RobotMeasurement, local_mpc
+from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
 
 TEAM = load_team(TEAMS_DIR / "paper3.toml")
 C = TEAM.controller

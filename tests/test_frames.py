@@ -1,4 +1,4 @@
-"""ENU/FLU ↔ NED/FRD at the autopilot boundary (sitl.frames), property style.
+"""ENU/FLU ↔ NED/FRD at the autopilot boundary (sitl.px4.frames), property style.
 
 Each property is checked on a few hundred random samples from a seeded
 generator, plus the hand-checked cases that pin the conventions down.
@@ -11,10 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from onboard import frames
-from onboard import quaternion as quat
-from sitl import frames as sim_frames
-from sitl.vehicle import VehicleState
+from onboard.core import frames
+from onboard.core import quaternion as quat
+from sitl.plants.vehicle import VehicleState
+from sitl.px4 import frames as sim_frames
 
 N = 300
 

@@ -20,12 +20,12 @@ import numpy as np
 import pytest
 
 from groundstation import flight as gs_flight
-from onboard import codec, messages
 from onboard.config import TEAMS_DIR
-from onboard.io.zenoh_bus import ZenohBus
+from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import load_config
-from sitl.mission import MissionError, Observer, fly
-from sitl.stack import Stack
+from onboard.protocol import codec, messages
+from sitl.testbed.mission import MissionError, Observer, fly
+from sitl.testbed.stack import Stack
 
 pytestmark = pytest.mark.timeout(300)
 TEAM = TEAMS_DIR / "paper3.toml"

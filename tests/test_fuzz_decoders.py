@@ -5,7 +5,7 @@ control loop. For each decoder the properties feed arbitrary bytes and
 structure-aware mutations of valid messages (fields replaced, removed, added,
 truncated, extended, NaN/inf, huge numbers, wrong types, deep nesting,
 invalid UTF-8) and require either a valid object or the decoder's declared
-error. The per-input oracles are the checks of :mod:`sitl.fuzz` (shared with
+error. The per-input oracles are the checks of :mod:`sitl.testbed.fuzz` (shared with
 the coverage-guided fuzzer ``flycrane-sitl fuzz``); on top of them:
 
 - at the service level, bad payloads reach a running :class:`OnboardService`
@@ -43,13 +43,13 @@ from mcap.writer import Writer
 from groundstation.recorder import Recorder
 from groundstation.report import read_recording
 from groundstation.schemas import TEAM_METADATA
-from onboard import codec, messages
-from onboard.estimator import COUNTER_KEYS, LoadEstimator
-from onboard.io.memory_bus import MemoryNetwork
-from onboard.reference import TrajectorySpec, make_trajectory
+from onboard.core.estimator import COUNTER_KEYS, LoadEstimator
+from onboard.core.reference import TrajectorySpec, make_trajectory
+from onboard.io.bus.memory import MemoryNetwork
+from onboard.protocol import codec, messages
 from onboard.service import OnboardService
-from sitl import fuzz
 from sitl.mocap import decode_truth
+from sitl.testbed import fuzz
 from tests.helpers import team
 from tests.test_service import KinematicVehicle, ManualClock
 

@@ -18,11 +18,11 @@ import pytest
 
 from groundstation import commands
 from groundstation.cli import main
-from onboard import messages
 from onboard.config import TEAMS_DIR, load_team
-from onboard.io.zenoh_bus import ZenohBus
+from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import load_config
-from sitl.stack import Stack
+from onboard.protocol import messages
+from sitl.testbed.stack import Stack
 
 pytestmark = pytest.mark.timeout(240)
 TEAM = TEAMS_DIR / "paper3.toml"

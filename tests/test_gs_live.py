@@ -22,10 +22,10 @@ import websockets
 
 from groundstation import schemas
 from groundstation.live import TF_TOPIC, LiveView, live, live_main
-from onboard import messages
 from onboard.config import TEAMS_DIR, load_team
-from onboard.io.memory_bus import MemoryNetwork
+from onboard.io.bus.memory import MemoryNetwork
 from onboard.io.zenoh_config import free_tcp_endpoint
+from onboard.protocol import messages
 
 pytestmark = pytest.mark.timeout(60)
 

@@ -12,10 +12,10 @@ import numpy as np
 import pytest
 
 from groundstation.monitor import ALPHA_MARK, TeamView, render, run_monitor
-from onboard import messages
 from onboard.config import TEAMS_DIR, TeamConfig, load_team
-from onboard.io.memory_bus import MemoryNetwork
-from onboard.reference import TrajectorySpec
+from onboard.core.reference import TrajectorySpec
+from onboard.io.bus.memory import MemoryNetwork
+from onboard.protocol import messages
 
 NOW = 1_700_000_000.0
 

@@ -27,10 +27,11 @@ from groundstation.report import (
     report,
     report_main,
 )
-from onboard import codec, messages, model
-from onboard import quaternion as quat
 from onboard.config import TEAMS_DIR, Obstacle, load_team
-from onboard.reference import TrajectorySpec
+from onboard.core import model
+from onboard.core import quaternion as quat
+from onboard.core.reference import TrajectorySpec
+from onboard.protocol import codec, messages
 from sitl.mocap import BodyState, encode_truth
 
 TEAM_FILE = TEAMS_DIR / "paper3.toml"
@@ -214,10 +215,10 @@ def test_foxglove_pose_round_trip() -> None:
 @pytest.mark.timeout(240)
 def test_record_report_on_a_hovering_sitl_team(tmp_path: Path) -> None:
     from groundstation import flight as gs_flight
-    from onboard.io.zenoh_bus import ZenohBus
+    from onboard.io.bus.zenoh import ZenohBus
     from onboard.io.zenoh_config import load_config
-    from sitl.mission import Observer
-    from sitl.stack import Stack
+    from sitl.testbed.mission import Observer
+    from sitl.testbed.stack import Stack
 
     path = tmp_path / "flight.mcap"
 

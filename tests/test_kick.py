@@ -12,11 +12,11 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard import formation
 from onboard.config import TEAMS_DIR, load_team
-from onboard.reference import TrajectorySpec, make_trajectory
-from onboard.solver import SolverOptions
-from sitl.closed_loop import (
+from onboard.core import formation
+from onboard.core.reference import TrajectorySpec, make_trajectory
+from onboard.core.solver import SolverOptions
+from sitl.testbed.closed_loop import (
     CentralizedTeam,
     ClosedLoopLog,
     DistributedTeam,
@@ -33,7 +33,7 @@ NOMINAL_SEPARATION_M = 0.886
 
 
 def _hovering_plant() -> object:
-    from sitl.lockstep import lifted_plant
+    from sitl.plants.lockstep import lifted_plant
 
     hover = make_trajectory(TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}))
     return lifted_plant(TEAM, hover)

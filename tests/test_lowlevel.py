@@ -1,4 +1,4 @@
-"""Tests of the drones' low-level controller (sitl.lowlevel), alone and on MuJoCo."""
+"""Tests of the drones' low-level controller (sitl.plants.lowlevel), alone and on MuJoCo."""
 
 from __future__ import annotations
 
@@ -8,10 +8,9 @@ import math
 import numpy as np
 import pytest
 
-from onboard import quaternion as quat
 from onboard.config import regular_team
-from sitl.bench_tracking import circle_tracking
-from sitl.lowlevel import (
+from onboard.core import quaternion as quat
+from sitl.plants.lowlevel import (
     GRAVITY_MPS2,
     Airframe,
     Gains,
@@ -19,8 +18,9 @@ from sitl.lowlevel import (
     team_airframes,
     yaw_of,
 )
-from sitl.vehicle import Setpoint, VehicleState
-from sitl.world import SoloDrone
+from sitl.plants.vehicle import Setpoint, VehicleState
+from sitl.plants.world import SoloDrone
+from sitl.testbed.bench.tracking import circle_tracking
 
 AIRFRAME: Airframe = team_airframes(regular_team(3))[0]
 HOVER = np.array([0.0, 0.0, 1.5])

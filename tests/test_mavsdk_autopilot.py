@@ -24,10 +24,10 @@ import pytest
 
 os.environ.setdefault("MAVLINK20", "1")
 
-from onboard import frames
-from onboard import quaternion as quat
+from onboard.core import frames
+from onboard.core import quaternion as quat
 from onboard.io.mavsdk_autopilot import MavsdkAutopilot, StreamStats, supervise_stream
-from onboard.ports import AutopilotError, VehicleTelemetry
+from onboard.io.ports import AutopilotError, VehicleTelemetry
 from tests.conftest import SitlHandle, free_udp_port
 
 pytestmark = pytest.mark.timeout(30)
@@ -121,7 +121,7 @@ def assert_matches_truth(snapshot: VehicleTelemetry, truth: Any, pos_atol: float
 def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None:
     # Two vehicles; talk to vehicle 1, standing at (2, 0, 0) ENU (NED east = 2).
     sitl: SitlHandle = start_sitl(n_vehicles=2)
-    vehicle = sitl.world.vehicles[1]
+    vehicle = sitl.plants.world.vehicles[1]
     endpoint = sitl.service.endpoints[1]
     received: list[Any] = []
 
@@ -182,7 +182,7 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
 
 def test_offboard_reaches_enu_target_then_hold_and_land(start_sitl: Any) -> None:
     sitl: SitlHandle = start_sitl()
-    vehicle = sitl.world.vehicles[0]
+    vehicle = sitl.plants.world.vehicles[0]
     target = (1.0, 0.4, 0.8)  # ENU: 1 m east, 0.4 m north, 0.8 m up
     yaw = math.pi / 4  # ENU heading north-east
 
@@ -270,7 +270,7 @@ def test_offboard_reaches_enu_target_then_hold_and_land(start_sitl: Any) -> None
 
 def test_refused_commands_disarm_kill_and_bad_setpoints(start_sitl: Any) -> None:
     sitl: SitlHandle = start_sitl()
-    vehicle = sitl.world.vehicles[0]
+    vehicle = sitl.plants.world.vehicles[0]
     core = sitl.service.cores[0]
 
     async def main() -> None:

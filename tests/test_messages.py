@@ -1,4 +1,4 @@
-"""Tests of onboard.messages: Zenoh keys and the JSON messages of DESIGN §6."""
+"""Tests of onboard.protocol.messages: Zenoh keys and the JSON messages of DESIGN §6."""
 
 from __future__ import annotations
 
@@ -8,8 +8,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import messages as m
-from onboard.messages import (
+from onboard.core.reference import TrajectorySpec
+from onboard.protocol import messages as m
+from onboard.protocol.messages import (
     MAX_MESSAGE_BYTES,
     AgentPlan,
     AgentStatus,
@@ -19,7 +20,6 @@ from onboard.messages import (
     PoseSample,
     ReferenceAnnouncement,
 )
-from onboard.reference import TrajectorySpec
 
 T0 = 1_718_000_000.25
 LINE = TrajectorySpec("line", {"start_m": [0.0, 0.0, 0.675], "end_m": [0.0, 5.0, 1.0]})

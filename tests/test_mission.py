@@ -1,4 +1,4 @@
-"""Mission state machine of DESIGN §7 (onboard.mission), with the fault rules of §8."""
+"""Mission state machine of DESIGN §7 (onboard.control.mission), with the fault rules of §8."""
 
 from __future__ import annotations
 
@@ -11,9 +11,8 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import quaternion as quat
 from onboard.config import SafetyConfig, regular_team
-from onboard.mission import (
+from onboard.control.mission import (
     AIRBORNE_MODES,
     FAULT_HOLD_MODES,
     Command,
@@ -27,9 +26,10 @@ from onboard.mission import (
     lifted_load_position,
     takeoff_targets,
 )
-from onboard.model import team_circles
-from onboard.reference import TrajectorySpec, make_trajectory
-from onboard.supervisor import FaultKind
+from onboard.control.supervisor import FaultKind
+from onboard.core import quaternion as quat
+from onboard.core.model import team_circles
+from onboard.core.reference import TrajectorySpec, make_trajectory
 
 TEAM = regular_team(3, name="t")
 T0 = 1000.0  # process start [s, shared clock]

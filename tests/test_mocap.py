@@ -1,6 +1,6 @@
 """MoCap emulator (sitl.mocap): noise / latency / dropouts, truth codec, Zenoh loopback.
 
-The pose-sample codec itself is onboard.messages.PoseSample (tests/test_messages.py).
+The pose-sample codec itself is onboard.protocol.messages.PoseSample (tests/test_messages.py).
 """
 
 from __future__ import annotations
@@ -12,9 +12,9 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import quaternion as quat
+from onboard.core import quaternion as quat
 from onboard.io.zenoh_config import loopback_config
-from onboard.messages import PoseSample
+from onboard.protocol.messages import PoseSample
 from sitl.mocap import (
     BodyState,
     MocapConfig,

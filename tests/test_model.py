@@ -6,9 +6,9 @@ import casadi as ca
 import numpy as np
 import pytest
 
-from onboard import model, symbolic
-from onboard import quaternion as quat
 from onboard.config import regular_team
+from onboard.core import model, symbolic
+from onboard.core import quaternion as quat
 
 RNG = np.random.default_rng(7)
 

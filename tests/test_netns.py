@@ -1,4 +1,4 @@
-"""Networked test hosts (:mod:`sitl.netns`) and the delay relay (:mod:`sitl.relay`).
+"""Networked test hosts (:mod:`sitl.testbed.netns`) and the delay relay (:mod:`sitl.testbed.relay`).
 
 The relay's delay line and a relay route on loopback run everywhere. The
 namespace tests need root, iproute2 and nftables; without them they skip with
@@ -20,10 +20,10 @@ from pathlib import Path
 
 import pytest
 
-from onboard.io.memory_bus import FaultConfig
-from sitl import netns
-from sitl.relay import DelayLine, Route, RouteRelay, load_faults, parse_route, write_faults
-from sitl.stack import free_port
+from onboard.io.bus.memory import FaultConfig
+from sitl.testbed import netns
+from sitl.testbed.relay import DelayLine, Route, RouteRelay, load_faults, parse_route, write_faults
+from sitl.testbed.stack import free_port
 
 pytestmark = pytest.mark.timeout(120)
 
@@ -307,7 +307,7 @@ def test_relay_delays_peer_traffic_and_nothing_bypasses_it(tmp_path: Path) -> No
         )
         config = tmp_path / "impair.json"
         write_faults(config, FaultConfig(delay_s=0.025))
-        argv = [sys.executable, "-m", "sitl.relay", "--upstream-host", plan.relay_ip]
+        argv = [sys.executable, "-m", "sitl.testbed.relay", "--upstream-host", plan.relay_ip]
         argv += ["--route", plan.relay_routes()[0], "--config", str(config)]
         argv += ["--stats", str(tmp_path / "stats.json")]
         relay = subprocess.Popen(

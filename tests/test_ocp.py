@@ -6,7 +6,7 @@ import numpy as np
 import pytest
 
 from onboard.config import Obstacle, Weights
-from onboard.mpc import centralized_mpc, local_mpc
+from onboard.core.mpc import centralized_mpc, local_mpc
 from tests.helpers import setup, team
 
 

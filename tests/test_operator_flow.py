@@ -8,7 +8,7 @@ closer than 0.5 m, α inside its bounds, the circle within the demo's acceptance
 every drone landed and disarmed.
 
 Default options means fixed default ports (Zenoh 7447, MAVLink 14540+i): the
-whole flight runs in a network namespace of its own (:class:`sitl.netns.IsolatedHost`),
+whole flight runs in a network namespace of its own (:class:`sitl.testbed.netns.IsolatedHost`),
 so it can neither collide with another run nor reach anything outside. Needs
 root and iproute2 (``.ci/bootstrap`` installs it); skipped with the reason
 otherwise. Every process is killed when the test ends, failed or not.
@@ -27,14 +27,14 @@ from pathlib import Path
 import pytest
 
 from onboard.config import load_team
-from sitl import netns
+from sitl.testbed import netns
 
 pytestmark = pytest.mark.timeout(900)
 
 ROOT = Path(__file__).resolve().parents[1]
-TEAM = "onboard/teams/paper3.toml"
+TEAM = "onboard/config/teams/paper3.toml"
 BIN = Path(sys.executable).parent
-#: The demo's acceptance for the circle (sitl.demo.TRACKING).
+#: The demo's acceptance for the circle (sitl.testbed.demo.TRACKING).
 ACCEPTANCE = {"rms_pos_m": 0.03, "max_pos_m": 0.06, "max_ori_deg": 5.0}
 
 

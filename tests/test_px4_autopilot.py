@@ -8,7 +8,8 @@ from dataclasses import replace
 import numpy as np
 import pytest
 
-from onboard.quaternion import from_euler
+from onboard.core.quaternion import from_euler
+from sitl.plants.vehicle import Setpoint, VehicleState
 from sitl.px4.autopilot import (
     AutopilotConfig,
     AutopilotCore,
@@ -18,7 +19,6 @@ from sitl.px4.autopilot import (
     OffboardCommand,
 )
 from sitl.px4.params import ParamTable, ParamType, decode_param_value, encode_param_value
-from sitl.vehicle import Setpoint, VehicleState
 from tests.conftest import PointMassVehicle
 
 pytestmark = pytest.mark.timeout(30)

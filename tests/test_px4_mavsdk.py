@@ -32,8 +32,8 @@ from mavsdk.asyncio.plugins.offboard import (
 )
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
-from onboard import frames
-from sitl import frames as sim_frames
+from onboard.core import frames
+from sitl.px4 import frames as sim_frames
 from sitl.px4.autopilot import AutopilotConfig, OffboardLossAction
 from sitl.px4.autopilot import FlightMode as CoreMode
 
@@ -105,7 +105,7 @@ async def _arm_and_start_offboard(system: Any, target_ned: np.ndarray) -> Any:
 
 def test_mavsdk_flies_offboard_and_telemetry_matches_truth(start_sitl: Any) -> None:
     sitl = start_sitl()
-    vehicle = sitl.world.vehicles[0]
+    vehicle = sitl.plants.world.vehicles[0]
     target_ned = np.array([1.0, 2.0, -1.5])
 
     async def main() -> None:
@@ -145,7 +145,7 @@ def test_stopping_setpoints_triggers_the_failsafe(
 ) -> None:
     sitl = start_sitl(config=AutopilotConfig(offboard_loss_action=action))
     core = sitl.service.cores[0]
-    vehicle = sitl.world.vehicles[0]
+    vehicle = sitl.plants.world.vehicles[0]
     target_ned = np.array([0.5, 0.0, -1.2])
 
     async def main() -> float:
@@ -210,7 +210,7 @@ def test_mavsdk_takeoff_hold_land_and_params(start_sitl: Any) -> None:
 
 def test_every_mavsdk_setpoint_kind_is_converted_to_enu(start_sitl: Any) -> None:
     sitl = start_sitl()
-    vehicle = sitl.world.vehicles[0]
+    vehicle = sitl.plants.world.vehicles[0]
     target_ned = np.array([0.0, 0.0, -1.0])
 
     def setpoint() -> Any:

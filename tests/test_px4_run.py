@@ -29,14 +29,14 @@ os.environ.setdefault("MAVLINK20", "1")
 
 from pymavlink import mavutil
 
-from onboard import frames
+from onboard.core import frames
 from onboard.io.zenoh_config import loopback_config
-from onboard.messages import PoseSample
+from onboard.protocol.messages import PoseSample
 from sitl.mocap import decode_truth
 from tests.conftest import free_tcp_port, free_udp_port
 from tests.test_px4_mavsdk import connected, wait_for
 
-pytest.importorskip("sitl.world", reason="the MuJoCo world is needed for flycrane-sitl run")
+pytest.importorskip("sitl.plants.world", reason="the MuJoCo world is needed for flycrane-sitl run")
 
 REPO = Path(__file__).resolve().parents[1]
 TEAM_FILE = REPO / "onboard" / "teams" / "paper3.toml"

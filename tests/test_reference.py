@@ -1,4 +1,4 @@
-"""Tests of onboard.reference: analytic derivatives, geometry, specs (paper §IV)."""
+"""Tests of onboard.core.reference: analytic derivatives, geometry, specs (paper §IV)."""
 
 from __future__ import annotations
 
@@ -8,8 +8,8 @@ import math
 import numpy as np
 import pytest
 
-from onboard import quaternion as quat
-from onboard.reference import (
+from onboard.core import quaternion as quat
+from onboard.core.reference import (
     ReferenceSample,
     Trajectory,
     TrajectorySpec,

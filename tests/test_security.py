@@ -54,14 +54,14 @@ from groundstation.certs import (
     secure_team_configs,
 )
 from groundstation.cli import main as gs_main
-from onboard import codec, messages
 from onboard.config import TEAMS_DIR, load_team
-from onboard.io.memory_bus import MemoryNetwork
-from onboard.io.zenoh_bus import ZenohBus
+from onboard.io.bus.memory import MemoryNetwork
+from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import ZenohConfigError, load_config, secure_peer_config
+from onboard.protocol import codec, messages
 from onboard.service import LAYOUT_ALERT_S, OnboardService
-from sitl.mission import Observer
-from sitl.stack import Stack, free_port
+from sitl.testbed.mission import Observer
+from sitl.testbed.stack import Stack, free_port
 from tests.helpers import team
 from tests.test_service import KinematicVehicle, ManualClock
 

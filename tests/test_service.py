@@ -18,14 +18,15 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard import messages, model
-from onboard import quaternion as quat
-from onboard.io.memory_bus import MemoryNetwork
-from onboard.mission import Mode
-from onboard.ports import VehicleTelemetry
-from onboard.reference import TrajectorySpec
+from onboard.control.mission import Mode
+from onboard.core import model
+from onboard.core import quaternion as quat
+from onboard.core.reference import TrajectorySpec
+from onboard.core.solver import StepInfo
+from onboard.io.bus.memory import MemoryNetwork
+from onboard.io.ports import VehicleTelemetry
+from onboard.protocol import messages
 from onboard.service import OnboardService
-from onboard.solver import StepInfo
 from tests.helpers import team
 
 pytestmark = pytest.mark.timeout(120)
@@ -43,7 +44,7 @@ class ManualClock:
 
 
 class KinematicVehicle:
-    """Test double of :class:`onboard.ports.Autopilot` (see the module docstring)."""
+    """Test double of :class:`onboard.io.ports.Autopilot` (see the module docstring)."""
 
     def __init__(self, p: np.ndarray, clock: ManualClock) -> None:
         self.p, self.v = p.astype(float), np.zeros(3)

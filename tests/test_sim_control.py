@@ -48,7 +48,7 @@ def test_bad_controls_are_refused_with_the_key(obj: object, match: str) -> None:
 
 def test_a_push_changes_the_drones_velocity_at_once() -> None:
     from onboard.config import TEAMS_DIR, load_team
-    from sitl.world import World
+    from sitl.plants.world import World
 
     world = World(load_team(TEAMS_DIR / "paper3.toml"))
     before = world.vehicle_state(1).velocity_mps

@@ -1,4 +1,4 @@
-"""Fault detector of DESIGN §8 (onboard.supervisor): every threshold at ±1 ms."""
+"""Fault detector of DESIGN §8 (onboard.control.supervisor): every threshold at ±1 ms."""
 
 from __future__ import annotations
 
@@ -7,9 +7,9 @@ import math
 
 import pytest
 
-from onboard.agreement import TeamExpectation
 from onboard.config import SafetyConfig
-from onboard.supervisor import AlertKind, Fault, FaultKind, Supervisor
+from onboard.control.agreement import TeamExpectation
+from onboard.control.supervisor import AlertKind, Fault, FaultKind, Supervisor
 
 T0 = 1000.0  # supervisor start [s]
 MS = 1e-3

@@ -10,8 +10,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from onboard.mission import Mode
-from onboard.ports import AutopilotError
+from onboard.control.mission import Mode
+from onboard.io.ports import AutopilotError
 from tests.test_service import KinematicVehicle, Team, run
 
 pytestmark = pytest.mark.timeout(180)

@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-import onboard.io.ticklog as ticklog
-from onboard.io.ticklog import LogRecord, TickLog, encode_record, log_files, read_records
+import onboard.io.mcap as ticklog
+from onboard.io.mcap import LogRecord, TickLog, encode_record, log_files, read_records
 
 REPO = Path(__file__).resolve().parents[1]
 T0 = 1_760_000_000.0  # a UNIX time [s]
@@ -151,7 +151,7 @@ def test_nothing_logged_creates_no_file(tmp_path: Path) -> None:
 
 def test_log_never_raises(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
     tl = TickLog(tmp_path, prefix="agent0")
-    with caplog.at_level(logging.ERROR, logger="onboard.io.ticklog"):
+    with caplog.at_level(logging.ERROR, logger="onboard.io.mcap"):
         for _ in range(5):
             tl.log("tick", T0, {"bad": object()})
     tl.log("tick", float("nan"), {"ok": 1})  # no valid time: the wall clock is used
@@ -224,7 +224,7 @@ WRITER_SCRIPT = textwrap.dedent(
     """
     import sys, time
     import numpy as np
-    from onboard.io.ticklog import TickLog
+    from onboard.io.mcap import TickLog
 
     tl = TickLog(sys.argv[1], prefix="agent0")
     k = 0
@@ -308,7 +308,7 @@ def test_unwritable_directory_never_raises(
 ) -> None:
     blocker = tmp_path / "a-file"
     blocker.write_text("not a directory")
-    with caplog.at_level(logging.ERROR, logger="onboard.io.ticklog"):
+    with caplog.at_level(logging.ERROR, logger="onboard.io.mcap"):
         tl = TickLog(blocker / "logs", prefix="agent0", retry_s=60.0)
         for k in range(200):
             tl.log("tick", T0 + k, {"tick": k})
@@ -350,7 +350,7 @@ def test_disk_full_drops_counts_and_recovers(
     monkeypatch.setattr(ticklog, "open", disk, raising=False)
     tl = TickLog(tmp_path, prefix="agent0", chunk_size=1024, retry_s=0.2, fsync=False)
     rng = np.random.default_rng(1)
-    with caplog.at_level(logging.ERROR, logger="onboard.io.ticklog"):
+    with caplog.at_level(logging.ERROR, logger="onboard.io.mcap"):
         k = 0
         while tl.stats().io_errors == 0:
             tl.log("tick", T0 + k, {"tick": k, "noise": rng.standard_normal(16)})
@@ -400,7 +400,7 @@ def test_slow_disk_drops_instead_of_blocking(
     queue_size, n = 16, 200
     tl = TickLog(tmp_path, prefix="agent0", queue_size=queue_size, fsync=False)
     start = time.perf_counter()
-    with caplog.at_level(logging.WARNING, logger="onboard.io.ticklog"):
+    with caplog.at_level(logging.WARNING, logger="onboard.io.mcap"):
         for k in range(n):
             tl.log("tick", T0 + k, {"tick": k, "z": np.zeros(30)})
     elapsed = time.perf_counter() - start

@@ -1,4 +1,4 @@
-"""Tests of the MuJoCo world (sitl.world) and the lockstep plant (sitl.lockstep)."""
+"""Tests of the MuJoCo world (sitl.plants.world) and the lockstep plant (sitl.plants.lockstep)."""
 
 from __future__ import annotations
 
@@ -8,14 +8,13 @@ import mujoco
 import numpy as np
 import pytest
 
-from onboard import quaternion as quat
 from onboard.config import TeamConfig, regular_team
-from onboard.reference import TrajectorySpec, make_trajectory
-from sitl.bench_tracking import lift_settling
-from sitl.lockstep import Lockstep, lifted_plant
-from sitl.lowlevel import GRAVITY_MPS2, THRUST_TO_WEIGHT
-from sitl.vehicle import Setpoint
-from sitl.world import (
+from onboard.core import quaternion as quat
+from onboard.core.reference import TrajectorySpec, make_trajectory
+from sitl.plants.lockstep import Lockstep, lifted_plant
+from sitl.plants.lowlevel import GRAVITY_MPS2, THRUST_TO_WEIGHT
+from sitl.plants.vehicle import Setpoint
+from sitl.plants.world import (
     DRONE_REST_HEIGHT_M,
     PLATE_HALF_THICKNESS_M,
     Mismatch,
@@ -24,6 +23,7 @@ from sitl.world import (
     build_mjcf,
     physics_timestep_for,
 )
+from sitl.testbed.bench.tracking import lift_settling
 
 
 def _compile(team: TeamConfig, **kwargs: object) -> mujoco.MjModel:

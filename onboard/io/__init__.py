@@ -1,6 +1,6 @@
-"""IO adapters of the onboard service: the real implementations of :mod:`onboard.ports`.
+"""IO adapters of the onboard service: the real implementations of :mod:`onboard.io.ports`.
 
 Each module wraps one library (MAVSDK, Zenoh, systemd's notify socket, ...)
-behind a protocol of :mod:`onboard.ports`; frame conversions to and from
+behind a protocol of :mod:`onboard.io.ports`; frame conversions to and from
 NED/FRD happen only in :mod:`onboard.io.mavsdk_autopilot` (DESIGN §2, §10).
 """

@@ -27,7 +27,7 @@ import time
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from onboard.ports import Clock
+    from onboard.io.ports import Clock
 
 logger = logging.getLogger(__name__)
 

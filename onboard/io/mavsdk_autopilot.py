@@ -1,11 +1,11 @@
-"""The :class:`~onboard.ports.Autopilot` adapter on the native ``mavsdk`` ≥ 4 asyncio API.
+"""The :class:`~onboard.io.ports.Autopilot` adapter on the native ``mavsdk`` ≥ 4 asyncio API.
 
 One :class:`MavsdkAutopilot` per drone: it owns a MAVSDK instance listening on
 the MAVLink URL (``udpin://0.0.0.0:<14540+id>`` by default in the service),
 discovers the vehicle, keeps one telemetry snapshot up to date from background
 subscriptions, and turns the service's ENU/FLU commands into MAVSDK calls.
 This module is the **only** place where NED/FRD exists on the onboard side
-(DESIGN §2); every conversion goes through :mod:`onboard.frames`.
+(DESIGN §2); every conversion goes through :mod:`onboard.core.frames`.
 
 Lifecycle: ``connect(timeout_s)`` → commands / setpoints / ``telemetry()`` →
 ``close()`` (always; it also runs when ``connect`` fails). Everything runs in
@@ -68,8 +68,8 @@ from mavsdk.asyncio.plugins.offboard import (
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from numpy.typing import ArrayLike
 
-from onboard import frames
-from onboard.ports import AutopilotError, FloatArray, VehicleTelemetry
+from onboard.core import frames
+from onboard.io.ports import AutopilotError, FloatArray, VehicleTelemetry
 
 logger = logging.getLogger(__name__)
 
@@ -224,7 +224,7 @@ def _read_only(v: FloatArray) -> FloatArray:
 
 
 class MavsdkAutopilot:
-    """One vehicle's PX4 over MAVSDK (:class:`~onboard.ports.Autopilot`), ENU/FLU outside.
+    """One vehicle's PX4 over MAVSDK (:class:`~onboard.io.ports.Autopilot`), ENU/FLU outside.
 
     Args:
         url: MAVSDK connection URL, e.g. ``udpin://0.0.0.0:14540``.
@@ -561,7 +561,7 @@ class MavsdkAutopilot:
         (MAVSDK shifts it into autopilot time when timesync is on) and an
         unknown covariance (NaN first element). Real indoor PX4 set-ups fuse
         it (EKF2_EV_CTRL); the service calls this at the MoCap rate when
-        forwarding is enabled. Not part of :class:`~onboard.ports.Autopilot`.
+        forwarding is enabled. Not part of :class:`~onboard.io.ports.Autopilot`.
 
         Args:
             t_s: sample time (UNIX s, the shared clock), > 0.

@@ -18,7 +18,7 @@ Sources, nothing in between:
 - :func:`secure_peer_config` — the same kind of peer over mutual TLS with the
   team's access control (below), as a JSON-ready ``dict`` to write into a
   member's JSON5 file (``flycrane-gs certs --endpoint`` and
-  ``sitl.stack.Stack(secure=True)`` do).
+  ``sitl.testbed.stack.Stack(secure=True)`` do).
 
 :func:`free_tcp_endpoint` hands tests a loopback TCP endpoint that was free a
 moment ago (the usual bind-to-port-0 race applies; it is only for tests).

@@ -2,7 +2,7 @@
 
 - :mod:`sitl.px4.autopilot` — the sans-IO core: flight modes, arming checks,
   offboard acceptance and the offboard-loss failsafe, take-off, land, hold.
-  It takes ``now_s`` explicitly and drives one :class:`sitl.vehicle.SimVehicle`.
+  It takes ``now_s`` explicitly and drives one :class:`sitl.plants.vehicle.SimVehicle`.
 - :mod:`sitl.px4.params` — the PX4 parameters the core exposes over MAVLink.
 - :mod:`sitl.px4.mavlink_link` — the MAVLink 2 adapter (pymavlink): a sans-IO
   protocol endpoint plus its asyncio UDP transport.

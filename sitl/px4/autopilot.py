@@ -2,7 +2,7 @@
 
 The core never touches sockets or clocks: every call takes ``now_s`` (the
 simulation time of the vehicle it drives) and the core turns commands into
-:class:`~sitl.vehicle.Setpoint` calls on its :class:`~sitl.vehicle.SimVehicle`.
+:class:`~sitl.plants.vehicle.Setpoint` calls on its :class:`~sitl.plants.vehicle.SimVehicle`.
 Everything here is ENU (DESIGN §2); NED lives in the MAVLink adapter.
 
 Behaviour, PX4-like (PX4 parameter names in brackets):
@@ -43,7 +43,7 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
-from sitl.vehicle import Setpoint, SimVehicle, VehicleState
+from sitl.plants.vehicle import Setpoint, SimVehicle, VehicleState
 
 FloatArray = NDArray[np.float64]
 OffboardLossAction = Literal["hold", "land"]

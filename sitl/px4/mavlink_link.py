@@ -6,7 +6,7 @@ Two layers:
   datagrams out (its return value and ``poll``), time passed in as ``now_s``
   (the simulation time of the vehicle). It maps MAVLink onto an
   :class:`~sitl.px4.autopilot.AutopilotCore`, and all NED/FRD ↔ ENU/FLU
-  conversion goes through :mod:`sitl.frames`.
+  conversion goes through :mod:`sitl.px4.frames`.
 - :class:`UdpLink` is the asyncio transport: one UDP socket bound on
   loopback (ephemeral port), telemetry sent to ``target`` (PX4 SITL
   convention: vehicle i → 127.0.0.1:14540+i, where MAVSDK listens with
@@ -48,8 +48,8 @@ import numpy as np
 os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import (mavutil reads it)
 from pymavlink.dialects.v20 import common as mavlink
 
-from onboard import frames
-from sitl import frames as sim_frames
+from onboard.core import frames
+from sitl.px4 import frames as sim_frames
 from sitl.px4.autopilot import (
     AutopilotCore,
     CommandResult,

@@ -1,6 +1,6 @@
 """Run a stepped plant in (scaled) real time from one monotonic clock.
 
-The plant (:class:`sitl.world.World`, or a test double) advances in whole physics
+The plant (:class:`sitl.plants.world.World`, or a test double) advances in whole physics
 steps; after each batch of steps ``on_tick(sim_time_s)`` runs (autopilots,
 telemetry, MoCap). Everything lives on one asyncio loop, so the plant, the
 autopilots and the UDP links never need locks.

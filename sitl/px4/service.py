@@ -11,10 +11,10 @@ import logging
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
-from sitl.frames import GeodeticOrigin
+from sitl.plants.vehicle import SimVehicle
 from sitl.px4.autopilot import AutopilotConfig, AutopilotCore
+from sitl.px4.frames import GeodeticOrigin
 from sitl.px4.mavlink_link import MavlinkEndpoint, UdpLink
-from sitl.vehicle import SimVehicle
 
 logger = logging.getLogger(__name__)
 

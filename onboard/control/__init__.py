@@ -1,0 +1,1 @@
+"""Sans-IO decisions (agents, exchange, mission, supervisor); imports config, core, protocol."""

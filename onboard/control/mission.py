@@ -1,0 +1,881 @@
+"""Onboard mission state machine (DESIGN §7), sans IO.
+
+::
+
+    CONNECTING → IDLE → ARMED → TAKEOFF → HOVER → TRACKING → HOVER … → LANDING → IDLE
+    HOLD from every airborne state; ABORT from any state.
+
+:class:`Mission` is pure logic: it never reads a clock, never touches the
+autopilot or the bus. The service feeds it
+
+- **commands** from ``agent/<i>/cmd`` (DESIGN §6): :meth:`~Mission.arm`,
+  :meth:`~Mission.takeoff`, :meth:`~Mission.start`, :meth:`~Mission.hold`,
+  :meth:`~Mission.land`, :meth:`~Mission.abort` (or :meth:`~Mission.command`
+  by name), each answered by a :class:`Reply` — the ack/nack with its reason;
+- **events** from the autopilot and the world: :meth:`~Mission.autopilot_connected`,
+  :meth:`~Mission.autopilot_lost`, :meth:`~Mission.armed`,
+  :meth:`~Mission.in_air`, :meth:`~Mission.landed`,
+  :meth:`~Mission.robot_position`, :meth:`~Mission.load_lifted_and_settled`;
+- **faults** from :class:`onboard.control.supervisor.Supervisor` (DESIGN §8):
+  :meth:`~Mission.fault`;
+- the passing of time: :meth:`~Mission.update`;
+
+and reads back :attr:`~Mission.intent`, a frozen :class:`Intent` saying what
+the vehicle must be doing now. The intent is a *level*: the service executes
+it when it changes (intents compare by value) and, for the setpoint kinds,
+keeps streaming setpoints while it holds.
+
+Every call takes ``now_s``: the shared (wall) clock of DESIGN §2, the clock of
+``start`` times and of tick alignment (DESIGN §6).
+
+Modes and their intents
+-----------------------
+============  ====================================================================
+CONNECTING    no autopilot link: ``NONE``. A process restart starts here; on
+              :meth:`~Mission.autopilot_connected` the agent rejoins in IDLE on
+              the ground or HOLD in the air (LANDING if the link dropped during a
+              landing) — never TRACKING (DESIGN §8, last row).
+IDLE          on the ground, disarmed: ``NONE`` (``DISARM`` while the autopilot
+              still reports armed, e.g. just after touch-down).
+ARMED         ``ARM`` until the autopilot reports armed, then ``NONE``; back to
+              IDLE when it disarms, or if it has not armed within ``arm_timeout_s``.
+TAKEOFF       ``TAKEOFF_TO(target)``: this robot alone, under plain position
+              control, flies to its nominal configuration over the *lifted* load
+              (:func:`takeoff_targets`: constraint (4) at the load's resting
+              position raised by ``safety.takeoff_height_m``, identity attitude,
+              α_i = α^d) and so lifts it. → HOVER on
+              :meth:`~Mission.load_lifted_and_settled` (see :class:`LiftDetector`).
+HOVER         ``RUN_DNMPC`` with a constant ``hover`` reference: at the lifted pose
+              after take-off, at the final pose of the trajectory after TRACKING.
+TRACKING      ``RUN_DNMPC(spec, start_time_s)``; → HOVER once ``start_time_s +
+              duration_s`` has passed (never, for an endless trajectory).
+HOLD          ``POSITION_HOLD(target)``: from where the robot was when HOLD
+              began, the service brakes it to a stop along its velocity and
+              holds there (:mod:`onboard.core.brake`); ``target`` is None until a
+              position is known: send nothing, the autopilot's own
+              offboard-loss failsafe holds.
+LANDING       ``LAND`` (the autopilot's land mode); → IDLE on touch-down.
+ABORT         ``LAND`` while in the air (or not known to be on the ground), then
+              ``DISARM``; ``KILL`` (flight termination) instead if requested.
+              ABORT latches: only ``arm``, once on the ground and disarmed,
+              leaves it, so every status keeps showing the abort until then.
+============  ====================================================================
+
+TAKEOFF, HOVER, TRACKING, HOLD go to IDLE whenever the autopilot reports the
+vehicle on the ground *and* disarmed (a failsafe landed it). Every mode but
+ABORT goes to CONNECTING when the autopilot link drops, and rejoins as above;
+ABORT stays latched across the loss.
+
+Commands (anything not listed is refused with a reason, state unchanged)
+------------------------------------------------------------------------
+=========  ==================================================================
+arm        IDLE → ARMED (not while the autopilot reports in air); ABORT → ARMED
+           once on the ground and disarmed.
+takeoff    ARMED → TAKEOFF, once the autopilot reports armed.
+start      HOVER → TRACKING, if the trajectory spec is valid
+           (:func:`onboard.core.reference.make_trajectory`) and its start time is
+           neither more than one control tick in the past nor more than
+           ``safety.max_start_delay_s`` in the future.
+hold       TAKEOFF, HOVER, TRACKING, LANDING → HOLD.
+land       TAKEOFF, HOVER, TRACKING, HOLD → LANDING.
+abort      any mode → ABORT.
+=========  ==================================================================
+
+Commands act on the state as the last event or :meth:`~Mission.update` left
+it (they trigger no time-driven transition), so a refused command changes
+nothing at all. Repeating the command that led to the current mode (``arm``
+in ARMED, ``takeoff`` in TAKEOFF, ``hold`` in HOLD, ``land`` in LANDING,
+``abort`` in ABORT) is acknowledged and changes nothing, so a ground station
+may retry a command whose reply was lost. ``start`` is never repeated that
+way: in TRACKING it is refused.
+
+Faults (DESIGN §8) send TAKEOFF, HOVER and TRACKING to HOLD. In HOLD they
+change nothing; LANDING and ABORT carry on (landing uses the autopilot's own
+land mode, which needs neither the DNMPC, nor MoCap, nor the neighbours, and
+stopping it would keep a degraded team in the air); on the ground they are only
+recorded (the supervisor's status reports them).
+"""
+
+from __future__ import annotations
+
+import enum
+import math
+from collections import deque
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from onboard.config import SafetyConfig, TeamConfig, Vec3
+from onboard.control.agreement import Proposal, TeamAgreement, TeamExpectation, Verdict
+from onboard.control.supervisor import FaultKind
+from onboard.core import quaternion as quat
+from onboard.core.model import robot_positions, team_circles
+from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
+
+#: Default time the autopilot has to report armed after ``arm`` [s].
+ARM_TIMEOUT_S = 5.0
+
+#: Transitions kept in :attr:`Mission.transitions`.
+HISTORY_LENGTH = 64
+
+
+class Mode(enum.Enum):
+    """Mission modes of DESIGN §7."""
+
+    CONNECTING = "CONNECTING"
+    IDLE = "IDLE"
+    ARMED = "ARMED"
+    TAKEOFF = "TAKEOFF"
+    HOVER = "HOVER"
+    TRACKING = "TRACKING"
+    HOLD = "HOLD"
+    LANDING = "LANDING"
+    ABORT = "ABORT"
+
+
+#: Modes in which the vehicle is (meant to be) flying.
+AIRBORNE_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD, Mode.LANDING})
+#: Modes a fault sends to HOLD (DESIGN §8); a fault in TAKEOFF gives the take-off up
+#: (LANDING), in ARMED it disarms (IDLE): the team never lifts the load short-handed.
+FAULT_HOLD_MODES = frozenset({Mode.HOVER, Mode.TRACKING})
+
+
+class Command(enum.Enum):
+    """Commands of the ``agent/<i>/cmd`` queryable (DESIGN §6, §7)."""
+
+    ARM = "arm"
+    TAKEOFF = "takeoff"
+    START = "start"
+    HOLD = "hold"
+    LAND = "land"
+    ABORT = "abort"
+
+
+#: Commands that change how the team flies: carried out only once every agent of
+#: the team has accepted them (:mod:`onboard.control.agreement`).
+TEAM_COMMANDS = frozenset({Command.ARM, Command.TAKEOFF, Command.START, Command.LAND})
+#: Modes from which ``land`` acts at once, without waiting for the team: the take-off
+#: is being given up, or the formation has already stopped.
+LAND_AT_ONCE_MODES = frozenset({Mode.TAKEOFF, Mode.HOLD})
+
+
+class IntentKind(enum.Enum):
+    """What the service must make the vehicle do."""
+
+    NONE = "NONE"  #: nothing to send
+    ARM = "ARM"
+    DISARM = "DISARM"
+    POSITION_HOLD = "POSITION_HOLD"  #: offboard position setpoint ``target_m``
+    TAKEOFF_TO = "TAKEOFF_TO"  #: offboard position control to ``target_m``
+    RUN_DNMPC = "RUN_DNMPC"  #: DNMPC on ``reference`` from ``start_time_s``
+    LAND = "LAND"  #: the autopilot's land mode
+    KILL = "KILL"  #: flight termination (motors off)
+
+
+@dataclass(frozen=True)
+class Intent:
+    """The service's job right now; fields not used by ``kind`` are None."""
+
+    kind: IntentKind
+    #: POSITION_HOLD / TAKEOFF_TO: world ENU position [m] (None: not known yet).
+    target_m: Vec3 | None = None
+    #: RUN_DNMPC: the load reference every agent evaluates locally (DESIGN §6).
+    reference: TrajectorySpec | None = None
+    #: RUN_DNMPC: shared-clock time of the reference's t = 0 [s].
+    start_time_s: float | None = None
+
+
+@dataclass(frozen=True)
+class Reply:
+    """Answer to a command: ack (``ok``) or nack, with a human-readable reason."""
+
+    ok: bool
+    reason: str = ""
+
+
+@dataclass(frozen=True)
+class Transition:
+    """One mode change, for the status and the log."""
+
+    time_s: float
+    source: Mode
+    target: Mode
+    reason: str
+
+
+@dataclass(frozen=True)
+class MissionStatus:
+    """Snapshot for the ``agent/<i>/status`` publication (DESIGN §6)."""
+
+    mode: Mode
+    since_s: float
+    #: Why the current mode was entered.
+    reason: str
+    connected: bool
+    armed: bool | None
+    in_air: bool | None
+    intent: Intent
+    #: Last fault reported: (kind, detail, time) or None.
+    last_fault: tuple[FaultKind, str, float] | None
+    faults_received: int
+    commands_refused: int
+
+    def to_dict(self) -> dict[str, Any]:
+        """Plain JSON-ready values."""
+        intent = self.intent
+        return {
+            "mode": self.mode.value,
+            "since_s": self.since_s,
+            "reason": self.reason,
+            "connected": self.connected,
+            "armed": self.armed,
+            "in_air": self.in_air,
+            "intent": {
+                "kind": intent.kind.value,
+                "target_m": None if intent.target_m is None else list(intent.target_m),
+                "reference": None if intent.reference is None else intent.reference.to_dict(),
+                "start_time_s": intent.start_time_s,
+            },
+            "last_fault": None
+            if self.last_fault is None
+            else {
+                "kind": self.last_fault[0].value,
+                "detail": self.last_fault[1],
+                "time_s": self.last_fault[2],
+            },
+            "faults_received": self.faults_received,
+            "commands_refused": self.commands_refused,
+        }
+
+
+# --------------------------------------------------------------------------
+# Take-off geometry and completion
+# --------------------------------------------------------------------------
+
+
+def lifted_load_position(team: TeamConfig) -> Vec3:
+    """Where TAKEOFF puts the load: its resting position raised by ``takeoff_height_m``."""
+    x, y, z = team.load.initial_position_m
+    return (x, y, z + team.safety.takeoff_height_m)
+
+
+def takeoff_targets(team: TeamConfig) -> tuple[Vec3, ...]:
+    """Every robot's TAKEOFF target (DESIGN §7), in robot order.
+
+    Constraint (4) with the load at :func:`lifted_load_position`, identity
+    attitude and every α_i at α^d (``controller.alpha_nominal_rad``).
+    """
+    alpha = np.full(team.n_robots, team.controller.alpha_nominal_rad)
+    p = robot_positions(team_circles(team), lifted_load_position(team), [1.0, 0.0, 0.0, 0.0], alpha)
+    return tuple(_vec3(row) for row in p)
+
+
+def hover_spec(position_m: ArrayLike, yaw_rad: float = 0.0) -> TrajectorySpec:
+    """The constant ``hover`` reference of HOVER (DESIGN §7)."""
+    p = np.asarray(position_m, dtype=float)
+    return TrajectorySpec("hover", {"position_m": p.tolist(), "yaw_rad": float(yaw_rad)})
+
+
+class LiftDetector:
+    """Decides when TAKEOFF is over (DESIGN §7): load off the ground and settled.
+
+    The load is *lifted* when it is at least half of ``takeoff_height_m`` above
+    its resting height, and *settled* once its speed has stayed at or below
+    ``load_settled_speed_mps`` (while lifted) for ``load_settled_s``. Feed it
+    the load estimate; when :meth:`sample` returns True, call
+    :meth:`Mission.load_lifted_and_settled`.
+    """
+
+    def __init__(self, safety: SafetyConfig, rest_height_m: float) -> None:
+        self._safety = safety
+        self._lift_z = rest_height_m + 0.5 * safety.takeoff_height_m
+        self._calm_since_s: float | None = None
+
+    def sample(self, position_m: ArrayLike, velocity_mps: ArrayLike, now_s: float) -> bool:
+        """One load estimate (world ENU); True once lifted and settled."""
+        p = np.asarray(position_m, dtype=float)
+        v = np.asarray(velocity_mps, dtype=float)
+        speed = float(np.linalg.norm(v))
+        lifted = bool(np.all(np.isfinite(p))) and float(p[2]) >= self._lift_z
+        calm = math.isfinite(speed) and speed <= self._safety.load_settled_speed_mps
+        if not (lifted and calm):
+            self._calm_since_s = None
+            return False
+        if self._calm_since_s is None:
+            self._calm_since_s = now_s
+        return now_s - self._calm_since_s >= self._safety.load_settled_s
+
+    def reset(self) -> None:
+        """Forget the calm period (e.g. when a new take-off begins)."""
+        self._calm_since_s = None
+
+
+def _agents(ids: tuple[int, ...]) -> str:
+    """``agent 2`` / ``agents 1, 2``."""
+    return ("agent " if len(ids) == 1 else "agents ") + ", ".join(map(str, ids))
+
+
+def _vec3(p: ArrayLike) -> Vec3:
+    x, y, z = (float(c) for c in np.asarray(p, dtype=float).reshape(3))
+    return (x, y, z)
+
+
+# --------------------------------------------------------------------------
+# The state machine
+# --------------------------------------------------------------------------
+
+
+class Mission:
+    """Mission state machine of one agent (DESIGN §7); see the module docstring.
+
+    ``team`` gives the take-off geometry, the control period (for ``start``
+    times) and :class:`~onboard.config.SafetyConfig`; ``index`` is this robot.
+    It starts in CONNECTING at ``now_s``.
+    """
+
+    def __init__(
+        self,
+        team: TeamConfig,
+        index: int,
+        now_s: float,
+        *,
+        arm_timeout_s: float = ARM_TIMEOUT_S,
+    ) -> None:
+        if not 0 <= index < team.n_robots:
+            raise IndexError(f"robot index {index} out of range 0..{team.n_robots - 1}")
+        if not arm_timeout_s > 0:
+            raise ValueError(f"arm_timeout_s: must be > 0, got {arm_timeout_s!r}")
+        self._safety = team.safety
+        self._tick_s = 1.0 / team.controller.rate_hz
+        self._arm_timeout_s = arm_timeout_s
+        self._takeoff_target = takeoff_targets(team)[index]
+        self._lifted_hover = hover_spec(lifted_load_position(team))
+
+        self._mode = Mode.CONNECTING
+        self._since_s = now_s
+        self._reason = "process start"
+        self._transitions: deque[Transition] = deque(maxlen=HISTORY_LENGTH)
+
+        self._connected = False
+        self._armed: bool | None = None
+        self._in_air: bool | None = None
+        self._position: Vec3 | None = None
+        self._resume_landing = False
+
+        self._armed_seen = False  # ARMED: the autopilot has reported armed
+        self._hold_target: Vec3 | None = None  # HOLD
+        self._reference = self._lifted_hover  # HOVER / TRACKING
+        self._reference_start_s = now_s
+        self._reference_end_s = math.inf
+        self._kill = False  # ABORT
+
+        self._last_fault: tuple[FaultKind, str, float] | None = None
+        self._faults_received = 0
+        self._commands_refused = 0
+
+        self._team = tuple(j for j in range(team.n_robots) if j != index)
+        self._agreement = TeamAgreement(self._team, team.safety.team_agree_s)
+        #: The newest measured load pose (p, q), for the start checks.
+        self._load: tuple[np.ndarray, np.ndarray] | None = None
+        #: The last team command that was dropped, why, and when.
+        self._notice: tuple[str, float] | None = None
+
+    # --- queries --------------------------------------------------------------
+
+    @property
+    def mode(self) -> Mode:
+        """The current mode."""
+        return self._mode
+
+    @property
+    def since_s(self) -> float:
+        """When the current mode was entered."""
+        return self._since_s
+
+    @property
+    def reason(self) -> str:
+        """Why the current mode was entered."""
+        return self._reason
+
+    @property
+    def transitions(self) -> tuple[Transition, ...]:
+        """The last :data:`HISTORY_LENGTH` mode changes, oldest first."""
+        return tuple(self._transitions)
+
+    @property
+    def team_command(self) -> tuple[str, str]:
+        """The last team command accepted (pending or carried out): (name, request id)."""
+        return self._agreement.accepted
+
+    @property
+    def pending_command(self) -> Proposal | None:
+        """The team command accepted and waiting for the others, if any."""
+        return self._agreement.pending
+
+    def notice(self, now_s: float, keep_s: float = 5.0) -> str | None:
+        """Why the last team command was dropped, for ``keep_s`` after it was."""
+        if self._notice is None or now_s - self._notice[1] > keep_s:
+            return None
+        return self._notice[0]
+
+    def team_expectation(self) -> TeamExpectation | None:
+        """Where the other agents must be while we are in this mode (see TeamExpectation).
+
+        ARMED: armed with us (IDLE while joining); TAKEOFF: taking off or
+        hovering (ARMED while joining); HOVER, TRACKING: in the formation
+        (TAKEOFF while joining). None in the other modes: nothing flies together.
+        A peer already acting on the team command we accepted and have not
+        carried out yet (it saw the agreement first) is tolerated too.
+        """
+        mode = self._mode
+        grace = self._safety.team_agree_s
+        pending = self._agreement.pending
+        cid = "" if pending is None else pending.request_id
+        if mode is Mode.ARMED:
+            return TeamExpectation(
+                frozenset({"ARMED", "TAKEOFF"}), frozenset({"IDLE"}), self._since_s, grace, cid
+            )
+        if mode is Mode.TAKEOFF:
+            return TeamExpectation(
+                frozenset({"TAKEOFF", "HOVER"}), frozenset({"ARMED"}), self._since_s, grace, cid
+            )
+        if mode in (Mode.HOVER, Mode.TRACKING):
+            return TeamExpectation(
+                frozenset({"HOVER", "TRACKING"}), frozenset({"TAKEOFF"}), self._since_s, grace, cid
+            )
+        return None
+
+    @property
+    def takeoff_target_m(self) -> Vec3:
+        """This robot's TAKEOFF target (:func:`takeoff_targets`)."""
+        return self._takeoff_target
+
+    @property
+    def intent(self) -> Intent:
+        """What the service must do now (see the table in the module docstring)."""
+        mode = self._mode
+        if mode is Mode.IDLE:
+            return Intent(IntentKind.DISARM if self._armed else IntentKind.NONE)
+        if mode is Mode.ARMED:
+            return Intent(IntentKind.NONE if self._armed_seen else IntentKind.ARM)
+        if mode is Mode.TAKEOFF:
+            return Intent(IntentKind.TAKEOFF_TO, target_m=self._takeoff_target)
+        if mode in (Mode.HOVER, Mode.TRACKING):
+            return Intent(
+                IntentKind.RUN_DNMPC,
+                reference=self._reference,
+                start_time_s=self._reference_start_s,
+            )
+        if mode is Mode.HOLD:
+            return Intent(IntentKind.POSITION_HOLD, target_m=self._hold_target)
+        if mode is Mode.LANDING:
+            return Intent(IntentKind.LAND)
+        if mode is Mode.ABORT:
+            return self._abort_intent()
+        return Intent(IntentKind.NONE)
+
+    def _abort_intent(self) -> Intent:
+        if self._kill:
+            return Intent(IntentKind.KILL)
+        return Intent(IntentKind.LAND if self._in_air is not False else IntentKind.DISARM)
+
+    def status(self) -> MissionStatus:
+        """Snapshot for the status publication."""
+        return MissionStatus(
+            mode=self._mode,
+            since_s=self._since_s,
+            reason=self._reason,
+            connected=self._connected,
+            armed=self._armed,
+            in_air=self._in_air,
+            intent=self.intent,
+            last_fault=self._last_fault,
+            faults_received=self._faults_received,
+            commands_refused=self._commands_refused,
+        )
+
+    # --- commands -------------------------------------------------------------
+
+    def command(
+        self,
+        name: Command | str,
+        now_s: float,
+        *,
+        spec: TrajectorySpec | None = None,
+        start_time_s: float | None = None,
+        kill: bool = False,
+        request_id: str = "",
+    ) -> Reply:
+        """Dispatch a command by name (as it comes from the queryable); unknown → nack.
+
+        With a ``request_id`` (the ground station's, one per team command), a
+        command of :data:`TEAM_COMMANDS` is checked now but carried out only
+        once every other agent has accepted the same id (:mod:`onboard.control.agreement`);
+        without one it is carried out at once (tests, a single agent).
+        """
+        try:
+            cmd = Command(name)
+        except ValueError:
+            known = ", ".join(c.value for c in Command)
+            return self._refuse(f"unknown command {name!r}; expected one of {known}")
+        if cmd is Command.START and (spec is None or start_time_s is None):
+            return self._refuse("start needs a trajectory spec and a start time")
+        if cmd is Command.ABORT:
+            return self.abort(now_s, kill=kill)
+        if cmd is Command.HOLD:
+            return self.hold(now_s)
+        check = self._check(cmd, now_s, spec, start_time_s)
+        if check is not None:
+            if check.ok and request_id:  # a repeat of what is in effect: it is carried out
+                self._agreement.cancel()
+                self._agreement.accepted = (cmd.value, request_id)
+            return check
+        immediate = cmd is Command.LAND and self._mode in LAND_AT_ONCE_MODES
+        if not request_id or immediate:
+            if request_id:  # carried out alone: the status still shows which command it was
+                self._agreement.cancel()
+                self._agreement.accepted = (cmd.value, request_id)
+            return self._act(cmd, now_s, spec, start_time_s)
+        if self._agreement.accepted[1] == request_id:
+            return Reply(True, f"{cmd.value} already accepted")
+        args: tuple[tuple[str, Any], ...] = (("spec", spec), ("start_time_s", start_time_s))
+        self._agreement.propose(Proposal(cmd.value, request_id, now_s, args))
+        self._advance(now_s)
+        waiting = self._agreement.waiting_for()
+        if self._agreement.pending is None:  # everyone had accepted already: carried out
+            return Reply(True, f"{cmd.value}: the team agreed")
+        return Reply(
+            True, f"{cmd.value} accepted; carried out once {_agents(waiting)} accepted it too"
+        )
+
+    def _check(
+        self,
+        cmd: Command,
+        now_s: float,
+        spec: TrajectorySpec | None,
+        start_time_s: float | None,
+    ) -> Reply | None:
+        """Refusal (or the ack of a repeat) of a command in the current state; None: go."""
+        mode = self._mode
+        if cmd is Command.ARM:
+            if mode is Mode.ARMED:
+                return Reply(True, "already ARMED")
+            if mode is Mode.ABORT:
+                if not (self._in_air is False and self._armed is False):
+                    return self._refuse(
+                        "abort in progress: arm only once the vehicle is on the ground and disarmed"
+                    )
+            elif mode is not Mode.IDLE:
+                return self._refuse_in("arm", "IDLE")
+            if self._in_air:
+                return self._refuse("the autopilot reports the vehicle in the air")
+            return None
+        if cmd is Command.TAKEOFF:
+            if mode is Mode.TAKEOFF:
+                return Reply(True, "already in TAKEOFF")
+            if mode is not Mode.ARMED:
+                return self._refuse_in("takeoff", "ARMED")
+            if not self._armed_seen:
+                return self._refuse("the autopilot has not reported armed yet")
+            return None
+        if cmd is Command.START:
+            assert spec is not None and start_time_s is not None
+            return self._check_start(spec, start_time_s, now_s)
+        assert cmd is Command.LAND
+        if mode is Mode.LANDING:
+            return Reply(True, "already LANDING")
+        if mode is Mode.ABORT:
+            return self._refuse("abort in progress: it already lands the vehicle")
+        if mode not in AIRBORNE_MODES:
+            return self._refuse_in("land", "an airborne mode")
+        return None
+
+    def _check_start(self, spec: TrajectorySpec, start_time_s: float, now_s: float) -> Reply | None:
+        if self._mode is not Mode.HOVER:
+            return self._refuse_in("start", "HOVER")
+        if not math.isfinite(start_time_s):
+            return self._refuse(f"start time must be finite, got {start_time_s!r}")
+        lead = start_time_s - now_s
+        if lead < -self._tick_s:
+            return self._refuse(
+                f"start time is {-lead:.3f} s in the past (more than one control tick, "
+                f"{self._tick_s:.3f} s)"
+            )
+        if lead > self._safety.max_start_delay_s:
+            return self._refuse(
+                f"start time is {lead:.3f} s in the future "
+                f"(more than max_start_delay_s = {self._safety.max_start_delay_s:g} s)"
+            )
+        try:
+            trajectory = make_trajectory(spec)
+        except ValueError as exc:
+            return self._refuse(f"bad trajectory: {exc}")
+        return self._check_start_pose(trajectory)
+
+    def _check_start_pose(self, trajectory: Trajectory) -> Reply | None:
+        """A reference must start where the load is (within ``safety.max_start_offset_m``)."""
+        if self._load is None:
+            return self._refuse("no load pose measured: cannot check where the trajectory starts")
+        start = trajectory.sample(0.0)
+        offset = float(np.linalg.norm(np.asarray(start.p) - self._load[0]))
+        limit = self._safety.max_start_offset_m
+        if offset > limit:
+            return self._refuse(
+                f"trajectory starts {offset:.2f} m from the load (max_start_offset_m = "
+                f"{limit:g}): fly a transfer to its start first"
+            )
+        turn = math.degrees(quat.angle_between(start.q, self._load[1]))
+        if turn > self._safety.max_start_turn_deg:
+            return self._refuse(
+                f"trajectory starts turned {turn:.1f} deg from the load (max_start_turn_deg = "
+                f"{self._safety.max_start_turn_deg:g})"
+            )
+        return None
+
+    def _act(
+        self,
+        cmd: Command,
+        now_s: float,
+        spec: TrajectorySpec | None,
+        start_time_s: float | None,
+    ) -> Reply:
+        """Carry out a command whose :meth:`_check` passed."""
+        if cmd is Command.ARM:
+            self._enter(Mode.ARMED, now_s, "arm command")
+            self._armed_seen = bool(self._armed)
+            return Reply(True, "arming")
+        if cmd is Command.TAKEOFF:
+            self._enter(Mode.TAKEOFF, now_s, "takeoff command")
+            return Reply(True, "taking off")
+        if cmd is Command.START:
+            assert spec is not None and start_time_s is not None
+            trajectory = make_trajectory(spec)
+            self._reference = trajectory.spec
+            self._reference_start_s = start_time_s
+            self._reference_end_s = start_time_s + trajectory.duration_s
+            self._enter(Mode.TRACKING, now_s, f"start command: {spec.kind} at {start_time_s:.3f}")
+            return Reply(True, f"tracking {spec.kind} from {start_time_s:.3f}")
+        self._enter(Mode.LANDING, now_s, "land command")
+        return Reply(True, "landing")
+
+    def arm(self, now_s: float) -> Reply:
+        """IDLE → ARMED (or leave a finished ABORT): the service arms the vehicle."""
+        return self.command(Command.ARM, now_s)
+
+    def takeoff(self, now_s: float) -> Reply:
+        """ARMED → TAKEOFF: fly to the nominal configuration over the lifted load."""
+        return self.command(Command.TAKEOFF, now_s)
+
+    def start(self, spec: TrajectorySpec, start_time_s: float, now_s: float) -> Reply:
+        """HOVER → TRACKING on ``spec`` from ``start_time_s`` (shared clock)."""
+        return self.command(Command.START, now_s, spec=spec, start_time_s=start_time_s)
+
+    def hold(self, now_s: float) -> Reply:
+        """TAKEOFF, HOVER, TRACKING, LANDING → HOLD (plain position hold)."""
+        if self._mode is Mode.HOLD:
+            return Reply(True, "already in HOLD")
+        if self._mode is Mode.ABORT:
+            return self._refuse("abort in progress: it cannot be cancelled")
+        if self._mode not in AIRBORNE_MODES:
+            return self._refuse_in("hold", "an airborne mode")
+        self._enter_hold(now_s, "hold command")
+        return Reply(True, "holding")
+
+    def land(self, now_s: float) -> Reply:
+        """TAKEOFF, HOVER, TRACKING, HOLD → LANDING."""
+        return self.command(Command.LAND, now_s)
+
+    def abort(self, now_s: float, *, kill: bool = False) -> Reply:
+        """Any mode → ABORT: land at once if airborne, disarm on the ground.
+
+        ``kill`` asks for flight termination (motors off) instead: last resort.
+        """
+        upgrade = kill and not self._kill
+        self._kill = self._kill or kill
+        if self._mode is Mode.ABORT:
+            return Reply(True, "kill requested" if upgrade else "already in ABORT")
+        self._enter(Mode.ABORT, now_s, "abort command (kill)" if kill else "abort command")
+        return Reply(True, "killing" if kill else "aborting")
+
+    def _refuse(self, reason: str) -> Reply:
+        self._commands_refused += 1
+        return Reply(False, reason)
+
+    def _refuse_in(self, command: str, allowed: str) -> Reply:
+        return self._refuse(f"{command} is only accepted in {allowed}; mode is {self._mode.value}")
+
+    # --- events ---------------------------------------------------------------
+
+    def autopilot_connected(self, in_air: bool, armed: bool, now_s: float) -> None:
+        """The autopilot link is up and its first state is known: rejoin (DESIGN §8).
+
+        From CONNECTING: IDLE on the ground, HOLD in the air (LANDING if the
+        link dropped during a landing); never TRACKING.
+        """
+        self._connected = True
+        self._in_air = in_air
+        self._armed = armed
+        if self._mode is Mode.CONNECTING:
+            if not in_air:
+                self._enter(Mode.IDLE, now_s, "autopilot connected, on the ground")
+            elif self._resume_landing:
+                self._enter(Mode.LANDING, now_s, "autopilot reconnected during a landing")
+            else:
+                self._enter_hold(now_s, "autopilot connected, in the air")
+        self._advance(now_s)
+
+    def autopilot_lost(self, now_s: float) -> None:
+        """The autopilot link dropped: → CONNECTING (ABORT stays latched).
+
+        The autopilot's own offboard-loss failsafe holds the vehicle meanwhile.
+        """
+        self._connected = False
+        self._position = None
+        if self._mode in (Mode.CONNECTING, Mode.ABORT):
+            return
+        self._resume_landing = self._mode is Mode.LANDING
+        self._enter(Mode.CONNECTING, now_s, f"autopilot link lost in {self._mode.value}")
+
+    def armed(self, value: bool, now_s: float) -> None:
+        """The autopilot reports its armed state (repeats are harmless)."""
+        self._armed = value
+        self._advance(now_s)
+
+    def in_air(self, value: bool, now_s: float) -> None:
+        """The autopilot reports whether the vehicle is in the air (repeats are harmless)."""
+        self._in_air = value
+        self._advance(now_s)
+
+    def landed(self, now_s: float) -> None:
+        """The autopilot's land detector reports the vehicle on the ground (= ``in_air(False)``)."""
+        self.in_air(False, now_s)
+
+    def robot_position(self, position_m: ArrayLike, now_s: float) -> None:
+        """The robot's own position (world ENU), for the HOLD target."""
+        p = _vec3(position_m)
+        if not all(math.isfinite(c) for c in p):
+            return
+        self._position = p
+        if self._mode is Mode.HOLD and self._hold_target is None:
+            self._hold_target = p
+        self._advance(now_s)
+
+    def peer_command(self, j: int, command_id: str, now_s: float) -> None:
+        """Agent ``j``'s status shows ``command_id`` as its last accepted team command."""
+        self._agreement.peer(j, command_id)
+        self._advance(now_s)
+
+    def load_pose(self, p: ArrayLike, q: ArrayLike) -> None:
+        """The newest measured load pose (world ENU, [w, x, y, z]), for the start checks."""
+        pv, qv = np.asarray(p, dtype=float), np.asarray(q, dtype=float)
+        if (
+            pv.shape == (3,)
+            and qv.shape == (4,)
+            and np.all(np.isfinite(pv))
+            and np.all(np.isfinite(qv))
+        ):
+            self._load = (pv, qv)
+
+    def load_lifted_and_settled(self, now_s: float) -> None:
+        """TAKEOFF is complete (:class:`LiftDetector`): → HOVER at the lifted pose."""
+        self._advance(now_s)
+        if self._mode is Mode.TAKEOFF:
+            self._enter_hover(self._lifted_hover, now_s, "load lifted and settled")
+
+    def fault(self, kind: FaultKind, detail: str, now_s: float) -> None:
+        """A fault from the supervisor (DESIGN §8): HOVER, TRACKING → HOLD; TAKEOFF →
+        LANDING (the take-off is given up where the robot is); ARMED → IDLE (disarm)."""
+        self._advance(now_s)
+        self._last_fault = (kind, detail, now_s)
+        self._faults_received += 1
+        if self._mode is Mode.TAKEOFF:
+            self._enter(Mode.LANDING, now_s, f"take-off given up: fault {kind.value}: {detail}")
+        elif self._mode is Mode.ARMED:
+            self._enter(Mode.IDLE, now_s, f"disarming: fault {kind.value}: {detail}")
+        elif self._mode in FAULT_HOLD_MODES:
+            self._enter_hold(now_s, f"fault {kind.value}: {detail}")
+
+    def update(self, now_s: float) -> Intent:
+        """Let time pass (trajectory end, arm timeout); returns :attr:`intent`."""
+        self._advance(now_s)
+        return self.intent
+
+    # --- transitions ----------------------------------------------------------
+
+    def _advance(self, now_s: float) -> None:
+        """Transitions that follow from the current flags and time."""
+        self._settle_agreement(now_s)
+        mode = self._mode
+        on_ground = self._in_air is False
+        if mode is Mode.ARMED:
+            if self._armed:
+                self._armed_seen = True
+            elif self._armed_seen:
+                self._enter(Mode.IDLE, now_s, "autopilot disarmed")
+            elif now_s - self._since_s > self._arm_timeout_s:
+                self._enter(
+                    Mode.IDLE, now_s, f"autopilot did not arm within {self._arm_timeout_s:g} s"
+                )
+        elif mode is Mode.LANDING and on_ground:
+            self._enter(Mode.IDLE, now_s, "landed")
+        elif mode in (Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD):
+            if on_ground and self._armed is False:
+                self._enter(Mode.IDLE, now_s, f"on the ground and disarmed in {mode.value}")
+            elif mode is Mode.TRACKING and now_s >= self._reference_end_s:
+                self._enter_hover(self._final_hover(), now_s, "trajectory finished")
+
+    def _settle_agreement(self, now_s: float) -> None:
+        """Carry out the pending team command once the team agrees; drop it if it expired
+        or can no longer be carried out."""
+        verdict = self._agreement.poll(now_s)
+        if verdict in (Verdict.NONE, Verdict.WAIT):
+            return
+        p = self._agreement.pending
+        assert p is not None
+        if verdict is Verdict.EXPIRED:
+            waiting = _agents(self._agreement.waiting_for())
+            self._agreement.cancel()
+            limit = self._agreement.timeout_s
+            self._drop(p, now_s, f"{waiting} did not accept it within team_agree_s = {limit:g} s")
+            return
+        cmd = Command(p.command)
+        spec, start = p.arg("spec"), p.arg("start_time_s")
+        check = self._check(cmd, now_s, spec, start)
+        if check is not None:
+            self._agreement.cancel()
+            self._drop(p, now_s, check.reason)
+            return
+        self._agreement.done()
+        self._act(cmd, now_s, spec, start)
+
+    def _drop(self, p: Proposal, now_s: float, why: str) -> None:
+        self._notice = (f"{p.command} ({p.request_id}) dropped: {why}", now_s)
+
+    def _final_hover(self) -> TrajectorySpec:
+        """Hover at the final pose of the current (finite) trajectory."""
+        trajectory = make_trajectory(self._reference)
+        end = trajectory.sample(trajectory.duration_s)
+        yaw = float(quat.to_euler(end.q)[2])
+        return hover_spec(end.p, yaw)
+
+    def _enter_hover(self, reference: TrajectorySpec, now_s: float, reason: str) -> None:
+        self._reference = reference
+        self._reference_start_s = now_s
+        self._reference_end_s = math.inf
+        self._enter(Mode.HOVER, now_s, reason)
+
+    def _enter_hold(self, now_s: float, reason: str) -> None:
+        self._hold_target = self._position
+        self._enter(Mode.HOLD, now_s, reason)
+
+    def _enter(self, mode: Mode, now_s: float, reason: str) -> None:
+        self._transitions.append(Transition(now_s, self._mode, mode, reason))
+        self._mode = mode
+        self._since_s = now_s
+        self._reason = reason
+        if mode is not Mode.CONNECTING:
+            self._resume_landing = False
+        if mode is not Mode.ABORT:
+            self._kill = False

@@ -1,0 +1,167 @@
+"""How close the robots of a formation come, and the cable angle that keeps them apart.
+
+The robots hang on a rigid load, so the distance between robots i and j
+depends only on their cable angles (constraint (4) in the load frame):
+|^L p_i(α_i) − ^L p_j(α_j)|. As α_i grows past π/2 robot i leans in over the
+platform, towards the others; the bounds (5) alone allow two robots of the
+paper's platform to touch (α_i = α_j = 1.9 rad puts them 2 mm apart).
+
+:func:`alpha_ceiling` is the largest α_i that keeps robot i at least a
+distance away from each other robot at its current cable angle; the OCP uses
+it as an upper bound of α_i (:meth:`onboard.core.mpc.Mpc.set_formation`), so no plan
+brings two robots closer than ``controller.min_separation_m``.
+:func:`close_robots` says which robots can come that close at all (the
+others never constrain robot i). :func:`min_separation` is the figure the
+supervisor, the report and the monitor watch.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+
+import numpy as np
+from numpy.typing import ArrayLike, NDArray
+
+from onboard.core.model import CableCircle
+
+FloatArray = NDArray[np.float64]
+
+#: Cable angles sampled over [α_min, α_max] by :func:`alpha_ceiling` and :func:`close_robots`.
+SAMPLES = 61
+#: Bisection steps of :func:`alpha_ceiling` between two samples (22 mrad / 2^10 ≈ 0.02 mrad).
+BISECTIONS = 10
+
+
+def min_separation(positions_m: ArrayLike) -> float:
+    """Smallest distance between two of the (N, 3) robot positions [m] (inf for N < 2)."""
+    p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+    if len(p) < 2:
+        return float("inf")
+    d = np.linalg.norm(p[:, None, :] - p[None, :, :], axis=2)
+    d[np.diag_indices(len(p))] = np.inf
+    return float(d.min())
+
+
+def _arc(circle: CableCircle, alphas: FloatArray) -> FloatArray:
+    c, s = np.cos(alphas)[:, None], np.sin(alphas)[:, None]
+    return circle.center + circle.radius * (c * circle.e + s * circle.f)
+
+
+def close_robots(
+    circles: Sequence[CableCircle], alpha_min: float, alpha_max: float, distance_m: float
+) -> tuple[tuple[int, ...], ...]:
+    """Per robot i, the robots j whose arcs over [α_min, α_max] come within ``distance_m``."""
+    alphas = np.linspace(alpha_min, alpha_max, SAMPLES)
+    arcs = [_arc(c, alphas) for c in circles]
+    out: list[tuple[int, ...]] = []
+    for i, arc_i in enumerate(arcs):
+        near = []
+        for j, arc_j in enumerate(arcs):
+            if j == i:
+                continue
+            gap = np.linalg.norm(arc_i[:, None, :] - arc_j[None, :, :], axis=2).min()
+            if gap < distance_m:
+                near.append(j)
+        out.append(tuple(near))
+    return tuple(out)
+
+
+def alpha_ceiling(
+    circle: CableCircle,
+    others: Sequence[tuple[CableCircle, float]],
+    distance_m: float,
+    alpha_min: float,
+    alpha_max: float,
+) -> float:
+    """Largest α in [α_min, α_max] such that robot i stays ``distance_m`` from each other robot
+    (its circle and current α) for every angle from α_min up to it.
+
+    α_min when even that is too close (the formation is already too tight on
+    that side); α_max when no other robot is ever that close. Called once per
+    robot and tick: sampled with numpy, the crossing bisected in plain floats.
+    """
+    if not others:
+        return alpha_max
+    alphas = np.linspace(alpha_min, alpha_max, SAMPLES)
+    arc = _arc(circle, alphas)
+    points = np.array([o.point(a) for o, a in others])
+    gap = np.sqrt(((arc[:, None, :] - points[None, :, :]) ** 2).sum(axis=2)).min(axis=1)
+    bad = np.flatnonzero(gap < distance_m)
+    if bad.size == 0:
+        return alpha_max
+    k = int(bad[0])
+    if k == 0:
+        return alpha_min
+    # bisect the crossing between the last good sample and the first bad one; the good end
+    c, e, f, r = circle.center.tolist(), circle.e.tolist(), circle.f.tolist(), circle.radius
+    others_xyz = points.tolist()
+    d2 = distance_m * distance_m
+
+    def clear(alpha: float) -> bool:
+        ca, sa = math.cos(alpha), math.sin(alpha)
+        p = [c[m] + r * (ca * e[m] + sa * f[m]) for m in range(3)]
+        return all(
+            (p[0] - q[0]) ** 2 + (p[1] - q[1]) ** 2 + (p[2] - q[2]) ** 2 >= d2 for q in others_xyz
+        )
+
+    good, bad_alpha = float(alphas[k - 1]), float(alphas[k])
+    for _ in range(BISECTIONS):
+        mid = 0.5 * (good + bad_alpha)
+        if clear(mid):
+            good = mid
+        else:
+            bad_alpha = mid
+    return good
+
+
+class RobotPositions:
+    """The newest known position of every robot of the team, from whichever source is newest
+    (the own autopilot, a peer's status), for the formation guards.
+
+    A position is carried to the time asked for along its velocity when one is
+    known (a status is up to a tenth of a second old, and robots flying side by
+    side at 1.5 m/s would otherwise look 15 cm closer or farther than they are).
+    A position older than ``max_age_s`` is not used: a robot nobody has seen
+    lately is left out of :meth:`closest` rather than judged where it was.
+    """
+
+    def __init__(self, n_robots: int, max_age_s: float) -> None:
+        self._n = n_robots
+        self._max_age_s = max_age_s
+        self._latest: dict[int, tuple[float, FloatArray, FloatArray]] = {}
+
+    def update(
+        self, j: int, position_m: ArrayLike, t_s: float, velocity_mps: ArrayLike | None = None
+    ) -> None:
+        """Robot ``j`` was at ``position_m`` (moving at ``velocity_mps``) at time ``t_s``;
+        older news than held, a robot outside the team and non-finite values are ignored."""
+        p = np.asarray(position_m, dtype=float)
+        v = np.zeros(3) if velocity_mps is None else np.asarray(velocity_mps, dtype=float)
+        if not (0 <= j < self._n) or p.shape != (3,) or v.shape != (3,):
+            return
+        if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and math.isfinite(t_s)):
+            return
+        held = self._latest.get(j)
+        if held is None or t_s >= held[0]:
+            self._latest[j] = (t_s, p, v)
+
+    def fresh(self, now_s: float) -> dict[int, FloatArray]:
+        """Robot → position at ``now_s``, for the positions no older than ``max_age_s``."""
+        return {
+            j: p + v * (now_s - t)
+            for j, (t, p, v) in self._latest.items()
+            if now_s - t <= self._max_age_s
+        }
+
+    def closest(self, now_s: float) -> tuple[float, int, int] | None:
+        """(distance, i, j) of the closest two robots with fresh positions (None: < 2 known)."""
+        fresh = self.fresh(now_s)
+        ids = sorted(fresh)
+        best: tuple[float, int, int] | None = None
+        for a, i in enumerate(ids):
+            for j in ids[a + 1 :]:
+                d = float(np.linalg.norm(fresh[i] - fresh[j]))
+                if best is None or d < best[0]:
+                    best = (d, i, j)
+        return best

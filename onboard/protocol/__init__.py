@@ -1,0 +1,1 @@
+"""What crosses the network (keys, wire formats, messages, modes); imports config, core."""

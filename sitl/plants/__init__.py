@@ -1,0 +1,1 @@
+"""Simulated teams (MuJoCo world, lockstep, kinematic, low-level control); no onboard IO."""

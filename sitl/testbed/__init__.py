@@ -1,0 +1,1 @@
+"""Harness for whole flights: stacks, netns, flight driver, demo, campaign, benches."""

@@ -1,0 +1,1 @@
+"""flycrane-sitl bench: the figures are printed, never asserted in tests."""

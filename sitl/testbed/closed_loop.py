@@ -1,0 +1,259 @@
+"""In-process, lockstep closed loop: N agents (or the centralized MPC) and a plant.
+
+The distributed team runs every agent's ADMM iterations with an in-memory
+exchange (each agent hears exactly its graph neighbours); the centralized
+controller solves (8) directly. Any plant with the small :class:`Plant`
+interface works: the kinematic plant here, the MuJoCo lockstep world in SITL.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Literal, Protocol
+
+import numpy as np
+from numpy.typing import NDArray
+
+from onboard.config import TeamConfig
+from onboard.control.agent import DistributedAgent
+from onboard.core import model
+from onboard.core import quaternion as quat
+from onboard.core.mpc import LoadMeasurement, RobotMeasurement, centralized_mpc
+from onboard.core.reference import ReferenceSample, Trajectory, sample_horizon
+from onboard.core.solver import SolverOptions
+from sitl.plants.vehicle import Setpoint
+
+FloatArray = NDArray[np.float64]
+ControllerKind = Literal["distributed", "centralized"]
+SetpointTriple = tuple[FloatArray, FloatArray, FloatArray]
+
+
+class Plant(Protocol):
+    """What the closed loop needs from a simulated team."""
+
+    @property
+    def time_s(self) -> float: ...
+
+    def robot_states(self) -> tuple[FloatArray, FloatArray]: ...
+
+    def load_pose(self) -> tuple[FloatArray, FloatArray]: ...
+
+    def command(self, i: int, setpoint: Setpoint) -> None: ...
+
+    def step(self, dt_s: float) -> None: ...
+
+
+@dataclass(frozen=True)
+class TickResult:
+    setpoints: list[SetpointTriple]
+    #: Compute time of each agent this tick (the centralized one: one entry) [s].
+    compute_s: list[float]
+    #: Largest neighbour disagreement of the predicted load position [m].
+    consensus_residual_m: float
+    ok: bool
+
+
+class DistributedTeam:
+    """All N agents of the DNMPC, exchanging in memory."""
+
+    def __init__(self, team: TeamConfig, options: SolverOptions | None = None) -> None:
+        self.team = team
+        self.agents = [DistributedAgent(team, i, options) for i in range(team.n_robots)]
+
+    def tick(
+        self, load: LoadMeasurement, robots: list[RobotMeasurement], ref: ReferenceSample
+    ) -> TickResult:
+        """One control tick; each agent's compute is its CPU time (as if on its own core)."""
+        compute = [0.0] * len(self.agents)
+        self.begin(load, robots, ref, compute)
+        for _ in range(self.team.controller.admm_iterations):
+            self.iterate(compute)
+        lead = self.team.controller.setpoint_lead_s
+        setpoints = [a.setpoint(lead) for a in self.agents]
+        residual = self.load_position_disagreement()
+        ok = all(a.last_info.ok for a in self.agents)
+        for i, agent in enumerate(self.agents):
+            t0 = time.thread_time()
+            agent.end_tick(1.0 / self.team.controller.rate_hz)
+            compute[i] += time.thread_time() - t0
+        return TickResult(setpoints, compute, residual, ok)
+
+    def begin(
+        self,
+        load: LoadMeasurement,
+        robots: list[RobotMeasurement],
+        ref: ReferenceSample,
+        compute: list[float] | None = None,
+    ) -> None:
+        """Every agent's ``begin_tick``, each given the others' measured cable angles
+        (its plan's separation cap, :meth:`onboard.core.mpc.Mpc.set_formation`).
+
+        Adds each agent's CPU time to ``compute[i]`` when given.
+        """
+        for i, agent in enumerate(self.agents):
+            t0 = time.thread_time()
+            agent.mpc.set_formation({j: r.alpha for j, r in enumerate(robots) if j != i})
+            agent.begin_tick(load, robots[i], ref)
+            if compute is not None:
+                compute[i] += time.thread_time() - t0
+
+    def iterate(self, compute: list[float] | None = None) -> None:
+        """One ADMM iteration of every agent: primal (16), exchange, dual (17).
+
+        Adds each agent's CPU time to ``compute[i]`` when given.
+        """
+        zs = []
+        for i, agent in enumerate(self.agents):
+            t0 = time.thread_time()
+            zs.append(agent.primal())
+            if compute is not None:
+                compute[i] += time.thread_time() - t0
+        for agent in self.agents:
+            for j in agent.neighbours:
+                agent.receive(j, zs[j])
+        for i, agent in enumerate(self.agents):
+            t0 = time.thread_time()
+            agent.dual()
+            if compute is not None:
+                compute[i] += time.thread_time() - t0
+
+    def load_position_disagreement(self) -> float:
+        """max over edges and nodes of ||p_L,i − p_L,j|| in the agents' plans."""
+        plans = [a.mpc.states()[1:, 0:3] for a in self.agents]
+        worst = 0.0
+        for i, agent in enumerate(self.agents):
+            for j in agent.neighbours:
+                worst = max(worst, float(np.max(np.linalg.norm(plans[i] - plans[j], axis=1))))
+        return worst
+
+
+class CentralizedTeam:
+    """The centralized MPC (8) commanding every robot."""
+
+    def __init__(self, team: TeamConfig, options: SolverOptions | None = None) -> None:
+        self.team = team
+        self.mpc = centralized_mpc(team, options)
+
+    def tick(
+        self, load: LoadMeasurement, robots: list[RobotMeasurement], ref: ReferenceSample
+    ) -> TickResult:
+        t0 = time.thread_time()
+        self.mpc.set_state(load, robots)
+        self.mpc.set_reference(ref)
+        info = self.mpc.step()
+        setpoints = [
+            self.mpc.robot_setpoint(k, self.team.controller.setpoint_lead_s)
+            for k in range(self.team.n_robots)
+        ]
+        self.mpc.shift(1.0 / self.team.controller.rate_hz)
+        return TickResult(setpoints, [time.thread_time() - t0], 0.0, info.ok)
+
+
+def measure(
+    team: TeamConfig, plant: Plant, circles: tuple[model.CableCircle, ...]
+) -> tuple[LoadMeasurement, list[RobotMeasurement]]:
+    """What each agent would estimate: load pose, robot p/v and α from (4)."""
+    p_load, q_load = plant.load_pose()
+    p_r, v_r = plant.robot_states()
+    alpha = model.cable_angles(circles, p_load, q_load, p_r)
+    robots = [RobotMeasurement(p_r[i], v_r[i], float(alpha[i])) for i in range(team.n_robots)]
+    return LoadMeasurement(p_load, q_load), robots
+
+
+@dataclass
+class ClosedLoopLog:
+    """Per-tick samples of a closed-loop run."""
+
+    t: list[float] = field(default_factory=list)
+    p_load: list[FloatArray] = field(default_factory=list)
+    q_load: list[FloatArray] = field(default_factory=list)
+    p_ref: list[FloatArray] = field(default_factory=list)
+    q_ref: list[FloatArray] = field(default_factory=list)
+    alpha: list[FloatArray] = field(default_factory=list)
+    p_robots: list[FloatArray] = field(default_factory=list)
+    compute_s: list[list[float]] = field(default_factory=list)
+    consensus_residual_m: list[float] = field(default_factory=list)
+    failures: int = 0
+
+
+def run_closed_loop(
+    team: TeamConfig,
+    trajectory: Trajectory,
+    plant: Plant,
+    controller: DistributedTeam | CentralizedTeam,
+    duration_s: float,
+) -> ClosedLoopLog:
+    """Run ``controller`` on ``plant`` at the configured rate for ``duration_s``."""
+    c = team.controller
+    period = 1.0 / c.rate_hz
+    circles = model.team_circles(team)
+    log = ClosedLoopLog()
+    n_ticks = round(duration_s * c.rate_hz)
+    for k in range(n_ticks):
+        t = k * period
+        load, robots = measure(team, plant, circles)
+        ref = sample_horizon(trajectory, t, c.dt_s, c.horizon_steps + 1)
+        result = controller.tick(load, robots, ref)
+        now = trajectory.sample(t)
+        log.t.append(t)
+        log.p_load.append(load.p)
+        log.q_load.append(load.q)
+        log.p_ref.append(np.asarray(now.p))
+        log.q_ref.append(np.asarray(now.q))
+        log.alpha.append(np.array([r.alpha for r in robots]))
+        log.p_robots.append(np.array([r.p for r in robots]))
+        log.compute_s.append(result.compute_s)
+        log.consensus_residual_m.append(result.consensus_residual_m)
+        log.failures += 0 if result.ok else 1
+        for i, (p, v, a) in enumerate(result.setpoints):
+            plant.command(i, Setpoint(position_m=p, velocity_mps=v, acceleration_mps2=a))
+        plant.step(period)
+    return log
+
+
+def metrics(team: TeamConfig, log: ClosedLoopLog, skip_s: float = 2.0) -> dict[str, float]:
+    """The figures of ``bench closed-loop`` (tracking after ``skip_s``)."""
+    c = team.controller
+    t = np.array(log.t)
+    keep = t >= skip_s
+    pos_err = np.linalg.norm(np.array(log.p_load) - np.array(log.p_ref), axis=1)[keep]
+    ori_err = np.degrees(
+        [quat.angle_between(q, qr) for q, qr in zip(log.q_load, log.q_ref, strict=True)]
+    )[keep]
+    alpha = np.array(log.alpha)
+    tol = 1e-3  # rad: what the plant's least-squares pose solve can resolve
+    violations = int(np.sum((alpha < c.alpha_min_rad - tol) | (alpha > c.alpha_max_rad + tol)))
+    compute_ms = 1e3 * np.array(log.compute_s)
+    return {
+        "rms_pos_m": float(np.sqrt(np.mean(pos_err**2))),
+        "max_pos_m": float(np.max(pos_err)),
+        "rms_ori_deg": float(np.sqrt(np.mean(ori_err**2))),
+        "max_ori_deg": float(np.max(ori_err)),
+        "alpha_violations": violations,
+        "consensus_residual_m": float(np.median(log.consensus_residual_m)),
+        "step_ms": float(np.median(compute_ms)),
+        "solver_failures": log.failures,
+        "ticks": len(log.t),
+        "duration_s": float(t[-1] + 1.0 / c.rate_hz) if len(t) else 0.0,
+    }
+
+
+def initial_plant_state(
+    team: TeamConfig, trajectory: Trajectory
+) -> tuple[FloatArray, FloatArray, FloatArray]:
+    """Load at the reference's start pose, every cable at its nominal angle."""
+    start = trajectory.sample(0.0)
+    alpha = np.full(team.n_robots, team.controller.alpha_nominal_rad)
+    return np.asarray(start.p), quat.normalize(start.q), alpha
+
+
+__all__ = [
+    "CentralizedTeam",
+    "ClosedLoopLog",
+    "DistributedTeam",
+    "Plant",
+    "initial_plant_state",
+    "metrics",
+    "run_closed_loop",
+]
