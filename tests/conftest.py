@@ -29,6 +29,9 @@ from sitl.testbed.stack import free_port
 T = TypeVar("T")
 GRAVITY_MPS2 = 9.81
 
+#: The test tiers, one folder each: pure logic; in-process buses and plants; processes.
+TIERS = ("unit", "component", "system")
+
 
 # --- ports ------------------------------------------------------------------------------
 
@@ -267,3 +270,11 @@ def start_sitl() -> Iterator[Callable[..., SitlHandle]]:
                 with contextlib.suppress(RuntimeError):
                     loop.call_soon_threadsafe(stop.set)
             thread.join(timeout=10.0)
+
+
+def pytest_collection_modifyitems(config: pytest.Config, items: list[pytest.Item]) -> None:
+    """Every test is marked with its tier, the folder it lives in (``pytest -m unit``)."""
+    for item in items:
+        tier = item.path.parent.name
+        if tier in TIERS:
+            item.add_marker(getattr(pytest.mark, tier))

@@ -72,7 +72,7 @@ ACL once, at session start. Presence tokens are not secret: every member
 learns which tokens exist (only agent i's own ``alive/agent/<i>`` is accepted
 from it).
 
-Zenoh 1.10 specifics (checked by experiment, ``tests/test_security.py``):
+Zenoh 1.10 specifics (checked by experiment, ``tests/system/test_security.py``):
 the listener verifies client certificates against ``root_ca_certificate``
 only, but the *connecting* side also trusts the public WebPKI roots built into
 ``zenoh-link-tls``; a listener with a public certificate would still match no

@@ -31,7 +31,7 @@ payload it drops. A decoded message must be valid: it re-encodes and decodes to
 itself, and a trajectory it carries samples finite values. Anything else — an
 undeclared exception or a failed invariant — is a **crash**.
 
-The same checks serve the property-based tests (``tests/test_fuzz_decoders.py``,
+The same checks serve the property-based tests (``tests/component/test_fuzz_decoders.py``,
 hypothesis) and this coverage-guided fuzzer: libFuzzer via `atheris
 <https://github.com/google/atheris>`_, on the instrumented ``onboard``,
 ``groundstation`` and ``sitl.mocap`` modules. Seed corpora are valid messages of

@@ -12,7 +12,7 @@ import pytest
 
 from onboard.control.mission import Mode
 from onboard.io.ports import AutopilotError
-from tests.test_service import KinematicVehicle, Team, run
+from tests.component.test_service import KinematicVehicle, Team, run
 
 pytestmark = pytest.mark.timeout(180)
 

@@ -33,12 +33,12 @@ from onboard.core import frames
 from onboard.io.zenoh_config import loopback_config
 from onboard.protocol.messages import PoseSample
 from sitl.mocap import decode_truth
+from tests.component.test_px4_mavsdk import connected, wait_for
 from tests.conftest import free_tcp_port, free_udp_port
-from tests.test_px4_mavsdk import connected, wait_for
 
 pytest.importorskip("sitl.plants.world", reason="the MuJoCo world is needed for flycrane-sitl run")
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 TEAM_FILE = REPO / "onboard" / "teams" / "paper3.toml"
 N_VEHICLES = 3
 

@@ -52,7 +52,7 @@ def test_controller_defaults_are_the_papers() -> None:
     assert w.u == (1.0, 1.0, 1.0)
     assert w.omega_alpha == 0.01
     # P_α (and P_αT) are the one departure: 1, not 0.01 (docs: design, the formation's own
-    # motion; tests/test_kick.py shows the formation coming back)
+    # motion; tests/component/test_kick.py shows the formation coming back)
     assert w.alpha == w.alpha_terminal == 1.0
     assert c.consensus == (ConsensusPart("position", 20.0), ConsensusPart("angular_velocity", 10.0))
     assert c.alpha_min_rad == pytest.approx(math.pi / 4)

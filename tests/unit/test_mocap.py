@@ -1,6 +1,6 @@
 """MoCap emulator (sitl.mocap): noise / latency / dropouts, truth codec, Zenoh loopback.
 
-The pose-sample codec itself is onboard.protocol.messages.PoseSample (tests/test_messages.py).
+The pose-sample codec itself is onboard.protocol.messages.PoseSample (tests/unit/test_messages.py).
 """
 
 from __future__ import annotations

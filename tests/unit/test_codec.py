@@ -222,7 +222,7 @@ def test_team_hash_paper_team_is_pinned(team: TeamConfig) -> None:
 def test_team_hash_is_stable_across_processes(team: TeamConfig) -> None:
     code = "from onboard.config import regular_team; from onboard.protocol.codec import team_hash; "
     code += "print(team_hash(regular_team(3)))"
-    root = Path(__file__).resolve().parents[1]
+    root = Path(__file__).resolve().parents[2]
     outs = set()
     for seed in ("0", "12345"):
         env = {**os.environ, "PYTHONHASHSEED": seed}

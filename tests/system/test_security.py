@@ -62,8 +62,8 @@ from onboard.protocol import codec, messages
 from onboard.service import LAYOUT_ALERT_S, OnboardService
 from sitl.testbed.mission import Observer
 from sitl.testbed.stack import Stack, free_port
+from tests.component.test_service import KinematicVehicle, ManualClock
 from tests.helpers import team
-from tests.test_service import KinematicVehicle, ManualClock
 
 pytestmark = pytest.mark.timeout(120)
 TEAM_FILE = TEAMS_DIR / "paper3.toml"

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-SYSTEMD = Path(__file__).resolve().parents[1] / "systemd"
+SYSTEMD = Path(__file__).resolve().parents[2] / "systemd"
 UNIT = SYSTEMD / "flycrane-onboard@.service"
 ENV_EXAMPLE = SYSTEMD / "flycrane-onboard.env.example"
 README = SYSTEMD / "README.md"

@@ -2,7 +2,7 @@
 
 Config validation, the cold start of :class:`onboard.control.central.CentralizedAgent`, and
 three services in process (the in-memory bus, manual clock and kinematic vehicles
-of ``tests/test_service.py``): they hover and track a short line with identical
+of ``tests/component/test_service.py``): they hover and track a short line with identical
 plans and no consensus traffic, and a silent peer sends them to HOLD.
 """
 
@@ -30,8 +30,8 @@ from onboard.control.mission import Mode
 from onboard.core.reference import make_trajectory
 from onboard.protocol import messages
 from onboard.service import OnboardService
+from tests.component.test_service import Team, run
 from tests.helpers import hover_reference, hover_state, team
-from tests.test_service import Team, run
 
 pytestmark = pytest.mark.timeout(120)
 

@@ -31,7 +31,7 @@ from sitl.testbed import netns
 
 pytestmark = pytest.mark.timeout(900)
 
-ROOT = Path(__file__).resolve().parents[1]
+ROOT = Path(__file__).resolve().parents[2]
 TEAM = "onboard/config/teams/paper3.toml"
 BIN = Path(sys.executable).parent
 #: The demo's acceptance for the circle (sitl.testbed.demo.TRACKING).

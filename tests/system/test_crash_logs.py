@@ -42,7 +42,7 @@ from onboard.protocol import messages
 
 pytestmark = pytest.mark.timeout(180)
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 RATE_HZ = 100.0
 T0 = 1_760_000_000.0
 EXAMPLES = int(os.environ.get("FLYCRANE_FUZZ_EXAMPLES", "200"))

@@ -50,12 +50,12 @@ from onboard.protocol import codec, messages
 from onboard.service import OnboardService
 from sitl.mocap import decode_truth
 from sitl.testbed import fuzz
+from tests.component.test_service import KinematicVehicle, ManualClock
 from tests.helpers import team
-from tests.test_service import KinematicVehicle, ManualClock
 
 pytestmark = pytest.mark.timeout(300)
 
-REPO = Path(__file__).resolve().parents[1]
+REPO = Path(__file__).resolve().parents[2]
 
 EXAMPLES = int(os.environ.get("FLYCRANE_FUZZ_EXAMPLES", "200"))
 FUZZ = settings(
