@@ -28,7 +28,7 @@ from typing import Final, cast
 from onboard.config import TeamConfig
 from onboard.core.reference import ParamValue, TrajectorySpec, make_trajectory
 from onboard.io.ports import Bus
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 
 #: Default time an agent has to be seen and to answer one command query [s].
 DEFAULT_TIMEOUT_S: Final = 3.0
@@ -137,10 +137,10 @@ async def wait_for_agents(
 
     loop = asyncio.get_running_loop()
     start = loop.time()
-    watch = bus.watch_liveliness(messages.alive_key(team.name, "*"), on_token)
+    watch = bus.watch_liveliness(keys.alive_key(team.name, "*"), on_token)
     try:
         serving = await asyncio.gather(
-            *(bus.wait_serving(messages.cmd_key(team.name, i), timeout_s) for i in sorted(wanted))
+            *(bus.wait_serving(keys.cmd_key(team.name, i), timeout_s) for i in sorted(wanted))
         )
         if not wanted <= alive:
             with contextlib.suppress(TimeoutError):
@@ -179,7 +179,7 @@ async def ask_agent(
         start_time_s=start_time_s,
     )
     try:
-        replies = await bus.query(messages.cmd_key(team.name, agent_id), cmd.to_json(), timeout_s)
+        replies = await bus.query(keys.cmd_key(team.name, agent_id), cmd.to_json(), timeout_s)
     except (OSError, RuntimeError) as exc:  # bus closed or transport failure
         return AgentAnswer(agent_id, name, problem=f"query failed: {exc}")
     if not replies:
@@ -272,7 +272,7 @@ async def collect_statuses(
         if status.agent_id < team.n_robots:
             latest[status.agent_id] = status
 
-    sub = bus.subscribe(messages.status_key(team.name, "*"), on_status)
+    sub = bus.subscribe(keys.status_key(team.name, "*"), on_status)
     try:
         await asyncio.sleep(duration_s)
     finally:
@@ -350,5 +350,5 @@ async def start_trajectory(
     )
     if any(a.ok for a in answers):
         announcement = messages.ReferenceAnnouncement(trajectory=spec, start_time_s=start_time_s)
-        bus.publish(messages.reference_key(team.name), announcement.to_json())
+        bus.publish(keys.reference_key(team.name), announcement.to_json())
     return answers

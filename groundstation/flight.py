@@ -41,7 +41,7 @@ from onboard.config import TeamConfig
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.io.ports import Bus
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 
 FloatArray = NDArray[np.float64]
 
@@ -84,7 +84,7 @@ class TeamWatch:
         self.history: list[tuple[float, messages.AgentStatus]] = []
         self._keep_history = keep_history
         self._changed = asyncio.Event()
-        self._sub = bus.subscribe(messages.status_key(team.name, "*"), self._on_status)
+        self._sub = bus.subscribe(keys.status_key(team.name, "*"), self._on_status)
 
     def _on_status(self, key: str, payload: bytes) -> None:
         try:
@@ -315,7 +315,7 @@ async def start(
         say=say,
     )
     announcement = messages.ReferenceAnnouncement(trajectory=spec, start_time_s=start_time_s)
-    bus.publish(messages.reference_key(watch.team.name), announcement.to_json())
+    bus.publish(keys.reference_key(watch.team.name), announcement.to_json())
     return announcement
 
 

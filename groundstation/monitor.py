@@ -43,7 +43,7 @@ from onboard.core import quaternion as quat
 from onboard.core.formation import RobotPositions
 from onboard.core.reference import Trajectory, make_trajectory
 from onboard.io.ports import Bus, Subscription
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 
 #: An agent not heard for longer than this is SILENT [s].
 SILENT_AFTER_S: Final = 1.0
@@ -390,16 +390,16 @@ def subscribe_view(bus: Bus, view: TeamView) -> list[Subscription]:
     subscribe = bus.subscribe
     subs: list[Subscription] = [
         subscribe(
-            messages.status_key(team, "*"),
+            keys.status_key(team, "*"),
             lambda k, p: view.on_status(k, p, time.time()),
         ),
-        subscribe(messages.mocap_key(team, "load"), lambda k, p: view.on_load_pose(p, time.time())),
-        subscribe(messages.reference_key(team), lambda k, p: view.on_reference(p, time.time())),
+        subscribe(keys.mocap_key(team, "load"), lambda k, p: view.on_load_pose(p, time.time())),
+        subscribe(keys.reference_key(team), lambda k, p: view.on_reference(p, time.time())),
     ]
     watch = getattr(bus, "watch_liveliness", None)
     if watch is not None:
         subs.append(
-            watch(messages.alive_key(team, "*"), lambda k, a: view.on_liveliness(k, a, time.time()))
+            watch(keys.alive_key(team, "*"), lambda k, a: view.on_liveliness(k, a, time.time()))
         )
     return subs
 

@@ -44,7 +44,7 @@ from groundstation import schemas
 from onboard.config import TeamConfig, load_team
 from onboard.io.mcap import _flush_writer
 from onboard.io.ports import Bus, Subscription
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 
 log = logging.getLogger(__name__)
 
@@ -149,10 +149,10 @@ class Recorder:
             decoded = cls.from_json(data)
             t = getattr(decoded, "t_s", getattr(decoded, "t0_s", now_s))
             self._add(key, schemas.JSON_ENCODING, parts[2], data, now_s, float(t))
-        elif rest == messages.REFERENCE:
+        elif rest == keys.REFERENCE:
             messages.ReferenceAnnouncement.from_json(data)
             self._add(key, schemas.JSON_ENCODING, "reference", data, now_s, now_s)
-        elif rest == messages.TRUTH:
+        elif rest == keys.TRUTH:
             obj = json.loads(data)
             t = float(obj["t"])
             if not isinstance(obj["bodies"], dict):
@@ -277,7 +277,7 @@ def _compression() -> CompressionType:
 def attach(bus: Bus, recorder: Recorder, team_name: str) -> Subscription:
     """Subscribe ``recorder`` to ``flycrane/<team_name>/**`` on ``bus`` (close it to stop)."""
     return bus.subscribe(
-        messages.key(team_name, "**"),
+        keys.key(team_name, "**"),
         lambda key, payload: recorder.write(key, payload),
     )
 

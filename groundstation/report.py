@@ -75,8 +75,8 @@ from onboard.config import TeamConfig, load_team, team_from_dict
 from onboard.core import formation, model
 from onboard.core import quaternion as quat
 from onboard.core.reference import ReferenceSample, Trajectory, make_trajectory
-from onboard.protocol import messages
-from sitl.mocap import decode_truth
+from onboard.protocol import keys, messages
+from onboard.protocol.truth import decode_truth
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -329,7 +329,7 @@ class Recording:
             return [], None
         n = self.team.n_robots
         if self.truth:
-            return poses_from_truth(self.truth, n), messages.TRUTH
+            return poses_from_truth(self.truth, n), keys.TRUTH
         poses = poses_from_mocap(self.mocap, n)
         return poses, ("mocap" if poses else None)
 
@@ -386,10 +386,10 @@ def read_recording(path: str | os.PathLike[str], team: TeamConfig | None = None)
             if parts[0] == "mocap" and len(parts) == 2:
                 t, p, q = schemas.pose_from_foxglove(json.loads(msg.data))
                 rec.mocap.setdefault(parts[1], []).append((t, p, q))
-            elif rest == messages.TRUTH:
+            elif rest == keys.TRUTH:
                 t, _, bodies = decode_truth(msg.data)
                 rec.truth.append((t, bodies))
-            elif rest == messages.REFERENCE:
+            elif rest == keys.REFERENCE:
                 rec.references.append(messages.ReferenceAnnouncement.from_json(msg.data))
             elif parts[0] == "agent" and len(parts) == 3 and parts[2] == "status":
                 rec.statuses.append(messages.AgentStatus.from_json(msg.data))

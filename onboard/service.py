@@ -50,7 +50,7 @@ from onboard.core.model import team_circles
 from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory, sample_horizon
 from onboard.core.solver import SolverOptions
 from onboard.io.ports import Autopilot, AutopilotError, Bus, Clock, Subscription, VehicleTelemetry
-from onboard.protocol import codec, messages
+from onboard.protocol import codec, keys, messages
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
@@ -182,22 +182,20 @@ class OnboardService:
     def start_io(self) -> None:
         """Subscriptions, the command queryable and the liveliness token."""
         name = self.team.name
-        self._subs.append(self.bus.subscribe(messages.mocap_key(name, "load"), self._on_mocap))
+        self._subs.append(self.bus.subscribe(keys.mocap_key(name, "load"), self._on_mocap))
         if self.forward_vision:
-            own = messages.mocap_key(name, f"uav{self.index}")
+            own = keys.mocap_key(name, f"uav{self.index}")
             self._subs.append(self.bus.subscribe(own, self._on_own_pose))
         if self._consensus:
             for j in self.agent.neighbours:
-                key = messages.consensus_key(name, j)
+                key = keys.consensus_key(name, j)
                 self._subs.append(self.bus.subscribe(key, self._on_consensus))
         for j in self._team:  # every agent: the team flies together or not at all
-            self._subs.append(self.bus.subscribe(messages.status_key(name, j), self._on_status))
-        self._subs.append(self.bus.serve(messages.cmd_key(name, self.index), self._on_command))
-        self._subs.append(self.bus.liveliness(messages.alive_key(name, self.index)))
+            self._subs.append(self.bus.subscribe(keys.status_key(name, j), self._on_status))
+        self._subs.append(self.bus.serve(keys.cmd_key(name, self.index), self._on_command))
+        self._subs.append(self.bus.liveliness(keys.alive_key(name, self.index)))
         for j in self._team:  # an agent whose process dies is lost at once
-            self._subs.append(
-                self.bus.watch_liveliness(messages.alive_key(name, j), self._on_presence)
-            )
+            self._subs.append(self.bus.watch_liveliness(keys.alive_key(name, j), self._on_presence))
 
     def stop_io(self) -> None:
         for sub in self._subs:
@@ -662,7 +660,7 @@ class OnboardService:
             send_time_s=self.clock.time(),
             z=z,
         )
-        key = messages.consensus_key(self.team.name, self.index)
+        key = keys.consensus_key(self.team.name, self.index)
         self.bus.publish(key, codec.encode_consensus(msg))
 
     def _log_tick(
@@ -743,7 +741,7 @@ class OnboardService:
             try:
                 name = self.team.name
                 if now >= next_plan and self.agent.mpc.w is not None and self._dnmpc_active:
-                    self.bus.publish(messages.plan_key(name, self.index), self.plan(now))
+                    self.bus.publish(keys.plan_key(name, self.index), self.plan(now))
                     next_plan = now + PLAN_PERIOD_S
             except Exception:
                 log.exception("publishing the plan failed")
@@ -751,7 +749,7 @@ class OnboardService:
 
     def _publish_status(self, now: float) -> None:
         try:
-            self.bus.publish(messages.status_key(self.team.name, self.index), self.status(now))
+            self.bus.publish(keys.status_key(self.team.name, self.index), self.status(now))
         except Exception:
             log.exception("publishing status failed")
 

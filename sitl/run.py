@@ -54,15 +54,9 @@ from typing import Any
 import numpy as np
 
 from onboard.io.zenoh_config import config_or_local
-from onboard.protocol import messages
-from sitl.mocap import (
-    BodyState,
-    MocapConfig,
-    MocapEmulator,
-    RateGate,
-    ZenohMocapPublisher,
-    encode_truth,
-)
+from onboard.protocol import keys
+from onboard.protocol.truth import BodyState, encode_truth
+from sitl.mocap import MocapConfig, MocapEmulator, RateGate, ZenohMocapPublisher
 from sitl.px4.autopilot import SENSORS, AutopilotConfig
 from sitl.px4.realtime import run_realtime
 from sitl.px4.service import DEFAULT_BASE_PORT, AutopilotService
@@ -173,7 +167,7 @@ def main(argv: Sequence[str] | None = None) -> int:
 
 def control_key(team_name: str) -> str:
     """``flycrane/<team>/sim/control``: simulator controls (module docstring)."""
-    return messages.key(team_name, "sim", "control")
+    return keys.key(team_name, "sim", "control")
 
 
 #: Longest MoCap dropout a control may ask for [s].

@@ -113,26 +113,13 @@ from onboard.control.supervisor import FaultKind
 from onboard.core import quaternion as quat
 from onboard.core.model import robot_positions, team_circles
 from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
+from onboard.protocol.modes import Mode
 
 #: Default time the autopilot has to report armed after ``arm`` [s].
 ARM_TIMEOUT_S = 5.0
 
 #: Transitions kept in :attr:`Mission.transitions`.
 HISTORY_LENGTH = 64
-
-
-class Mode(enum.Enum):
-    """Mission modes of DESIGN §7."""
-
-    CONNECTING = "CONNECTING"
-    IDLE = "IDLE"
-    ARMED = "ARMED"
-    TAKEOFF = "TAKEOFF"
-    HOVER = "HOVER"
-    TRACKING = "TRACKING"
-    HOLD = "HOLD"
-    LANDING = "LANDING"
-    ABORT = "ABORT"
 
 
 #: Modes in which the vehicle is (meant to be) flying.

@@ -1,27 +1,7 @@
-"""Zenoh keys and the JSON messages of DESIGN §6 (everything but the consensus hot path).
+"""The JSON messages of DESIGN §6 (everything but the consensus hot path).
 
 The binary consensus message is in :mod:`onboard.protocol.codec`. This module is pure:
 no Zenoh, no asyncio; the bus adapter moves the bytes.
-
-Keys
-----
-Every key is ``flycrane/<team>/...`` (:func:`key`), ``<team>`` being
-``TeamConfig.name``:
-
-===============================  =====================  ==========================================
-key                              builder                payload
-===============================  =====================  ==========================================
-``mocap/<body>``                 :func:`mocap_key`      :class:`PoseSample`
-``agent/<i>/consensus``          :func:`consensus_key`  binary, :mod:`onboard.protocol.codec`
-``agent/<i>/status``             :func:`status_key`     :class:`AgentStatus`
-``agent/<i>/plan``               :func:`plan_key`       :class:`AgentPlan`
-``agent/<i>/cmd`` (queryable)    :func:`cmd_key`        :class:`Command` → :class:`CommandReply`
-``reference``                    :func:`reference_key`  :class:`ReferenceAnnouncement`
-``alive/agent/<i>`` (token)      :func:`alive_key`      none (liveliness token)
-``sim/truth``                    :func:`truth_key`      SITL ground truth (:mod:`sitl.mocap`)
-===============================  =====================  ==========================================
-
-The agent builders accept ``"*"`` for ``<i>`` (subscribe to every agent).
 
 Common rules for every JSON message
 -----------------------------------
@@ -75,6 +55,13 @@ key                       type              meaning
 ``alpha_rad``             number | null     cable-circle angle α_i [rad]
 ``load_p``                pos [3] | null    estimated load position
 ``load_q``                quat [4] | null   estimated load orientation
+``armed``                 bool | null       the autopilot reports armed
+``reason``                string            why the current mode began
+``command``               string            last team command accepted ('' or a command
+                                            name): the agents agree on a team command
+                                            through it (:mod:`onboard.control.agreement`)
+``command_id``            string            its request id ('' when withdrawn)
+``nearest_robot_m``       number ≥ 0 | null distance to the closest other robot [m]
 ========================  ================  ============================================
 
 :class:`AgentPlan` — ``agent/<i>/plan``, ≈5 Hz; n = H + 1 ≥ 2 rows in every array
@@ -132,7 +119,6 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-import re
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
@@ -143,16 +129,14 @@ from numpy.typing import NDArray
 
 from onboard.config import DeadlinePolicy
 from onboard.core.reference import TrajectorySpec, make_trajectory
+from onboard.protocol.modes import MODE_NAMES
 
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
 
-Mode = Literal[
-    "CONNECTING", "IDLE", "ARMED", "TAKEOFF", "HOVER", "TRACKING", "HOLD", "LANDING", "ABORT"
-]
 CommandName = Literal["arm", "takeoff", "start", "hold", "land", "abort"]
-#: Mission states of DESIGN §7.
-MODES: Final[tuple[str, ...]] = get_args(Mode)
+#: Mission states of DESIGN §7, by wire name (:class:`onboard.protocol.modes.Mode`).
+MODES: Final[tuple[str, ...]] = MODE_NAMES
 #: Command names accepted on ``agent/<i>/cmd``.
 COMMANDS: Final[tuple[str, ...]] = get_args(CommandName)
 DEADLINE_POLICIES: Final[tuple[str, ...]] = get_args(DeadlinePolicy)
@@ -181,95 +165,6 @@ class MessageError(ValueError):
     def __init__(self, reason: str) -> None:
         super().__init__(reason)
         self.reason = reason
-
-
-# --------------------------------------------------------------------------
-# Keys
-# --------------------------------------------------------------------------
-
-#: First segment of every key.
-KEY_PREFIX: Final = "flycrane"
-#: Key of the trajectory announcement, relative to ``flycrane/<team>/``.
-REFERENCE: Final = "reference"
-#: Key of the SITL ground truth, relative to ``flycrane/<team>/``.
-TRUTH: Final = "sim/truth"
-
-_CHUNK_RE = re.compile(r"[A-Za-z0-9_.-]+")
-_TEAM_RE = re.compile(r"[A-Za-z0-9_-]+")
-
-AgentRef = int | Literal["*"]
-
-
-def key(team_name: str, *parts: str | int) -> str:
-    """``flycrane/<team_name>/<part>/...``; parts may contain ``/`` between chunks.
-
-    Chunks are letters, digits, ``_ . -`` or a whole ``*`` / ``**`` wildcard;
-    integers are written in decimal and must be ≥ 0. ``ValueError`` otherwise.
-    """
-    if not isinstance(team_name, str) or not _TEAM_RE.fullmatch(team_name):
-        raise ValueError(f"team name must be letters, digits, '_' or '-', got {team_name!r}")
-    chunks = [KEY_PREFIX, team_name]
-    for part in parts:
-        if isinstance(part, bool) or not isinstance(part, str | int):
-            raise ValueError(f"key part must be a string or an int, got {part!r}")
-        if isinstance(part, int):
-            if part < 0:
-                raise ValueError(f"key part must be >= 0, got {part}")
-            chunks.append(str(part))
-            continue
-        for chunk in part.split("/"):
-            if chunk not in ("*", "**") and not _CHUNK_RE.fullmatch(chunk):
-                raise ValueError(f"bad key chunk {chunk!r} in {part!r}")
-            chunks.append(chunk)
-    return "/".join(chunks)
-
-
-def _agent(i: AgentRef) -> str | int:
-    if i == "*":
-        return "*"
-    if isinstance(i, bool) or not isinstance(i, int):
-        raise ValueError(f"agent index must be an int >= 0 or '*', got {i!r}")
-    return i
-
-
-def mocap_key(team: str, body: str) -> str:
-    """``flycrane/<team>/mocap/<body>`` (``load``, ``uav<i>``, or ``*``)."""
-    return key(team, "mocap", body)
-
-
-def consensus_key(team: str, i: AgentRef) -> str:
-    """``flycrane/<team>/agent/<i>/consensus``."""
-    return key(team, "agent", _agent(i), "consensus")
-
-
-def status_key(team: str, i: AgentRef) -> str:
-    """``flycrane/<team>/agent/<i>/status``."""
-    return key(team, "agent", _agent(i), "status")
-
-
-def plan_key(team: str, i: AgentRef) -> str:
-    """``flycrane/<team>/agent/<i>/plan``."""
-    return key(team, "agent", _agent(i), "plan")
-
-
-def cmd_key(team: str, i: AgentRef) -> str:
-    """``flycrane/<team>/agent/<i>/cmd`` (the command queryable)."""
-    return key(team, "agent", _agent(i), "cmd")
-
-
-def reference_key(team: str) -> str:
-    """``flycrane/<team>/reference``."""
-    return key(team, REFERENCE)
-
-
-def alive_key(team: str, i: AgentRef) -> str:
-    """``flycrane/<team>/alive/agent/<i>`` (liveliness token)."""
-    return key(team, "alive", "agent", _agent(i))
-
-
-def truth_key(team: str) -> str:
-    """``flycrane/<team>/sim/truth``."""
-    return key(team, TRUTH)
 
 
 # --------------------------------------------------------------------------
@@ -651,7 +546,7 @@ class AgentStatus(_JsonMessage):
     _KIND: ClassVar[str] = "status"
 
     agent_id: int
-    mode: Mode
+    mode: str
     #: Time of the status, UNIX s.
     t_s: float
     #: Last control tick.
@@ -808,7 +703,7 @@ class CommandReply(_JsonMessage):
 
     ok: bool
     reason: str
-    mode: Mode
+    mode: str
     request_id: str
 
     def __post_init__(self) -> None:

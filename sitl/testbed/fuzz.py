@@ -197,7 +197,7 @@ def _check_trajectory() -> Check:
 def _check_truth() -> Check:
     import numpy as np
 
-    from sitl.mocap import decode_truth
+    from onboard.protocol.truth import decode_truth
 
     def check(data: bytes) -> None:
         try:
@@ -380,7 +380,7 @@ def _message_seeds() -> dict[str, list[bytes]]:
     import numpy as np
 
     from onboard.protocol import codec, messages
-    from sitl.mocap import BodyState, encode_truth
+    from onboard.protocol.truth import BodyState, encode_truth
 
     team = _team()
     h, n_z = team.controller.horizon_steps, team.controller.n_z

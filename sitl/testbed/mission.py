@@ -35,8 +35,8 @@ from groundstation import flight as gs_flight
 from groundstation import report
 from onboard.config import TEAMS_DIR, TeamConfig
 from onboard.core.reference import TrajectorySpec
-from onboard.protocol import messages
-from sitl.mocap import decode_truth
+from onboard.protocol import keys, messages
+from onboard.protocol.truth import decode_truth
 from sitl.testbed.stack import Stack
 
 FloatArray = NDArray[np.float64]
@@ -132,7 +132,7 @@ class Observer:
         self.references: list[messages.ReferenceAnnouncement] = []
         self.phase = "start-up"
         self.phase_since_s = time.time()
-        bus.subscribe(messages.truth_key(team.name), self._on_truth)
+        bus.subscribe(keys.truth_key(team.name), self._on_truth)
 
     @property
     def status(self) -> dict[int, messages.AgentStatus]:

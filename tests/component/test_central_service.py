@@ -28,7 +28,7 @@ from onboard.config import (
 from onboard.control.central import CentralizedAgent, make_agent
 from onboard.control.mission import Mode
 from onboard.core.reference import make_trajectory
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 from onboard.service import OnboardService
 from tests.component.test_service import Team, run
 from tests.helpers import hover_reference, hover_state, team
@@ -165,7 +165,7 @@ async def fly_line(t: Team) -> LineRun:
     kind = t.cfg.controller.kind
     sniffer = t.net.bus("sniffer")
     heard: list[str] = []
-    sniffer.subscribe(messages.consensus_key(t.cfg.name, "*"), lambda k, p: heard.append(k))
+    sniffer.subscribe(keys.consensus_key(t.cfg.name, "*"), lambda k, p: heard.append(k))
     spec, start = await t.start_line([0.5, 1.0, 0.1], 4.0)
     trajectory = make_trajectory(spec)
     run_ = LineRun(0.0, 0.0, 0)

@@ -46,9 +46,9 @@ from groundstation.schemas import TEAM_METADATA
 from onboard.core.estimator import COUNTER_KEYS, LoadEstimator
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.io.bus.memory import MemoryNetwork
-from onboard.protocol import codec, messages
+from onboard.protocol import codec, keys, messages
+from onboard.protocol.truth import decode_truth
 from onboard.service import OnboardService
-from sitl.mocap import decode_truth
 from sitl.testbed import fuzz
 from tests.component.test_service import KinematicVehicle, ManualClock
 from tests.helpers import team
@@ -572,17 +572,17 @@ async def _feed(h: ServiceHarness, inputs: list[tuple[str, bytes]]) -> None:
             bad = _is_bad(messages.PoseSample, payload)
             expected["mocap"] += bad
             good_mocap += not bad
-            await h.deliver(messages.mocap_key(name, "load"), payload)
+            await h.deliver(keys.mocap_key(name, "load"), payload)
         elif topic.startswith("consensus"):
             h.twin.decode(payload)
-            await h.deliver(messages.consensus_key(name, int(topic[-1])), payload)
+            await h.deliver(keys.consensus_key(name, int(topic[-1])), payload)
         elif topic.startswith("status"):
             expected["status"] += _is_bad(messages.AgentStatus, payload)
-            await h.deliver(messages.status_key(name, int(topic[-1])), payload)
+            await h.deliver(keys.status_key(name, int(topic[-1])), payload)
         else:
             bad = _is_bad(messages.Command, payload)
             expected["command"] += bad
-            replies = await h.peer.query(messages.cmd_key(name, 0), payload, timeout_s=5.0)
+            replies = await h.peer.query(keys.cmd_key(name, 0), payload, timeout_s=5.0)
             assert len(replies) == 1
             reply = messages.CommandReply.from_json(replies[0])  # a reply, not an error
             assert not (bad and reply.ok)

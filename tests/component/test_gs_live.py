@@ -25,7 +25,7 @@ from groundstation.live import TF_TOPIC, LiveView, live, live_main
 from onboard.config import TEAMS_DIR, load_team
 from onboard.io.bus.memory import MemoryNetwork
 from onboard.io.zenoh_config import free_tcp_endpoint
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 
 pytestmark = pytest.mark.timeout(60)
 
@@ -58,11 +58,11 @@ async def _scenario() -> None:
     def publish_poses() -> None:
         t = time.time()
         pub_bus.publish(
-            messages.mocap_key(name, "load"),
+            keys.mocap_key(name, "load"),
             messages.PoseSample(t, P_LOAD, np.array([1.0, 0, 0, 0])).to_json(),
         )
         pub_bus.publish(
-            messages.mocap_key(name, "uav0"),
+            keys.mocap_key(name, "uav0"),
             messages.PoseSample(
                 t, P_LOAD + np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0])
             ).to_json(),
@@ -74,19 +74,19 @@ async def _scenario() -> None:
         status = messages.AgentStatus(
             agent_id=0, mode="HOVER", t_s=time.time(), tick=1, deadline_policy="wait"
         )
-        pub_bus.publish(messages.status_key(name, 0), status.to_json())
-        pub_bus.publish(messages.status_key(name, 1), b"{not json")  # malformed: counted
+        pub_bus.publish(keys.status_key(name, 0), status.to_json())
+        pub_bus.publish(keys.status_key(name, 1), b"{not json")  # malformed: counted
         await asyncio.sleep(0.1)
         stats = view.recorder.stats
         assert stats.undecodable == 1
         assert not task.done()
 
-        load_topic = messages.mocap_key(name, "load")
+        load_topic = keys.mocap_key(name, "load")
         expected = {
             load_topic: schemas.POSE_SCHEMA_NAME,
-            messages.mocap_key(name, "uav0"): schemas.POSE_SCHEMA_NAME,
-            messages.status_key(name, 0): "flycrane.AgentStatus",
-            messages.status_key(name, 1) + schemas.RAW_SUFFIX: "",
+            keys.mocap_key(name, "uav0"): schemas.POSE_SCHEMA_NAME,
+            keys.status_key(name, 0): "flycrane.AgentStatus",
+            keys.status_key(name, 1) + schemas.RAW_SUFFIX: "",
             TF_TOPIC: "foxglove.FrameTransform",
         }
         url = f"ws://127.0.0.1:{view.port}"
@@ -107,7 +107,7 @@ async def _scenario() -> None:
                 assert channels[topic]["schemaName"] == schema_name, topic
             assert channels[load_topic]["encoding"] == "json"
             assert json.loads(channels[load_topic]["schema"])["title"] == "foxglove.PoseInFrame"
-            assert channels[messages.status_key(name, 1) + schemas.RAW_SUFFIX]["encoding"] == (
+            assert channels[keys.status_key(name, 1) + schemas.RAW_SUFFIX]["encoding"] == (
                 schemas.RAW_ENCODING
             )
 

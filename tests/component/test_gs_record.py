@@ -29,8 +29,8 @@ from onboard.config import TEAMS_DIR, Obstacle, load_team
 from onboard.core import model
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec
-from onboard.protocol import codec, messages
-from sitl.mocap import BodyState, encode_truth
+from onboard.protocol import codec, keys, messages
+from onboard.protocol.truth import BodyState, encode_truth
 
 TEAM_FILE = TEAMS_DIR / "paper3.toml"
 T0 = 1.7e9
@@ -62,17 +62,17 @@ def _synthetic(path: Path, with_truth: bool = True) -> None:
         ref = messages.ReferenceAnnouncement(
             TrajectorySpec("hover", {"position_m": P0.tolist()}), start_time_s=T0 + 1.0
         )
-        r.write(messages.reference_key(name), ref.to_json(), T0)
+        r.write(keys.reference_key(name), ref.to_json(), T0)
         for k in range(N_SAMPLES):
             t, p, q, robots = _team_pose(team, k)
             bodies = {"load": BodyState(p, q)}
-            r.write(messages.mocap_key(name, "load"), messages.PoseSample(t, p, q).to_json(), t)
+            r.write(keys.mocap_key(name, "load"), messages.PoseSample(t, p, q).to_json(), t)
             for i, rp in enumerate(robots):
                 bodies[f"uav{i}"] = BodyState(rp, np.array([1.0, 0, 0, 0]), v=np.ones(3))
                 sample = messages.PoseSample(t, rp, np.array([1.0, 0, 0, 0]))
-                r.write(messages.mocap_key(name, f"uav{i}"), sample.to_json(), t)
+                r.write(keys.mocap_key(name, f"uav{i}"), sample.to_json(), t)
             if with_truth:
-                r.write(messages.truth_key(name), encode_truth(t, k / RATE_HZ, bodies), t)
+                r.write(keys.truth_key(name), encode_truth(t, k / RATE_HZ, bodies), t)
         for i in range(team.n_robots):
             for k, solve in enumerate(SOLVE_MS):
                 status = messages.AgentStatus(
@@ -87,7 +87,7 @@ def _synthetic(path: Path, with_truth: bool = True) -> None:
                     consensus_residual_m=1e-3 * solve,
                     robot_v=np.array([0.1, 0.0, 0.0]),
                 )
-                r.write(messages.status_key(name, i), status.to_json(), status.t_s)
+                r.write(keys.status_key(name, i), status.to_json(), status.t_s)
         # a consensus message, a malformed status and a foreign-schema topic
         z = codec.ConsensusMessage(
             agent_id=0,
@@ -98,9 +98,9 @@ def _synthetic(path: Path, with_truth: bool = True) -> None:
             send_time_s=T0,
             last_iteration=False,
         )
-        r.write(messages.consensus_key(name, 0), codec.encode_consensus(z), T0)
-        r.write(messages.status_key(name, 1), b'{"agent_id": "x"}', T0)
-        r.write(messages.key(name, "other"), b"\x00\x01", T0)
+        r.write(keys.consensus_key(name, 0), codec.encode_consensus(z), T0)
+        r.write(keys.status_key(name, 1), b'{"agent_id": "x"}', T0)
+        r.write(keys.key(name, "other"), b"\x00\x01", T0)
         assert r.stats.undecodable == 2
 
 
@@ -188,7 +188,7 @@ def test_recording_is_readable_without_its_footer(tmp_path: Path) -> None:
     r = Recorder(path, team, team_toml=TEAM_FILE.read_text())
     for k in range(50):
         sample = messages.PoseSample(T0 + k, P0, np.array([1.0, 0, 0, 0]))
-        r.write(messages.mocap_key(team.name, "load"), sample.to_json(), T0 + k)
+        r.write(keys.mocap_key(team.name, "load"), sample.to_json(), T0 + k)
     r.flush()
     truncated = tmp_path / "cut.mcap"
     truncated.write_bytes(path.read_bytes())  # as it is on disk now, without footer

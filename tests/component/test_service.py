@@ -25,7 +25,7 @@ from onboard.core.reference import TrajectorySpec
 from onboard.core.solver import StepInfo
 from onboard.io.bus.memory import MemoryNetwork
 from onboard.io.ports import VehicleTelemetry
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 from onboard.service import OnboardService
 from tests.helpers import team
 
@@ -142,10 +142,10 @@ class Team:
             if self.mocap_on:
                 p, q = self.load_pose()
                 sample = messages.PoseSample(t_s=t - 0.01, p=p, q=q)
-                self.mocap.publish(messages.mocap_key(self.cfg.name, "load"), sample.to_json())
+                self.mocap.publish(keys.mocap_key(self.cfg.name, "load"), sample.to_json())
             if self.tick % 3 == 0:  # the services' 10 Hz status (their publisher task)
                 for s in self.services:
-                    s.bus.publish(messages.status_key(self.cfg.name, s.index), s.status(t))
+                    s.bus.publish(keys.status_key(self.cfg.name, s.index), s.status(t))
             await asyncio.sleep(0.002)  # let the bus deliver
             await asyncio.gather(*(s.tick(self.tick, t) for s in self.services))
 

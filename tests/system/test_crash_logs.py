@@ -38,7 +38,7 @@ from groundstation.recorder import Recorder
 from groundstation.report import read_recording
 from onboard.config import regular_team
 from onboard.io.mcap import TickLog, log_files, read_records
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 
 pytestmark = pytest.mark.timeout(180)
 
@@ -87,10 +87,10 @@ RECORDER_WRITER = textwrap.dedent(
     while True:
         now = time.time()
         pose = messages.PoseSample(now, np.array([k * 1e-3, 0.0, 1.0]), q)
-        rec.write(messages.mocap_key(team.name, "load"), pose.to_json(), now)
+        rec.write(keys.mocap_key(team.name, "load"), pose.to_json(), now)
         if k % 10 == 0:
             status = messages.AgentStatus(0, "HOVER", now, k, "wait")
-            rec.write(messages.status_key(team.name, 0), status.to_json(), now)
+            rec.write(keys.status_key(team.name, 0), status.to_json(), now)
         if k == 0:
             print("ready", flush=True)
         k += 1
@@ -200,7 +200,7 @@ def recording_file(tmp_path_factory: pytest.TempPathFactory) -> Written:
     rec = Recorder(path, team, fsync=False, flush_interval_s=1e9)  # flushes below only
     for k in range(600):
         pose = messages.PoseSample(T0 + k / RATE_HZ, np.array([float(k), 0.0, 1.0]), q)
-        rec.write(messages.mocap_key(team.name, "load"), pose.to_json(), T0 + k / RATE_HZ)
+        rec.write(keys.mocap_key(team.name, "load"), pose.to_json(), T0 + k / RATE_HZ)
         if k % 40 == 39:
             rec.flush()
             flushes.append((path.stat().st_size, k + 1))

@@ -23,7 +23,7 @@ from groundstation import flight as gs_flight
 from onboard.config import TEAMS_DIR
 from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import load_config
-from onboard.protocol import codec, messages
+from onboard.protocol import codec, keys
 from sitl.testbed.mission import MissionError, Observer, fly
 from sitl.testbed.stack import Stack
 
@@ -89,7 +89,7 @@ def test_faults_on_a_hovering_team(vision_stack: Stack) -> None:
             await gs_flight.launch(bus, obs.watch)
 
             # malformed and misconfigured consensus messages: dropped and counted
-            key = messages.consensus_key(team.name, 1)
+            key = keys.consensus_key(team.name, 1)
             bus.publish(key, b"\x00garbage")
             z = codec.ConsensusMessage(1, 0x1234, 1, 0, False, time.time(), np.zeros((20, 6)))
             bus.publish(key, codec.encode_consensus(z))

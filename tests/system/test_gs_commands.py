@@ -21,7 +21,7 @@ from groundstation.cli import main
 from onboard.config import TEAMS_DIR, load_team
 from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import load_config
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 from sitl.testbed.stack import Stack
 
 pytestmark = pytest.mark.timeout(240)
@@ -166,7 +166,7 @@ def test_takeoff_run_and_monitor_on_a_hovering_team(
             load_p = statuses[0].load_p
             assert load_p is not None
             announced: list[bytes] = []
-            sub = bus.subscribe(messages.reference_key(team.name), lambda k, p: announced.append(p))
+            sub = bus.subscribe(keys.reference_key(team.name), lambda k, p: announced.append(p))
             position = ",".join(f"{x:.3f}" for x in load_p)
             # main() opens its own session: run it in a thread, off this loop
             code = await asyncio.to_thread(

@@ -32,7 +32,7 @@ from pymavlink import mavutil
 from onboard.core import frames
 from onboard.io.zenoh_config import loopback_config
 from onboard.protocol.messages import PoseSample
-from sitl.mocap import decode_truth
+from onboard.protocol.truth import decode_truth
 from tests.component.test_px4_mavsdk import connected, wait_for
 from tests.conftest import free_tcp_port, free_udp_port
 

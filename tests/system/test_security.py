@@ -58,7 +58,7 @@ from onboard.config import TEAMS_DIR, load_team
 from onboard.io.bus.memory import MemoryNetwork
 from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import ZenohConfigError, load_config, secure_peer_config
-from onboard.protocol import codec, messages
+from onboard.protocol import codec, keys, messages
 from onboard.service import LAYOUT_ALERT_S, OnboardService
 from sitl.testbed.mission import Observer
 from sitl.testbed.stack import Stack, free_port
@@ -483,7 +483,7 @@ def test_a_peer_with_another_layout_is_rejected_with_an_alert() -> None:
         service = OnboardService(cfg, 0, KinematicVehicle(np.zeros(3), clock), net.bus("a0"), clock)
         service.start_io()
         peer = net.bus("agent1")
-        key = messages.consensus_key(cfg.name, 1)
+        key = keys.consensus_key(cfg.name, 1)
         c = cfg.controller
 
         def status() -> messages.AgentStatus:
@@ -571,8 +571,8 @@ async def _secure_stack_body(stack: Stack) -> None:
             assert all(not a.ok and a.reply is None for a in answers), [a.line() for a in answers]
             # garbage in agent 0's name (refused by the ACL), then in its own (let through,
             # then dropped by the decoders): agent 2 counts exactly one malformed message
-            rogue.publish(messages.consensus_key(name, 0), b"\x00spoofed")
-            rogue.publish(messages.consensus_key(name, 1), b"\x00garbage")
+            rogue.publish(keys.consensus_key(name, 0), b"\x00spoofed")
+            rogue.publish(keys.consensus_key(name, 1), b"\x00garbage")
             await _until(lambda: obs.status[2].rejected_messages["size"] >= 1, "garbage seen")
             await asyncio.sleep(0.5)
             assert obs.status[2].rejected_messages["size"] == 1, obs.status[2].rejected_messages
@@ -582,7 +582,7 @@ async def _secure_stack_body(stack: Stack) -> None:
             other = codec.team_hash(team(3, horizon_steps=10))
             for k in range(10):
                 msg = codec.ConsensusMessage(1, other, 10**9 + k, 0, False, time.time(), z)
-                rogue.publish(messages.consensus_key(name, 1), codec.encode_consensus(msg))
+                rogue.publish(keys.consensus_key(name, 1), codec.encode_consensus(msg))
                 await asyncio.sleep(0.05)
             for i in (0, 2):
                 await _until(

@@ -17,7 +17,7 @@ from onboard.config import TEAMS_DIR, load_team
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.protocol import messages
-from sitl.mocap import BodyState
+from onboard.protocol.truth import BodyState
 from sitl.testbed import demo
 from sitl.testbed.mission import line_plan
 

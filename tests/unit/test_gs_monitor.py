@@ -15,7 +15,7 @@ from groundstation.monitor import ALPHA_MARK, TeamView, render, run_monitor
 from onboard.config import TEAMS_DIR, TeamConfig, load_team
 from onboard.core.reference import TrajectorySpec
 from onboard.io.bus.memory import MemoryNetwork
-from onboard.protocol import messages
+from onboard.protocol import keys, messages
 
 NOW = 1_700_000_000.0
 
@@ -47,7 +47,7 @@ def status(i: int, **kw: object) -> messages.AgentStatus:
 
 
 def feed(view: TeamView, s: messages.AgentStatus, now_s: float) -> None:
-    view.on_status(messages.status_key(view.team.name, s.agent_id), s.to_json(), now_s)
+    view.on_status(keys.status_key(view.team.name, s.agent_id), s.to_json(), now_s)
 
 
 def rows(text: str) -> dict[str, list[str]]:
@@ -163,7 +163,7 @@ def test_hold_and_mocap_stale_alerts(team: TeamConfig) -> None:
 def test_malformed_status_is_counted_never_raised(team: TeamConfig, payload: bytes) -> None:
     view = TeamView(team)
     feed(view, status(0), NOW)
-    view.on_status(messages.status_key(team.name, 0), payload, NOW)
+    view.on_status(keys.status_key(team.name, 0), payload, NOW)
     assert view.malformed["status"].count == 1
     text = render(view, NOW)
     assert "malformed: status 1 (last: " in text
@@ -172,8 +172,8 @@ def test_malformed_status_is_counted_never_raised(team: TeamConfig, payload: byt
 
 def test_status_on_the_wrong_key_or_outside_the_team_is_dropped(team: TeamConfig) -> None:
     view = TeamView(team)
-    view.on_status(messages.status_key(team.name, 1), status(0).to_json(), NOW)
-    view.on_status(messages.status_key(team.name, 7), status(7).to_json(), NOW)
+    view.on_status(keys.status_key(team.name, 1), status(0).to_json(), NOW)
+    view.on_status(keys.status_key(team.name, 7), status(7).to_json(), NOW)
     view.on_load_pose(b"{}", NOW)
     view.on_reference(b'{"trajectory": {"kind": "nope"}, "start_time_s": 0}', NOW)
     assert view.malformed["status"].count == 2
@@ -208,9 +208,9 @@ def test_live_loop_redraws_and_survives_malformed_peers(team: TeamConfig) -> Non
         task = asyncio.create_task(run_monitor(gs, team, out=out, duration_s=1.0))
         await asyncio.sleep(0.2)
         for _ in range(3):
-            peer.publish(messages.status_key(team.name, 0), status(0, t_s=time.time()).to_json())
-            peer.publish(messages.status_key(team.name, 1), b'{"agent_id": "x"')
-            peer.publish(messages.status_key(team.name, 2), b"\x00" * 100)
+            peer.publish(keys.status_key(team.name, 0), status(0, t_s=time.time()).to_json())
+            peer.publish(keys.status_key(team.name, 1), b'{"agent_id": "x"')
+            peer.publish(keys.status_key(team.name, 2), b"\x00" * 100)
             await asyncio.sleep(0.1)
         view = await task
         await gs.close()

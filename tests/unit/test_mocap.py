@@ -15,15 +15,8 @@ import pytest
 from onboard.core import quaternion as quat
 from onboard.io.zenoh_config import loopback_config
 from onboard.protocol.messages import PoseSample
-from sitl.mocap import (
-    BodyState,
-    MocapConfig,
-    MocapEmulator,
-    RateGate,
-    ZenohMocapPublisher,
-    decode_truth,
-    encode_truth,
-)
+from onboard.protocol.truth import BodyState, decode_truth, encode_truth
+from sitl.mocap import MocapConfig, MocapEmulator, RateGate, ZenohMocapPublisher
 
 pytestmark = pytest.mark.timeout(30)
 

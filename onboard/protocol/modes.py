@@ -1,0 +1,23 @@
+"""The mission modes of docs/design.md §7: one enum for the state machine and the wire."""
+
+from __future__ import annotations
+
+import enum
+
+
+class Mode(enum.Enum):
+    """Mission modes of docs/design.md §7 (the ``mode`` of every status, by value)."""
+
+    CONNECTING = "CONNECTING"
+    IDLE = "IDLE"
+    ARMED = "ARMED"
+    TAKEOFF = "TAKEOFF"
+    HOVER = "HOVER"
+    TRACKING = "TRACKING"
+    HOLD = "HOLD"
+    LANDING = "LANDING"
+    ABORT = "ABORT"
+
+
+#: The modes by their wire names, in state-machine order.
+MODE_NAMES: tuple[str, ...] = tuple(m.value for m in Mode)
