@@ -16,7 +16,8 @@ key                              builder                payload
 ``sim/truth``                    :func:`truth_key`      ground truth, :mod:`onboard.protocol.truth`
 ===============================  =====================  ==========================================
 
-Payload classes are in :mod:`onboard.protocol.messages`. The agent builders accept ``"*"`` for ``<i>`` (subscribe to every agent).
+Payload classes are in :mod:`onboard.protocol.messages`. The agent builders accept
+``"*"`` for ``<i>`` (subscribe to every agent).
 """
 
 from __future__ import annotations

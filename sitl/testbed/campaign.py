@@ -99,7 +99,7 @@ from groundstation import report as gs_report
 from onboard.config import TEAMS_DIR, TeamConfig, load_team
 from onboard.core import model
 from onboard.core.reference import make_trajectory
-from onboard.io.bus.memory import FaultConfig
+from onboard.io.bus.impair import Impairment
 from onboard.protocol import messages
 
 #: Into the scenario when a timed fault starts [s].
@@ -131,7 +131,7 @@ class Row:
     host: str
     #: Network impairment from the scenario's start (netns rows).
     loss_percent: float = 0.0
-    relay: FaultConfig = field(default_factory=FaultConfig)
+    relay: Impairment = field(default_factory=Impairment)
     #: Extra flycrane-onboard options of agent VICTIM.
     victim_args: tuple[str, ...] = ()
     #: What the row judges (see the module docstring).
@@ -162,14 +162,14 @@ ROWS: tuple[Row, ...] = (
         "delay 20 ms ± 5 ms on every peer link",
         "demo acceptance figures",
         "netns",
-        relay=FaultConfig(delay_s=0.015, jitter_s=0.010),
+        relay=Impairment(delay_s=0.015, jitter_s=0.010),
     ),
     Row(
         "delay-50",
         "delay 50 ms on every peer link",
         "team safe, degradation reported",
         "netns",
-        relay=FaultConfig(delay_s=0.050),
+        relay=Impairment(delay_s=0.050),
         judge="safe_reported",
     ),
     Row(
@@ -177,7 +177,7 @@ ROWS: tuple[Row, ...] = (
         "reordering: 0.5-4.5 ms per datagram, each on its own",
         "demo acceptance figures (messages keyed by tick/iteration)",
         "netns",
-        relay=FaultConfig(delay_s=0.0005, jitter_s=0.004, reorder=True),
+        relay=Impairment(delay_s=0.0005, jitter_s=0.004, reorder=True),
     ),
     Row(
         "kill",
@@ -288,7 +288,7 @@ class RowContext:
         if self.row.relay.impaired and self.relay_config is not None and self.relay is not None:
             from sitl.testbed.relay import write_faults
 
-            write_faults(self.relay_config, self.row.relay if on else FaultConfig())
+            write_faults(self.relay_config, self.row.relay if on else Impairment())
             self.relay.send_signal(signal.SIGHUP)
 
     def signal_victim(self, sig: int) -> None:
@@ -732,7 +732,7 @@ def _last_statuses(obs: Any) -> dict[str, Any]:
 def _start_relay(plan: Any, config: Path, workdir: Path) -> subprocess.Popen[bytes]:
     from sitl.testbed.relay import write_faults
 
-    write_faults(config, FaultConfig())
+    write_faults(config, Impairment())
     log = (workdir / "relay.log").open("wb")
     # the relay stands for network hardware: it must not queue behind the agents
     argv = ["nice", "-n", "-10", sys.executable, "-m", "sitl.testbed.relay"]

@@ -454,7 +454,7 @@ def _message_seeds() -> dict[str, list[bytes]]:
 
 def seeds(name: str) -> list[bytes]:
     """The seed corpus of target ``name``: valid inputs (and, for a few, near misses)."""
-    from onboard.io.bus.memory import error_payload
+    from onboard.io.bus.common import error_payload
 
     m = _message_seeds()
     if name in m:

@@ -19,7 +19,7 @@ to one target. A new client address gets its own upstream socket (bound on
 the route's ``upstream_host``, ephemeral port) connected to the target; what
 the target answers on it goes back to that client from the listening socket.
 Both directions go through a delay line with the semantics of
-:class:`onboard.io.bus.memory.FaultConfig` (one vocabulary for both fault
+:class:`onboard.io.bus.memory.Impairment` (one vocabulary for both fault
 injectors): each datagram is lost with probability ``loss`` (normally 0 here:
 loss is nftables' job), else sent after ``delay_s`` + uniform ``[0, jitter_s]``;
 without ``reorder`` a direction stays FIFO, with it each datagram's delay is
@@ -28,7 +28,7 @@ independent and later ones may overtake earlier ones. Randomness comes from one
 run is reproducible.
 
 The impairment can be changed while running: SIGHUP re-reads the JSON file
-given with ``--config`` (keys of :class:`FaultConfig`); a bad file is logged
+given with ``--config`` (keys of :class:`Impairment`); a bad file is logged
 and the old setting kept. Counters per route and direction are written as JSON
 to ``--stats`` on exit (SIGTERM/SIGINT) and on SIGUSR1.
 
@@ -55,7 +55,7 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Generic, TypeVar
 
-from onboard.io.bus.memory import FaultConfig
+from onboard.io.bus.impair import Impairment
 
 logger = logging.getLogger(__name__)
 
@@ -126,7 +126,7 @@ class DelayLine(Generic[T]):
         self,
         loop: asyncio.AbstractEventLoop,
         send: Callable[[T], None],
-        faults: FaultConfig,
+        faults: Impairment,
         name: str,
     ) -> None:
         self._loop = loop
@@ -141,7 +141,7 @@ class DelayLine(Generic[T]):
         self._timers: set[asyncio.TimerHandle] = set()
         self.configure(faults)
 
-    def configure(self, faults: FaultConfig) -> None:
+    def configure(self, faults: Impairment) -> None:
         """New impairment (reseeds the draws; items in flight keep their due times)."""
         self.faults = faults
         self._rng = random.Random(f"{faults.seed}:{self.name}")
@@ -253,7 +253,7 @@ class _Session:
 class RouteRelay:
     """One route: the listening socket, the client sessions, both delay lines."""
 
-    def __init__(self, route: Route, faults: FaultConfig, loop: asyncio.AbstractEventLoop) -> None:
+    def __init__(self, route: Route, faults: Impairment, loop: asyncio.AbstractEventLoop) -> None:
         self.route = route
         self.loop = loop
         self.listener: asyncio.DatagramTransport | None = None
@@ -273,7 +273,7 @@ class RouteRelay:
         )
         self.listener = transport
 
-    def configure(self, faults: FaultConfig) -> None:
+    def configure(self, faults: Impairment) -> None:
         self.forth.configure(faults)
         self.back.configure(faults)
 
@@ -336,25 +336,25 @@ class RouteRelay:
             self.listener.close()
 
 
-def load_faults(path: str | Path) -> FaultConfig:
-    """A :class:`FaultConfig` from a JSON object; ``ValueError`` naming the bad key."""
+def load_faults(path: str | Path) -> Impairment:
+    """A :class:`Impairment` from a JSON object; ``ValueError`` naming the bad key."""
     try:
         obj = json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
         raise ValueError(f"{path}: {exc}") from None
     if not isinstance(obj, dict):
         raise ValueError(f"{path}: expected a JSON object")
-    known = set(FaultConfig.__dataclass_fields__)
+    known = set(Impairment.__dataclass_fields__)
     unknown = sorted(set(obj) - known)
     if unknown:
         raise ValueError(f"{path}: unknown key {unknown[0]!r}; expected some of {sorted(known)}")
     try:
-        return FaultConfig(**obj)
+        return Impairment(**obj)
     except (TypeError, ValueError) as exc:
         raise ValueError(f"{path}: {exc}") from None
 
 
-def write_faults(path: str | Path, faults: FaultConfig) -> None:
+def write_faults(path: str | Path, faults: Impairment) -> None:
     """Write ``faults`` for :func:`load_faults` (atomically: write, then rename)."""
     target = Path(path)
     tmp = target.with_suffix(target.suffix + ".tmp")
@@ -364,7 +364,7 @@ def write_faults(path: str | Path, faults: FaultConfig) -> None:
 
 async def serve(
     routes: Sequence[Route],
-    faults: FaultConfig,
+    faults: Impairment,
     stop: asyncio.Event,
     *,
     config_path: str | None = None,
@@ -413,7 +413,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     ap = argparse.ArgumentParser(prog="python -m sitl.testbed.relay", description=__doc__)
     ap.add_argument("--route", action="append", default=[], help="LISTEN_HOST:PORT=TARGET:PORT")
     ap.add_argument("--upstream-host", default="", help="local address of the upstream sockets")
-    ap.add_argument("--config", help="JSON impairment (FaultConfig keys), re-read on SIGHUP")
+    ap.add_argument("--config", help="JSON impairment (Impairment keys), re-read on SIGHUP")
     ap.add_argument("--stats", help="write counters here as JSON on exit and on SIGUSR1")
     args = ap.parse_args(list(sys.argv[1:] if argv is None else argv))
     logging.basicConfig(level=logging.INFO, format="%(asctime)s relay %(levelname)s %(message)s")
@@ -421,7 +421,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         routes = [parse_route(r, args.upstream_host) for r in args.route]
         if not routes:
             raise ValueError("--route: give at least one")
-        faults = load_faults(args.config) if args.config else FaultConfig()
+        faults = load_faults(args.config) if args.config else Impairment()
     except ValueError as exc:
         ap.error(str(exc))
     try:

@@ -28,14 +28,9 @@ from typing import Any, TypeVar
 import pytest
 import zenoh
 
-from onboard.io.bus.memory import (
-    BusClosedError,
-    FaultConfig,
-    MemoryBus,
-    MemoryNetwork,
-    key_expr_includes,
-    validate_key_expr,
-)
+from onboard.io.bus.common import BusClosedError, key_expr_includes, validate_key_expr
+from onboard.io.bus.impair import Impairment
+from onboard.io.bus.memory import MemoryBus, MemoryNetwork
 from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.clock import OffsetClock, SystemClock
 from onboard.io.zenoh_config import (
@@ -657,7 +652,7 @@ def test_key_expression_validation_agrees_with_zenoh(expr: str) -> None:
 # --- memory bus: fault injection ------------------------------------------------------------
 
 
-async def _received_under(faults: FaultConfig, n: int = 2000) -> tuple[list[int], Any]:
+async def _received_under(faults: Impairment, n: int = 2000) -> tuple[list[int], Any]:
     network = MemoryNetwork()
     async with network.bus("a") as a, network.bus("b") as b:
         network.set_faults(faults, sender="a", receiver="b")
@@ -671,16 +666,16 @@ async def _received_under(faults: FaultConfig, n: int = 2000) -> tuple[list[int]
 
 
 def test_loss_rate_over_2000_samples_is_within_tolerance() -> None:
-    got, stats = run(_received_under(FaultConfig(loss=0.2, seed=42)))
+    got, stats = run(_received_under(Impairment(loss=0.2, seed=42)))
     assert stats.sent == 2000 and stats.lost + stats.delivered == 2000
     assert len(got) == stats.delivered and got == sorted(got)
     # binomial: sd = sqrt(2000 * 0.2 * 0.8) ≈ 18 samples, i.e. 0.9 %; allow 3.5 sd
     assert abs(stats.loss_rate - 0.2) < 0.032, stats
-    again, _ = run(_received_under(FaultConfig(loss=0.2, seed=42)))
-    other, _ = run(_received_under(FaultConfig(loss=0.2, seed=43)))
+    again, _ = run(_received_under(Impairment(loss=0.2, seed=42)))
+    other, _ = run(_received_under(Impairment(loss=0.2, seed=43)))
     assert again == got  # a seed reproduces the run
     assert other != got
-    none, clean = run(_received_under(FaultConfig(loss=0.0)))
+    none, clean = run(_received_under(Impairment(loss=0.0)))
     assert none == list(range(2000)) and clean.lost == 0
 
 
@@ -709,7 +704,7 @@ async def stream(
 
 
 def test_delay_and_jitter_keep_a_link_fifo_without_reorder() -> None:
-    network = MemoryNetwork(FaultConfig(delay_s=0.05, jitter_s=0.02, seed=3))
+    network = MemoryNetwork(Impairment(delay_s=0.05, jitter_s=0.02, seed=3))
     latency, order, stats = run(stream(network, 100, 0.002))
     assert order == list(range(100)) and stats.reordered == 0 and stats.lost == 0
     assert min(latency) >= 0.05 - 1e-3
@@ -720,7 +715,7 @@ def test_delay_and_jitter_keep_a_link_fifo_without_reorder() -> None:
 
 def test_reordering_lets_samples_overtake() -> None:
     network = MemoryNetwork()
-    network.set_faults(FaultConfig(delay_s=0.01, jitter_s=0.03, reorder=True, seed=5))
+    network.set_faults(Impairment(delay_s=0.01, jitter_s=0.03, reorder=True, seed=5))
     latency, order, stats = run(stream(network, 200, 0.001))
     assert sorted(order) == list(range(200)) and order != list(range(200))
     overtaken = sum(1 for k, i in enumerate(order) if i < max(order[: k + 1]))
@@ -732,7 +727,7 @@ def test_faults_apply_per_link_and_never_to_a_member_itself() -> None:
     async def body() -> None:
         network = MemoryNetwork()
         async with network.bus("a") as a, network.bus("b") as b, network.bus("c") as c:
-            network.set_faults(FaultConfig(loss=1.0), sender="a", receiver="b")
+            network.set_faults(Impairment(loss=1.0), sender="a", receiver="b")
             got: dict[str, list[bytes]] = {"a": [], "b": [], "c": []}
             for name, bus in (("a", a), ("b", b), ("c", c)):
                 bus.subscribe("t/x", partial(_append_payload, got[name]))
@@ -762,18 +757,18 @@ def test_queries_and_liveliness_under_faults() -> None:
                 return payload
 
             b.serve("t/b/cmd", echo)
-            network.set_faults(FaultConfig(delay_s=0.05))  # every link, both ways
+            network.set_faults(Impairment(delay_s=0.05))  # every link, both ways
             t0 = time.monotonic()
             assert await a.query("t/b/cmd", b"hi", 1.0) == [b"hi"]
             assert 0.1 - 2e-3 <= time.monotonic() - t0 < 0.3  # request + reply delay
-            network.set_faults(FaultConfig(loss=1.0), sender="a", receiver="b")
+            network.set_faults(Impairment(loss=1.0), sender="a", receiver="b")
             t0 = time.monotonic()
             assert await a.query("t/b/cmd", b"hi", 0.2) == []  # lost: runs to its timeout
             assert time.monotonic() - t0 >= 0.2 - 2e-3
             # liveliness is delayed like everything else but never lost
             events: list[tuple[str, bool, float]] = []
             a.watch_liveliness("t/alive/*", lambda k, alive: events.append((k, alive, 0.0)))
-            network.set_faults(FaultConfig(loss=1.0, delay_s=0.05), sender="b", receiver="a")
+            network.set_faults(Impairment(loss=1.0, delay_s=0.05), sender="b", receiver="a")
             t0 = time.monotonic()
             b.liveliness("t/alive/b")
             await until(lambda: events[-1:] == [("t/alive/b", True, 0.0)])
@@ -792,7 +787,7 @@ def test_fault_config_is_validated() -> None:
         {"reorder": True},  # nothing can overtake without jitter
     ):
         with pytest.raises(ValueError):
-            FaultConfig(**bad)
+            Impairment(**bad)
 
 
 def test_memory_network_member_names_are_unique() -> None:

@@ -31,7 +31,7 @@ from onboard.control.supervisor import (
 )
 from onboard.core.solver import StepInfo
 from onboard.inject import FaultInjector
-from onboard.io.bus.memory import FaultConfig
+from onboard.io.bus.impair import Impairment
 from onboard.io.clock import OffsetClock
 from onboard.protocol import messages
 from onboard.service import OnboardService
@@ -273,7 +273,7 @@ def test_own_autopilot_failsafe_holds_the_agent_and_then_the_team() -> None:
     run(body)
 
 
-def _impair_peer_links(t: Team, faults: FaultConfig) -> list[str]:
+def _impair_peer_links(t: Team, faults: Impairment) -> list[str]:
     """Impair every link between two agents (both ways); returns the agents' bus names."""
     names = [f"agent{i}" for i in range(3)]
     for a in names:
@@ -286,7 +286,7 @@ def _impair_peer_links(t: Team, faults: FaultConfig) -> list[str]:
 def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
     async def body(t: Team) -> None:
         await t.hover()
-        names = _impair_peer_links(t, FaultConfig(loss=0.2, seed=7))
+        names = _impair_peer_links(t, Impairment(loss=0.2, seed=7))
         misses0 = [s.exchange.stats.deadline_misses for s in t.services]
         await t.step(60)
         assert t.modes() == [Mode.HOVER] * 3
@@ -314,7 +314,7 @@ def test_a_wire_slower_than_an_iteration_pipelines_the_consensus() -> None:
 
     async def body(t: Team) -> None:
         await t.hover()
-        _impair_peer_links(t, FaultConfig(delay_s=0.04))
+        _impair_peer_links(t, Impairment(delay_s=0.04))
         misses0 = [s.stats.missed_iterations for s in t.services]
         n = round(1.5 * t.cfg.safety.peer_late_s / t.period)
         await t.step(n)
@@ -334,7 +334,7 @@ def test_a_network_too_slow_for_the_deadlines_holds_the_team() -> None:
 
     async def body(t: Team) -> None:
         await t.hover()
-        _impair_peer_links(t, FaultConfig(delay_s=0.3))
+        _impair_peer_links(t, Impairment(delay_s=0.3))
         late_s = t.cfg.safety.peer_late_s
         max_ticks = round(late_s / t.period) + 15
         ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, max_ticks, "slow network")

@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-from onboard.io.bus.memory import FaultConfig
+from onboard.io.bus.impair import Impairment
 from sitl.testbed import netns
 from sitl.testbed.relay import DelayLine, Route, RouteRelay, load_faults, parse_route, write_faults
 from sitl.testbed.stack import free_port
@@ -31,7 +31,7 @@ pytestmark = pytest.mark.timeout(120)
 
 
 def _run_line(
-    faults: FaultConfig, n: int, spacing_s: float
+    faults: Impairment, n: int, spacing_s: float
 ) -> tuple[list[tuple[int, float]], DelayLine[int]]:
     """Push n items spaced by spacing_s through a DelayLine; (item, delay) in arrival order."""
 
@@ -53,7 +53,7 @@ def _run_line(
 
 
 def test_delay_line_delays_and_keeps_order_without_reorder() -> None:
-    out, line = _run_line(FaultConfig(delay_s=0.03, jitter_s=0.02, seed=1), 60, 0.002)
+    out, line = _run_line(Impairment(delay_s=0.03, jitter_s=0.02, seed=1), 60, 0.002)
     assert [i for i, _ in out] == list(range(60))  # FIFO: jitter only bunches items up
     delays = [d for _, d in out]
     assert min(delays) >= 0.03 - 1e-3
@@ -62,9 +62,7 @@ def test_delay_line_delays_and_keeps_order_without_reorder() -> None:
 
 
 def test_delay_line_reorders_with_reorder() -> None:
-    out, line = _run_line(
-        FaultConfig(delay_s=0.005, jitter_s=0.03, reorder=True, seed=2), 60, 0.002
-    )
+    out, line = _run_line(Impairment(delay_s=0.005, jitter_s=0.03, reorder=True, seed=2), 60, 0.002)
     order = [i for i, _ in out]
     assert sorted(order) == list(range(60))
     inversions = sum(1 for a, b in itertools.pairwise(order) if b < a)
@@ -72,7 +70,7 @@ def test_delay_line_reorders_with_reorder() -> None:
 
 
 def test_delay_line_loss_is_drawn_per_item() -> None:
-    _, line = _run_line(FaultConfig(loss=0.5, seed=3), 400, 0.0)
+    _, line = _run_line(Impairment(loss=0.5, seed=3), 400, 0.0)
     assert line.stats.lost + line.stats.forwarded == 400
     assert 140 < line.stats.lost < 260  # 200 ± 6σ
 
@@ -84,8 +82,8 @@ def test_route_and_config_parsing(tmp_path: Path) -> None:
         with pytest.raises(ValueError, match=r"route|address"):
             parse_route(bad)
     path = tmp_path / "f.json"
-    write_faults(path, FaultConfig(delay_s=0.01, jitter_s=0.002, reorder=True))
-    assert load_faults(path) == FaultConfig(delay_s=0.01, jitter_s=0.002, reorder=True)
+    write_faults(path, Impairment(delay_s=0.01, jitter_s=0.002, reorder=True))
+    assert load_faults(path) == Impairment(delay_s=0.01, jitter_s=0.002, reorder=True)
     path.write_text(json.dumps({"delay": 0.01}))
     with pytest.raises(ValueError, match="unknown key 'delay'"):
         load_faults(path)
@@ -110,7 +108,7 @@ def test_relay_route_forwards_both_ways_with_delay() -> None:
         loop = asyncio.get_running_loop()
         echo, _ = await loop.create_datagram_endpoint(Echo, local_addr=("127.0.0.1", target_port))
         route = Route(("127.0.0.1", listen_port), ("127.0.0.1", target_port), "127.0.0.1")
-        relay = RouteRelay(route, FaultConfig(delay_s=0.04), loop)
+        relay = RouteRelay(route, Impairment(delay_s=0.04), loop)
         await relay.start()
         rtts: list[float] = []
         got: asyncio.Queue[bytes] = asyncio.Queue()
@@ -306,7 +304,7 @@ def test_relay_delays_peer_traffic_and_nothing_bypasses_it(tmp_path: Path) -> No
             _in_ns(plan.exec_prefix("agent1"), ECHO, plan.agent_ip(1), netns.PEER_PORT)
         )
         config = tmp_path / "impair.json"
-        write_faults(config, FaultConfig(delay_s=0.025))
+        write_faults(config, Impairment(delay_s=0.025))
         argv = [sys.executable, "-m", "sitl.testbed.relay", "--upstream-host", plan.relay_ip]
         argv += ["--route", plan.relay_routes()[0], "--config", str(config)]
         argv += ["--stats", str(tmp_path / "stats.json")]
@@ -327,7 +325,7 @@ def test_relay_delays_peer_traffic_and_nothing_bypasses_it(tmp_path: Path) -> No
             direct = _transfer(plan, "agent0", "agent1", plan.agent_ip(1), 50)
             assert direct == []
             # SIGHUP re-reads the impairment: without delay the round trip is short
-            write_faults(config, FaultConfig())
+            write_faults(config, Impairment())
             relay.send_signal(1)  # SIGHUP
             time.sleep(0.3)
             out = subprocess.run(

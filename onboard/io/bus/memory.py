@@ -19,451 +19,52 @@ that the service logic can observe:
 - liveliness tokens appear to watchers (including those that start watching
   later) and disappear when undeclared or when their bus closes.
 
-**Fault injection.** :class:`FaultConfig` (loss, delay, jitter, reordering,
-seed) applies per directed link ``sender → receiver`` between two different
-members (a member's traffic to itself is never impaired). On a faulty link,
-each message — a published sample, a query request, a query reply — is lost
-with probability ``loss``; otherwise it is delivered after ``delay_s`` plus a
-uniform ``[0, jitter_s]`` extra. Without ``reorder`` a link stays FIFO (a
-message never overtakes the one sent before it, so jitter only bunches
-messages up); with ``reorder`` each message's delay is independent and later
-messages may overtake earlier ones. Liveliness changes are delayed like the
-rest but never lost (Zenoh declarations travel reliably). A lost query request
-or reply means that server's answer is missing and the query runs to its
-timeout, as on a real network. Each link draws from its own
-:class:`random.Random` seeded from ``seed`` and the link's names, so a run is
-reproducible. :class:`LinkStats` counts sent, lost, delivered and reordered
-messages per link.
+**Impairments.** Each link may be impaired (:mod:`onboard.io.bus.impair`):
+loss, delay, jitter, reordering. Liveliness changes are delayed like the rest
+but never lost (Zenoh declarations travel reliably). A lost query request or
+reply means that server's answer is missing and the query runs to its
+timeout, as on a real network.
 
-This module also holds what both bus implementations share (:class:`Inbox`,
-:class:`Declaration`, :class:`QueryReply`, :class:`BusStats`, the error-reply
-payload and key-expression checks); it imports no network library.
+What both buses share is :mod:`onboard.io.bus.common`.
 """
 
 from __future__ import annotations
 
 import asyncio
 import contextlib
-import inspect
-import json
 import logging
 import math
 import random
-import threading
-from collections import deque
-from collections.abc import Awaitable, Callable
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from functools import partial
-from typing import TYPE_CHECKING, Any, Generic, TypeVar
+from typing import TYPE_CHECKING
 
+from onboard.io.bus.common import (
+    DEFAULT_MAX_PENDING_QUERIES,
+    DEFAULT_QUEUE_CAPACITY,
+    BusClosedError,
+    BusStats,
+    Counters,
+    Declaration,
+    DeclarationOwner,
+    Inbox,
+    LivelinessHandler,
+    QueryReply,
+    error_payload,
+    key_expr_includes,
+    liveliness_inbox,
+    run_query_handler,
+    sample_inbox,
+    validate_key_expr,
+)
+from onboard.io.bus.impair import Impairment, LinkStats, _Link
 from onboard.io.ports import QueryHandler, SampleHandler
 
 if TYPE_CHECKING:
     from onboard.io.ports import Bus
 
 logger = logging.getLogger(__name__)
-
-T = TypeVar("T")
-
-#: Called (in the event loop's thread) with a liveliness token's key and whether it is alive.
-LivelinessHandler = Callable[[str, bool], None]
-
-#: Default bound of a sample subscription's hand-over queue (samples).
-DEFAULT_QUEUE_CAPACITY = 256
-#: Default bound of a liveliness watcher's queue (events are rare; losing one is bad).
-DEFAULT_EVENT_CAPACITY = 4096
-#: Queries a server handles at once; beyond, it answers "busy" at once (error reply).
-DEFAULT_MAX_PENDING_QUERIES = 32
-#: Handler calls per event-loop callback before the queue yields to other callbacks.
-DRAIN_BATCH = 64
-
-__all__ = [
-    "DEFAULT_EVENT_CAPACITY",
-    "DEFAULT_MAX_PENDING_QUERIES",
-    "DEFAULT_QUEUE_CAPACITY",
-    "BusClosedError",
-    "BusStats",
-    "Counters",
-    "Declaration",
-    "FaultConfig",
-    "Inbox",
-    "LinkStats",
-    "LivelinessHandler",
-    "MemoryBus",
-    "MemoryNetwork",
-    "QueryReply",
-    "error_payload",
-    "error_reply_key",
-    "key_expr_includes",
-    "run_query_handler",
-    "validate_key_expr",
-]
-
-
-# --- shared by both bus implementations ---------------------------------------------------
-
-
-class BusClosedError(RuntimeError):
-    """An operation on a bus that was closed."""
-
-
-def validate_key_expr(key_expr: str, *, concrete: bool = False) -> str:
-    """Check ``key_expr`` against the key-expression subset the buses support.
-
-    Chunks are separated by ``/`` and must be non-empty; ``*`` and ``**`` may
-    only be whole chunks (``$*`` sub-chunk wildcards and ``#``/``?`` are
-    refused); ``**/*`` and ``**/**`` are refused as Zenoh refuses non-canonical
-    forms. With ``concrete`` no wildcard is allowed (publish keys, server keys,
-    liveliness tokens). Returns ``key_expr``; raises ``ValueError``.
-    """
-    if not isinstance(key_expr, str) or not key_expr:
-        raise ValueError(f"invalid key expression {key_expr!r}: empty")
-    chunks = key_expr.split("/")
-    for i, chunk in enumerate(chunks):
-        if not chunk:
-            raise ValueError(f"invalid key expression {key_expr!r}: empty chunk")
-        bad = {"#", "?", "$"} & set(chunk)
-        if bad:
-            raise ValueError(f"invalid key expression {key_expr!r}: forbidden {''.join(bad)!r}")
-        if "*" in chunk:
-            if chunk not in ("*", "**"):
-                raise ValueError(f"invalid key expression {key_expr!r}: '*' must be a whole chunk")
-            if concrete:
-                raise ValueError(f"a concrete key is needed here, not {key_expr!r}")
-            if chunk == "**" and i + 1 < len(chunks) and chunks[i + 1] in ("*", "**"):
-                raise ValueError(
-                    f"invalid key expression {key_expr!r}: not canonical (write '*/**', '**')"
-                )
-    return key_expr
-
-
-def key_expr_includes(key_expr: str, key: str) -> bool:
-    """Whether the key expression ``key_expr`` matches the concrete ``key`` (Zenoh rules).
-
-    ``*`` matches exactly one chunk and ``**`` any number of chunks (zero
-    included: ``a/**`` matches ``a``); neither matches a verbatim chunk
-    (one starting with ``@``), which only matches itself.
-    """
-    pattern = key_expr.split("/")
-    chunks = key.split("/")
-    pi = ki = 0
-    star_pi = -1  # position of the last '**' in pattern
-    star_ki = 0  # chunks of key it has absorbed up to
-    while ki < len(chunks):
-        if pi < len(pattern) and pattern[pi] == "**":
-            star_pi, star_ki = pi, ki
-            pi += 1
-        elif pi < len(pattern) and (
-            pattern[pi] == chunks[ki] or (pattern[pi] == "*" and not chunks[ki].startswith("@"))
-        ):
-            pi += 1
-            ki += 1
-        elif star_pi >= 0 and not chunks[star_ki].startswith("@"):
-            star_ki += 1
-            ki = star_ki
-            pi = star_pi + 1
-        else:
-            return False
-    while pi < len(pattern) and pattern[pi] == "**":
-        pi += 1
-    return pi == len(pattern)
-
-
-@dataclass(frozen=True)
-class QueryReply:
-    """One reply to a query: ``ok`` False for an error reply (then ``payload`` is
-    the JSON of :func:`error_payload`)."""
-
-    key: str
-    payload: bytes
-    ok: bool
-
-
-def error_payload(key: str, reason: str) -> bytes:
-    """The payload of an error reply: UTF-8 JSON ``{"error": reason, "key": key}``."""
-    return json.dumps({"error": reason, "key": key}, separators=(",", ":")).encode("utf-8")
-
-
-def error_reply_key(payload: bytes) -> str:
-    """The server key named in an :func:`error_payload` ("" when it names none)."""
-    try:
-        obj = json.loads(payload)
-    except ValueError:
-        return ""
-    key = obj.get("key") if isinstance(obj, dict) else None
-    return key if isinstance(key, str) else ""
-
-
-@dataclass(frozen=True)
-class BusStats:
-    """Counters of one bus (a snapshot; closed subscriptions stay counted)."""
-
-    #: Samples this bus published.
-    published: int = 0
-    #: Samples that reached one of this bus's subscription queues.
-    received: int = 0
-    #: Samples handed to a subscription handler.
-    delivered: int = 0
-    #: Samples dropped because a subscription queue was full (the oldest one goes).
-    dropped: int = 0
-    #: Sample or liveliness handlers that raised (logged, then ignored).
-    handler_errors: int = 0
-    #: Liveliness events dropped because a watcher's queue was full.
-    events_dropped: int = 0
-    queries_sent: int = 0
-    replies_received: int = 0
-    #: Queries this bus's servers answered (error replies included).
-    queries_served: int = 0
-    #: Server handlers that raised or returned something else than bytes → error reply.
-    query_errors: int = 0
-    #: Queries refused with a "busy" error reply (too many pending on that server).
-    queries_rejected: int = 0
-
-
-class Inbox(Generic[T]):
-    """Bounded hand-over of items from any thread to handlers on an event loop.
-
-    ``push`` may be called from any thread (the Zenoh callback thread) and
-    never blocks beyond a short lock: it appends to a deque and, if no drain is
-    pending, schedules one with ``loop.call_soon_threadsafe`` — one wake-up per
-    burst, not per item. The drain runs in the loop's thread and hands at most
-    :data:`DRAIN_BATCH` items to ``deliver`` before yielding to other loop
-    callbacks (``call_soon``), so a burst cannot starve the loop.
-
-    **Backpressure: drop oldest.** When ``capacity`` items are waiting, the
-    oldest is discarded and counted in :attr:`dropped` (a warning is logged at
-    the first drop and every 1000th): for control data a fresh sample is worth
-    more than a stale one, and the producer must never wait for the loop.
-    A ``deliver`` that raises is logged and counted in :attr:`errors`; the
-    other items are still delivered.
-    """
-
-    def __init__(
-        self,
-        loop: asyncio.AbstractEventLoop,
-        deliver: Callable[[T], None],
-        *,
-        capacity: int,
-        name: str,
-        batch: int = DRAIN_BATCH,
-    ) -> None:
-        if capacity < 1:
-            raise ValueError(f"capacity must be >= 1, got {capacity}")
-        self.name = name
-        self._loop = loop
-        self._deliver = deliver
-        self._capacity = capacity
-        self._batch = max(1, batch)
-        self._items: deque[T] = deque()
-        self._lock = threading.Lock()
-        self._scheduled = False
-        self._closed = False
-        #: Items pushed while open.
-        self.received = 0
-        #: Items discarded because the queue was full.
-        self.dropped = 0
-        #: Items handed to ``deliver`` (whether or not it raised).
-        self.delivered = 0
-        #: ``deliver`` calls that raised.
-        self.errors = 0
-
-    @property
-    def capacity(self) -> int:
-        return self._capacity
-
-    def __len__(self) -> int:
-        with self._lock:
-            return len(self._items)
-
-    def push(self, item: T) -> None:
-        """Queue ``item`` for delivery on the loop (any thread; never blocks)."""
-        with self._lock:
-            if self._closed:
-                return
-            self.received += 1
-            dropped = 0
-            if len(self._items) >= self._capacity:
-                self._items.popleft()
-                self.dropped += 1
-                dropped = self.dropped
-            self._items.append(item)
-            schedule = not self._scheduled
-            self._scheduled = True
-        if dropped and (dropped == 1 or dropped % 1000 == 0):
-            logger.warning(
-                "%s: queue full (%d), dropped the oldest sample (%d dropped so far)",
-                self.name,
-                self._capacity,
-                dropped,
-            )
-        if schedule:
-            try:
-                self._loop.call_soon_threadsafe(self._drain)
-            except RuntimeError:  # the loop is closed: nobody will ever read this
-                with self._lock:
-                    self._closed = True
-                    self._items.clear()
-
-    def close(self) -> None:
-        """Stop accepting items and forget the queued ones."""
-        with self._lock:
-            self._closed = True
-            self._items.clear()
-
-    def _drain(self) -> None:
-        for _ in range(self._batch):
-            with self._lock:
-                if self._closed or not self._items:
-                    self._scheduled = False
-                    return
-                item = self._items.popleft()
-            self.delivered += 1
-            try:
-                self._deliver(item)
-            except Exception:
-                self.errors += 1
-                if self.errors == 1 or self.errors % 1000 == 0:
-                    logger.exception("%s: handler raised (%d times so far)", self.name, self.errors)
-        with self._lock:
-            if self._closed or not self._items:
-                self._scheduled = False
-                return
-        self._loop.call_soon(self._drain)
-
-
-class Declaration:
-    """A subscriber, server, liveliness token or watcher; :meth:`close` undeclares it.
-
-    Satisfies :class:`onboard.io.ports.Subscription`. Closing is idempotent and
-    never raises (a failure to undeclare is logged).
-    """
-
-    def __init__(
-        self,
-        kind: str,
-        key_expr: str,
-        undeclare: Callable[[], None],
-        inbox: Inbox[Any] | None = None,
-    ) -> None:
-        self.kind = kind
-        self.key_expr = key_expr
-        self.inbox = inbox
-        self._undeclare: Callable[[], None] | None = undeclare
-
-    @property
-    def closed(self) -> bool:
-        return self._undeclare is None
-
-    @property
-    def dropped(self) -> int:
-        """Items this declaration's queue dropped (0 for servers and tokens)."""
-        return self.inbox.dropped if self.inbox is not None else 0
-
-    def close(self) -> None:
-        undeclare, self._undeclare = self._undeclare, None
-        if undeclare is None:
-            return
-        if self.inbox is not None:
-            self.inbox.close()
-        try:
-            undeclare()
-        except Exception:
-            logger.warning("undeclaring %s %s failed", self.kind, self.key_expr, exc_info=True)
-
-    def __repr__(self) -> str:
-        state = "closed" if self.closed else "open"
-        return f"Declaration({self.kind}, {self.key_expr!r}, {state})"
-
-
-class Counters:
-    """Mutable counters of a bus; inbox counts are folded in when an inbox closes."""
-
-    def __init__(self) -> None:
-        self.values: dict[str, int] = dict.fromkeys(BusStats.__dataclass_fields__, 0)
-
-    def add(self, name: str, n: int = 1) -> None:
-        self.values[name] += n
-
-    def fold_inbox(self, inbox: Inbox[Any], *, events: bool) -> None:
-        if events:
-            self.values["events_dropped"] += inbox.dropped
-        else:
-            self.values["received"] += inbox.received
-            self.values["dropped"] += inbox.dropped
-            self.values["delivered"] += inbox.delivered
-        self.values["handler_errors"] += inbox.errors
-
-    def snapshot(self, samples: list[Inbox[Any]], events: list[Inbox[Any]]) -> BusStats:
-        live = Counters()
-        live.values = dict(self.values)
-        for inbox in samples:
-            live.fold_inbox(inbox, events=False)
-        for inbox in events:
-            live.fold_inbox(inbox, events=True)
-        return BusStats(**live.values)
-
-
-# --- fault injection ----------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class FaultConfig:
-    """Impairments of one directed link (see the module docstring)."""
-
-    #: Probability that a message is lost, in [0, 1].
-    loss: float = 0.0
-    #: Fixed delay [s].
-    delay_s: float = 0.0
-    #: Extra delay, uniform in [0, jitter_s] per message [s].
-    jitter_s: float = 0.0
-    #: Let messages overtake each other (needs jitter_s > 0); False keeps the link FIFO.
-    reorder: bool = False
-    #: Seed of the link's random draws (combined with the link's names).
-    seed: int = 0
-
-    def __post_init__(self) -> None:
-        if not (math.isfinite(self.loss) and 0.0 <= self.loss <= 1.0):
-            raise ValueError(f"loss: must be in [0, 1], got {self.loss!r}")
-        for name in ("delay_s", "jitter_s"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value >= 0.0):
-                raise ValueError(f"{name}: must be >= 0, got {value!r}")
-        if self.reorder and self.jitter_s <= 0.0:
-            raise ValueError("reorder: needs jitter_s > 0 (without jitter nothing can overtake)")
-
-    @property
-    def impaired(self) -> bool:
-        return self.loss > 0.0 or self.delay_s > 0.0 or self.jitter_s > 0.0
-
-
-@dataclass
-class LinkStats:
-    """Messages on one directed link (samples, query requests and replies, liveliness)."""
-
-    sent: int = 0
-    lost: int = 0
-    delivered: int = 0
-    #: Messages delivered after a message sent later on the same link.
-    reordered: int = 0
-
-    @property
-    def loss_rate(self) -> float:
-        return self.lost / self.sent if self.sent else 0.0
-
-
-@dataclass
-class _Link:
-    sender: str
-    receiver: str
-    faults: FaultConfig | None = None
-    rng: random.Random = field(default_factory=random.Random)
-    stats: LinkStats = field(default_factory=LinkStats)
-    seq: int = 0
-    max_delivered_seq: int = -1
-    #: FIFO links: messages in flight, in sending order, with their due times.
-    fifo: deque[tuple[float, int, Callable[[], None]]] = field(default_factory=deque)
-    fifo_timer: asyncio.TimerHandle | None = None
-    last_due: float = -math.inf
 
 
 # --- the in-process network ---------------------------------------------------------------
@@ -482,8 +83,8 @@ class _Server:
 class MemoryNetwork:
     """The medium between in-process :class:`MemoryBus` members (one event loop)."""
 
-    def __init__(self, faults: FaultConfig | None = None) -> None:
-        self._faults: dict[tuple[str | None, str | None], FaultConfig] = {}
+    def __init__(self, faults: Impairment | None = None) -> None:
+        self._faults: dict[tuple[str | None, str | None], Impairment] = {}
         if faults is not None:
             self._faults[(None, None)] = faults
         self._buses: dict[str, MemoryBus] = {}
@@ -525,7 +126,7 @@ class MemoryNetwork:
 
     def set_faults(
         self,
-        faults: FaultConfig | None,
+        faults: Impairment | None,
         *,
         sender: str | None = None,
         receiver: str | None = None,
@@ -542,7 +143,7 @@ class MemoryNetwork:
         else:
             self._faults[slot] = faults
 
-    def faults_for(self, sender: str, receiver: str) -> FaultConfig | None:
+    def faults_for(self, sender: str, receiver: str) -> Impairment | None:
         """The impairments in force from ``sender`` to ``receiver`` (None: a clean link)."""
         if sender == receiver:
             return None
@@ -672,39 +273,6 @@ class MemoryNetwork:
     def _remove(self, bus: MemoryBus) -> None:
         if self._buses.get(bus.name) is bus:
             del self._buses[bus.name]
-
-
-def sample_inbox(
-    loop: asyncio.AbstractEventLoop, handler: SampleHandler, capacity: int, name: str
-) -> Inbox[tuple[str, bytes]]:
-    """The bounded queue that hands (key, payload) samples to ``handler`` on the loop."""
-    return Inbox(loop, lambda item: handler(item[0], item[1]), capacity=capacity, name=name)
-
-
-class DeclarationOwner:
-    """What both buses share: the set of live declarations and how one is made.
-
-    A declaration removes itself from the set when closed; ``close()`` of the
-    bus closes whatever is left.
-    """
-
-    _declarations: set[Declaration]
-
-    def _declare(
-        self,
-        kind: str,
-        key_expr: str,
-        undeclare: Callable[[], None],
-        inbox: Inbox[Any] | None = None,
-    ) -> Declaration:
-        def undeclare_and_forget() -> None:
-            self._declarations.discard(declaration)
-            undeclare()
-
-        declaration = Declaration(kind, key_expr, undeclare_and_forget, inbox)
-        self._declarations.add(declaration)
-        logger.debug("%s declared on %s", kind, key_expr)
-        return declaration
 
 
 class MemoryBus(DeclarationOwner):
@@ -877,11 +445,8 @@ class MemoryBus(DeclarationOwner):
         appear and disappear; tokens alive already are reported first."""
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[tuple[str, bool]] = Inbox(
-            self._loop,
-            lambda item: handler(item[0], item[1]),
-            capacity=capacity or DEFAULT_EVENT_CAPACITY,
-            name=f"{self.name} liveliness watcher {key_expr}",
+        inbox = liveliness_inbox(
+            self._loop, handler, capacity, f"{self.name} liveliness watcher {key_expr}"
         )
         for owner, key in self._network._tokens(key_expr):
             arrive = partial(inbox.push, (key, True))
@@ -972,27 +537,6 @@ class MemoryBus(DeclarationOwner):
         if not reply.ok:
             self._counters.add("query_errors")
         answer_back(reply)
-
-
-async def run_query_handler(key: str, handler: QueryHandler, payload: bytes) -> QueryReply:
-    """Run a server's handler on ``payload``; an exception or a non-bytes result
-    becomes an error reply (logged), so a faulty handler never takes its server down."""
-    try:
-        result: object = await _awaitable(handler(payload))
-        if not isinstance(result, bytes | bytearray | memoryview):
-            raise TypeError(f"query handler returned {type(result).__name__}, not bytes")
-        return QueryReply(key, bytes(result), True)
-    except asyncio.CancelledError:
-        raise
-    except Exception as exc:
-        logger.exception("query handler for %s raised; answering with an error reply", key)
-        return QueryReply(key, error_payload(key, f"{type(exc).__name__}: {exc}"), False)
-
-
-def _awaitable(value: Awaitable[bytes]) -> Awaitable[bytes]:
-    if not inspect.isawaitable(value):
-        raise TypeError(f"query handler returned {type(value).__name__}, not an awaitable")
-    return value
 
 
 if TYPE_CHECKING:

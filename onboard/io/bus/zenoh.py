@@ -55,8 +55,7 @@ from typing import TYPE_CHECKING, Any, cast
 
 import zenoh
 
-from onboard.io.bus.memory import (
-    DEFAULT_EVENT_CAPACITY,
+from onboard.io.bus.common import (
     DEFAULT_MAX_PENDING_QUERIES,
     DEFAULT_QUEUE_CAPACITY,
     BusClosedError,
@@ -69,6 +68,7 @@ from onboard.io.bus.memory import (
     QueryReply,
     error_payload,
     error_reply_key,
+    liveliness_inbox,
     run_query_handler,
     sample_inbox,
     validate_key_expr,
@@ -444,11 +444,8 @@ class ZenohBus(DeclarationOwner):
         Zenoh lease expires."""
         self._check_open()
         validate_key_expr(key_expr)
-        inbox: Inbox[tuple[str, bool]] = Inbox(
-            self._loop,
-            lambda item: handler(item[0], item[1]),
-            capacity=capacity or DEFAULT_EVENT_CAPACITY,
-            name=f"zenoh liveliness watcher {key_expr}",
+        inbox = liveliness_inbox(
+            self._loop, handler, capacity, f"zenoh liveliness watcher {key_expr}"
         )
 
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh-python's callback thread
