@@ -105,6 +105,7 @@ __all__ = [
     "local_config",
     "loopback_config",
     "member_common_name",
+    "peer_config",
     "secure_peer_config",
     "team_access_control",
     "team_members",
@@ -120,24 +121,44 @@ class ZenohConfigError(ValueError):
         self.reason = reason
 
 
-def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
-    """A peer-mode config with exactly these endpoints and multicast scouting off.
+def peer_config(
+    listen: Sequence[str] = (),
+    connect: Sequence[str] = (),
+    *,
+    gossip_autoconnect: bool = True,
+    open_timeout_ms: int | None = None,
+) -> dict[str, Any]:
+    """A peer's config as a JSON-ready dict: exactly these endpoints, multicast
+    scouting off (the one builder of every peer config the project writes).
 
     ``listen`` empty means *no* listener at all (Zenoh's peer default would be
     every interface on a random port). Endpoints are Zenoh locators such as
-    ``tcp/127.0.0.1:7447``. Peers route only their own traffic, so a team in
-    tests is a full mesh: each peer listens on its own endpoint and connects to
-    the others'.
+    ``tcp/127.0.0.1:7447``. Without ``gossip_autoconnect`` the peers still gossip
+    (with gossip off, Zenoh 1.10 peers in a mesh of more than two lose data:
+    "cannot de-duplicate data traversing region gateways") but make no link
+    the caller did not list. ``open_timeout_ms`` retries a transport open whose
+    first datagram went nowhere after that long (UDP; Zenoh's default is 10 s).
     """
     for endpoint in (*listen, *connect):
         if not isinstance(endpoint, str) or "/" not in endpoint:
-            raise ZenohConfigError("loopback_config", f"not a Zenoh locator: {endpoint!r}")
-    conf = zenoh.Config()
-    conf.insert_json5("mode", json.dumps("peer"))
-    conf.insert_json5("listen/endpoints", json.dumps(list(listen)))
-    conf.insert_json5("connect/endpoints", json.dumps(list(connect)))
-    conf.insert_json5("scouting/multicast/enabled", "false")
+            raise ZenohConfigError("peer_config", f"not a Zenoh locator: {endpoint!r}")
+    scouting: dict[str, Any] = {"multicast": {"enabled": False}}
+    if not gossip_autoconnect:
+        scouting["gossip"] = {"enabled": True, "autoconnect": {"peer": [], "router": []}}
+    conf: dict[str, Any] = {
+        "mode": "peer",
+        "listen": {"endpoints": list(listen)},
+        "connect": {"endpoints": list(connect)},
+        "scouting": scouting,
+    }
+    if open_timeout_ms is not None:
+        conf["transport"] = {"unicast": {"open_timeout": int(open_timeout_ms)}}
     return conf
+
+
+def loopback_config(listen: Sequence[str] = (), connect: Sequence[str] = ()) -> zenoh.Config:
+    """:func:`peer_config` as a ``zenoh.Config`` (in-process sessions, tests)."""
+    return zenoh.Config.from_json5(json.dumps(peer_config(listen, connect)))
 
 
 #: The default rendezvous on one machine: the simulator listens here (:func:`local_config`).
@@ -350,11 +371,7 @@ def secure_peer_config(
         "connect_certificate": identity.certificate,
         "verify_name_on_connect": bool(verify_name_on_connect),
     }
-    return {
-        "mode": "peer",
-        "listen": {"endpoints": list(listen)},
-        "connect": {"endpoints": list(connect)},
-        "scouting": {"multicast": {"enabled": False}},
-        "transport": {"link": {"protocols": ["tls"], "tls": tls}},
-        "access_control": access_control,
-    }
+    conf = peer_config(listen, connect)
+    conf["transport"] = {"link": {"protocols": ["tls"], "tls": tls}}
+    conf["access_control"] = access_control
+    return conf

@@ -67,6 +67,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from onboard.io.zenoh_config import peer_config
+
 #: Namespace names: ``fc<pid>x<tag>-h`` / ``fc<pid>x<tag>-a<i>``.
 NAME_RE = re.compile(r"^fc(?P<pid>\d+)x(?P<tag>[0-9a-f]{4})-(?:h|a\d+)$")
 NFT_TABLE = "flycrane"
@@ -256,21 +258,11 @@ class NetPlan:
                     f"udp/{self.agent_ip(i)}:{PEER_PORT}",
                 ]
                 connect = [hub_sitl] + [self.peer_endpoint(i, j) for a, j in self.edges if a == i]
-            configs[name] = {
-                "mode": "peer",
-                "listen": {"endpoints": listen},
-                "connect": {"endpoints": connect},
-                # gossip stays on: with it off, Zenoh 1.10 peers in a mesh of more than
-                # two lose most data ("cannot de-duplicate data traversing region
-                # gateways"); autoconnect off, so no link but the harness's is made
-                "scouting": {
-                    "multicast": {"enabled": False},
-                    "gossip": {"enabled": True, "autoconnect": {"peer": [], "router": []}},
-                },
-                # a UDP open whose first datagram went nowhere (the peer not up yet)
-                # is retried after this, not after the default 10 s
-                "transport": {"unicast": {"open_timeout": OPEN_TIMEOUT_MS}},
-            }
+            # the harness makes every link (no autoconnect); a UDP open whose first
+            # datagram went nowhere (the peer not up yet) is retried after OPEN_TIMEOUT_MS
+            configs[name] = peer_config(
+                listen, connect, gossip_autoconnect=False, open_timeout_ms=OPEN_TIMEOUT_MS
+            )
         return configs
 
     def exec_prefix(self, name: str) -> list[str]:

@@ -28,6 +28,7 @@ from types import TracebackType
 from typing import Protocol
 
 from onboard.config import load_team
+from onboard.io.zenoh_config import peer_config
 
 #: Where Linux allocates the source ports of outgoing connections (fallback).
 EPHEMERAL_PORTS = (32768, 60999)
@@ -68,16 +69,6 @@ def free_port(kind: int = socket.SOCK_STREAM, count: int = 1) -> int:
             continue
         return base
     raise RuntimeError(f"no {count} free consecutive ports on 127.0.0.1 in {first}..{last}")
-
-
-def zenoh_peer_config(listen: str, connect: Sequence[str]) -> dict[str, object]:
-    """A loopback peer: one listen endpoint, explicit peers, no multicast."""
-    return {
-        "mode": "peer",
-        "listen": {"endpoints": [listen]},
-        "connect": {"endpoints": list(connect)},
-        "scouting": {"multicast": {"enabled": False}},
-    }
 
 
 @dataclass
@@ -136,7 +127,7 @@ class Stack:
         scheme = "tls" if self.secure else "tcp"
         endpoints = {name: f"{scheme}/127.0.0.1:{free_port()}" for name in names}
         configs = {
-            name: zenoh_peer_config(endpoints[name], [e for o, e in endpoints.items() if o != name])
+            name: peer_config([endpoints[name]], [e for o, e in endpoints.items() if o != name])
             for name in names
         }
         if self.secure:
