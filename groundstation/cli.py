@@ -60,7 +60,7 @@ SIMPLE_COMMANDS = ("hold", "abort")
 TEAM_COMMANDS = {
     "launch": "arm every drone, wait until all are armed, take off together, hover",
     "land": "land the team and wait until every drone is on the ground and disarmed",
-    "arm": "arm every drone (a team command: all or none)",
+    "arm": "arm every drone and wait until every autopilot reports armed (all or none)",
     "takeoff": "take off together with the load (a team command: all or none)",
 }
 
@@ -224,6 +224,9 @@ async def _fly(bus: Any, team: TeamConfig, args: argparse.Namespace) -> int:
             await flight.launch(bus, watch, say=print)
         elif args.command == "land":
             await flight.land(bus, watch, say=print)
+        elif args.command == "arm":
+            await watch.heard_all(args.timeout)
+            await flight.arm(bus, watch, say=print)
         elif args.command == "run":
             await flight.run_trajectory(
                 bus,

@@ -12,6 +12,7 @@ not, and why (its mode and the reason it gave). Nothing here retries a
 command on its own: a team that did not do what it was asked is reported, and
 the operator decides.
 
+- :func:`arm`: ``arm``, then every autopilot reports armed.
 - :func:`launch`: every agent IDLE and healthy → ``arm`` → every autopilot
   reports armed → ``takeoff`` at once (never racing PX4's pre-flight
   auto-disarm, COM_DISARM_PRFLT) → every agent HOVER with the load lifted.
@@ -230,14 +231,9 @@ def launch_problems(team: TeamConfig, statuses: Mapping[int, messages.AgentStatu
     return problems
 
 
-async def launch(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
-    """Arm every drone, wait until every autopilot reports armed, take off at once, and
-    wait until the team hovers with the load lifted (:class:`FlightError` otherwise)."""
-    team = watch.team
-    await watch.heard_all(commands.DEFAULT_TIMEOUT_S)
-    problems = launch_problems(team, watch.statuses)
-    if problems:
-        raise FlightError("launch refused: " + "; ".join(problems))
+async def arm(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
+    """``arm`` (a team command) and wait until every autopilot reports armed, so that a
+    ``takeoff`` right after finds the team ready (:class:`FlightError` otherwise)."""
     await team_command(bus, watch, "arm", lambda s: s.mode in ("ARMED", "TAKEOFF"), say=say)
 
     def armed(statuses: Mapping[int, messages.AgentStatus]) -> bool | str:
@@ -248,6 +244,17 @@ async def launch(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
 
     await watch.until(armed, ARMING_TIMEOUT_S, "arming")
     say("every autopilot reports armed")
+
+
+async def launch(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
+    """Arm every drone, wait until every autopilot reports armed, take off at once, and
+    wait until the team hovers with the load lifted (:class:`FlightError` otherwise)."""
+    team = watch.team
+    await watch.heard_all(commands.DEFAULT_TIMEOUT_S)
+    problems = launch_problems(team, watch.statuses)
+    if problems:
+        raise FlightError("launch refused: " + "; ".join(problems))
+    await arm(bus, watch, say=say)
     await team_command(bus, watch, "takeoff", lambda s: s.mode in ("TAKEOFF", "HOVER"), say=say)
     say("taking off: the team lifts the load")
     await watch.until(_all_in(frozenset({"HOVER"})), TAKEOFF_TIMEOUT_S, "take-off")

@@ -128,7 +128,7 @@ def test_arm_is_acked_by_every_agent(stack: Stack, capsys: pytest.CaptureFixture
     assert all(
         re.fullmatch(rf"agent {i}: ack \(mode (IDLE|ARMED)\)", x) for i, x in enumerate(out[:3])
     )
-    assert out[3:] == ["arm: carried out by every agent"]
+    assert out[3:] == ["arm: carried out by every agent", "every autopilot reports armed"]
     # repeating it is acknowledged (a retry after a lost reply), hold is illegal in ARMED
     assert main(gs(stack, "arm")) == 0
     capsys.readouterr()
