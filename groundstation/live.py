@@ -2,7 +2,7 @@
 
 An operator opens ``ws://<host>:<port>`` in Foxglove and watches the flight in
 the 3D panel. The server publishes **the same channels as** ``record``
-(:mod:`groundstation.schemas`): one channel per Zenoh key, poses as Foxglove's
+(:mod:`onboard.io.mcap.schemas`): one channel per Zenoh key, poses as Foxglove's
 ``foxglove.PoseInFrame`` (JSON, frame ``world``), status / plan / reference /
 truth as JSON with their jsonschema, consensus messages raw, and samples that
 do not decode on ``<key>#raw`` (counted, never raised). On top of those it
@@ -37,9 +37,9 @@ from foxglove.channels import FrameTransformChannel
 from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3
 from mcap.writer import Writer
 
-from groundstation import schemas
 from groundstation.recorder import Recorder, RecorderStats, record, team_bus
 from onboard.config import TeamConfig, load_team
+from onboard.io.mcap import schemas
 from onboard.io.ports import Bus
 
 log = logging.getLogger(__name__)

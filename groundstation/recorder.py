@@ -1,7 +1,7 @@
 """``flycrane-gs record``: every team topic into one MCAP file (issue 5, deliverable 3).
 
 Subscribes to ``flycrane/<team>/**`` and writes each sample as it arrives; the
-channel layout, schemas and metadata are in :mod:`groundstation.schemas`. Load
+channel layout, schemas and metadata are in :mod:`onboard.io.mcap.schemas`. Load
 and drone poses use Foxglove's ``foxglove.PoseInFrame`` schema, so Foxglove's
 3D and plot panels open the file without configuration.
 
@@ -40,9 +40,8 @@ from typing import IO, Any
 
 from mcap.writer import CompressionType, Writer
 
-from groundstation import schemas
 from onboard.config import TeamConfig, load_team
-from onboard.io.mcap import _flush_writer
+from onboard.io.mcap import flush_writer, schemas
 from onboard.io.ports import Bus, Subscription
 from onboard.protocol import keys, messages
 
@@ -216,7 +215,7 @@ class Recorder:
         """Close the chunk in progress and flush the file (readable up to here)."""
         if self._closed:
             return
-        _flush_writer(self._writer, self._file)
+        flush_writer(self._writer, self._file)
         if self.fsync:
             os.fsync(self._file.fileno())
         self._last_flush = time.monotonic()

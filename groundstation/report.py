@@ -70,11 +70,11 @@ from mcap.records import Channel, Message, Metadata, Schema
 from mcap.stream_reader import StreamReader
 from numpy.typing import NDArray
 
-from groundstation import schemas
 from onboard.config import TeamConfig, load_team, team_from_dict
 from onboard.core import formation, model
 from onboard.core import quaternion as quat
 from onboard.core.reference import ReferenceSample, Trajectory, make_trajectory
+from onboard.io.mcap import schemas
 from onboard.protocol import keys, messages
 from onboard.protocol.truth import decode_truth
 

@@ -42,10 +42,10 @@ from mcap.writer import Writer
 
 from groundstation.recorder import Recorder
 from groundstation.report import read_recording
-from groundstation.schemas import TEAM_METADATA
 from onboard.core.estimator import COUNTER_KEYS, LoadEstimator
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.io.bus.memory import MemoryNetwork
+from onboard.io.mcap.schemas import TEAM_METADATA
 from onboard.protocol import codec, keys, messages
 from onboard.protocol.truth import decode_truth
 from onboard.service import OnboardService

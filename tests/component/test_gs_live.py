@@ -20,10 +20,10 @@ import numpy as np
 import pytest
 import websockets
 
-from groundstation import schemas
 from groundstation.live import TF_TOPIC, LiveView, live, live_main
 from onboard.config import TEAMS_DIR, load_team
 from onboard.io.bus.memory import MemoryNetwork
+from onboard.io.mcap import schemas
 from onboard.io.zenoh_config import free_tcp_endpoint
 from onboard.protocol import keys, messages
 

@@ -15,7 +15,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from groundstation import schemas
 from groundstation.plots import FIGURES, plot_main, plot_recording
 from groundstation.recorder import Recorder
 from groundstation.report import (
@@ -29,6 +28,7 @@ from onboard.config import TEAMS_DIR, Obstacle, load_team
 from onboard.core import model
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec
+from onboard.io.mcap import schemas
 from onboard.protocol import codec, keys, messages
 from onboard.protocol.truth import BodyState, encode_truth
 

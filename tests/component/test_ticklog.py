@@ -20,8 +20,8 @@ import numpy as np
 import pytest
 from mcap.reader import make_reader
 
-import onboard.io.mcap as ticklog
-from onboard.io.mcap import LogRecord, TickLog, encode_record, log_files, read_records
+import onboard.io.mcap.ticklog as ticklog
+from onboard.io.mcap.ticklog import LogRecord, TickLog, encode_record, log_files, read_records
 
 REPO = Path(__file__).resolve().parents[2]
 T0 = 1_760_000_000.0  # a UNIX time [s]

@@ -1,4 +1,12 @@
-"""MCAP channel layout of a ground-station recording (``flycrane-gs record``).
+"""The MCAP channels and JSON schemas of every recording the project writes: one table.
+
+Two writers use it: the ground station's recorder (``flycrane-gs record``, the
+table below) and the onboard tick log (:mod:`onboard.io.mcap.ticklog`, the
+topics of :data:`TICK_TOPIC_SCHEMAS`). Both write JSON records with a
+``jsonschema`` schema per channel, so the files open in Foxglove.
+
+Recordings (``flycrane-gs record``)
+-----------------------------------
 
 Every Zenoh sample under ``flycrane/<team>/`` becomes one MCAP message on a
 channel whose **topic is the Zenoh key** (``flycrane/<team>/mocap/load``, …).
@@ -117,6 +125,7 @@ POSE_IN_FRAME_SCHEMA: Final[dict[str, Any]] = {
 
 
 def _object(title: str, description: str, properties: Mapping[str, Any]) -> dict[str, Any]:
+    """A JSON schema of an object: these fields (all optional), any others allowed."""
     return {
         "$schema": _DRAFT,
         "title": title,
@@ -199,6 +208,59 @@ GENERIC_SCHEMA: Final = {
     "description": "a JSON object on a flycrane key without a dedicated schema",
     "type": "object",
 }
+
+
+# --- the onboard tick log's topics ------------------------------------------------
+
+_NUMBER_ARRAY: dict[str, Any] = {"type": "array", "items": {"type": ["number", "null"]}}
+
+
+#: JSON schemas of the service's topics. They describe the expected fields for
+#: tools (Foxglove lists fields from them) without constraining the writer:
+#: every field is optional and extra fields are allowed.
+TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
+    "tick": _object(
+        "flycrane.tick",
+        "One control tick: inputs, outputs and timings (enough to replay it offline).",
+        {
+            "tick": {"type": "integer", "description": "tick index k: t = k * T_ctrl"},
+            "ok": {"type": "boolean"},
+            "measurements": {"type": "object", "description": "load and robot state used"},
+            "reference": {"type": "object", "description": "reference evaluated this tick"},
+            "setpoint": {"type": "object", "description": "setpoint sent to the autopilot"},
+            "plan": {"type": "object", "description": "plan summary"},
+            "timings": {"type": "object", "description": "durations [ms] of the tick's phases"},
+            "z": {"type": "array", "description": "own consensus vector (H x n_z)"},
+        },
+    ),
+    "consensus/tx": _object(
+        "flycrane.consensus",
+        "A consensus message sent (DESIGN §6).",
+        {
+            "tick": {"type": "integer"},
+            "iteration": {"type": "integer"},
+            "agent": {"type": "integer"},
+            "z": _NUMBER_ARRAY | {"description": "z, node-major"},
+        },
+    ),
+    "consensus/rx": _object(
+        "flycrane.consensus",
+        "A consensus message received (DESIGN §6).",
+        {
+            "tick": {"type": "integer"},
+            "iteration": {"type": "integer"},
+            "agent": {"type": "integer"},
+            "z": _NUMBER_ARRAY | {"description": "z, node-major"},
+        },
+    ),
+    "status": _object(
+        "flycrane.status", "The agent's status publication.", {"mode": {"type": "string"}}
+    ),
+    "events": _object(
+        "flycrane.events", "Commands, mode changes, faults.", {"event": {"type": "string"}}
+    ),
+}
+TICK_GENERIC_SCHEMA = _object("flycrane.record", "A flycrane log record.", {})
 
 
 def split_key(key: str) -> tuple[str, str] | None:

@@ -3,7 +3,7 @@
 Every record is a JSON object on an MCAP channel named by its topic (schema
 encoding ``jsonschema``, message encoding ``json``), so the files open in
 Foxglove or the ``mcap`` CLI and replay offline with :func:`read_records`.
-Topics used by the onboard service (the schemas in :data:`TOPIC_SCHEMAS` say
+Topics used by the onboard service (the schemas in :mod:`onboard.io.mcap.schemas` say
 what each carries; unknown topics get a permissive object schema):
 
 ``tick``          one control tick: inputs (measurements, reference), outputs
@@ -70,6 +70,13 @@ from mcap.records import Channel, Message, Schema
 from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
+from onboard.io.mcap.schemas import (
+    JSON_ENCODING,
+    SCHEMA_ENCODING,
+    TICK_GENERIC_SCHEMA,
+    TICK_TOPIC_SCHEMAS,
+)
+
 log = logging.getLogger(__name__)
 
 MIB = 1024 * 1024
@@ -84,70 +91,7 @@ DEFAULT_RETRY_S = 5.0
 #: A persisting condition (queue full) is logged at most this often.
 _REPEAT_WARNING_S = 10.0
 
-SCHEMA_ENCODING = "jsonschema"
-MESSAGE_ENCODING = "json"
 LIBRARY = "flycrane-ticklog"
-
-_NUMBER_ARRAY: dict[str, Any] = {"type": "array", "items": {"type": ["number", "null"]}}
-
-
-def _object_schema(title: str, description: str, properties: Mapping[str, Any]) -> dict[str, Any]:
-    return {
-        "$schema": "https://json-schema.org/draft/2020-12/schema",
-        "title": title,
-        "description": description,
-        "type": "object",
-        "properties": dict(properties),
-        "additionalProperties": True,
-    }
-
-
-#: JSON schemas of the service's topics. They describe the expected fields for
-#: tools (Foxglove lists fields from them) without constraining the writer:
-#: every field is optional and extra fields are allowed.
-TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
-    "tick": _object_schema(
-        "flycrane.tick",
-        "One control tick: inputs, outputs and timings (enough to replay it offline).",
-        {
-            "tick": {"type": "integer", "description": "tick index k: t = k * T_ctrl"},
-            "ok": {"type": "boolean"},
-            "measurements": {"type": "object", "description": "load and robot state used"},
-            "reference": {"type": "object", "description": "reference evaluated this tick"},
-            "setpoint": {"type": "object", "description": "setpoint sent to the autopilot"},
-            "plan": {"type": "object", "description": "plan summary"},
-            "timings": {"type": "object", "description": "durations [ms] of the tick's phases"},
-            "z": {"type": "array", "description": "own consensus vector (H x n_z)"},
-        },
-    ),
-    "consensus/tx": _object_schema(
-        "flycrane.consensus",
-        "A consensus message sent (DESIGN §6).",
-        {
-            "tick": {"type": "integer"},
-            "iteration": {"type": "integer"},
-            "agent": {"type": "integer"},
-            "z": _NUMBER_ARRAY | {"description": "z, node-major"},
-        },
-    ),
-    "consensus/rx": _object_schema(
-        "flycrane.consensus",
-        "A consensus message received (DESIGN §6).",
-        {
-            "tick": {"type": "integer"},
-            "iteration": {"type": "integer"},
-            "agent": {"type": "integer"},
-            "z": _NUMBER_ARRAY | {"description": "z, node-major"},
-        },
-    ),
-    "status": _object_schema(
-        "flycrane.status", "The agent's status publication.", {"mode": {"type": "string"}}
-    ),
-    "events": _object_schema(
-        "flycrane.events", "Commands, mode changes, faults.", {"event": {"type": "string"}}
-    ),
-}
-_GENERIC_SCHEMA = _object_schema("flycrane.record", "A flycrane log record.", {})
 
 _FILE_RE = r"^{prefix}-(\d{{8}}T\d{{6}}Z)-(\d+)\.mcap$"
 
@@ -273,7 +217,7 @@ class TickLog:
         queue_size: records buffered between the caller and the writer thread.
         metadata: written as an MCAP metadata record ``flycrane`` at the start
             of every file (team, agent id, software version, …).
-        schemas: JSON schemas for topics, added to :data:`TOPIC_SCHEMAS`.
+        schemas: JSON schemas for topics, added to the tick log's (:mod:`~onboard.io.mcap.schemas`).
         clock: wall clock [UNIX s] for file names and publish times.
         retry_s: after an IO error, wait this long before trying a new file.
     """
@@ -323,7 +267,7 @@ class TickLog:
         self.retry_s = retry_s
         self._clock = clock
         self._metadata = dict(metadata or {})
-        self._schemas: dict[str, Mapping[str, Any]] = {**TOPIC_SCHEMAS, **(schemas or {})}
+        self._schemas: dict[str, Mapping[str, Any]] = {**TICK_TOPIC_SCHEMAS, **(schemas or {})}
         self._file_re = re.compile(_FILE_RE.format(prefix=re.escape(prefix)))
         self._queue: queue.Queue[object] = queue.Queue(maxsize=queue_size)
         self._closed = False
@@ -482,14 +426,14 @@ class TickLog:
         try:
             channel = self._channels.get(topic)
             if channel is None:
-                schema = self._schemas.get(topic, _GENERIC_SCHEMA)
+                schema = self._schemas.get(topic, TICK_GENERIC_SCHEMA)
                 schema_id = writer.register_schema(
                     name=str(schema.get("title", topic)),
                     encoding=SCHEMA_ENCODING,
                     data=json.dumps(schema).encode("utf-8"),
                 )
                 channel = writer.register_channel(
-                    topic=topic, message_encoding=MESSAGE_ENCODING, schema_id=schema_id
+                    topic=topic, message_encoding=JSON_ENCODING, schema_id=schema_id
                 )
                 self._channels[topic] = channel
             writer.add_message(
@@ -515,7 +459,7 @@ class TickLog:
         if not self._dirty:
             return True
         try:
-            _flush_writer(self._writer, self._file)
+            flush_writer(self._writer, self._file)
             if self.fsync:
                 os.fsync(self._file.fileno())
         except Exception as exc:
@@ -629,8 +573,12 @@ class TickLog:
                 log.warning("tick log: cannot delete %s: %s", path, exc)
 
 
-def _flush_writer(writer: Writer, f: IO[bytes]) -> None:
-    """Close the MCAP chunk in progress and flush ``f`` (mcap ≥ 1.6 has ``Writer.flush``)."""
+def flush_writer(writer: Writer, f: IO[bytes]) -> None:
+    """Close the MCAP chunk in progress and flush ``f`` (mcap ≥ 1.6 has ``Writer.flush``).
+
+    What makes a recording crash-safe: every complete chunk is on disk. The tick
+    log and the ground station's recorder call it on their flush interval.
+    """
     flush = getattr(writer, "flush", None)
     if callable(flush):
         flush()
