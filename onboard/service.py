@@ -42,12 +42,13 @@ from onboard.control.exchange import ConsensusExchange, apply_policy
 from onboard.control.mission import Intent as MissionIntent
 from onboard.control.mission import IntentKind, LiftDetector, Mission, Mode
 from onboard.control.supervisor import Supervisor
+from onboard.control.tick import DnmpcTick
 from onboard.core import admm, formation
 from onboard.core import quaternion as quat
 from onboard.core.brake import Brake
 from onboard.core.estimator import LoadEstimate, LoadEstimator, agent_measurement
 from onboard.core.model import team_circles
-from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory, sample_horizon
+from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
 from onboard.core.solver import SolverOptions
 from onboard.io.ports import Autopilot, AutopilotError, Bus, Clock, Subscription, VehicleTelemetry
 from onboard.protocol import codec, keys, messages
@@ -132,6 +133,8 @@ class OnboardService:
         self.period_s = 1.0 / c.rate_hz
         self.circle = team_circles(team)[index]
         self.agent = make_agent(team, index, solver_options)  # controller.kind selects
+        #: The sans-IO part of the DNMPC ticks (warm start, measurement, setpoint).
+        self.dnmpc = DnmpcTick(team, self.agent, self.circle)
         #: Distributed mode: consensus exchange with the neighbours; centralized: none.
         self._consensus = c.kind == "distributed"
         log.info("agent %d: %s controller", index, c.kind)
@@ -167,14 +170,11 @@ class OnboardService:
         #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
         self._brake: tuple[MissionIntent, float, Brake] | None = None
         self._announced: tuple[Mode, tuple[str, str]] | None = None
-        self._trajectory: tuple[TrajectorySpec, Trajectory] | None = None
-        self._dnmpc_active = False
         self._yaw_rad = 0.0
         self._tick = 0
         self._connected = False
         self._last_telemetry: VehicleTelemetry | None = None
         self._timeline: list[float] = []
-        self._plan_t_s = 0.0  # wall time of node 0 of the agent's plan
         self._logged_mode: Mode | None = None
         self._layout_mismatch_s: float | None = None  # last consensus with another team hash
 
@@ -385,7 +385,7 @@ class OnboardService:
         self._log_transitions()
         self._announce(now)
         if intent.kind is not IntentKind.RUN_DNMPC:
-            self._dnmpc_active = False
+            self.dnmpc.stop()
             self.supervisor.consensus_expected(False, now)
         self._blocked(cpu0)
         await self._execute(intent, telemetry, now)
@@ -528,56 +528,43 @@ class OnboardService:
     ) -> None:
         """One DNMPC tick: measurement, K ADMM iterations (Alg. 1), setpoint.
 
-        Without a load estimate (a MoCap gap) the tick flies on the plan's
-        prediction of the load (:meth:`_bridge`); with no plan to predict
-        from, it does nothing and the supervisor turns a lasting gap into HOLD.
+        The decisions are :class:`onboard.control.tick.DnmpcTick`'s; this performs
+        the IO: the consensus exchange with its deadlines, the setpoint, the log.
+        Without a load estimate and no plan to predict it from, the tick does
+        nothing and the supervisor turns a lasting MoCap gap into HOLD.
         """
         c = self.team.controller
-        agent = self.agent
-        if load is None and not (self._dnmpc_active and agent.mpc.w is not None):
+        dnmpc = self.dnmpc
+        if not dnmpc.can_start(load):
             return
-        spec = intent.reference
-        assert spec is not None and intent.start_time_s is not None
-        if self._trajectory is None or self._trajectory[0] != spec:
-            self._trajectory = (spec, make_trajectory(spec))
-        trajectory = self._trajectory[1]
+        assert intent.reference is not None and intent.start_time_s is not None
         now = self.clock.time()
-        ref = sample_horizon(trajectory, now - intent.start_time_s, c.dt_s, c.horizon_steps + 1)
-        if not self._dnmpc_active:  # (re)entering: start from a clean warm start
-            agent.mpc.w = None
-            agent.z = None
-            agent.z_neighbours = {}
-            agent.q[:] = 0.0
-            self._dnmpc_active = True
-            self.supervisor.consensus_expected(self._consensus, now)
-        elif t_tick > self._plan_t_s:
-            # warm start: move plan and copies to this tick's time (ticks
-            # may have been skipped on a busy machine, so never assume one period)
-            agent.end_tick(t_tick - self._plan_t_s)
-        self._plan_t_s = t_tick
         if load is None:
-            load = self._bridge(now)
-        load_m, robot_m = agent_measurement(
-            self.circle, load, telemetry.position_m, telemetry.velocity_mps
+            load = dnmpc.bridge(now, self.estimator.newest_time_s)
+            self.stats.bridged_ticks = dnmpc.bridged_ticks
+        start = dnmpc.begin(
+            intent.reference,
+            intent.start_time_s,
+            load,
+            telemetry.position_m,
+            telemetry.velocity_mps,
+            t_tick,
+            now,
         )
-        agent.begin_tick(load_m, robot_m, ref)
+        if start.entered:
+            self.supervisor.consensus_expected(self._consensus, now)
         loop = asyncio.get_running_loop()
         solve_s = 0.0
         missed_iterations = 0
         timeline: list[float] = []  # per iteration: sent, heard everyone (s after tick start)
-        ok = True
-        iterations = c.admm_iterations if self._consensus else 1  # centralized: one solve
-        for it in range(iterations):
+        for it in range(start.iterations):
             t0, cpu0 = time.perf_counter(), time.thread_time()
-            z = agent.primal()
+            z, _ = dnmpc.primal()
             solve_s += time.perf_counter() - t0
             self._blocked(cpu0)
-            finite = bool(np.all(np.isfinite(z)))
-            ok = ok and agent.last_info.ok and finite
             if not self._consensus:
                 continue  # nothing to exchange: every agent solves the same problem (8)
-            last = it == c.admm_iterations - 1
-            self._send_consensus(tick, it, z, last)
+            self._send_consensus(tick, it, z, last=it == start.iterations - 1)
             timeline.append(self.clock.time() - t_tick)
             self.exchange.begin(tick, it)
             await self.exchange.gather(self._deadline(loop, t_tick, it), loop)
@@ -588,25 +575,38 @@ class OnboardService:
             if missing:
                 missed_iterations += 1
                 self.supervisor.deadline_missed(missing, self.clock.time())
-            agent.z_neighbours = apply_policy(
-                c.deadline_policy, self.exchange.fresh(), late, missing, agent.z_neighbours
+            dnmpc.dual(
+                apply_policy(
+                    c.deadline_policy,
+                    self.exchange.fresh(),
+                    late,
+                    missing,
+                    self.agent.z_neighbours,
+                )
             )
-            agent.dual()
+        ok = dnmpc.ok
         self.supervisor.solve_result(ok, ok, self.clock.time())
         self.stats.solve_ms = 1e3 * solve_s
-        self.stats.iterations = iterations
-        self.stats.consensus_residual_m = agent.disagreement()
-        sent = ok or self.supervisor.reuse_plan(self.clock.time())
-        if sent:
-            lead = self.clock.time() - t_tick + c.setpoint_lead_s
-            p, v, a = agent.setpoint(lead)
-            await self.autopilot.set_setpoint(p, v, a, self._yaw_rad)
+        self.stats.iterations = start.iterations
+        self.stats.consensus_residual_m = self.agent.disagreement()
+        lead = self.clock.time() - t_tick + c.setpoint_lead_s
+        setpoint = dnmpc.finish(self.supervisor.reuse_plan(self.clock.time()), lead)
+        if setpoint is not None:
+            await self.autopilot.set_setpoint(*setpoint, self._yaw_rad)
         latency = self.clock.time() - t_tick
         self._timeline = timeline
         self.stats.dnmpc_ticks += 1
         self.stats.missed_iterations += missed_iterations
         self._log_tick(
-            tick, t_tick, load_m, robot_m, ok, ref.p[0], sent, missed_iterations, latency
+            tick,
+            t_tick,
+            start.load,
+            start.robot,
+            ok,
+            start.reference.p[0],
+            setpoint is not None,
+            missed_iterations,
+            latency,
         )
 
     def _shift_late(self, tick: int) -> dict[int, FloatArray]:
@@ -617,20 +617,6 @@ class OnboardService:
             j: admm.shift_nodes(m.z, (tick - m.tick) * nodes_per_tick)
             for j, m in self.exchange.take_late().items()
         }
-
-    def _bridge(self, now: float) -> LoadEstimate:
-        """The load as the shifted plan predicts it now (:meth:`Mpc.predicted_load`).
-
-        Rides a MoCap gap longer than the estimator's extrapolation but shorter
-        than ``mocap_timeout_s`` (DESIGN §8): the robots keep their own
-        measured state, the load follows the model (1)-(2). Counted in
-        ``stats.bridged_ticks``.
-        """
-        p, q, v, omega = self.agent.mpc.predicted_load()
-        newest = self.estimator.newest_time_s
-        age = now - newest if newest is not None else float("inf")
-        self.stats.bridged_ticks += 1
-        return LoadEstimate(now, p, q, v, omega, age_s=age, n_samples=0)
 
     def _deadline(self, loop: asyncio.AbstractEventLoop, t_tick: float, it: int) -> float:
         """Loop time until which iteration ``it``'s neighbour messages are awaited.
@@ -740,7 +726,7 @@ class OnboardService:
             self._publish_status(now)
             try:
                 name = self.team.name
-                if now >= next_plan and self.agent.mpc.w is not None and self._dnmpc_active:
+                if now >= next_plan and self.agent.mpc.w is not None and self.dnmpc.active:
                     self.bus.publish(keys.plan_key(name, self.index), self.plan(now))
                     next_plan = now + PLAN_PERIOD_S
             except Exception:

@@ -45,6 +45,13 @@ class DistributedAgent:
         self.z_neighbours: dict[int, FloatArray] = {}
         self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
 
+    def reset(self) -> None:
+        """Forget the plan, the consensus copies and the dual: the next tick starts clean."""
+        self.mpc.w = None
+        self.z = None
+        self.z_neighbours = {}
+        self.q[:] = 0.0
+
     def begin_tick(
         self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
     ) -> None:

@@ -69,6 +69,11 @@ class CentralizedAgent:
         self.z_neighbours: dict[int, FloatArray] = {}
         self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
 
+    def reset(self) -> None:
+        """Forget the plan: the next tick starts clean (from the nominal configuration)."""
+        self.mpc.w = None
+        self.z = None
+
     def begin_tick(
         self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
     ) -> None:

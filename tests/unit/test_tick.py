@@ -1,0 +1,101 @@
+"""The sans-IO DNMPC tick (onboard.control.tick): restart, warm start, bridge, setpoint."""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+
+from onboard.config import regular_team
+from onboard.control.tick import DnmpcTick
+from onboard.core.estimator import LoadEstimate
+from onboard.core.model import team_circles
+from onboard.core.reference import TrajectorySpec
+from onboard.core.solver import StepInfo
+
+TEAM = regular_team(3, name="t")
+HOVER = TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]})
+LOAD = LoadEstimate(
+    10.0, np.array([0.0, 0.0, 1.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3), 0.0, 5
+)
+
+
+class _Mpc:
+    def __init__(self) -> None:
+        self.w: Any = None
+
+    def predicted_load(self) -> tuple[np.ndarray, ...]:
+        return np.array([0.1, 0.0, 1.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)
+
+
+class StubAgent:
+    """Records what the tick asks of the agent."""
+
+    def __init__(self, ok: bool = True) -> None:
+        self.mpc = _Mpc()
+        self.calls: list[Any] = []
+        self.last_info = StepInfo(ok, 1, 0.0)
+        self.z_neighbours: dict[int, np.ndarray] = {}
+        self.z = np.zeros((20, 6))
+
+    def reset(self) -> None:
+        self.calls.append("reset")
+
+    def end_tick(self, dt_s: float) -> None:
+        self.calls.append(("shift", round(dt_s, 6)))
+
+    def begin_tick(self, load: Any, robot: Any, ref: Any) -> None:
+        self.calls.append(("begin", tuple(load.p)))
+        self.mpc.w = np.zeros(3)
+
+    def primal(self) -> np.ndarray:
+        return self.z
+
+    def dual(self) -> None:
+        self.calls.append("dual")
+
+    def setpoint(self, lead_s: float) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        return np.ones(3), np.zeros(3), np.zeros(3)
+
+
+def _tick(agent: StubAgent) -> DnmpcTick:
+    return DnmpcTick(TEAM, agent, team_circles(TEAM)[0])  # type: ignore[arg-type]
+
+
+def test_entering_restarts_then_each_tick_shifts_by_the_time_elapsed() -> None:
+    agent = StubAgent()
+    t = _tick(agent)
+    assert not t.can_start(None)  # no load and no plan: nothing to fly on
+    robot = np.array([0.5, 0.0, 2.0])
+    first = t.begin(HOVER, 10.0, LOAD, robot, np.zeros(3), 10.0, 10.0)
+    assert first.entered and first.iterations == TEAM.controller.admm_iterations
+    t.begin(HOVER, 10.0, LOAD, robot, np.zeros(3), 10.1, 10.1)  # 3 ticks later (busy machine)
+    assert agent.calls[0] == "reset" and agent.calls[2] == ("shift", 0.1)
+    t.stop()
+    again = t.begin(HOVER, 10.0, LOAD, robot, np.zeros(3), 10.2, 10.2)
+    assert again.entered and agent.calls[-2] == "reset"
+
+
+def test_a_mocap_gap_flies_on_the_plans_prediction_of_the_load() -> None:
+    agent = StubAgent()
+    t = _tick(agent)
+    t.begin(HOVER, 10.0, LOAD, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.0, 10.0)
+    assert t.can_start(None)
+    start = t.begin(HOVER, 10.0, None, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.03, 10.03)
+    assert tuple(start.load.p) == (0.1, 0.0, 1.0) and t.bridged_ticks == 1
+
+
+def test_a_failed_solve_sends_the_old_plan_only_while_reuse_is_allowed() -> None:
+    good, bad = StubAgent(True), StubAgent(False)
+    for agent, expected in ((good, True), (bad, False)):
+        t = _tick(agent)
+        t.begin(HOVER, 10.0, LOAD, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.0, 10.0)
+        _, ok = t.primal()
+        assert ok is expected and t.ok is expected
+        assert (t.finish(reuse_allowed=False, lead_s=0.01) is not None) is expected
+        assert t.finish(reuse_allowed=True, lead_s=0.01) is not None
+    nan = StubAgent(True)
+    nan.z = np.full((20, 6), np.nan)
+    t = _tick(nan)
+    t.begin(HOVER, 10.0, LOAD, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.0, 10.0)
+    assert t.primal()[1] is False  # non-finite is no success, whatever the solver says
