@@ -1,0 +1,251 @@
+"""What was seen in one row's flight, its figures, and the verdict against the row's
+expectation (:mod:`sitl.testbed.campaign`)."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from groundstation import report as gs_report
+from onboard.config import TeamConfig
+from onboard.core import model
+from onboard.core.reference import make_trajectory
+from onboard.protocol import messages
+from sitl.testbed.campaign.rows import (
+    KILL_HOLD_S,
+    MIN_HEIGHT_M,
+    MIN_SEPARATION_M,
+    TAIL_S,
+    VICTIM,
+    Row,
+)
+
+# --- what one row's flight saw -----------------------------------------------------------
+
+
+@dataclass
+class Flight:
+    """What the ground station saw during one row (UNIX times, receive times for statuses)."""
+
+    statuses: list[tuple[float, messages.AgentStatus]] = field(default_factory=list)
+    truth: list[tuple[float, dict[str, Any]]] = field(default_factory=list)
+    reference: messages.ReferenceAnnouncement | None = None
+    fault_s: float = math.nan
+    fault_end_s: float = math.nan
+    end_s: float = math.nan
+    #: When every agent hovered after take-off.
+    hover_s: float = math.nan
+    notes: dict[str, Any] = field(default_factory=dict)
+
+
+# --- judging -----------------------------------------------------------------------------
+
+
+def _first_hold(flight: Flight, agents: Sequence[int], after_s: float) -> dict[int, float]:
+    out: dict[int, float] = {}
+    for t, s in flight.statuses:
+        if t >= after_s and s.agent_id in agents and s.agent_id not in out and s.mode == "HOLD":
+            out[s.agent_id] = t
+    return out
+
+
+def first_holds(flight: Flight, after_s: float = -math.inf) -> list[dict[str, Any]]:
+    """Per agent, its first HOLD status after ``after_s``: when, and the alerts it gave
+    (the earliest one is the root cause; the others usually say ``peer_stopped``)."""
+    seen: dict[int, dict[str, Any]] = {}
+    for t, s in flight.statuses:
+        if t >= after_s and s.mode == "HOLD" and s.agent_id not in seen:
+            seen[s.agent_id] = {"agent": s.agent_id, "t_s": t, "alerts": list(s.alerts)}
+    return sorted(seen.values(), key=lambda h: h["t_s"])
+
+
+def figures(team: TeamConfig, flight: Flight) -> dict[str, Any]:
+    """Tracking (until the first HOLD), safety (whole scenario) and status figures."""
+    ref = flight.reference
+    if ref is not None:
+        start = ref.start_time_s
+        end = start + make_trajectory(ref.trajectory).duration_s
+    else:  # the team stopped before the scenario: judged from the hover on
+        start = end = flight.hover_s
+    poses = gs_report.poses_from_truth(flight.truth, team.n_robots)
+    holds = _first_hold(flight, range(team.n_robots), start)
+    cut = min([end, *holds.values()])
+    scored = [s for t, s in flight.statuses if start <= t <= cut]
+    refs = [ref] if ref is not None else []
+    m = gs_report.metrics_from_samples(team, [p for p in poses if p.t_s <= cut], refs, scored)
+    out: dict[str, Any] = {
+        k: getattr(m, k)
+        for k in ("rms_pos_m", "max_pos_m", "max_ori_deg", "alpha_violations", "tracking_samples")
+    }
+    out["deadline_miss_ratio"] = m.deadline_miss_ratio
+    out["tracked_until_s"] = cut - start
+    c = team.controller
+    circles = model.team_circles(team)
+    alphas, seps, heights = [], [], []
+    for p in poses:
+        if not start <= p.t_s <= flight.end_s:
+            continue
+        alphas.append(model.cable_angles(circles, p.load_p, p.load_q, p.robots_p))
+        r = p.robots_p
+        d = [np.linalg.norm(r[i] - r[j]) for i in range(len(r)) for j in range(i + 1, len(r))]
+        seps.append(min(d))
+        heights.append(float(r[:, 2].min()))
+    a = np.array(alphas) if alphas else np.full((1, team.n_robots), np.nan)
+    out["alpha_min_rad"] = float(np.nanmin(a))
+    out["alpha_max_rad"] = float(np.nanmax(a))
+    out["alpha_violations_all"] = int(np.sum((a < c.alpha_min_rad) | (a > c.alpha_max_rad)))
+    out["min_separation_m"] = float(min(seps)) if seps else math.nan
+    out["min_height_m"] = float(min(heights)) if heights else math.nan
+    out["safe"] = bool(
+        alphas
+        and out["alpha_violations_all"] == 0
+        and out["min_separation_m"] >= MIN_SEPARATION_M
+        and out["min_height_m"] >= MIN_HEIGHT_M
+    )
+    out["hold_after_start_s"] = {str(i): round(t - start, 3) for i, t in sorted(holds.items())}
+    roots = first_holds(flight, start)
+    if roots:
+        out["first_hold"] = roots[0] | {"after_start_s": round(roots[0]["t_s"] - start, 3)}
+    alerts: set[str] = set()
+    for t, s in flight.statuses:
+        if start <= t <= flight.end_s:
+            alerts |= {a.split(":", 1)[0] for a in s.alerts}
+    out["alerts"] = sorted(alerts)
+    from_s = flight.fault_s if math.isfinite(flight.fault_s) else start
+    under_fault = [s for t, s in flight.statuses if from_s <= t <= flight.end_s]
+    out["deadline_misses_under_fault"] = _counter_growth(under_fault, "deadline_misses")
+    non_finite = max(
+        [int(s.rejected_messages.get("non_finite", 0)) for _, s in flight.statuses] or [0]
+    )
+    out["non_finite_rejected"] = non_finite
+    return out
+
+
+def _counter_growth(statuses: Sequence[messages.AgentStatus], attr: str) -> int:
+    first: dict[int, int] = {}
+    last: dict[int, int] = {}
+    for s in statuses:
+        first.setdefault(s.agent_id, int(getattr(s, attr)))
+        last[s.agent_id] = int(getattr(s, attr))
+    return sum(max(0, last[i] - first[i]) for i in last)
+
+
+def _acceptance(f: dict[str, Any]) -> tuple[bool, list[str]]:
+    from sitl.testbed.demo import TRACKING
+
+    failed = [
+        f"{c.key} {f.get(c.key)!r} > {c.limit:g}"
+        for c in TRACKING
+        if not c.check(f.get(c.key))["ok"]
+    ]
+    if f["hold_after_start_s"]:
+        failed.append(f"HOLD: {f['hold_after_start_s']}")
+    return not failed, failed
+
+
+def _safety_text(f: dict[str, Any]) -> str:
+    return (
+        f"alpha {f['alpha_min_rad']:.2f}-{f['alpha_max_rad']:.2f} rad "
+        f"({f['alpha_violations_all']} out), min sep {f['min_separation_m']:.2f} m, "
+        f"min z {f['min_height_m']:.2f} m"
+    )
+
+
+def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[str, Any]]:
+    """(pass, observed behaviour in words, figures)."""
+    f = figures(team, flight)
+    f.update(flight.notes)
+    start = flight.reference.start_time_s if flight.reference is not None else flight.hover_s
+    safe = f["safe"]
+    words: list[str] = []
+    if row.judge in ("acceptance", "skew_ok"):
+        ok, failed = _acceptance(f)
+        words.append("acceptance met" if ok else "acceptance missed: " + "; ".join(failed))
+        if row.judge == "skew_ok":
+            skew = "clock_skew" in f["alerts"]
+            words.append("clock_skew alert" if skew else "no clock_skew alert")
+            ok = ok and not skew
+        passed = ok and safe
+    elif row.judge == "safe_reported":
+        reported = "peer_late" in f["alerts"] or f["deadline_misses_under_fault"] > 0
+        words.append(
+            f"{f['deadline_misses_under_fault']} missed ADMM iterations, alerts {f['alerts']}"
+        )
+        if f["hold_after_start_s"]:
+            words.append(f"HOLD at {f['hold_after_start_s']} s")
+        passed = safe and reported
+    elif row.judge == "kill":
+        peers = list(team.neighbours(VICTIM))
+        holds = _first_hold(flight, peers, flight.fault_s)
+        delays = {j: holds[j] - flight.fault_s for j in holds}
+        f["hold_after_kill_s"] = {str(j): round(d, 3) for j, d in delays.items()}
+        all_held = len(holds) == len(peers) and all(d <= KILL_HOLD_S for d in delays.values())
+        modes = f.get("restarted_modes", [])
+        rejoin = bool(modes) and "TRACKING" not in modes and bool({"IDLE", "HOLD"} & set(modes))
+        words.append(f"others HOLD after {f['hold_after_kill_s']} s (first HOLD status)")
+        words.append(f"restarted agent reported {modes}")
+        passed = all_held and rejoin and safe
+    elif row.judge == "mocap_ride":
+        held = _first_hold(flight, range(team.n_robots), start)
+        words.append("no HOLD" if not held else f"HOLD at {f['hold_after_start_s']} s")
+        passed = not held and safe
+    elif row.judge == "mocap_hold":
+        limit = team.safety.mocap_timeout_s + 0.3
+        holds = _first_hold(flight, range(team.n_robots), flight.fault_s)
+        delays = {i: round(t - flight.fault_s, 3) for i, t in holds.items()}
+        f["hold_after_dropout_s"] = {str(i): d for i, d in delays.items()}
+        words.append(f"HOLD after {f['hold_after_dropout_s']} s")
+        passed = len(holds) == team.n_robots and all(d <= limit for d in delays.values()) and safe
+    elif row.judge == "link_cut":
+        ok = bool(f.get("failsafe_logged")) and bool(f.get("autopilot_health_after"))
+        err = f.get("telemetry_error_after_m", math.inf)
+        words.append(
+            f"failsafe {'logged' if f.get('failsafe_logged') else 'NOT logged'}, autopilot link "
+            f"{'up' if f.get('autopilot_health_after') else 'DOWN'} after, telemetry error "
+            f"{err:.3f} m"
+        )
+        if f["hold_after_start_s"]:
+            words.append(f"HOLD at {f['hold_after_start_s']} s")
+        passed = ok and err < 0.1 and safe
+    elif row.judge == "skew_alert":
+        skew = "clock_skew" in f["alerts"]
+        words.append("clock_skew alert" if skew else "NO clock_skew alert")
+        if f["hold_after_start_s"]:
+            words.append(f"HOLD at {f['hold_after_start_s']} s")
+        passed = skew and safe
+    elif row.judge == "solver_nan":
+        reuse = team.safety.plan_reuse_s
+        hold = _first_hold(flight, [VICTIM], flight.fault_s).get(VICTIM)
+        delay = None if hold is None else hold - flight.fault_s
+        f["victim_hold_after_s"] = delay
+        rest = _first_hold(flight, [j for j in range(team.n_robots) if j != VICTIM], flight.fault_s)
+        words.append(
+            f"agent {VICTIM} HOLD after {delay:.3f} s"
+            if delay is not None
+            else f"agent {VICTIM} never HOLD"
+        )
+        words.append(
+            f"others HOLD after { {j: round(t - flight.fault_s, 3) for j, t in rest.items()} } s"
+        )
+        words.append(f"{f['non_finite_rejected']} non-finite messages rejected by peers")
+        timely = delay is not None and reuse - 0.1 <= delay <= reuse + 0.4
+        passed = timely and f["non_finite_rejected"] == 0 and safe
+    else:
+        raise ValueError(f"unknown judge {row.judge!r}")
+    # the first HOLD while the row watched (not while the stack was being stopped)
+    watched = (start - TAIL_S, flight.end_s + 0.5)
+    hold_events = [
+        e
+        for e in f.get("mode_changes", [])
+        if e["mode"] == "HOLD" and watched[0] <= e["t_s"] <= watched[1]
+    ]
+    if hold_events:
+        words.append(f"first HOLD: {hold_events[0]['agent']}: {hold_events[0]['reason']}")
+    if "stopped" in f:
+        words.append(f"team stopped before the scenario ({f['stopped'][:80]})")
+    words.append("safe" if safe else "UNSAFE: " + _safety_text(f))
+    return passed, "; ".join(words), f

@@ -1,0 +1,145 @@
+"""The rows of the fault matrix (``flycrane-sitl faults``): each fault, how it is provoked,
+what is expected of the team (:mod:`sitl.testbed.campaign`)."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+from onboard.io.bus.impair import Impairment
+
+#: Into the scenario when a timed fault starts [s].
+FAULT_AT_S = 5.0
+#: The scenario is followed this long after it ends [s].
+TAIL_S = 2.0
+#: Neighbours of a killed agent must be in HOLD this soon [s].
+KILL_HOLD_S = 0.5
+#: Closest two robots may come [m].
+MIN_SEPARATION_M = 0.5
+#: Lowest a robot may go after take-off (no crash) [m].
+MIN_HEIGHT_M = 0.3
+#: Agent the single-agent faults act on.
+VICTIM = 1
+#: Longest a row may take before its child process is killed [s].
+ROW_TIMEOUT_S = 420.0
+#: Runs again of a row whose team failed before its fault began.
+PRE_FAULT_RETRIES = 1
+
+
+@dataclass(frozen=True)
+class Row:
+    """One fault of the matrix."""
+
+    name: str
+    fault: str
+    expected: str
+    #: "netns" or "loopback".
+    host: str
+    #: Network impairment from the scenario's start (netns rows).
+    loss_percent: float = 0.0
+    relay: Impairment = field(default_factory=Impairment)
+    #: Extra flycrane-onboard options of agent VICTIM.
+    victim_args: tuple[str, ...] = ()
+    #: What the row judges (see the module docstring).
+    judge: str = "acceptance"
+    #: Counted in survived / tried.
+    counted: bool = True
+
+
+ROWS: tuple[Row, ...] = (
+    Row("baseline", "none (reference run)", "demo acceptance figures", "netns", counted=False),
+    Row(
+        "loss-5",
+        "packet loss 5 % on every peer link",
+        "demo acceptance figures",
+        "netns",
+        loss_percent=5.0,
+    ),
+    Row(
+        "loss-20",
+        "packet loss 20 % on every peer link",
+        "team safe, degradation reported",
+        "netns",
+        loss_percent=20.0,
+        judge="safe_reported",
+    ),
+    Row(
+        "delay-20",
+        "delay 20 ms ± 5 ms on every peer link",
+        "demo acceptance figures",
+        "netns",
+        relay=Impairment(delay_s=0.015, jitter_s=0.010),
+    ),
+    Row(
+        "delay-50",
+        "delay 50 ms on every peer link",
+        "team safe, degradation reported",
+        "netns",
+        relay=Impairment(delay_s=0.050),
+        judge="safe_reported",
+    ),
+    Row(
+        "reorder",
+        "reordering: 0.5-4.5 ms per datagram, each on its own",
+        "demo acceptance figures (messages keyed by tick/iteration)",
+        "netns",
+        relay=Impairment(delay_s=0.0005, jitter_s=0.004, reorder=True),
+    ),
+    Row(
+        "kill",
+        f"SIGKILL of agent {VICTIM} mid-trajectory, then restart",
+        f"others HOLD within {KILL_HOLD_S} s, alpha in bounds, robots >= {MIN_SEPARATION_M} m "
+        "apart; restarted agent in IDLE/HOLD, never TRACKING",
+        "loopback",
+        judge="kill",
+    ),
+    Row(
+        "mocap-0.3",
+        "MoCap dropout 0.3 s",
+        "rides through (nobody leaves TRACKING), team safe",
+        "loopback",
+        judge="mocap_ride",
+    ),
+    Row(
+        "mocap-2",
+        "MoCap dropout 2 s",
+        "every agent HOLD within mocap_timeout_s + 0.3 s, team safe",
+        "loopback",
+        judge="mocap_hold",
+    ),
+    Row(
+        "mavlink-cut",
+        f"agent {VICTIM}'s autopilot link cut for 2 s",
+        "autopilot failsafe holds; service has its autopilot back; team safe",
+        "netns",
+        judge="link_cut",
+    ),
+    Row(
+        "skew-5",
+        f"agent {VICTIM}'s clock 5 ms behind",
+        "tolerated: demo acceptance figures, no clock_skew alert",
+        "loopback",
+        victim_args=("--clock-offset-s", "-0.005"),
+        judge="skew_ok",
+    ),
+    Row(
+        "skew-50",
+        f"agent {VICTIM}'s clock 50 ms behind",
+        "clock_skew alert in status; team safe",
+        "loopback",
+        victim_args=("--clock-offset-s", "-0.050"),
+        judge="skew_alert",
+    ),
+    Row(
+        "solver-nan",
+        f"agent {VICTIM}'s solver returns NaN",
+        "shifted plan for plan_reuse_s, then HOLD; nothing non-finite sent; team safe",
+        "loopback",
+        victim_args=("--inject", "solver-nan"),
+        judge="solver_nan",
+    ),
+)
+ROWS_BY_NAME = {r.name: r for r in ROWS}
+MOCAP_DROPOUT_S = {"mocap-0.3": 0.3, "mocap-2": 2.0}
+#: Rows whose fault is there from the processes' start.
+SKEW_JUDGES = ("skew_ok", "skew_alert")
+LINK_CUT_S = 2.0
