@@ -1,6 +1,6 @@
 """``flycrane-gs certs``: a team's certificate authority and one TLS identity per member.
 
-Zenoh's mutual TLS (DESIGN §6, issue 7 "security") needs, for every member of
+Zenoh's mutual TLS (docs/design.md §6) needs, for every member of
 a team, a private key and a certificate signed by a CA that all members
 trust. :func:`generate_team_certs` makes them with the ``cryptography``
 package::

@@ -135,16 +135,18 @@ def _parser() -> argparse.ArgumentParser:
     mon = sub.add_parser("monitor", help="live terminal view of the team")
     common(mon)
     mon.add_argument("--once", action="store_true", help="print one frame after ~1 s and exit")
+    for name, (_, what) in OFFLINE_COMMANDS.items():  # listed here, parsed by their own module
+        sub.add_parser(name, help=what, add_help=False)
     return ap
 
 
-#: Sub-commands with their own argument parser: name → "module:function".
+#: Sub-commands with their own argument parser: name → ("module:function", what it does).
 OFFLINE_COMMANDS = {
-    "record": "groundstation.recorder:record_main",
-    "report": "groundstation.report:report_main",
-    "plot": "groundstation.plots:plot_main",
-    "live": "groundstation.live:live_main",
-    "certs": "groundstation.certs:certs_main",
+    "record": ("groundstation.recorder:record_main", "record every team topic into one MCAP file"),
+    "report": ("groundstation.report:report_main", "a flight's metrics from a recording"),
+    "plot": ("groundstation.plots:plot_main", "plots of a recording"),
+    "live": ("groundstation.live:live_main", "the team on a Foxglove WebSocket server"),
+    "certs": ("groundstation.certs:certs_main", "the team's TLS CA and member identities"),
 }
 
 
@@ -152,7 +154,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     """Run ``flycrane-gs`` with ``argv`` (default: ``sys.argv[1:]``); the exit status."""
     words = list(sys.argv[1:] if argv is None else argv)
     if words and words[0] in OFFLINE_COMMANDS:
-        module_name, func_name = OFFLINE_COMMANDS[words[0]].split(":")
+        module_name, func_name = OFFLINE_COMMANDS[words[0]][0].split(":")
         func = getattr(importlib.import_module(module_name), func_name)
         return int(func(words[1:]))
     ap = _parser()

@@ -1,4 +1,4 @@
-"""Mission commands of the ground station (DESIGN §6–§7), as reusable async functions.
+"""Mission commands of the ground station (docs/design.md §6–§7), as reusable async functions.
 
 Every command is a query on each agent's ``agent/<i>/cmd`` queryable; each
 agent answers with a :class:`~onboard.protocol.messages.CommandReply` (ack, or nack with

@@ -1,4 +1,4 @@
-"""``flycrane-gs live``: the team on a Foxglove WebSocket server (issue 5, deliverable 6).
+"""``flycrane-gs live``: the team on a Foxglove WebSocket server.
 
 An operator opens ``ws://<host>:<port>`` in Foxglove and watches the flight in
 the 3D panel. The server publishes **the same channels as** ``record``

@@ -1,4 +1,4 @@
-"""``flycrane-gs record``: every team topic into one MCAP file (issue 5, deliverable 3).
+"""``flycrane-gs record``: every team topic into one MCAP file.
 
 Subscribes to ``flycrane/<team>/**`` and writes each sample as it arrives; the
 channel layout, schemas and metadata are in :mod:`onboard.io.mcap.schemas`. Load

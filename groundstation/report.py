@@ -1,4 +1,4 @@
-"""``flycrane-gs report``: a flight's metrics from a recording (issue 5, deliverable 5).
+"""``flycrane-gs report``: a flight's metrics from a recording.
 
 The figures are computed by :func:`metrics_from_samples`, a pure function that
 ``sitl.testbed.mission`` can share, so that the SITL bench and a report of a recording

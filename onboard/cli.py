@@ -5,7 +5,7 @@
     flycrane-onboard run --team FILE --id I [--mavlink URL] [--zenoh-config FILE]
                          [--log-dir DIR] [--no-compile]
 
-Test-only options (the fault matrix, issue 7; never on a drone in service):
+Test-only options (the fault matrix; never on a drone in service):
 ``--clock-offset-s S`` runs the service on this machine's clock shifted by S
 (a member whose clock is skewed); ``--inject FAULT`` arms a fault of
 :mod:`onboard.inject`, active from SIGUSR1 until SIGUSR2.

@@ -1,4 +1,4 @@
-"""Test-only fault injection for ``flycrane-onboard`` (issue 7; DESIGN §8).
+"""Test-only fault injection for ``flycrane-onboard`` (docs/design.md §8).
 
 Nothing here is active unless ``flycrane-onboard run`` is given
 ``--inject FAULT`` (or ``--clock-offset-s``, see :mod:`onboard.io.clock`);
@@ -15,7 +15,7 @@ time them to the millisecond from outside; the signals are wired in
     as a solver that diverges silently would. The service must notice the
     non-finite plan, fly the shifted previous plan for at most
     ``safety.plan_reuse_s``, then HOLD, and never put a non-finite number on
-    the wire or into a setpoint (DESIGN §8, "solver failure / non-finite result").
+    the wire or into a setpoint (docs/design.md §8, "solver failure / non-finite result").
 
 Sans IO: the injector wraps the solver object the agent's MPC calls
 (:class:`onboard.core.solver.Solver`'s ``rti_step`` / ``solve``); the caller flips

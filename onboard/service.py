@@ -1,4 +1,4 @@
-"""The per-drone onboard service (DESIGN §1, §5–§8): asyncio around the sans-IO core.
+"""The per-drone onboard service (docs/design.md §1, §5–§8): asyncio around the sans-IO core.
 
 One :class:`OnboardService` per drone. It owns robot i's
 :class:`~onboard.control.agent.DistributedAgent` (or, with ``controller.kind =
@@ -256,7 +256,7 @@ class OnboardService:
             self._layout_mismatch_s = self.clock.time()
 
     def _layout_alerts(self, now: float) -> tuple[str, ...]:
-        """DESIGN §6 team hash: a peer with another layout is rejected *and* reported."""
+        """docs/design.md §6 team hash: a peer with another layout is rejected *and* reported."""
         seen = self.exchange.decoder.last_layout_mismatch
         t = self._layout_mismatch_s
         if seen is None or t is None or now - t > LAYOUT_ALERT_S:
@@ -624,7 +624,7 @@ class OnboardService:
         The K iterations share :data:`TICK_BUDGET` of the tick; each later
         iteration keeps ``iteration_deadline_s`` for itself, so a neighbour
         whose solve ran late (a busy core) costs the early iterations' slack
-        first and the tick still ends on time (DESIGN §6).
+        first and the tick still ends on time (docs/design.md §6).
         """
         c = self.team.controller
         later = c.admm_iterations - 1 - it

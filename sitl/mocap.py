@@ -1,4 +1,4 @@
-"""Motion-capture emulator and ground truth over Zenoh (DESIGN §6, §9).
+"""Motion-capture emulator and ground truth over Zenoh (docs/design.md §6, §9).
 
 Topics, under ``flycrane/<team>/``:
 

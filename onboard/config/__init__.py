@@ -27,7 +27,7 @@ TOML layout (every missing key takes the dataclass default)::
     [[controller.consensus]]        # name, rho
     [[controller.obstacles]]        # center_m, radius_m, safe_distance_m
     [graph]                         # kind, edges
-    [safety]                        # SafetyConfig: fault thresholds (DESIGN §7, §8)
+    [safety]                        # SafetyConfig: fault thresholds (docs/design.md §7, §8)
 
 Instead of ``[[robots]]`` a ``[platform]`` table (``regular = N``,
 ``edge_length_m``, ``cable_length_m``, ``robot_mass_kg``) expands through
@@ -62,7 +62,7 @@ SolveMode = Literal["rti", "converged"]
 DeadlinePolicy = Literal["wait", "reuse_last", "drop"]
 ControllerKind = Literal["distributed", "centralized"]
 
-#: Number of consensus numbers per node contributed by each part (DESIGN §5).
+#: Number of consensus numbers per node contributed by each part (docs/design.md §5).
 CONSENSUS_PART_SIZE: dict[str, int] = {"position": 3, "velocity": 3, "angular_velocity": 3}
 
 
@@ -130,7 +130,7 @@ class Weights:
 
 @dataclass(frozen=True)
 class ConsensusPart:
-    """One part of the consensus vector z_i and its ADMM penalty rho (DESIGN §5)."""
+    """One part of the consensus vector z_i and its ADMM penalty rho (docs/design.md §5)."""
 
     name: ConsensusPartName
     rho: float
@@ -230,21 +230,21 @@ class GraphConfig:
 
 @dataclass(frozen=True)
 class SafetyConfig:
-    """Fault thresholds and mission timing of the onboard service (DESIGN §7, §8).
+    """Fault thresholds and mission timing of the onboard service (docs/design.md §7, §8).
 
     Read by :mod:`onboard.control.supervisor` (fault detection) and :mod:`onboard.control.mission`
     (take-off and ``start`` checks). Every value is > 0.
     """
 
-    #: A neighbour silent for longer than this is lost → HOLD (DESIGN §8) [s].
+    #: A neighbour silent for longer than this is lost → HOLD (docs/design.md §8) [s].
     peer_lost_s: float = 0.5
     #: A neighbour that is heard but none of whose consensus vectors was in time
     #: (from the previous tick's last iteration on, :mod:`onboard.control.exchange`) for
-    #: this long is lost too (DESIGN §8). The duals restart each tick, so late
+    #: this long is lost too (docs/design.md §8). The duals restart each tick, so late
     #: vectors only blur the agreement; this is for a link (or peer) too slow to
     #: cooperate at all, not for a busy moment [s].
     peer_late_s: float = 2.0
-    #: A load pose older than this is stale → HOLD (DESIGN §8) [s].
+    #: A load pose older than this is stale → HOLD (docs/design.md §8) [s].
     mocap_timeout_s: float = 0.5
     #: A failing solver may reuse the shifted previous plan this long, then HOLD [s].
     plan_reuse_s: float = 0.3
@@ -253,13 +253,13 @@ class SafetyConfig:
     hold_decel_mps2: float = 1.5
     #: Time kept back for each later ADMM iteration of the tick: iteration k of K
     #: waits for the neighbours until 0.9·T − (K−1−k)·this after the tick start
-    #: (DESIGN §6), so late neighbours cost the early iterations first [s].
+    #: (docs/design.md §6), so late neighbours cost the early iterations first [s].
     iteration_deadline_s: float = 0.004
-    #: TAKEOFF lifts the load this high above its resting position (DESIGN §7) [m].
+    #: TAKEOFF lifts the load this high above its resting position (docs/design.md §7) [m].
     takeoff_height_m: float = 1.0
     #: The lifted load is settled once its speed stays below this [m/s] ...
     load_settled_speed_mps: float = 0.05
-    #: ... for this long (DESIGN §7: the team is ready when the load is settled) [s].
+    #: ... for this long (docs/design.md §7: the team is ready when the load is settled) [s].
     load_settled_s: float = 1.0
     #: Status alerts when α_i comes within this of a bound of (5); α_i beyond a bound
     #: by more than this → HOLD [rad].
@@ -375,7 +375,7 @@ def regular_team(
     controller: ControllerConfig | None = None,
     graph: GraphConfig | None = None,
 ) -> TeamConfig:
-    """The regular N-robot Fly-Crane (DESIGN §3 default geometry).
+    """The regular N-robot Fly-Crane (docs/design.md §3 default geometry).
 
     The platform is the regular N-gon of :func:`regular_vertices`; robot i's
     cables (both ``cable_length_m`` long) attach at vertices i and i+1 (mod N),
@@ -758,7 +758,7 @@ def _check_robots(robots: tuple[RobotConfig, ...]) -> None:
 
 
 def _check_reachable(robot: RobotConfig, path: str) -> None:
-    """The two cable spheres must meet in a circle with an outward direction (DESIGN §3)."""
+    """The two cable spheres must meet in a circle with an outward direction (docs/design.md §3)."""
     from onboard.core.model import cable_circle  # model imports this module
 
     try:
@@ -807,7 +807,7 @@ def _check_alpha(c: ControllerConfig) -> None:
 
 
 def _check_consensus(parts: tuple[ConsensusPart, ...]) -> None:
-    """Consensus parts (DESIGN §5): non-empty, distinct, and enough to pin the load."""
+    """Consensus parts (docs/design.md §5): non-empty, distinct, and enough to pin the load."""
     if not parts:
         raise ConfigError("controller.consensus", "must list at least one consensus part")
     seen: list[str] = []
@@ -867,7 +867,7 @@ def _check_edge_list(edges: tuple[tuple[int, int], ...], n: int) -> None:
 
 
 def _check_safety(s: SafetyConfig, c: ControllerConfig) -> None:
-    """Safety timings (DESIGN §8) must fit the controller's tick, horizon and α bounds."""
+    """Safety timings (docs/design.md §8) must fit the controller's tick, horizon and α bounds."""
     period = 1.0 / c.rate_hz
     if not s.iteration_deadline_s < period:
         raise ConfigError(

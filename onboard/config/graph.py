@@ -1,4 +1,4 @@
-"""Communication graph of the team (paper §II-A, DESIGN §5).
+"""Communication graph of the team (paper §II-A, docs/design.md §5).
 
 The graph is undirected: robot i exchanges its consensus vector with every
 neighbour j ∈ N_i. Edges are normalised to ``(i, j)`` with ``i < j`` and sorted,

@@ -1,4 +1,4 @@
-"""One robot's distributed controller, sans IO (paper §III-B, DESIGN §5).
+"""One robot's distributed controller, sans IO (paper §III-B, docs/design.md §5).
 
 :class:`DistributedAgent` owns robot i's local MPC (16), its dual q_i and the
 last consensus vectors heard from its neighbours. Whoever drives it supplies

@@ -1,4 +1,4 @@
-"""The centralized MPC (8) as one robot's controller, sans IO (DESIGN §4: the baseline).
+"""The centralized MPC (8) as one robot's controller, sans IO (docs/design.md §4: the baseline).
 
 With ``controller.kind = "centralized"`` every agent of the team solves the
 *whole* problem (8) — the load and all N robots, cost N·ℓ_L + Σ ℓ_i — on its

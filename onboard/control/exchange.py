@@ -1,6 +1,6 @@
 """Consensus traffic of one agent: inbox per (tick, iteration), deadlines, policy.
 
-DESIGN §6: tick k starts at k·T_ctrl on the shared clock, so every agent
+docs/design.md §6: tick k starts at k·T_ctrl on the shared clock, so every agent
 knows which tick a message belongs to. A neighbour's z_j for the current tick
 and iteration is *fresh*; one for a later slot (a faster neighbour) is kept
 until we get there; one for an older slot is *late* and dropped, except a

@@ -1,4 +1,4 @@
-"""Onboard mission state machine (DESIGN §7), sans IO.
+"""Onboard mission state machine (docs/design.md §7), sans IO.
 
 ::
 
@@ -8,7 +8,7 @@
 :class:`Mission` is pure logic: it never reads a clock, never touches the
 autopilot or the bus. The service feeds it
 
-- **commands** from ``agent/<i>/cmd`` (DESIGN §6): :meth:`~Mission.arm`,
+- **commands** from ``agent/<i>/cmd`` (docs/design.md §6): :meth:`~Mission.arm`,
   :meth:`~Mission.takeoff`, :meth:`~Mission.start`, :meth:`~Mission.hold`,
   :meth:`~Mission.land`, :meth:`~Mission.abort` (or :meth:`~Mission.command`
   by name), each answered by a :class:`Reply` — the ack/nack with its reason;
@@ -16,7 +16,7 @@ autopilot or the bus. The service feeds it
   :meth:`~Mission.autopilot_lost`, :meth:`~Mission.armed`,
   :meth:`~Mission.in_air`, :meth:`~Mission.landed`,
   :meth:`~Mission.robot_position`, :meth:`~Mission.load_lifted_and_settled`;
-- **faults** from :class:`onboard.control.supervisor.Supervisor` (DESIGN §8):
+- **faults** from :class:`onboard.control.supervisor.Supervisor` (docs/design.md §8):
   :meth:`~Mission.fault`;
 - the passing of time: :meth:`~Mission.update`;
 
@@ -25,8 +25,8 @@ the vehicle must be doing now. The intent is a *level*: the service executes
 it when it changes (intents compare by value) and, for the setpoint kinds,
 keeps streaming setpoints while it holds.
 
-Every call takes ``now_s``: the shared (wall) clock of DESIGN §2, the clock of
-``start`` times and of tick alignment (DESIGN §6).
+Every call takes ``now_s``: the shared (wall) clock of docs/design.md §2, the clock of
+``start`` times and of tick alignment (docs/design.md §6).
 
 Modes and their intents
 -----------------------
@@ -34,7 +34,7 @@ Modes and their intents
 CONNECTING    no autopilot link: ``NONE``. A process restart starts here; on
               :meth:`~Mission.autopilot_connected` the agent rejoins in IDLE on
               the ground or HOLD in the air (LANDING if the link dropped during a
-              landing) — never TRACKING (DESIGN §8, last row).
+              landing) — never TRACKING (docs/design.md §8, last row).
 IDLE          on the ground, disarmed: ``NONE`` (``DISARM`` while the autopilot
               still reports armed, e.g. just after touch-down).
 ARMED         ``ARM`` until the autopilot reports armed, then ``NONE``; back to
@@ -89,7 +89,7 @@ in ARMED, ``takeoff`` in TAKEOFF, ``hold`` in HOLD, ``land`` in LANDING,
 may retry a command whose reply was lost. ``start`` is never repeated that
 way: in TRACKING it is refused.
 
-Faults (DESIGN §8) send TAKEOFF, HOVER and TRACKING to HOLD. In HOLD they
+Faults (docs/design.md §8) send TAKEOFF, HOVER and TRACKING to HOLD. In HOLD they
 change nothing; LANDING and ABORT carry on (landing uses the autopilot's own
 land mode, which needs neither the DNMPC, nor MoCap, nor the neighbours, and
 stopping it would keep a degraded team in the air); on the ground they are only
@@ -124,13 +124,13 @@ HISTORY_LENGTH = 64
 
 #: Modes in which the vehicle is (meant to be) flying.
 AIRBORNE_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD, Mode.LANDING})
-#: Modes a fault sends to HOLD (DESIGN §8); a fault in TAKEOFF gives the take-off up
+#: Modes a fault sends to HOLD (docs/design.md §8); a fault in TAKEOFF gives the take-off up
 #: (LANDING), in ARMED it disarms (IDLE): the team never lifts the load short-handed.
 FAULT_HOLD_MODES = frozenset({Mode.HOVER, Mode.TRACKING})
 
 
 class Command(enum.Enum):
-    """Commands of the ``agent/<i>/cmd`` queryable (DESIGN §6, §7)."""
+    """Commands of the ``agent/<i>/cmd`` queryable (docs/design.md §6, §7)."""
 
     ARM = "arm"
     TAKEOFF = "takeoff"
@@ -168,7 +168,7 @@ class Intent:
     kind: IntentKind
     #: POSITION_HOLD / TAKEOFF_TO: world ENU position [m] (None: not known yet).
     target_m: Vec3 | None = None
-    #: RUN_DNMPC: the load reference every agent evaluates locally (DESIGN §6).
+    #: RUN_DNMPC: the load reference every agent evaluates locally (docs/design.md §6).
     reference: TrajectorySpec | None = None
     #: RUN_DNMPC: shared-clock time of the reference's t = 0 [s].
     start_time_s: float | None = None
@@ -194,7 +194,7 @@ class Transition:
 
 @dataclass(frozen=True)
 class MissionStatus:
-    """Snapshot for the ``agent/<i>/status`` publication (DESIGN §6)."""
+    """Snapshot for the ``agent/<i>/status`` publication (docs/design.md §6)."""
 
     mode: Mode
     since_s: float
@@ -249,7 +249,7 @@ def lifted_load_position(team: TeamConfig) -> Vec3:
 
 
 def takeoff_targets(team: TeamConfig) -> tuple[Vec3, ...]:
-    """Every robot's TAKEOFF target (DESIGN §7), in robot order.
+    """Every robot's TAKEOFF target (docs/design.md §7), in robot order.
 
     Constraint (4) with the load at :func:`lifted_load_position`, identity
     attitude and every α_i at α^d (``controller.alpha_nominal_rad``).
@@ -260,13 +260,13 @@ def takeoff_targets(team: TeamConfig) -> tuple[Vec3, ...]:
 
 
 def hover_spec(position_m: ArrayLike, yaw_rad: float = 0.0) -> TrajectorySpec:
-    """The constant ``hover`` reference of HOVER (DESIGN §7)."""
+    """The constant ``hover`` reference of HOVER (docs/design.md §7)."""
     p = np.asarray(position_m, dtype=float)
     return TrajectorySpec("hover", {"position_m": p.tolist(), "yaw_rad": float(yaw_rad)})
 
 
 class LiftDetector:
-    """Decides when TAKEOFF is over (DESIGN §7): load off the ground and settled.
+    """Decides when TAKEOFF is over (docs/design.md §7): load off the ground and settled.
 
     The load is *lifted* when it is at least half of ``takeoff_height_m`` above
     its resting height, and *settled* once its speed has stayed at or below
@@ -315,7 +315,7 @@ def _vec3(p: ArrayLike) -> Vec3:
 
 
 class Mission:
-    """Mission state machine of one agent (DESIGN §7); see the module docstring.
+    """Mission state machine of one agent (docs/design.md §7); see the module docstring.
 
     ``team`` gives the take-off geometry, the control period (for ``start``
     times) and :class:`~onboard.config.SafetyConfig`; ``index`` is this robot.
@@ -696,7 +696,7 @@ class Mission:
     # --- events ---------------------------------------------------------------
 
     def autopilot_connected(self, in_air: bool, armed: bool, now_s: float) -> None:
-        """The autopilot link is up and its first state is known: rejoin (DESIGN §8).
+        """The autopilot link is up and its first state is known: rejoin (docs/design.md §8).
 
         From CONNECTING: IDLE on the ground, HOLD in the air (LANDING if the
         link dropped during a landing); never TRACKING.
@@ -772,7 +772,7 @@ class Mission:
             self._enter_hover(self._lifted_hover, now_s, "load lifted and settled")
 
     def fault(self, kind: FaultKind, detail: str, now_s: float) -> None:
-        """A fault from the supervisor (DESIGN §8): HOVER, TRACKING → HOLD; TAKEOFF →
+        """A fault from the supervisor (docs/design.md §8): HOVER, TRACKING → HOLD; TAKEOFF →
         LANDING (the take-off is given up where the robot is); ARMED → IDLE (disarm)."""
         self._advance(now_s)
         self._last_fault = (kind, detail, now_s)

@@ -1,12 +1,12 @@
-"""Fault detector of the onboard service (DESIGN §8), sans IO.
+"""Fault detector of the onboard service (docs/design.md §8), sans IO.
 
 The :class:`Supervisor` watches the inputs the DNMPC depends on and turns
 silence and failures into :class:`Fault` values for the mission state machine
-(:mod:`onboard.control.mission`, DESIGN §7), which answers each with HOLD from the
+(:mod:`onboard.control.mission`, docs/design.md §7), which answers each with HOLD from the
 airborne states. It never reads a clock: every call takes ``now_s``, the
 service's monotonic time [s], so tests drive it with exact numbers.
 
-Faults (DESIGN §8, thresholds from :class:`onboard.config.SafetyConfig`):
+Faults (docs/design.md §8, thresholds from :class:`onboard.config.SafetyConfig`):
 
 ``PEER_LOST``
     A neighbour silent for strictly more than ``peer_lost_s``. A neighbour not
@@ -50,14 +50,14 @@ Faults are *levels*: :meth:`~Supervisor.check` returns every fault active at
 that was not late misses a deadline, ALPHA_NEAR_BOUND when α enters the
 margin, PLAN_REUSED when a run of solver failures begins.
 
-Status only (no fault, DESIGN §8 "alert in status"): neighbours that missed a
+Status only (no fault, docs/design.md §8 "alert in status"): neighbours that missed a
 per-iteration deadline (:meth:`~Supervisor.deadline_missed`) within the last
 ``peer_lost_s`` are *late*; α_i within ``alpha_margin_rad`` of a bound of (5)
 (:meth:`~Supervisor.alpha_check`); the plan being reused; a neighbour whose
 clock runs ahead of ours by more than the tick alignment tolerates
 (:meth:`~Supervisor.peer_clock`, CLOCK_SKEW).
 
-Clock skew (DESIGN §2, §6): tick k starts at k·T on each member's own clock,
+Clock skew (docs/design.md §2, §6): tick k starts at k·T on each member's own clock,
 so a member whose clock is δ ahead runs its ticks δ early. A consensus message
 carries its send time on the sender's clock; on arrival, *lead* = send time −
 our time = (sender's offset − ours) − latency. Latency is never negative, so
@@ -70,7 +70,7 @@ decides the alert.
 
 What counts as "heard from a neighbour" is the service's choice: any valid
 message of agent j (consensus or status) — malformed ones are dropped and
-counted by the decoder (DESIGN §8, first row) and must not be fed here.
+counted by the decoder (docs/design.md §8, first row) and must not be fed here.
 """
 
 from __future__ import annotations
@@ -87,7 +87,7 @@ from onboard.control.agreement import TeamExpectation
 
 
 class FaultKind(enum.Enum):
-    """Faults that send an airborne agent to HOLD (DESIGN §8)."""
+    """Faults that send an airborne agent to HOLD (docs/design.md §8)."""
 
     PEER_LOST = "peer_lost"
     PEER_STOPPED = "peer_stopped"
@@ -116,7 +116,7 @@ DNMPC_MODES = frozenset({"HOVER", "TRACKING"})
 #: Own telemetry older than this at two ticks in a row while flying the DNMPC is a
 #: fault [s]: 20 position messages at PX4's 50 Hz. Well before PX4's own
 #: offboard-loss failsafe (COM_OF_LOSS_T, 1 s), so that the team stops while the
-#: silent robot is still close to its last setpoint (issue 7, link-cut row: at
+#: silent robot is still close to its last setpoint (the fault matrix's link-cut row: at
 #: 1 s the others flew on and α left its bounds); 0.25 s was seen to trip on a
 #: loaded machine (a 0.29 s telemetry gap with the link up).
 TELEMETRY_TIMEOUT_S = 0.4
@@ -142,7 +142,7 @@ class Alert:
 
 @dataclass(frozen=True)
 class SupervisorStatus:
-    """Snapshot for the ``agent/<i>/status`` publication (DESIGN §6, §8)."""
+    """Snapshot for the ``agent/<i>/status`` publication (docs/design.md §6, §8)."""
 
     #: Active faults, in the order of :meth:`Supervisor.check`.
     faults: tuple[Fault, ...]
@@ -209,7 +209,7 @@ class _Counters:
 
 
 class Supervisor:
-    """Fault detector of DESIGN §8 for one agent (see the module docstring).
+    """Fault detector of docs/design.md §8 for one agent (see the module docstring).
 
     ``neighbours`` are N_i (``TeamConfig.neighbours(i)``); ``now_s`` is the
     start of every grace period.

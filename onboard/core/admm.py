@@ -1,4 +1,4 @@
-"""Partition-based ADMM on the load trajectory (paper §III-B, DESIGN §5).
+"""Partition-based ADMM on the load trajectory (paper §III-B, docs/design.md §5).
 
 Robot i keeps a consensus vector z_i (H nodes × n_z numbers: the configured
 parts of its load copy) and a dual q_i of the same shape. Per iteration:

@@ -1,4 +1,4 @@
-"""Braking to a stop on entering HOLD (DESIGN §7, §8).
+"""Braking to a stop on entering HOLD (docs/design.md §7, §8).
 
 HOLD holds the robot where it is. A robot that was flying the DNMPC's plan at
 up to 1.5 m/s cannot be *at* a fixed point at once: a step of the position
@@ -15,9 +15,9 @@ stopping point:
 Robots of a team that move together (the load translating) stop together and
 keep their formation; a robot whose agent died keeps flying its last setpoint
 until the autopilot's offboard-loss failsafe, i.e. on along its velocity too,
-so the survivors braking along theirs keep clear of it (issue 7, SIGKILL row).
+so the survivors braking along theirs keep clear of it (the fault matrix's SIGKILL row).
 
-Pure NumPy: no asyncio, MAVSDK or Zenoh (DESIGN §10).
+Pure NumPy: no asyncio, MAVSDK or Zenoh (docs/design.md §10).
 """
 
 from __future__ import annotations

@@ -1,11 +1,11 @@
-"""Load-state estimator and cable state (DESIGN §3, §6, §8; paper §II-B).
+"""Load-state estimator and cable state (docs/design.md §3, §6, §8; paper §II-B).
 
 The onboard service receives the load's motion-capture pose samples
-(``mocap/load``, DESIGN §6: capture time ``t``, position ``p`` world ENU,
+(``mocap/load``, docs/design.md §6: capture time ``t``, position ``p`` world ENU,
 quaternion ``q`` ``[w, x, y, z]`` body→world) at ~120 Hz, late, noisy, with
 dropouts and possibly out of order or duplicated. :class:`LoadEstimator` turns
 them into the load pose **and twist** (v_L in the world frame, ^L ω_L in the
-load body frame, DESIGN §2) at any query time, compensating the latency.
+load body frame, docs/design.md §2) at any query time, compensating the latency.
 :func:`cable_state` then gives robot i's cable angle α_i and rate ω_αi from
 the load estimate and the robot's own state, inverting (4) and (6).
 
@@ -45,7 +45,7 @@ inserted in time order (``reordered``); a quaternion whose sign flipped with
 respect to its neighbour in time is negated (``sign_flip``) so the stored
 samples stay in one continuous hemisphere (q and −q are the same rotation).
 
-Pure NumPy: no asyncio, MAVSDK or Zenoh (DESIGN §10). Not thread-safe; the
+Pure NumPy: no asyncio, MAVSDK or Zenoh (docs/design.md §10). Not thread-safe; the
 service calls it from its event loop only.
 """
 
@@ -90,7 +90,7 @@ COUNTER_KEYS: tuple[str, ...] = (
 
 @dataclass(frozen=True)
 class LoadEstimate:
-    """Load state at ``t_s`` (DESIGN §2 frames).
+    """Load state at ``t_s`` (docs/design.md §2 frames).
 
     ``v`` is v_L in the world frame, ``omega_body`` is ^L ω_L in the load body
     frame, ``age_s`` = ``t_s`` − capture time of the newest sample used (the
@@ -254,9 +254,10 @@ class LoadEstimator:
         return len(self._samples)
 
     def stale(self, t_now: float, timeout_s: float) -> bool:
-        """MoCap-timeout fault of DESIGN §8: no accepted sample captured in the last ``timeout_s``.
+        """MoCap-timeout fault of docs/design.md §8.
 
-        True before the first sample. Rejected samples do not refresh it.
+        True when no accepted sample was captured in the last ``timeout_s``, and
+        before the first sample. Rejected samples do not refresh it.
         """
         newest = self.newest_time_s
         return newest is None or not (t_now - newest <= timeout_s)
@@ -332,7 +333,7 @@ class LoadEstimator:
 def cable_state(
     circle: CableCircle, load: LoadEstimate, p_robot: ArrayLike, v_robot: ArrayLike
 ) -> tuple[float, float]:
-    """Robot i's cable angle α_i and rate ω_αi (DESIGN §3).
+    """Robot i's cable angle α_i and rate ω_αi (docs/design.md §3).
 
     α_i: R_Lᵀ(p_i − p_L) − m_i projected on (e_i, f_i), atan2
     (:meth:`CableCircle.angle`). ω_αi from the velocity map (6),

@@ -1,7 +1,7 @@
 """ENU/FLU ↔ NED/FRD conversions: the one frame boundary with MAVLink.
 
 The simulator, the controllers and every Zenoh message are ENU (world) / FLU
-(body), quaternions ``[w, x, y, z]`` body→world (DESIGN §2). MAVLink is NED /
+(body), quaternions ``[w, x, y, z]`` body→world (docs/design.md §2). MAVLink is NED /
 FRD. Everything that crosses a MAVLink boundary (the onboard autopilot adapter,
 the SITL autopilot :mod:`sitl.px4.mavlink_link`) is converted here and nowhere
 else:

@@ -1,4 +1,4 @@
-"""Fly-Crane kinematics (paper §II-B, DESIGN §3), numeric.
+"""Fly-Crane kinematics (paper §II-B, docs/design.md §3), numeric.
 
 Each robot hangs the load by two cables, so relative to the load it moves on a
 circle (the intersection of the two cable spheres) parameterised by its cable
@@ -30,7 +30,7 @@ GRAVITY_MPS2 = 9.81
 
 @dataclass(frozen=True)
 class CableCircle:
-    """Circle on which robot i lies in the load frame (DESIGN §3).
+    """Circle on which robot i lies in the load frame (docs/design.md §3).
 
     ^L p_i(α) = center + radius (cos α e + sin α f); α = 0 is horizontal
     outward, α = π/2 straight above ``center``.
@@ -139,7 +139,7 @@ def skew(v: ArrayLike) -> FloatArray:
 def cable_angles(
     circles: Sequence[CableCircle], p_load: ArrayLike, q_load: ArrayLike, p_robots: ArrayLike
 ) -> FloatArray:
-    """α_i from measured robot and load positions (DESIGN §3): project on (e_i, f_i)."""
+    """α_i from measured robot and load positions (docs/design.md §3): project on (e_i, f_i)."""
     R = quat.to_rotation_matrix(q_load)
     rel = (np.asarray(p_robots, dtype=float) - np.asarray(p_load, dtype=float)) @ R
     return np.array([c.angle(r) for c, r in zip(circles, rel, strict=True)])

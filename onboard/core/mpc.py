@@ -271,7 +271,7 @@ class Mpc:
         return self._accept(w, info)
 
     def _accept(self, w: FloatArray, info: StepInfo) -> StepInfo:
-        """Keep a solution only if the solver succeeded and it is finite (DESIGN §8)."""
+        """Keep a solution only if the solver succeeded and it is finite (docs/design.md §8)."""
         if info.ok and not np.all(np.isfinite(w)):
             info = StepInfo(False, info.iterations, info.step_inf_norm, "non-finite solution")
         if info.ok:
@@ -330,7 +330,7 @@ class Mpc:
         After :meth:`shift` this is the model's prediction (1)-(2) of the load
         at the new tick from the last plan: what the controller flies on while
         the load is unobserved for a moment (a MoCap gap shorter than
-        ``mocap_timeout_s``, DESIGN §8).
+        ``mocap_timeout_s``, docs/design.md §8).
         """
         x, u = self.states()[0], self.inputs()[0]
         return x[0:3].copy(), quat.normalize(x[3:7]), u[0:3].copy(), u[3:6].copy()

@@ -14,7 +14,7 @@ Node 0 is pinned to the measured state; the geometric constraint (4), the α
 bounds (5), ||v_i|| ≤ v_max and the obstacle distances apply at nodes 1..H,
 ||a_i|| ≤ a_max at inputs 0..H-1.
 
-The consensus vector of node h (DESIGN §5) is z_h = [p_L,h+1, v_L,h, ω_L,h]
+The consensus vector of node h (docs/design.md §5) is z_h = [p_L,h+1, v_L,h, ω_L,h]
 restricted to the configured parts: the input of step h and the position it
 leads to. The OCP always carries all nine entries; unused parts get zero
 weight, so one compiled problem serves every consensus choice.

@@ -1,4 +1,4 @@
-"""Unit quaternions ``[w, x, y, z]``, Hamilton product, body→world (DESIGN §2).
+"""Unit quaternions ``[w, x, y, z]``, Hamilton product, body→world (docs/design.md §2).
 
 Numeric (NumPy) versions. The symbolic twins used inside the OCP live in
 :mod:`onboard.core.symbolic` and are tested against these.

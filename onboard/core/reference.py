@@ -3,12 +3,12 @@
 A trajectory maps time ``t`` [s since its start] to the desired load pose and
 twist ``(p, q, v, ^L ω)`` of the paper's objective (§II-C) plus the linear
 acceleration ``a``. Every derivative is closed form (no finite differences).
-Conventions follow DESIGN §2: world ENU, quaternions ``[w, x, y, z]``
+Conventions follow docs/design.md §2: world ENU, quaternions ``[w, x, y, z]``
 body→world, ``ω`` in the load body frame. Before ``t = 0`` a trajectory holds
 its start state; after ``duration_s`` it holds its final state at rest.
 
 A trajectory is described by a JSON-serialisable :class:`TrajectorySpec`
-(it travels over the ``reference`` topic, DESIGN §6; every agent evaluates it
+(it travels over the ``reference`` topic, docs/design.md §6; every agent evaluates it
 locally) and built with :func:`make_trajectory`, which validates it and fills
 in the defaults below (paper §IV unless stated otherwise). Specs come from the
 network, so the builder bounds every number: each parameter (vector

@@ -1,4 +1,4 @@
-"""CasADi twins of the model for the OCP (paper (1)-(4), DESIGN §3).
+"""CasADi twins of the model for the OCP (paper (1)-(4), docs/design.md §3).
 
 Every function here is smooth everywhere, including ω = 0, so its
 derivatives are finite wherever the solver evaluates them. The numeric

@@ -2,5 +2,5 @@
 
 Each module wraps one library (MAVSDK, Zenoh, systemd's notify socket, ...)
 behind a protocol of :mod:`onboard.io.ports`; frame conversions to and from
-NED/FRD happen only in :mod:`onboard.io.mavsdk_autopilot` (DESIGN §2, §10).
+NED/FRD happen only in :mod:`onboard.io.mavsdk_autopilot` (docs/design.md §2, §10).
 """

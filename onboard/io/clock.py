@@ -1,9 +1,9 @@
-"""Shared wall-clock time for the onboard service (DESIGN §2, §6).
+"""Shared wall-clock time for the onboard service (docs/design.md §2, §6).
 
 Team members' wall clocks are synchronised (chrony/PTP), and control ticks are
 aligned to it: tick k starts at ``t0 + k·T_ctrl``. :class:`SystemClock` is that
 clock; :class:`OffsetClock` shifts another clock by a constant to emulate a
-member whose clock is skewed (issue 7's clock-skew faults).
+member whose clock is skewed (the fault matrix's clock-skew rows).
 
 **Why sleeping does not drift.** :meth:`SystemClock.sleep_until` takes an
 *absolute* wall time. It samples the offset between the wall clock and the

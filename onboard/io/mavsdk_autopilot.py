@@ -5,7 +5,7 @@ the MAVLink URL (``udpin://0.0.0.0:<14540+id>`` by default in the service),
 discovers the vehicle, keeps one telemetry snapshot up to date from background
 subscriptions, and turns the service's ENU/FLU commands into MAVSDK calls.
 This module is the **only** place where NED/FRD exists on the onboard side
-(DESIGN §2); every conversion goes through :mod:`onboard.core.frames`.
+(docs/design.md §2); every conversion goes through :mod:`onboard.core.frames`.
 
 Lifecycle: ``connect(timeout_s)`` → commands / setpoints / ``telemetry()`` →
 ``close()`` (always; it also runs when ``connect`` fails). Everything runs in

@@ -1,10 +1,10 @@
-"""The onboard service's IO boundaries, as small protocols (DESIGN §10).
+"""The onboard service's IO boundaries, as small protocols (docs/design.md §10).
 
 The service logic talks only to these; the real adapters are
 :mod:`onboard.io.mavsdk_autopilot` (MAVSDK ≥ 4, asyncio) and
 :mod:`onboard.io.bus.zenoh` (eclipse-zenoh), and the in-process twins used in
 lockstep tests live beside them. Everything crossing these protocols is ENU /
-FLU and SI (DESIGN §2); NED exists only inside the MAVSDK adapter.
+FLU and SI (docs/design.md §2); NED exists only inside the MAVSDK adapter.
 """
 
 from __future__ import annotations
@@ -104,7 +104,7 @@ class Subscription(Protocol):
 
 
 class Bus(Protocol):
-    """Publish/subscribe and queries between team members (Zenoh, DESIGN §6).
+    """Publish/subscribe and queries between team members (Zenoh, docs/design.md §6).
 
     Handlers always run in the event loop's thread; an adapter whose library
     calls back on other threads hands samples over without blocking.
@@ -135,7 +135,7 @@ class Bus(Protocol):
 
 
 class Clock(Protocol):
-    """Shared wall-clock time (DESIGN §2: members' clocks are synced)."""
+    """Shared wall-clock time (docs/design.md §2: members' clocks are synced)."""
 
     def time(self) -> float:
         """UNIX seconds."""

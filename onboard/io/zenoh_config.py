@@ -1,4 +1,4 @@
-"""Zenoh session configuration (DESIGN §6; issue 7 "security").
+"""Zenoh session configuration (docs/design.md §6, "Security").
 
 Sources, nothing in between:
 

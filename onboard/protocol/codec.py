@@ -1,4 +1,4 @@
-"""Consensus wire format (DESIGN §6, version 1): the ADMM hot path between peers.
+"""Consensus wire format (docs/design.md §6, version 1): the ADMM hot path between peers.
 
 Robot i publishes its consensus vector z_i on ``flycrane/<team>/agent/<i>/consensus``
 once per ADMM iteration (K times per control tick). The payload is a fixed
@@ -59,7 +59,7 @@ converges to the centralised optimum only if both ends of an edge use the same
 different ρ therefore agree on a *biased* trajectory without any visible error:
 exactly the kind of silent misconfiguration the hash exists to catch.
 Everything else (team name, masses, geometry, weights, rates) is outside the
-hash, as DESIGN §6 fixes its contents to N, edges, consensus parts and H.
+hash, as docs/design.md §6 fixes its contents to N, edges, consensus parts and H.
 
 Decoding
 --------

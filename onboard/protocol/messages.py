@@ -1,4 +1,4 @@
-"""The JSON messages of DESIGN §6 (everything but the consensus hot path).
+"""The JSON messages of docs/design.md §6 (everything but the consensus hot path).
 
 The binary consensus message is in :mod:`onboard.protocol.codec`. This module is pure:
 no Zenoh, no asyncio; the bus adapter moves the bytes.
@@ -38,10 +38,10 @@ key         type         meaning
 key                       type              meaning
 ========================  ================  ============================================
 ``agent_id``              int 0..65535      robot index i
-``mode``                  string            mission state (:data:`MODES`, DESIGN §7)
+``mode``                  string            mission state (:data:`MODES`, docs/design.md §7)
 ``t_s``                   number ≥ 0        time of the status, UNIX s
 ``tick``                  int ≥ 0           last control tick
-``deadline_policy``       string            ``wait`` / ``reuse_last`` / ``drop`` (DESIGN §6)
+``deadline_policy``       string            ``wait`` / ``reuse_last`` / ``drop`` (docs/design.md §6)
 ``health``                {string: bool}    named health flags (≤ 64)
 ``alerts``                [string]          active alerts, human readable (≤ 64)
 ``solve_ms``              number ≥ 0        last tick's solve time [ms]
@@ -135,7 +135,7 @@ FloatArray = NDArray[np.float64]
 T = TypeVar("T")
 
 CommandName = Literal["arm", "takeoff", "start", "hold", "land", "abort"]
-#: Mission states of DESIGN §7, by wire name (:class:`onboard.protocol.modes.Mode`).
+#: Mission states of docs/design.md §7, by wire name (:class:`onboard.protocol.modes.Mode`).
 MODES: Final[tuple[str, ...]] = MODE_NAMES
 #: Command names accepted on ``agent/<i>/cmd``.
 COMMANDS: Final[tuple[str, ...]] = get_args(CommandName)
@@ -551,7 +551,7 @@ class AgentStatus(_JsonMessage):
     t_s: float
     #: Last control tick.
     tick: int
-    #: Configured stale-message policy (DESIGN §6 asks for it in status).
+    #: Configured stale-message policy (docs/design.md §6 asks for it in status).
     deadline_policy: DeadlinePolicy
     #: Named health flags, e.g. ``{"mocap_fresh": True}``.
     health: Mapping[str, bool] = field(default_factory=dict)

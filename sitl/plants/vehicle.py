@@ -2,7 +2,7 @@
 
 The MuJoCo world (``sitl.plants.world``) implements :class:`SimVehicle` for each drone;
 the fake PX4 autopilot (``sitl.px4``) drives it. Everything here is ENU/FLU and
-SI (DESIGN §2); NED conversion happens only in the MAVLink adapter.
+SI (docs/design.md §2); NED conversion happens only in the MAVLink adapter.
 """
 
 from __future__ import annotations

@@ -1,4 +1,4 @@
-"""MuJoCo world of a Fly-Crane team, generated from the team configuration (DESIGN §9).
+"""MuJoCo world of a Fly-Crane team, generated from the team configuration (docs/design.md §9).
 
 * N quadrotors: free bodies with the configured mass, a 0.45 m-class inertia,
   four rotor sites each driven by a thrust actuator (``ctrlrange`` [0, T_max],

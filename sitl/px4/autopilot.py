@@ -3,7 +3,7 @@
 The core never touches sockets or clocks: every call takes ``now_s`` (the
 simulation time of the vehicle it drives) and the core turns commands into
 :class:`~sitl.plants.vehicle.Setpoint` calls on its :class:`~sitl.plants.vehicle.SimVehicle`.
-Everything here is ENU (DESIGN §2); NED lives in the MAVLink adapter.
+Everything here is ENU (docs/design.md §2); NED lives in the MAVLink adapter.
 
 Behaviour, PX4-like (PX4 parameter names in brackets):
 

@@ -1,4 +1,4 @@
-"""``flycrane-sitl demo``: one command flies a paper experiment (§IV) on the full stack (issue 6).
+"""``flycrane-sitl demo``: one command flies a paper experiment (§IV) on the full stack.
 
 It writes the team file, launches the SITL and N ``flycrane-onboard`` processes
 (:class:`sitl.testbed.stack.Stack`, loopback, free ports), records every team key from

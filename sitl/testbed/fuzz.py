@@ -1,6 +1,6 @@
-"""``flycrane-sitl fuzz``: coverage-guided fuzzing of every decoder of network input (issue 7).
+"""``flycrane-sitl fuzz``: coverage-guided fuzzing of every decoder of network input.
 
-DESIGN §6: "every decoder validates size, version, finiteness and ranges; a
+docs/design.md §6: "every decoder validates size, version, finiteness and ranges; a
 bad message is dropped and counted, never raised into the control loop". This
 module turns that sentence into executable checks, one :class:`Target` per
 place where bytes from the network enter:

@@ -1,4 +1,4 @@
-"""Networked test hosts: one Linux network namespace per companion computer (issue 7).
+"""Networked test hosts: one Linux network namespace per companion computer.
 
 :class:`TestNet` builds, for a team of N drones,
 

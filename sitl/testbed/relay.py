@@ -1,4 +1,4 @@
-"""Userspace UDP relay that delays, jitters and reorders datagrams (issue 7, networked tests).
+"""Userspace UDP relay that delays, jitters and reorders datagrams (networked tests).
 
 The test hosts of :mod:`sitl.testbed.netns` have no ``netem`` qdisc, so delay, jitter
 and reordering are made here, in a small forwarder on the path between two
@@ -12,7 +12,7 @@ minimum RTO when no later segment follows), so the application would see
 neither reordering nor loss, only stalls. Over UDP one Zenoh batch is one
 datagram: a datagram held longer than the next one arrives after it (real
 reordering of consensus messages), and a dropped one is gone (the deadline
-policy of DESIGN §6 has to cope).
+policy of docs/design.md §6 has to cope).
 
 **What it does.** Each :class:`Route` listens on one UDP address and forwards
 to one target. A new client address gets its own upstream socket (bound on

@@ -2,7 +2,7 @@
 
 Real processes, real MAVLink (UDP) and real Zenoh (TCP), all on loopback with
 free ports, so several stacks can run side by side. Zenoh members form a full
-mesh of explicit endpoints with multicast scouting off (DESIGN §6). Every
+mesh of explicit endpoints with multicast scouting off (docs/design.md §6). Every
 process runs in its own session (process group) and is stopped on exit —
 SIGTERM first, SIGKILL after a grace period — also when the caller fails.
 With ``network`` (:class:`StackNetwork`, e.g. :class:`sitl.testbed.netns.NetPlan`) the

@@ -1,4 +1,4 @@
-"""``flycrane-sitl bench scaling`` (issue 6, deliverable 3): tiny run, probe, README block."""
+"""``flycrane-sitl bench scaling``: tiny run, probe, markdown block."""
 
 from __future__ import annotations
 
@@ -31,18 +31,18 @@ def _finite(x: object) -> bool:
     return isinstance(x, float) and math.isfinite(x)
 
 
-def test_tiny_scaling_bench_writes_json_plot_and_readme(
+def test_tiny_scaling_bench_writes_json_plot_and_doc(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    readme = tmp_path / "README.md"
-    readme.write_text(
+    doc = tmp_path / "results.md"
+    doc.write_text(
         f"# intro\n\n## Results\n\n{bs.BEGIN_MARKER}\nold, typed table\n{bs.END_MARKER}\n\ntail\n"
     )
     out_json, out_png = tmp_path / "scaling.json", tmp_path / "docs" / "scaling.png"
     out_png.parent.mkdir()
     rc = cli.main(
         ["bench", "scaling", "--agents", "3,4", "--graphs", "complete,ring", "--duration", "1.5",
-         "--no-compile", "--json", str(out_json), "--plot", str(out_png), "--readme", str(readme)]
+         "--no-compile", "--json", str(out_json), "--plot", str(out_png), "--doc", str(doc)]
     )  # fmt: skip
     assert rc == 0
     rows = json.loads(out_json.read_text())["rows"]
@@ -78,17 +78,17 @@ def test_tiny_scaling_bench_writes_json_plot_and_readme(
     assert "step_ms(N=4) / step_ms(N=3), distributed, complete" in printed
     assert "step_ms(N=4) / step_ms(N=3), distributed, ring" in printed
 
-    text = readme.read_text()
+    text = doc.read_text()
     assert "old, typed table" not in text
     assert text.startswith("# intro\n\n## Results\n\n" + bs.BEGIN_MARKER)
     assert text.endswith(bs.END_MARKER + "\n\ntail\n")
-    assert "](docs/scaling.png)" in text  # relative to the README
+    assert "](docs/scaling.png)" in text  # relative to the document
     table = [line for line in text.splitlines() if line.startswith("| ")]
     assert len(table) == 1 + len(rows)
     assert table[5].startswith("| 3 | — | centralized |")
 
 
-def test_readme_block_replacement() -> None:
+def test_doc_block_replacement() -> None:
     text = f"a\n{bs.BEGIN_MARKER}\nold\n{bs.END_MARKER}\nb\n"
     once = bs.replace_block(text, "new 1\nnew 2", "R.md")
     assert once == f"a\n{bs.BEGIN_MARKER}\nnew 1\nnew 2\n{bs.END_MARKER}\nb\n"
@@ -104,24 +104,24 @@ def test_readme_block_replacement() -> None:
         (f"{bs.END_MARKER}\nx\n{bs.BEGIN_MARKER}\n", "comes before"),
     ],
 )
-def test_readme_markers_missing_or_misplaced_is_a_clear_error(text: str, message: str) -> None:
+def test_doc_markers_missing_or_misplaced_is_a_clear_error(text: str, message: str) -> None:
     with pytest.raises(ValueError, match=message) as err:
         bs.replace_block(text, "new", "R.md")
     assert str(err.value).startswith("R.md: ")
     assert "scaling:begin" in str(err.value) or "comes before" in str(err.value)
 
 
-def test_readme_without_markers_fails_before_any_run(
+def test_doc_without_markers_fails_before_any_run(
     tmp_path: Path, capsys: pytest.CaptureFixture[str]
 ) -> None:
-    readme = tmp_path / "README.md"
-    readme.write_text("# no markers\n")
+    doc = tmp_path / "results.md"
+    doc.write_text("# no markers\n")
     rc = cli.main(
-        ["bench", "scaling", "--plot", str(tmp_path / "p.png"), "--readme", str(readme)]
+        ["bench", "scaling", "--plot", str(tmp_path / "p.png"), "--doc", str(doc)]
     )  # the default (full) bench would take minutes: it must not start
     assert rc == 2
     assert "scaling:begin" in capsys.readouterr().err
-    assert readme.read_text() == "# no markers\n"
+    assert doc.read_text() == "# no markers\n"
     assert not (tmp_path / "p.png").exists()
 
 
@@ -133,7 +133,7 @@ def test_readme_without_markers_fails_before_any_run(
         (["--graphs", "complete,star"], "--graphs"),
         (["--controllers", "central"], "--controllers"),
         (["--duration", "nan"], "--duration"),
-        (["--readme", "R.md"], "--readme needs --plot"),
+        (["--doc", "R.md"], "--doc needs --plot"),
     ],
 )
 def test_bad_options_are_named(

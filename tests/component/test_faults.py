@@ -1,4 +1,4 @@
-"""Fault handling added for the fault matrix (issue 7), and ``flycrane-sitl faults`` itself.
+"""Fault handling added for the fault matrix, and ``flycrane-sitl faults`` itself.
 
 1. The supervisor's new detections, sans IO with exact numbers: a neighbour
    whose presence token went away, a neighbour's clock running ahead

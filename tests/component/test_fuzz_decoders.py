@@ -1,6 +1,6 @@
-"""Property-based fuzzing of every decoder of network input (issue 7, deliverable 3).
+"""Property-based fuzzing of every decoder of network input.
 
-DESIGN §6/§8: a malformed message is dropped and counted, never raised into the
+docs/design.md §6/§8: a malformed message is dropped and counted, never raised into the
 control loop. For each decoder the properties feed arbitrary bytes and
 structure-aware mutations of valid messages (fields replaced, removed, added,
 truncated, extended, NaN/inf, huge numbers, wrong types, deep nesting,

@@ -1,4 +1,4 @@
-"""Ground station: ``live`` (issue 5, deliverable 6), a Foxglove WebSocket view of the team.
+"""Ground station: ``live``, a Foxglove WebSocket view of the team.
 
 The live server runs in-process on a free loopback port, fed through an
 in-memory bus; a WebSocket client speaking ``foxglove.websocket.v1`` checks

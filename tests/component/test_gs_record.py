@@ -1,4 +1,4 @@
-"""Ground station: ``record`` → ``report`` / ``plot`` (issue 5, deliverables 3–5).
+"""Ground station: ``record`` → ``report`` / ``plot``.
 
 The pure tests build a recording from synthetic samples with known errors and
 check the exact metrics and the figures; the SITL test records a real team

@@ -5,7 +5,7 @@ by tick on a manual clock, each over a kinematic vehicle.
 wherever its last setpoint put it (in the air once it leaves the ground). The
 load pose is the least-squares solution of (4) for the vehicles' positions,
 published as MoCap samples. That is enough to reach HOVER and exercise the
-failsafes that need control over MoCap and the solver (DESIGN §8).
+failsafes that need control over MoCap and the solver (docs/design.md §8).
 """
 
 from __future__ import annotations
@@ -258,7 +258,7 @@ def test_mocap_dropout_sends_the_team_to_hold() -> None:
 
 
 def test_a_short_mocap_gap_rides_through_on_the_plan() -> None:
-    """A 0.3 s gap (issue 7's row) outlasts the estimator's extrapolation: the
+    """A 0.3 s gap (the fault matrix's row) outlasts the estimator's extrapolation: the
     agents keep flying on the plan's prediction of the load, setpoints keep
     coming, nobody leaves HOVER, and the estimate takes over again after."""
 

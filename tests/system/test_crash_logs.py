@@ -1,4 +1,4 @@
-"""No data lost (issue 7, deliverable 5): MCAP logs stay readable after SIGKILL or a power cut.
+"""No data lost: MCAP logs stay readable after SIGKILL or a power cut.
 
 Both writers close the chunk in progress, flush and ``fsync`` at least every
 0.5 s (:mod:`onboard.io.mcap` from its background thread,

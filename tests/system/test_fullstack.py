@@ -69,7 +69,7 @@ def vision_stack(tmp_path: Path) -> Iterator[Stack]:
 
 
 def test_faults_on_a_hovering_team(vision_stack: Stack) -> None:
-    """Illegal command, malformed consensus, a silent neighbour, a restart (DESIGN §8).
+    """Illegal command, malformed consensus, a silent neighbour, a restart (docs/design.md §8).
 
     The autopilots here refuse to arm without fresh external vision, so arming at
     all shows that each agent forwards its own MoCap pose.

@@ -1,4 +1,4 @@
-"""Security (issue 7): team certificates, Zenoh mutual TLS and access control, team hash.
+"""Security: team certificates, Zenoh mutual TLS and access control, team hash.
 
 - ``flycrane-gs certs``: a CA and one identity per member, keys 0600, no
   silent overwrite, clear errors; the configs it writes are accepted by Zenoh.
@@ -12,7 +12,7 @@
   Denials are checked against a later message of the same sender that *is*
   delivered (same link, in order), so "never received" is not a guess based on
   a sleep.
-- The consensus header's team hash (DESIGN §6): a peer with another layout is
+- The consensus header's team hash (docs/design.md §6): a peer with another layout is
   rejected, counted and reported as an alert in status.
 - A whole secure SITL stack (``Stack(secure=True)``) hovers with its consensus
   flowing, and a rogue agent identity can neither command it nor pass as a
@@ -467,7 +467,7 @@ def test_an_identity_that_names_no_member_may_do_nothing(
     keep.clear()
 
 
-# -- team hash (DESIGN §6): a misconfigured peer is rejected, with an alert -----------
+# -- team hash (docs/design.md §6): a misconfigured peer is rejected, with an alert -----------
 
 
 def test_a_peer_with_another_layout_is_rejected_with_an_alert() -> None:

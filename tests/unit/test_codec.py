@@ -1,4 +1,4 @@
-"""Tests of onboard.protocol.codec: the binary consensus message of DESIGN §6 (version 1)."""
+"""onboard.protocol.codec: the binary consensus message of docs/design.md §6 (version 1)."""
 
 from __future__ import annotations
 
@@ -88,7 +88,7 @@ def _raw(
     send_time: float = 1.7e9,
     z: np.ndarray | None = None,
 ) -> bytes:
-    """A message built by hand, field by field at its DESIGN §6 offset."""
+    """A message built by hand, field by field at its docs/design.md §6 offset."""
     body = (_z(h=h, n_z=n_z) if z is None else z).astype("<f8").tobytes()
     out = bytearray(HEADER_SIZE)
     out[0:4] = magic

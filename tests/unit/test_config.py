@@ -389,7 +389,7 @@ REJECTIONS = [
     _at("deadline-policy", "controller.deadline_policy", "later", "unknown value 'later'"),
     _at("solve-mode", "controller.solve_mode", "exact", "unknown value 'exact'"),
     _at("solve-mode-type", "controller.solve_mode", 1, "expected one of"),
-    # Safety thresholds (DESIGN §8): every one > 0, and consistent with the controller.
+    # Safety thresholds (docs/design.md §8): every one > 0, and consistent with the controller.
     *(
         _at(f"safety-zero-{f.name}", f"safety.{f.name}", 0.0, "must be > 0, got 0.0")
         for f in dataclasses.fields(SafetyConfig)
@@ -457,7 +457,7 @@ def test_non_mapping_document_is_rejected() -> None:
 
 
 # --------------------------------------------------------------------------
-# Safety section (DESIGN §8)
+# Safety section (docs/design.md §8)
 # --------------------------------------------------------------------------
 
 

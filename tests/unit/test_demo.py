@@ -1,4 +1,4 @@
-"""``flycrane-sitl demo`` (issue 6): scoring, transfer and report pieces, then one
+"""``flycrane-sitl demo``: scoring, transfer and report pieces, then one
 short demo end to end on the full stack (SITL + three ``flycrane-onboard``
 processes + the ground-station recorder, loopback, free ports; every process is
 stopped by :class:`sitl.testbed.stack.Stack` whatever happens)."""

@@ -1,4 +1,4 @@
-"""Load-state estimator and cable state (onboard.core.estimator; DESIGN §3, §6, §8)."""
+"""Load-state estimator and cable state (onboard.core.estimator; docs/design.md §3, §6, §8)."""
 
 from __future__ import annotations
 
@@ -430,7 +430,7 @@ def test_estimate_feeds_cable_state_end_to_end() -> None:
 
 
 def test_the_estimator_stays_in_the_math_core() -> None:
-    """DESIGN §10: onboard.core.estimator imports no asyncio, MAVSDK or Zenoh."""
+    """docs/design.md §10: onboard.core.estimator imports no asyncio, MAVSDK or Zenoh."""
     import subprocess
     import sys
 

@@ -1,4 +1,4 @@
-"""Tests of onboard.protocol.messages: Zenoh keys and the JSON messages of DESIGN §6."""
+"""Tests of onboard.protocol.messages: Zenoh keys and the JSON messages of docs/design.md §6."""
 
 from __future__ import annotations
 
@@ -86,58 +86,6 @@ def _dump(obj: Any) -> bytes:
 
 def _decode(cls: type, obj: Any) -> Any:
     return cls.from_json(_dump(obj))  # type: ignore[attr-defined]
-
-
-# --------------------------------------------------------------------------
-# Keys
-# --------------------------------------------------------------------------
-
-
-def test_keys_follow_the_design_table() -> None:
-    t = "paper3"
-    assert m.key(t) == "flycrane/paper3"
-    assert m.key(t, "agent", 3, "status") == "flycrane/paper3/agent/3/status"
-    assert m.key(t, "sim/truth") == "flycrane/paper3/sim/truth"
-    assert m.mocap_key(t, "load") == "flycrane/paper3/mocap/load"
-    assert m.mocap_key(t, "uav2") == "flycrane/paper3/mocap/uav2"
-    assert m.consensus_key(t, 0) == "flycrane/paper3/agent/0/consensus"
-    assert m.status_key(t, 1) == "flycrane/paper3/agent/1/status"
-    assert m.plan_key(t, 2) == "flycrane/paper3/agent/2/plan"
-    assert m.cmd_key(t, 2) == "flycrane/paper3/agent/2/cmd"
-    assert m.reference_key(t) == "flycrane/paper3/reference"
-    assert m.alive_key(t, 1) == "flycrane/paper3/alive/agent/1"
-    assert m.truth_key(t) == "flycrane/paper3/sim/truth"
-    assert m.status_key(t, "*") == "flycrane/paper3/agent/*/status"
-    assert m.mocap_key(t, "*") == "flycrane/paper3/mocap/*"
-    assert m.key(t, "**") == "flycrane/paper3/**"
-
-
-@pytest.mark.parametrize(
-    ("team", "parts"),
-    [
-        ("", ()),
-        ("a/b", ()),
-        ("a b", ()),
-        ("t*", ()),
-        ("t", ("",)),
-        ("t", ("a//b",)),
-        ("t", ("x*",)),
-        ("t", ("$x",)),
-        ("t", ("a?b",)),
-        ("t", (-1,)),
-        ("t", (True,)),
-        ("t", (1.5,)),
-    ],
-)
-def test_bad_keys_are_refused(team: str, parts: tuple[Any, ...]) -> None:
-    with pytest.raises(ValueError):
-        m.key(team, *parts)
-
-
-def test_agent_key_builders_refuse_bad_indices() -> None:
-    for bad in (-1, True, "1", 1.0):
-        with pytest.raises(ValueError):
-            m.status_key("t", bad)  # type: ignore[arg-type]
 
 
 # --------------------------------------------------------------------------

@@ -1,4 +1,4 @@
-"""Mission state machine of DESIGN §7 (onboard.control.mission), with the fault rules of §8."""
+"""The mission state machine of docs/design.md §7 (onboard.control.mission), fault rules §8."""
 
 from __future__ import annotations
 
@@ -379,7 +379,7 @@ def test_start_time_must_be_finite(when: float) -> None:
 
 
 # --------------------------------------------------------------------------
-# Faults (DESIGN §8)
+# Faults (docs/design.md §8)
 # --------------------------------------------------------------------------
 
 

@@ -1,4 +1,4 @@
-"""Fault detector of DESIGN §8 (onboard.control.supervisor): every threshold at ±1 ms."""
+"""Fault detector of docs/design.md §8 (onboard.control.supervisor): every threshold at ±1 ms."""
 
 from __future__ import annotations
 

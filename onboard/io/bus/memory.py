@@ -1,4 +1,4 @@
-"""In-process twin of the Zenoh bus, with a fault injector (DESIGN §6, §10; issue 7).
+"""In-process twin of the Zenoh bus, with a fault injector (docs/design.md §6, §10).
 
 :class:`MemoryNetwork` connects any number of :class:`MemoryBus` members on one
 asyncio event loop. It keeps the semantics of :class:`onboard.io.bus.zenoh.ZenohBus`

@@ -1,4 +1,4 @@
-"""The team bus over Zenoh, bridged into asyncio without blocking the loop (DESIGN §6, issue 4).
+"""The team bus over Zenoh, bridged into asyncio without blocking the loop (docs/design.md §6).
 
 :class:`ZenohBus` implements :class:`onboard.io.ports.Bus` on one ``zenoh.Session``
 (zenoh-python 1.x) plus :meth:`ZenohBus.watch_liveliness` for presence.

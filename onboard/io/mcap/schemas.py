@@ -235,7 +235,7 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
     ),
     "consensus/tx": _object(
         "flycrane.consensus",
-        "A consensus message sent (DESIGN §6).",
+        "A consensus message sent (docs/design.md §6).",
         {
             "tick": {"type": "integer"},
             "iteration": {"type": "integer"},
@@ -245,7 +245,7 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
     ),
     "consensus/rx": _object(
         "flycrane.consensus",
-        "A consensus message received (DESIGN §6).",
+        "A consensus message received (docs/design.md §6).",
         {
             "tick": {"type": "integer"},
             "iteration": {"type": "integer"},

@@ -1,11 +1,11 @@
-"""``flycrane-sitl bench scaling``: how the DNMPC scales with N (issue 6, deliverable 3).
+"""``flycrane-sitl bench scaling``: how the DNMPC scales with N.
 
 Every configuration flies the same closed loop as ``bench closed-loop --plant
 mujoco`` (:func:`sitl.testbed.closed_loop.run_closed_loop` on the lockstep MuJoCo plant
 :func:`sitl.plants.lockstep.lifted_plant`, no sockets): the regular N-robot platform
 of :func:`onboard.config.regular_team` (the 0.866 m edge is kept, so a bigger N
 is a bigger platform), with the paper's controller parameters (30 Hz, H = 20,
-K = 3 ADMM iterations per tick, DESIGN §5).
+K = 3 ADMM iterations per tick, docs/design.md §5).
 
 Scenario
     ``line`` (paper §IV-B.2): a 10 s time-polynomial line from [0, 0, 0.675] to
@@ -49,12 +49,12 @@ Columns (JSON ``{"rows": [...]}``, one row per configuration)
         ``null``.
 
 Output: the table (printed; ``--json PATH``), the ratio step_ms(N_max) /
-step_ms(N_min) of each graph, distributed (the issue's figure: N = 12 over
+step_ms(N_min) of each graph, distributed (the target: N = 12 over
 N = 3, ≤ 1.2), a PNG with ``--plot PATH`` (per-agent step_ms vs N and RMS vs N
-side by side), and with ``--readme PATH`` the block between
+side by side), and with ``--doc PATH`` the block between
 ``<!-- scaling:begin -->`` and ``<!-- scaling:end -->`` in that file replaced
-by a markdown table of the rows and a link to the plot (so the README's
-Results section is generated, not typed). Timings are medians measured in
+by a markdown table of the rows and a link to the plot (so the scaling
+section of docs/results.md is generated, not typed). Timings are medians measured in
 this process; on a shared machine they include its load.
 """
 
@@ -242,7 +242,7 @@ def step_ratios(rows: Sequence[Row]) -> dict[str, float]:
     return out
 
 
-# -- table, README block, plot ----------------------------------------------------------
+# -- table, markdown block, plot ----------------------------------------------------------
 
 
 def _cells(row: Row) -> list[str]:
@@ -431,15 +431,19 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--no-compile", action="store_true", help="do not compile to C")
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument("--plot", metavar="PATH", help="PNG file")
-    ap.add_argument("--readme", metavar="PATH", help="regenerate its scaling block (needs --plot)")
+    ap.add_argument(
+        "--doc",
+        metavar="PATH",
+        help="markdown file whose scaling block to regenerate (needs --plot)",
+    )
     args = ap.parse_args(list(argv))
-    if args.readme:
+    if args.doc:
         if not args.plot:
-            ap.error("--readme needs --plot (the block links to the plot)")
+            ap.error("--doc needs --plot (the block links to the plot)")
         try:  # fail now, not after the runs
-            replace_block(Path(args.readme).read_text(), "", args.readme)
+            replace_block(Path(args.doc).read_text(), "", args.doc)
         except (OSError, ValueError) as exc:
-            print(f"error: --readme: {exc}", file=sys.stderr)
+            print(f"error: --doc: {exc}", file=sys.stderr)
             return 2
 
     options = SolverOptions(compile=not args.no_compile)
@@ -466,10 +470,10 @@ def main(argv: Sequence[str]) -> int:
             json.dump(out, f, indent=2)
     if args.plot:
         plot(rows, args.plot)
-    if args.readme:
-        link = Path(os.path.relpath(args.plot, Path(args.readme).resolve().parent)).as_posix()
+    if args.doc:
+        link = Path(os.path.relpath(args.plot, Path(args.doc).resolve().parent)).as_posix()
         command = "flycrane-sitl bench scaling " + " ".join(argv)
         block = markdown_block(rows, link, command.strip())
-        readme = Path(args.readme)  # read again: it may have been edited during the runs
-        readme.write_text(replace_block(readme.read_text(), block, args.readme))
+        doc = Path(args.doc)  # read again: it may have been edited during the runs
+        doc.write_text(replace_block(doc.read_text(), block, args.doc))
     return 0

@@ -1,4 +1,4 @@
-"""``flycrane-sitl faults``: the fault matrix on the full stack (issue 7, DESIGN §8).
+"""``flycrane-sitl faults``: the fault matrix on the full stack (docs/design.md §8).
 
 ::
 
