@@ -161,6 +161,7 @@ class OnboardService:
         self.exchange = ConsensusExchange(
             codec.ConsensusDecoder.for_agent(team, index), self.agent.neighbours, c.admm_iterations
         )
+        self._consensus_arrived = asyncio.Event()
         self.team_hash = codec.team_hash(team)
         self.stats = TickStats()
         self.bad_messages: dict[str, int] = {}
@@ -249,6 +250,7 @@ class OnboardService:
         mismatches = self.exchange.decoder.counters["layout_mismatch"]
         msg = self.exchange.on_payload(payload)
         if msg is not None:
+            self._consensus_arrived.set()
             now = self.clock.time()
             self.supervisor.peer_heard(msg.agent_id, now)
             self.supervisor.peer_clock(msg.agent_id, msg.send_time_s - now, now)
@@ -567,7 +569,7 @@ class OnboardService:
             self._send_consensus(tick, it, z, last=it == start.iterations - 1)
             timeline.append(self.clock.time() - t_tick)
             self.exchange.begin(tick, it)
-            await self.exchange.gather(self._deadline(loop, t_tick, it), loop)
+            await self._gather(self._deadline(loop, t_tick, it), loop)
             timeline.append(self.clock.time() - t_tick)
             missing = self.exchange.record_misses()
             late = self._shift_late(tick)
@@ -617,6 +619,18 @@ class OnboardService:
             j: admm.shift_nodes(m.z, (tick - m.tick) * nodes_per_tick)
             for j, m in self.exchange.take_late().items()
         }
+
+    async def _gather(self, deadline: float, loop: asyncio.AbstractEventLoop) -> None:
+        """Wait until every neighbour's vector of the exchange's slot is here, or ``deadline``."""
+        while self.exchange.missing():
+            remaining = deadline - loop.time()
+            if remaining <= 0:
+                return
+            self._consensus_arrived.clear()
+            try:
+                await asyncio.wait_for(self._consensus_arrived.wait(), remaining)
+            except TimeoutError:
+                return
 
     def _deadline(self, loop: asyncio.AbstractEventLoop, t_tick: float, it: int) -> float:
         """Loop time until which iteration ``it``'s neighbour messages are awaited.

@@ -40,7 +40,6 @@ Why so narrow (each measured on the full stack, ``flycrane-sitl faults``, circle
 
 from __future__ import annotations
 
-import asyncio
 from collections.abc import Iterable
 from dataclasses import dataclass, field
 
@@ -88,7 +87,6 @@ class ConsensusExchange:
         self._heard: dict[int, tuple[int, int]] = {}
         self._fresh_tick: dict[int, int] = {}
         self._slot = (-1, -1)
-        self._arrived = asyncio.Event()
 
     def on_payload(self, payload: bytes) -> ConsensusMessage | None:
         """A consensus payload from the bus (validated; bad ones counted by the decoder)."""
@@ -102,8 +100,6 @@ class ConsensusExchange:
             return msg
         self._inbox.setdefault(slot, {})[msg.agent_id] = msg
         self.stats.received += 1
-        if slot == self._slot:
-            self._arrived.set()
         return msg
 
     def begin(self, tick: int, iteration: int) -> None:
@@ -112,9 +108,6 @@ class ConsensusExchange:
         for old in sorted(s for s in self._inbox if s < self._slot):
             for msg in self._inbox.pop(old).values():
                 self._keep_late(msg)
-        self._arrived.clear()
-        if self._inbox.get(self._slot):
-            self._arrived.set()
 
     @property
     def _window(self) -> tuple[int, int]:
@@ -142,7 +135,7 @@ class ConsensusExchange:
         iteration, if not handed out before and if none of the neighbour's vectors
         of that tick and the :data:`SLOW_LINK_TICKS` − 1 before was fresh.
 
-        Call after :meth:`gather`; every neighbour heard in this slot (fresh or
+        Call once the wait for the slot is over; every neighbour heard in this slot (fresh or
         late) is marked used, so an older vector arriving later is ignored.
         """
         for j in self._inbox.get(self._slot, {}):
@@ -169,18 +162,6 @@ class ConsensusExchange:
     def missing(self) -> tuple[int, ...]:
         have = self._inbox.get(self._slot, {})
         return tuple(j for j in self.neighbours if j not in have)
-
-    async def gather(self, deadline: float, loop_time: asyncio.AbstractEventLoop) -> None:
-        """Wait until every neighbour's fresh vector is here or ``deadline`` (loop time)."""
-        while self.missing():
-            remaining = deadline - loop_time.time()
-            if remaining <= 0:
-                return
-            self._arrived.clear()
-            try:
-                await asyncio.wait_for(self._arrived.wait(), remaining)
-            except TimeoutError:
-                return
 
     def record_misses(self) -> tuple[int, ...]:
         missing = self.missing()
