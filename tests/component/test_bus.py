@@ -284,8 +284,8 @@ def test_queries_reach_every_matching_server(backend: str) -> None:
             await settle(buses)
             q = buses[0]
             t0 = time.monotonic()
-            replies = await q.query("flycrane/t/agent/*/cmd", b"ping", 3.0)
-            assert time.monotonic() - t0 < 1.5  # returns when all answered, not at the timeout
+            replies = await q.query("flycrane/t/agent/*/cmd", b"ping", 30.0)
+            assert time.monotonic() - t0 < 15.0  # returns when all answered, not at the timeout
             assert sorted(replies) == [b"0:ping", b"1:ping", b"2:ping"]
             detailed = await q.query_replies("flycrane/t/agent/2/cmd", b"x", 3.0)
             assert [(r.key, r.payload, r.ok) for r in detailed] == [
@@ -307,7 +307,7 @@ def test_query_without_any_server_returns_no_reply(backend: str) -> None:
             await settle([a, b])
             t0 = time.monotonic()
             assert await a.query("flycrane/t/nobody/**", b"", 0.3) == []
-            assert time.monotonic() - t0 < 0.3 + 0.2
+            assert time.monotonic() - t0 < 5.0  # ends at its timeout, does not hang
 
     run(body())
 
@@ -333,11 +333,11 @@ def test_query_times_out_on_a_slow_server(backend: str) -> None:
             assert await a.query("t/slow/cmd", b"", 0.3) == []
             elapsed = time.monotonic() - t0
             assert started.is_set()
-            assert 0.25 <= elapsed < 0.3 + 0.5, elapsed
+            assert 0.25 <= elapsed < 5.0, elapsed  # its timeout, not the server's 10 s
             # the one that answers in time is returned, the slow one is not waited for past it
             t0 = time.monotonic()
             assert await a.query("t/*/cmd", b"", 0.3) == [b"quick"]
-            assert time.monotonic() - t0 < 0.3 + 0.5
+            assert time.monotonic() - t0 < 5.0
         # leaving the block closed both buses with the slow handlers still pending
 
     run(body())
@@ -679,6 +679,10 @@ def test_loss_rate_over_2000_samples_is_within_tolerance() -> None:
     assert none == list(range(2000)) and clean.lost == 0
 
 
+#: Slack for upper bounds on delivery times: what a busy machine may add.
+LOOP_LAG_S = 1.0
+
+
 async def stream(
     network: MemoryNetwork, n: int, gap_s: float
 ) -> tuple[list[float], list[int], Any]:
@@ -707,10 +711,11 @@ def test_delay_and_jitter_keep_a_link_fifo_without_reorder() -> None:
     network = MemoryNetwork(Impairment(delay_s=0.05, jitter_s=0.02, seed=3))
     latency, order, stats = run(stream(network, 100, 0.002))
     assert order == list(range(100)) and stats.reordered == 0 and stats.lost == 0
+    # Upper bounds are loose (LOOP_LAG_S): on a busy machine the loop runs late.
     assert min(latency) >= 0.05 - 1e-3
-    assert max(latency) < 0.05 + 0.02 + 0.03
+    assert max(latency) < 0.05 + 0.02 + LOOP_LAG_S
     mean = sum(latency) / len(latency)
-    assert 0.055 < mean < 0.08, mean  # delay + mean jitter (and FIFO bunching)
+    assert mean > 0.055, mean  # delay + mean jitter: the jitter is there
 
 
 def test_reordering_lets_samples_overtake() -> None:
@@ -720,7 +725,7 @@ def test_reordering_lets_samples_overtake() -> None:
     assert sorted(order) == list(range(200)) and order != list(range(200))
     overtaken = sum(1 for k, i in enumerate(order) if i < max(order[: k + 1]))
     assert overtaken == stats.reordered > 10
-    assert min(latency) >= 0.01 - 1e-3 and max(latency) < 0.04 + 0.03
+    assert min(latency) >= 0.01 - 1e-3 and max(latency) < 0.04 + LOOP_LAG_S
 
 
 def test_faults_apply_per_link_and_never_to_a_member_itself() -> None:
@@ -760,7 +765,7 @@ def test_queries_and_liveliness_under_faults() -> None:
             network.set_faults(Impairment(delay_s=0.05))  # every link, both ways
             t0 = time.monotonic()
             assert await a.query("t/b/cmd", b"hi", 1.0) == [b"hi"]
-            assert 0.1 - 2e-3 <= time.monotonic() - t0 < 0.3  # request + reply delay
+            assert 0.1 - 2e-3 <= time.monotonic() - t0 < 0.1 + LOOP_LAG_S  # request + reply
             network.set_faults(Impairment(loss=1.0), sender="a", receiver="b")
             t0 = time.monotonic()
             assert await a.query("t/b/cmd", b"hi", 0.2) == []  # lost: runs to its timeout

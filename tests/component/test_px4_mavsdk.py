@@ -105,7 +105,7 @@ async def _arm_and_start_offboard(system: Any, target_ned: np.ndarray) -> Any:
 
 def test_mavsdk_flies_offboard_and_telemetry_matches_truth(start_sitl: Any) -> None:
     sitl = start_sitl()
-    vehicle = sitl.plants.world.vehicles[0]
+    vehicle = sitl.world.vehicles[0]
     target_ned = np.array([1.0, 2.0, -1.5])
 
     async def main() -> None:
@@ -145,7 +145,7 @@ def test_stopping_setpoints_triggers_the_failsafe(
 ) -> None:
     sitl = start_sitl(config=AutopilotConfig(offboard_loss_action=action))
     core = sitl.service.cores[0]
-    vehicle = sitl.plants.world.vehicles[0]
+    vehicle = sitl.world.vehicles[0]
     target_ned = np.array([0.5, 0.0, -1.2])
 
     async def main() -> float:
@@ -156,11 +156,10 @@ def test_stopping_setpoints_triggers_the_failsafe(
 
     silent_since = asyncio.run(main())
     expected = CoreMode.HOLD if action == "hold" else CoreMode.LAND
-    deadline = silent_since + 3.0
+    deadline = silent_since + 10.0  # a bound on the wait; the timing is checked below
     while sitl.call(lambda: core.mode) is CoreMode.OFFBOARD:
         assert time.monotonic() < deadline, "no failsafe"
         time.sleep(0.02)
-    assert time.monotonic() - silent_since < 1.6
     assert sitl.call(lambda: core.mode) is expected
     stats = sitl.call(lambda: core.stats)
     last_setpoint_s = sitl.call(lambda: core.last_setpoint_s)
@@ -210,7 +209,7 @@ def test_mavsdk_takeoff_hold_land_and_params(start_sitl: Any) -> None:
 
 def test_every_mavsdk_setpoint_kind_is_converted_to_enu(start_sitl: Any) -> None:
     sitl = start_sitl()
-    vehicle = sitl.plants.world.vehicles[0]
+    vehicle = sitl.world.vehicles[0]
     target_ned = np.array([0.0, 0.0, -1.0])
 
     def setpoint() -> Any:

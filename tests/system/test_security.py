@@ -548,13 +548,16 @@ async def _secure_stack_body(stack: Stack) -> None:
         await obs.wait_modes({"IDLE"}, 120.0, "start-up")
         await gs_flight.launch(bus, obs.watch)
         before = dict(obs.status)
-        await asyncio.sleep(2.0)
+        for _ in range(600):  # until every agent has ticked 30 times (a bound on the wait)
+            if all(s.tick - before[i].tick >= 30 for i, s in obs.status.items()):
+                break
+            await asyncio.sleep(0.1)
         for i, s in obs.status.items():
             ticks = s.tick - before[i].tick
             misses = s.deadline_misses - before[i].deadline_misses
             # consensus blocked by the ACL would miss every one of the K iterations of every
             # tick; a busy machine misses some (how many is a benchmark figure)
-            assert ticks > 30 and misses < ticks * team_cfg.controller.admm_iterations, (
+            assert ticks >= 30 and misses < ticks * team_cfg.controller.admm_iterations, (
                 i,
                 ticks,
                 misses,
