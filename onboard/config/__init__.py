@@ -53,6 +53,13 @@ from pathlib import Path
 from typing import Any, Literal, get_args, get_origin, get_type_hints
 
 from onboard.config import graph as _graph
+from onboard.config.geometry import CableCircle as CableCircle
+from onboard.config.geometry import (
+    cable_circle,
+    plate_inertia,
+    regular_vertices,
+)
+from onboard.config.geometry import circumradius as circumradius
 
 Vec3 = tuple[float, float, float]
 
@@ -315,10 +322,6 @@ ROOT_KEY = "<root>"
 
 _NAME_RE = re.compile(r"[A-Za-z0-9_-]+")
 
-#: Rounding of generated geometry [m] and inertia, so files stay readable.
-_GENERATED_DIGITS = 12
-
-
 # --------------------------------------------------------------------------
 # Regular platform
 # --------------------------------------------------------------------------
@@ -332,36 +335,6 @@ class _Platform:
     edge_length_m: float = 0.866
     cable_length_m: float = 1.1
     robot_mass_kg: float = 1.3
-
-
-def circumradius(n: int, edge_length_m: float) -> float:
-    """Circumradius R = a / (2 sin(π/N)) of the regular N-gon with edge a."""
-    return edge_length_m / (2.0 * math.sin(math.pi / n))
-
-
-def regular_vertices(n: int, edge_length_m: float) -> tuple[Vec3, ...]:
-    """Load-frame vertices of the regular N-gon platform (z = 0, centred on O_L).
-
-    Convention: vertex k lies at azimuth φ_k = 2π(k − ½)/N, counter-clockwise
-    from x_L, so edge k (vertex k → vertex k+1 mod N) has its midpoint at
-    azimuth 2πk/N: robot 0 sits over the +x_L axis and the robots follow
-    counter-clockwise. Coordinates are rounded to 1e-12 m.
-    """
-    radius = circumradius(n, edge_length_m)
-    phis = (2.0 * math.pi * (k - 0.5) / n for k in range(n))
-    return tuple((_clean(radius * math.cos(p)), _clean(radius * math.sin(p)), 0.0) for p in phis)
-
-
-def plate_inertia(mass_kg: float, n: int, edge_length_m: float) -> Vec3:
-    """Principal inertia of a thin, uniform regular N-gon plate [kg m^2].
-
-    I_z = m R² (1 + 2 cos²(π/N)) / 6 about the normal (m a²/12 for the
-    triangle, m a²/6 for the square, m R²/2 in the disc limit) and
-    I_x = I_y = I_z / 2 by the perpendicular-axis theorem and N-fold symmetry.
-    """
-    radius = circumradius(n, edge_length_m)
-    i_z = mass_kg * radius**2 * (1.0 + 2.0 * math.cos(math.pi / n) ** 2) / 6.0
-    return (_clean(i_z / 2.0), _clean(i_z / 2.0), _clean(i_z))
 
 
 def regular_team(
@@ -431,11 +404,6 @@ def _regular_robots(spec: _Platform) -> tuple[RobotConfig, ...]:
 
 def _platform_inertia(spec: _Platform, load_mass_kg: float) -> Vec3:
     return plate_inertia(load_mass_kg, spec.regular, spec.edge_length_m)
-
-
-def _clean(x: float) -> float:
-    """Round generated numbers (and turn −0.0 into 0.0)."""
-    return round(x, _GENERATED_DIGITS) + 0.0
 
 
 # --------------------------------------------------------------------------
@@ -759,8 +727,6 @@ def _check_robots(robots: tuple[RobotConfig, ...]) -> None:
 
 def _check_reachable(robot: RobotConfig, path: str) -> None:
     """The two cable spheres must meet in a circle with an outward direction (DESIGN §3)."""
-    from onboard.core.model import cable_circle  # model imports this module
-
     try:
         cable_circle(robot)
     except ValueError as exc:
