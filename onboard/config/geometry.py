@@ -19,7 +19,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 if TYPE_CHECKING:
-    from onboard.config import RobotConfig, Vec3
+    from onboard.config.schema import RobotConfig, Vec3
 
 FloatArray = NDArray[np.float64]
 

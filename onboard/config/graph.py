@@ -15,7 +15,7 @@ from collections.abc import Iterable
 from typing import TYPE_CHECKING
 
 if TYPE_CHECKING:
-    from onboard.config import GraphConfig
+    from onboard.config.schema import GraphConfig
 
 Edge = tuple[int, int]
 

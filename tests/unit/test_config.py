@@ -7,6 +7,7 @@ import dataclasses
 import math
 import re
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,7 @@ from onboard.config import (
     SafetyConfig,
     TeamConfig,
     Weights,
+    cable_circle,
     circumradius,
     dump_team_toml,
     load_team,
@@ -36,7 +38,6 @@ from onboard.config import (
     validate_team,
 )
 from onboard.config import graph as g
-from onboard.core.model import cable_circle
 
 # --------------------------------------------------------------------------
 # Defaults (paper §IV)
@@ -167,9 +168,13 @@ def test_round_trip_through_file(tmp_path: Path) -> None:
     assert load_team(str(path)) == team
 
 
-def test_dump_escapes_strings() -> None:
-    odd = dataclasses.replace(regular_team(3), name='a"b\\c\nd\té')
-    assert tomllib.loads(dump_team_toml(odd))["name"] == 'a"b\\c\nd\té'
+def test_odd_names_are_refused_where_they_are_made() -> None:
+    # The writer used to be tested for escaping quotes and control characters in the one
+    # free string, the team name; tomli-w writes strings now, and such a name is refused
+    # as soon as a team is built with it (it is a Zenoh key segment).
+    with pytest.raises(ConfigError) as info:
+        dataclasses.replace(regular_team(3), name='a"b\\c\nd\té')
+    assert info.value.key == "name" and "Zenoh key segment" in info.value.message
 
 
 def test_shipped_team_files_load() -> None:
@@ -515,7 +520,7 @@ def test_load_team_names_the_bad_safety_key(tmp_path: Path) -> None:
         load_team(bad)
 
 
-# validate_team on dataclasses built in code
+# Teams built in code
 
 
 def _replace_controller(**changes: Any) -> TeamConfig:
@@ -523,45 +528,62 @@ def _replace_controller(**changes: Any) -> TeamConfig:
     return dataclasses.replace(team, controller=dataclasses.replace(team.controller, **changes))
 
 
+# The dataclasses check themselves when they are built (their constructor, which
+# dataclasses.replace calls), so a bad value is refused where it is made: the key is the
+# field of the class being built and the source names that class. (validate_team used to
+# find these afterwards, naming the key from the team down.)
 @pytest.mark.parametrize(
-    ("team", "key"),
+    ("build", "key", "source"),
     [
-        (_replace_controller(horizon_steps=1), "controller.horizon_steps"),
-        (_replace_controller(consensus=(ConsensusPart("velocity", 1.0),)), "controller.consensus"),
-        (_replace_controller(alpha_max_rad=0.5), "controller.alpha_min_rad"),
-        (_replace_controller(solve_mode="fast"), "controller.solve_mode"),
-        (dataclasses.replace(regular_team(3), name="a.b"), "name"),
-        (dataclasses.replace(regular_team(3), robots=regular_team(3).robots[:2]), "robots"),
+        (lambda: _replace_controller(horizon_steps=1), "horizon_steps", "ControllerConfig"),
         (
-            dataclasses.replace(regular_team(3), load=LoadConfig(mass_kg=True)),
-            "load.mass_kg",
+            lambda: _replace_controller(consensus=(ConsensusPart("velocity", 1.0),)),
+            "consensus",
+            "ControllerConfig",
         ),
+        (lambda: _replace_controller(alpha_max_rad=0.5), "alpha_min_rad", "ControllerConfig"),
+        (lambda: _replace_controller(solve_mode="fast"), "solve_mode", "ControllerConfig"),
+        (lambda: dataclasses.replace(regular_team(3), name="a.b"), "name", "TeamConfig"),
         (
-            dataclasses.replace(regular_team(3), safety=SafetyConfig(mocap_timeout_s=0.0)),
-            "safety.mocap_timeout_s",
+            lambda: dataclasses.replace(regular_team(3), robots=regular_team(3).robots[:2]),
+            "robots",
+            "TeamConfig",
         ),
+        (lambda: LoadConfig(mass_kg=True), "mass_kg", "LoadConfig"),
+        (lambda: SafetyConfig(mocap_timeout_s=0.0), "mocap_timeout_s", "SafetyConfig"),
         (
-            dataclasses.replace(regular_team(3), safety=SafetyConfig(plan_reuse_s=2.0)),
+            lambda: dataclasses.replace(regular_team(3), safety=SafetyConfig(plan_reuse_s=2.0)),
             "safety.plan_reuse_s",
+            "TeamConfig",
         ),
         (
-            dataclasses.replace(regular_team(3), graph=GraphConfig("edges", ((0, 1), (0, 1)))),
-            "graph.edges[1]",
-        ),
-        (
-            dataclasses.replace(
-                regular_team(3),
-                robots=(*regular_team(3).robots[:2], RobotConfig(((0.5, 0, 0), (0.5, 0, 0)))),
+            lambda: dataclasses.replace(
+                regular_team(3), graph=GraphConfig("edges", ((0, 1), (0, 1)))
             ),
-            "robots[2].attach_points_m",
+            "graph.edges[1]",
+            "TeamConfig",
         ),
+        (lambda: RobotConfig(((0.5, 0, 0), (0.5, 0, 0))), "attach_points_m", "RobotConfig"),
     ],
 )
-def test_validate_team_rejects_code_built_teams(team: TeamConfig, key: str) -> None:
+def test_code_built_configs_are_checked_where_they_are_made(
+    build: Callable[[], object], key: str, source: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        build()
+    assert info.value.key == key
+    assert str(info.value) == f"{key}: {info.value.message} (in {source})"
+
+
+def test_validate_team_checks_the_whole_team_again() -> None:
+    team = regular_team(3)
+    validate_team(team)
+    # Only a change behind the frozen dataclass's back gets past the constructor.
+    object.__setattr__(team.controller, "horizon_steps", 1)
     with pytest.raises(ConfigError) as info:
         validate_team(team)
-    assert info.value.key == key
-    assert str(info.value).startswith(f"{key}: ")
+    assert info.value.key == "controller.horizon_steps"
+    assert str(info.value) == "controller.horizon_steps: must be >= 2, got 1"
 
 
 def test_regular_team_rejects_bad_arguments() -> None:
