@@ -13,6 +13,7 @@ from typing import Any
 
 import numpy as np
 import pytest
+import tomli_w
 
 from onboard.config import (
     TEAMS_DIR,
@@ -192,6 +193,22 @@ def test_paper3_file_is_the_regular_triangle() -> None:
         ("angular_velocity", 10.0),
     ]
     assert "[[robots]]" in (TEAMS_DIR / "paper3.toml").read_text()
+
+
+def test_paper3_file_is_what_its_header_says_generated_it() -> None:
+    text = (TEAMS_DIR / "paper3.toml").read_text()
+    body = text[text.index('name = "paper3"') :]
+    assert body == dump_team_toml(regular_team(3, name="paper3"))
+    assert text[: -len(body)].strip().startswith("# The paper's Fly-Crane")
+
+
+def test_dump_is_tomli_w_of_team_to_dict() -> None:
+    team = _custom_team()
+    text = dump_team_toml(team)
+    assert text == tomli_w.dumps(team_to_dict(team))
+    assert tomllib.loads(text) == team_to_dict(team)
+    # plain data only: lists for tuples, nothing a TOML writer would not know
+    assert team_to_dict(team)["graph"]["edges"] == [[0, 1], [1, 2], [2, 3], [3, 4]]
 
 
 def test_hex6_file_is_the_regular_hexagon_on_a_ring() -> None:
