@@ -9,9 +9,10 @@ of its own. :func:`parse` validates and turns the first error into one
 - parse errors (unknown key, wrong type, non-finite number) name the exact
   element (``load.inertia_kgm2[2]``), range errors the field
   (``robots[2].cable_lengths_m: must be > 0, got -1.0``);
-- an unknown key gets the closest known key suggested (difflib), and unknown
-  keys are reported before anything else: a misspelt key leaves its field at
-  the default, which is often what the other errors are about;
+- an unknown key gets the closest known key suggested (difflib);
+- of several errors, unknown keys come first, outermost first (a misspelt key
+  leaves its field at the default, often the cause of the others), then
+  arrays of the wrong length, then the rest in document order;
 - consistency checks raise :class:`ConfigError` themselves, with a key
   relative to the table they check; it is prefixed with the table's path.
 
@@ -77,7 +78,7 @@ def config_error(
 ) -> ConfigError:
     """The first error of validating ``cls`` (unknown keys first) as a :class:`ConfigError`."""
     errors = exc.errors(include_url=False)
-    first = next((e for e in errors if e["type"] in _UNKNOWN_KEY), errors[0])
+    first = min(errors, key=_precedence)  # min is stable: pydantic's order among equals
     key, message = _describe(first, cls, path, root_keys)
     return ConfigError(key or ROOT_KEY, message, source)
 
@@ -140,6 +141,21 @@ class _Step:
     index: bool = False
 
 
+def _precedence(error: ErrorDetails) -> tuple[int, int]:
+    """Unknown keys, then arrays of the wrong length (outermost first), then the rest.
+
+    A misspelt key leaves its field at the default, often the cause of the other
+    errors; an array of the wrong shape is reported as that, not by its entries.
+    """
+    loc = error["loc"]
+    if error["type"] in _UNKNOWN_KEY:
+        return (0, len(loc))
+    short = error["type"] in _MISSING and bool(loc) and isinstance(loc[-1], int)
+    if short or error["type"] in {"too_long", "too_short"}:
+        return (1, len(loc))
+    return (2, 0)
+
+
 def _describe(
     error: ErrorDetails, cls: type, path: str, root_keys: Sequence[str]
 ) -> tuple[str, str]:
@@ -176,6 +192,8 @@ def _describe(
     if kind_ in _RANGE:
         field = next(s for s in reversed(trail) if not s.index)  # ranges name the whole field
         bounds = _bounds(here.hint) or {b: ctx[b] for b in _BOUNDS if b in ctx}
+        if _strip(here.hint)[0] is float:
+            value = float(value)  # the value as the field holds it: 0 is 0.0
         return field.key, f"{_range_message(bounds)}, got {value!r}"
     if kind_ in {"value_error", "assertion_error"}:
         cause = ctx.get("error")

@@ -2,9 +2,11 @@
 
 from __future__ import annotations
 
+import ast
 import copy
 import dataclasses
 import math
+import pickle
 import re
 import tomllib
 from collections.abc import Callable
@@ -39,6 +41,7 @@ from onboard.config import (
     validate_team,
 )
 from onboard.config import graph as g
+from onboard.config.platform import PlatformTable
 
 # --------------------------------------------------------------------------
 # Defaults (paper §IV)
@@ -118,6 +121,36 @@ def test_regular_team_is_valid_and_reachable(n: int) -> None:
         azimuth = math.atan2(circle.center[1], circle.center[0])
         assert math.cos(azimuth - 2 * math.pi * i / n) == pytest.approx(1.0)
         assert float(circle.e[:2] @ circle.center[:2]) > 0
+
+
+def test_cable_circles_match_the_model_layers_copy() -> None:
+    # onboard.core.model keeps its own copy until it imports this one.
+    from onboard.core import model
+
+    unequal = RobotConfig(((0.5, 0.2, 0.0), (0.1, 0.6, 0.05)), (1.0, 1.3))
+    for robot in (*regular_team(5).robots, unequal):
+        ours, theirs = cable_circle(robot), model.cable_circle(robot)
+        assert ours.radius == theirs.radius
+        for name in ("center", "e", "f"):
+            assert np.array_equal(getattr(ours, name), getattr(theirs, name))
+        assert np.array_equal(ours.as_vector(), theirs.as_vector())
+
+
+def test_config_imports_nothing_else_from_onboard() -> None:
+    # The layering rule: every other layer imports onboard.config, so it imports none of them.
+    package = Path(__file__).parents[2] / "onboard" / "config"
+    for path in sorted(package.glob("*.py")):
+        for node in ast.walk(ast.parse(path.read_text())):
+            names = (
+                [a.name for a in node.names]
+                if isinstance(node, ast.Import)
+                else [node.module or ""]
+                if isinstance(node, ast.ImportFrom)
+                else []
+            )
+            for name in names:
+                if name == "onboard" or name.startswith("onboard."):
+                    assert name.startswith("onboard.config"), f"{path.name} imports {name}"
 
 
 def test_plate_inertia_matches_known_plates() -> None:
@@ -476,6 +509,202 @@ def test_non_mapping_document_is_rejected() -> None:
     with pytest.raises(ConfigError) as info:
         team_from_dict([1, 2, 3])  # type: ignore[arg-type]
     assert info.value.key == "<root>"
+
+
+# Whole messages, as they were before the schema moved onto pydantic: key path, words, value, file.
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            ("robots[2].cable_lengths_m", [1.1, -1.0]),
+            "robots[2].cable_lengths_m: must be > 0, got -1.0",
+        ),
+        (("robots[0].mass_kg", 0), "robots[0].mass_kg: must be > 0, got 0.0"),
+        (("controller.horizon_steps", 1), "controller.horizon_steps: must be >= 2, got 1"),
+        (("controller.alpha_max_rad", 4), "controller.alpha_max_rad: must be in (0, π), got 4.0"),
+        (
+            ("controller.weights.omgea", 1),
+            "controller.weights.omgea: unknown key 'omgea'; did you mean 'omega'?",
+        ),
+        (
+            ("load.inertia_kgm2", [0.1, True, 0.1]),
+            "load.inertia_kgm2[1]: expected a number, got bool True",
+        ),
+        (("load.inertia_kgm2", [0.1, 0.1]), "load.inertia_kgm2: expected 3 entries, got 2"),
+        (
+            ("robots[1].attach_points_m", [[0, 1]]),
+            "robots[1].attach_points_m: expected 2 entries, got 1",
+        ),
+        (
+            ("robots[2].attach_points_m[1][0]", -math.inf),
+            "robots[2].attach_points_m[1][0]: must be finite, got -inf",
+        ),
+        (("load.mass_kg", 10**400), "load.mass_kg: must be finite, got " + "1" + "0" * 56 + "..."),
+        (
+            ("controller.consensus[1].rho", _DELETE),
+            "controller.consensus[1].rho: missing required key",
+        ),
+        (("graph.kind", "rings"), "graph.kind: unknown value 'rings'; did you mean 'ring'?"),
+        (
+            ("graph.kind", 1),
+            "graph.kind: expected one of 'complete', 'ring', 'line', 'edges', got int 1",
+        ),
+        (("safety", 0.5), "safety: expected a table, got float 0.5"),
+        (("robots", {"a": 1}), "robots: expected an array, got dict {'a': 1}"),
+    ],
+)
+def test_rejection_messages_are_whole(change: tuple[str, Any], message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        team_from_dict(_with(change), source="team.toml")
+    assert str(info.value) == f"{message} (in team.toml)"
+
+
+def test_unknown_keys_are_reported_first() -> None:
+    # A misspelt key leaves its field at the default; that is the error to see first.
+    doc = _with(("name", _DELETE), ("robots[0].mass_kg", -1.0), ("safety.peer_lost", 0.5))
+    doc["nmae"] = "t"
+    with pytest.raises(ConfigError) as info:
+        team_from_dict(doc)
+    assert info.value.key == "nmae"
+    del doc["nmae"]
+    with pytest.raises(ConfigError) as info:
+        team_from_dict(doc)
+    assert info.value.key == "safety.peer_lost"
+    assert info.value.message == "unknown key 'peer_lost'; did you mean 'peer_lost_s'?"
+    del doc["safety"]["peer_lost"]
+    with pytest.raises(ConfigError) as info:  # then document order
+        team_from_dict(doc)
+    assert info.value.key == "name"
+
+
+def test_unknown_root_key_may_be_the_platform_shorthand() -> None:
+    with pytest.raises(ConfigError) as info:
+        team_from_dict({"name": "t", "platfom": {"regular": 3}})
+    assert info.value.message == "unknown key 'platfom'; did you mean 'platform'?"
+
+
+#: The ranges of the old range table, each now declared beside its field; building the
+#: class with a value just outside gives the message the table gave.
+RANGES: list[tuple[Any, str, Any, str]] = [
+    (RobotConfig, "cable_lengths_m", (1.1, 0.0), "must be > 0, got 0.0"),
+    (RobotConfig, "mass_kg", 0.0, "must be > 0, got 0.0"),
+    (LoadConfig, "mass_kg", -1, "must be > 0, got -1.0"),
+    (LoadConfig, "inertia_kgm2", (0.1, 0.1, 0.0), "must be > 0, got 0.0"),
+    *(
+        (
+            Weights,
+            f.name,
+            (1.0, -1.0, 1.0) if f.type.startswith("Triple") else -1.0,
+            "must be >= 0, got -1.0",
+        )
+        for f in dataclasses.fields(Weights)
+    ),
+    (ConsensusPart, "rho", 0.0, "must be > 0, got 0.0"),
+    (Obstacle, "radius_m", 0.0, "must be > 0, got 0.0"),
+    (Obstacle, "safe_distance_m", -1.0, "must be > 0, got -1.0"),
+    (ControllerConfig, "horizon_steps", 1, "must be >= 2, got 1"),
+    (ControllerConfig, "horizon_s", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "alpha_min_rad", 0.0, "must be in (0, π), got 0.0"),
+    (ControllerConfig, "alpha_max_rad", math.pi, f"must be in (0, π), got {math.pi!r}"),
+    (ControllerConfig, "alpha_nominal_rad", -1.0, "must be in (0, π), got -1.0"),
+    (ControllerConfig, "alpha_tightening_rad", -0.01, "must be >= 0, got -0.01"),
+    (ControllerConfig, "min_separation_m", -0.1, "must be >= 0, got -0.1"),
+    (ControllerConfig, "a_max_mps2", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "v_max_mps", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "rate_hz", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "admm_iterations", 0, "must be >= 1, got 0"),
+    (ControllerConfig, "converged_tol", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "converged_max_iter", 0, "must be >= 1, got 0"),
+    (ControllerConfig, "robot_state_tolerance_m", -0.1, "must be >= 0, got -0.1"),
+    (ControllerConfig, "setpoint_lead_s", -0.1, "must be >= 0, got -0.1"),
+    *(
+        (SafetyConfig, f.name, 0.0, "must be > 0, got 0.0")
+        for f in dataclasses.fields(SafetyConfig)
+    ),
+    (PlatformTable, "regular", 2, "must be >= 3, got 2"),
+    (PlatformTable, "edge_length_m", 0.0, "must be > 0, got 0.0"),
+    (PlatformTable, "cable_length_m", 0.0, "must be > 0, got 0.0"),
+    (PlatformTable, "robot_mass_kg", 0.0, "must be > 0, got 0.0"),
+]
+
+_VALID: dict[Any, Any] = {
+    RobotConfig: regular_team(3).robots[0],
+    LoadConfig: LoadConfig(),
+    Weights: Weights(),
+    ConsensusPart: ConsensusPart("position", 1.0),
+    Obstacle: Obstacle((0.0, 0.0, 0.0), 0.5, 1.0),
+    ControllerConfig: ControllerConfig(),
+    SafetyConfig: SafetyConfig(),
+    PlatformTable: PlatformTable(3),
+}
+
+
+@pytest.mark.parametrize(
+    ("cls", "name", "value", "message"), RANGES, ids=[f"{c.__name__}.{n}" for c, n, _, _ in RANGES]
+)
+def test_ranges_beside_their_fields_are_enforced(
+    cls: Any, name: str, value: Any, message: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        dataclasses.replace(_VALID[cls], **{name: value})  # replace builds, so it validates
+    assert str(info.value) == f"{name}: {message} (in {cls.__name__})"
+
+
+def test_every_declared_range_is_in_the_table() -> None:
+    ranged = re.compile(r"\b(Positive|NonNegative|Angle)\b|Field\(")
+    declared = {
+        (cls, f.name)
+        for cls in _VALID
+        for f in dataclasses.fields(cls)
+        if ranged.search(str(f.type))
+    }
+    assert declared == {(cls, name) for cls, name, _, _ in RANGES}
+
+
+def test_numbers_are_strict_and_arrays_ordered() -> None:
+    controller = dataclasses.replace(ControllerConfig(), rate_hz=50, horizon_s=2)
+    assert controller.rate_hz == 50.0 and isinstance(controller.rate_hz, float)
+    bad: Any
+    for bad, words in [(True, "expected a number, got bool True"), ("30", "expected a number")]:
+        with pytest.raises(ConfigError, match=f"^rate_hz: {words}"):
+            dataclasses.replace(controller, rate_hz=bad)
+    with pytest.raises(ConfigError, match=r"^rate_hz: must be finite, got inf"):
+        dataclasses.replace(controller, rate_hz=math.inf)
+    with pytest.raises(ConfigError, match=r"^horizon_steps: expected an integer, got float 20.0"):
+        dataclasses.replace(controller, horizon_steps=20.0)  # type: ignore[arg-type]
+    # a set (or generator) has no fixed order: edges and consensus parts are hashed in order
+    with pytest.raises(ConfigError, match=r"^edges: expected an array, got set"):
+        GraphConfig("edges", {(0, 1), (1, 2)})  # type: ignore[arg-type]
+    centre: Any = [1, 2, 3]  # a TOML array of ints
+    assert Obstacle(centre, 0.1, 0.2).center_m == (1.0, 2.0, 3.0)
+
+
+def test_unknown_keyword_gets_a_suggestion_in_code_too() -> None:
+    misspelt: dict[str, Any] = {"horizon": 1.0}
+    with pytest.raises(ConfigError) as info:
+        ControllerConfig(**misspelt)
+    assert (
+        str(info.value)
+        == "horizon: unknown key 'horizon'; did you mean 'horizon_s'? (in ControllerConfig)"
+    )
+
+
+def test_configs_stay_frozen_hashable_dataclasses() -> None:
+    team = _custom_team()
+    assert dataclasses.is_dataclass(team) and [f.name for f in dataclasses.fields(team)] == [
+        "name",
+        "robots",
+        "load",
+        "controller",
+        "graph",
+        "safety",
+    ]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        team.name = "x"  # type: ignore[misc]
+    same = team_from_dict(team_to_dict(team))
+    assert same == team and hash(same) == hash(team) and repr(same) == repr(team)
+    assert copy.deepcopy(team) == team
+    assert pickle.loads(pickle.dumps(team)) == team
 
 
 # --------------------------------------------------------------------------
