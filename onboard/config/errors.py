@@ -1,4 +1,4 @@
-"""Configuration errors: :class:`ConfigError`, and pydantic's errors told in its words.
+"""Configuration errors: :class:`ConfigError`, and pydantic's errors in the team file's words.
 
 pydantic (:mod:`onboard.config.schema`) checks a team and reports every error
 with a location such as ``("robots", 2, "cable_lengths_m", 1)`` and a message
@@ -76,7 +76,7 @@ def config_error(
     root_keys: Sequence[str] = (),
     source: str | None = None,
 ) -> ConfigError:
-    """The first error of validating ``cls`` (unknown keys first) as a :class:`ConfigError`."""
+    """The first error (see :func:`_precedence`) of validating ``cls`` as a :class:`ConfigError`."""
     errors = exc.errors(include_url=False)
     first = min(errors, key=_precedence)  # min is stable: pydantic's order among equals
     key, message = _describe(first, cls, path, root_keys)
@@ -110,19 +110,11 @@ _UNKNOWN_KEY = {"unexpected_keyword_argument", "extra_forbidden", "invalid_key"}
 _MISSING = {"missing", "missing_argument"}
 _EXPECTED = {
     "float_type": "expected a number",
-    "float_parsing": "expected a number",
     "int_type": "expected an integer",
-    "int_parsing": "expected an integer",
-    "int_from_float": "expected an integer",
     "bool_type": "expected true or false",
-    "bool_parsing": "expected true or false",
     "string_type": "expected a string",
     "tuple_type": "expected an array",
-    "list_type": "expected an array",
-    "iterable_type": "expected an array",
     "dataclass_type": "expected a table",
-    "dataclass_exact_type": "expected a table",
-    "dict_type": "expected a table",
 }
 _RANGE = {"greater_than", "greater_than_equal", "less_than", "less_than_equal"}
 _BOUNDS = ("gt", "ge", "lt", "le")
