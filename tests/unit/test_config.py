@@ -383,7 +383,7 @@ REJECTIONS = [
     _at("admm-zero", "controller.admm_iterations", 0, "must be >= 1"),
     _at("a-max-zero", "controller.a_max_mps2", 0.0, "must be > 0"),
     _at("v-max-negative", "controller.v_max_mps", -3, "must be > 0"),
-    # Unreachable attachment geometry (onboard.core.model.cable_circle).
+    # Unreachable attachment geometry (onboard.config.geometry.cable_circle).
     _at("short-cables", "robots[1].cable_lengths_m", [0.2, 0.2], "cannot both be taut"),
     _at("unequal-cables", "robots[0].cable_lengths_m", [0.1, 1.1], "cannot both be taut"),
     _at("coincident", "robots[1].attach_points_m", [[0.5, 0, 0], [0.5, 0, 0]], "coincide"),
