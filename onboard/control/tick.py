@@ -26,10 +26,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard.config import TeamConfig
+from onboard.config import CableCircle, TeamConfig
 from onboard.control.central import Agent
 from onboard.core.estimator import LoadEstimate, agent_measurement
-from onboard.core.model import CableCircle
 from onboard.core.mpc import LoadMeasurement, RobotMeasurement
 from onboard.core.reference import (
     ReferenceSample,

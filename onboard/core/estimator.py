@@ -58,9 +58,9 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
+from onboard.config import CableCircle
 from onboard.core import model
 from onboard.core import quaternion as quat
-from onboard.core.model import CableCircle
 from onboard.core.mpc import LoadMeasurement, RobotMeasurement
 
 FloatArray = NDArray[np.float64]

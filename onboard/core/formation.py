@@ -23,7 +23,7 @@ from collections.abc import Sequence
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from onboard.core.model import CableCircle
+from onboard.config import CableCircle
 
 FloatArray = NDArray[np.float64]
 

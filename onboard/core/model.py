@@ -14,89 +14,17 @@ The symbolic twins used inside the OCP are in :mod:`onboard.core.symbolic`.
 from __future__ import annotations
 
 from collections.abc import Sequence
-from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from onboard.config import RobotConfig, TeamConfig
+from onboard.config import CableCircle, TeamConfig, cable_circle
 from onboard.core import quaternion as quat
 
 FloatArray = NDArray[np.float64]
 
 #: Standard gravity [m/s²] (world ENU: g = [0, 0, −GRAVITY_MPS2]).
 GRAVITY_MPS2 = 9.81
-
-
-@dataclass(frozen=True)
-class CableCircle:
-    """Circle on which robot i lies in the load frame (docs/design.md §3).
-
-    ^L p_i(α) = center + radius (cos α e + sin α f); α = 0 is horizontal
-    outward, α = π/2 straight above ``center``.
-    """
-
-    center: FloatArray
-    radius: float
-    e: FloatArray
-    f: FloatArray
-
-    def point(self, alpha: float) -> FloatArray:
-        """^L p_i(α) of (4)."""
-        return self.center + self.radius * (np.cos(alpha) * self.e + np.sin(alpha) * self.f)
-
-    def tangent(self, alpha: float) -> FloatArray:
-        """t_i(α) = ∂ ^L p_i / ∂α, used in (6)."""
-        return self.radius * (-np.sin(alpha) * self.e + np.cos(alpha) * self.f)
-
-    def angle(self, p_in_load: ArrayLike) -> float:
-        """α of the point of the circle closest to ``p_in_load`` (load frame)."""
-        d = np.asarray(p_in_load, dtype=float) - self.center
-        return float(np.arctan2(d @ self.f, d @ self.e))
-
-    def as_vector(self) -> FloatArray:
-        """[center, e, f, radius]: the 10 numbers the OCP takes as parameters."""
-        return np.concatenate([self.center, self.e, self.f, [self.radius]])
-
-
-def cable_circle(robot: RobotConfig) -> CableCircle:
-    """Circle geometry of one robot from its attachment points and cable lengths.
-
-    With s = |B1 − B2| and c = (B1 − B2)/s: centre m = B2 + d c,
-    d = (l2² − l1² + s²)/(2 s), radius r = sqrt(l2² − d²).
-    Raises ValueError when the two cable spheres do not meet in a circle or the
-    circle's outward direction is undefined.
-    """
-    b1 = np.asarray(robot.attach_points_m[0], dtype=float)
-    b2 = np.asarray(robot.attach_points_m[1], dtype=float)
-    l1, l2 = robot.cable_lengths_m
-    s = float(np.linalg.norm(b1 - b2))
-    if s <= 1e-9:
-        raise ValueError("attachment points coincide")
-    if not abs(l1 - l2) < s < l1 + l2:
-        raise ValueError(
-            f"cables of lengths {l1} and {l2} cannot both be taut with attachment "
-            f"points {s:.4g} m apart"
-        )
-    c = (b1 - b2) / s
-    d = (l2 * l2 - l1 * l1 + s * s) / (2.0 * s)
-    radius = float(np.sqrt(l2 * l2 - d * d))
-    center = b2 + d * c
-    z = np.array([0.0, 0.0, 1.0])
-    e = np.cross(z, c)
-    ne = float(np.linalg.norm(e))
-    if ne < 1e-6:
-        raise ValueError("attachment points are stacked vertically: no outward direction")
-    e /= ne
-    outward = center[:2]
-    if float(np.linalg.norm(outward)) < 1e-9:
-        raise ValueError("circle centre is on the load's z axis: outward direction undefined")
-    if float(e[:2] @ outward) < 0:
-        e = -e
-    f = np.cross(c, e)
-    if f[2] < 0:
-        f = -f
-    return CableCircle(center=center, radius=radius, e=e, f=f)
 
 
 def team_circles(team: TeamConfig) -> tuple[CableCircle, ...]:

@@ -15,7 +15,7 @@ from typing import Literal, Protocol
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard.config import TeamConfig
+from onboard.config import CableCircle, TeamConfig
 from onboard.control.agent import DistributedAgent
 from onboard.core import model
 from onboard.core import quaternion as quat
@@ -151,7 +151,7 @@ class CentralizedTeam:
 
 
 def measure(
-    team: TeamConfig, plant: Plant, circles: tuple[model.CableCircle, ...]
+    team: TeamConfig, plant: Plant, circles: tuple[CableCircle, ...]
 ) -> tuple[LoadMeasurement, list[RobotMeasurement]]:
     """What each agent would estimate: load pose, robot p/v and α from (4)."""
     p_load, q_load = plant.load_pose()

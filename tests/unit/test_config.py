@@ -5,13 +5,16 @@ from __future__ import annotations
 import copy
 import dataclasses
 import math
+import pickle
 import re
 import tomllib
+from collections.abc import Callable
 from pathlib import Path
 from typing import Any
 
 import numpy as np
 import pytest
+import tomli_w
 
 from onboard.config import (
     TEAMS_DIR,
@@ -25,6 +28,7 @@ from onboard.config import (
     SafetyConfig,
     TeamConfig,
     Weights,
+    cable_circle,
     circumradius,
     dump_team_toml,
     load_team,
@@ -36,7 +40,7 @@ from onboard.config import (
     validate_team,
 )
 from onboard.config import graph as g
-from onboard.core.model import cable_circle
+from onboard.config.platform import PlatformTable
 
 # --------------------------------------------------------------------------
 # Defaults (paper §IV)
@@ -167,9 +171,13 @@ def test_round_trip_through_file(tmp_path: Path) -> None:
     assert load_team(str(path)) == team
 
 
-def test_dump_escapes_strings() -> None:
-    odd = dataclasses.replace(regular_team(3), name='a"b\\c\nd\té')
-    assert tomllib.loads(dump_team_toml(odd))["name"] == 'a"b\\c\nd\té'
+def test_odd_names_are_refused_where_they_are_made() -> None:
+    # The writer used to be tested for escaping quotes and control characters in the one
+    # free string, the team name; tomli-w writes strings now, and such a name is refused
+    # as soon as a team is built with it (it is a Zenoh key segment).
+    with pytest.raises(ConfigError) as info:
+        dataclasses.replace(regular_team(3), name='a"b\\c\nd\té')
+    assert info.value.key == "name" and "Zenoh key segment" in info.value.message
 
 
 def test_shipped_team_files_load() -> None:
@@ -187,6 +195,22 @@ def test_paper3_file_is_the_regular_triangle() -> None:
         ("angular_velocity", 10.0),
     ]
     assert "[[robots]]" in (TEAMS_DIR / "paper3.toml").read_text()
+
+
+def test_paper3_file_is_what_its_header_says_generated_it() -> None:
+    text = (TEAMS_DIR / "paper3.toml").read_text()
+    body = text[text.index('name = "paper3"') :]
+    assert body == dump_team_toml(regular_team(3, name="paper3"))
+    assert text[: -len(body)].strip().startswith("# The paper's Fly-Crane")
+
+
+def test_dump_is_tomli_w_of_team_to_dict() -> None:
+    team = _custom_team()
+    text = dump_team_toml(team)
+    assert text == tomli_w.dumps(team_to_dict(team))
+    assert tomllib.loads(text) == team_to_dict(team)
+    # plain data only: lists for tuples, nothing a TOML writer would not know
+    assert team_to_dict(team)["graph"]["edges"] == [[0, 1], [1, 2], [2, 3], [3, 4]]
 
 
 def test_hex6_file_is_the_regular_hexagon_on_a_ring() -> None:
@@ -328,7 +352,7 @@ REJECTIONS = [
     _at("admm-zero", "controller.admm_iterations", 0, "must be >= 1"),
     _at("a-max-zero", "controller.a_max_mps2", 0.0, "must be > 0"),
     _at("v-max-negative", "controller.v_max_mps", -3, "must be > 0"),
-    # Unreachable attachment geometry (onboard.core.model.cable_circle).
+    # Unreachable attachment geometry (onboard.config.geometry.cable_circle).
     _at("short-cables", "robots[1].cable_lengths_m", [0.2, 0.2], "cannot both be taut"),
     _at("unequal-cables", "robots[0].cable_lengths_m", [0.1, 1.1], "cannot both be taut"),
     _at("coincident", "robots[1].attach_points_m", [[0.5, 0, 0], [0.5, 0, 0]], "coincide"),
@@ -456,6 +480,202 @@ def test_non_mapping_document_is_rejected() -> None:
     assert info.value.key == "<root>"
 
 
+# Whole messages, as they were before the schema moved onto pydantic: key path, words, value, file.
+@pytest.mark.parametrize(
+    ("change", "message"),
+    [
+        (
+            ("robots[2].cable_lengths_m", [1.1, -1.0]),
+            "robots[2].cable_lengths_m: must be > 0, got -1.0",
+        ),
+        (("robots[0].mass_kg", 0), "robots[0].mass_kg: must be > 0, got 0.0"),
+        (("controller.horizon_steps", 1), "controller.horizon_steps: must be >= 2, got 1"),
+        (("controller.alpha_max_rad", 4), "controller.alpha_max_rad: must be in (0, π), got 4.0"),
+        (
+            ("controller.weights.omgea", 1),
+            "controller.weights.omgea: unknown key 'omgea'; did you mean 'omega'?",
+        ),
+        (
+            ("load.inertia_kgm2", [0.1, True, 0.1]),
+            "load.inertia_kgm2[1]: expected a number, got bool True",
+        ),
+        (("load.inertia_kgm2", [0.1, 0.1]), "load.inertia_kgm2: expected 3 entries, got 2"),
+        (
+            ("robots[1].attach_points_m", [[0, 1]]),
+            "robots[1].attach_points_m: expected 2 entries, got 1",
+        ),
+        (
+            ("robots[2].attach_points_m[1][0]", -math.inf),
+            "robots[2].attach_points_m[1][0]: must be finite, got -inf",
+        ),
+        (("load.mass_kg", 10**400), "load.mass_kg: must be finite, got " + "1" + "0" * 56 + "..."),
+        (
+            ("controller.consensus[1].rho", _DELETE),
+            "controller.consensus[1].rho: missing required key",
+        ),
+        (("graph.kind", "rings"), "graph.kind: unknown value 'rings'; did you mean 'ring'?"),
+        (
+            ("graph.kind", 1),
+            "graph.kind: expected one of 'complete', 'ring', 'line', 'edges', got int 1",
+        ),
+        (("safety", 0.5), "safety: expected a table, got float 0.5"),
+        (("robots", {"a": 1}), "robots: expected an array, got dict {'a': 1}"),
+    ],
+)
+def test_rejection_messages_are_whole(change: tuple[str, Any], message: str) -> None:
+    with pytest.raises(ConfigError) as info:
+        team_from_dict(_with(change), source="team.toml")
+    assert str(info.value) == f"{message} (in team.toml)"
+
+
+def test_unknown_keys_are_reported_first() -> None:
+    # A misspelt key leaves its field at the default; that is the error to see first.
+    doc = _with(("name", _DELETE), ("robots[0].mass_kg", -1.0), ("safety.peer_lost", 0.5))
+    doc["nmae"] = "t"
+    with pytest.raises(ConfigError) as info:
+        team_from_dict(doc)
+    assert info.value.key == "nmae"
+    del doc["nmae"]
+    with pytest.raises(ConfigError) as info:
+        team_from_dict(doc)
+    assert info.value.key == "safety.peer_lost"
+    assert info.value.message == "unknown key 'peer_lost'; did you mean 'peer_lost_s'?"
+    del doc["safety"]["peer_lost"]
+    with pytest.raises(ConfigError) as info:  # then document order
+        team_from_dict(doc)
+    assert info.value.key == "name"
+
+
+def test_unknown_root_key_may_be_the_platform_shorthand() -> None:
+    with pytest.raises(ConfigError) as info:
+        team_from_dict({"name": "t", "platfom": {"regular": 3}})
+    assert info.value.message == "unknown key 'platfom'; did you mean 'platform'?"
+
+
+#: The ranges of the old range table, each now declared beside its field; building the
+#: class with a value just outside gives the message the table gave.
+RANGES: list[tuple[Any, str, Any, str]] = [
+    (RobotConfig, "cable_lengths_m", (1.1, 0.0), "must be > 0, got 0.0"),
+    (RobotConfig, "mass_kg", 0.0, "must be > 0, got 0.0"),
+    (LoadConfig, "mass_kg", -1, "must be > 0, got -1.0"),
+    (LoadConfig, "inertia_kgm2", (0.1, 0.1, 0.0), "must be > 0, got 0.0"),
+    *(
+        (
+            Weights,
+            f.name,
+            (1.0, -1.0, 1.0) if f.type.startswith("Triple") else -1.0,
+            "must be >= 0, got -1.0",
+        )
+        for f in dataclasses.fields(Weights)
+    ),
+    (ConsensusPart, "rho", 0.0, "must be > 0, got 0.0"),
+    (Obstacle, "radius_m", 0.0, "must be > 0, got 0.0"),
+    (Obstacle, "safe_distance_m", -1.0, "must be > 0, got -1.0"),
+    (ControllerConfig, "horizon_steps", 1, "must be >= 2, got 1"),
+    (ControllerConfig, "horizon_s", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "alpha_min_rad", 0.0, "must be in (0, π), got 0.0"),
+    (ControllerConfig, "alpha_max_rad", math.pi, f"must be in (0, π), got {math.pi!r}"),
+    (ControllerConfig, "alpha_nominal_rad", -1.0, "must be in (0, π), got -1.0"),
+    (ControllerConfig, "alpha_tightening_rad", -0.01, "must be >= 0, got -0.01"),
+    (ControllerConfig, "min_separation_m", -0.1, "must be >= 0, got -0.1"),
+    (ControllerConfig, "a_max_mps2", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "v_max_mps", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "rate_hz", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "admm_iterations", 0, "must be >= 1, got 0"),
+    (ControllerConfig, "converged_tol", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "converged_max_iter", 0, "must be >= 1, got 0"),
+    (ControllerConfig, "robot_state_tolerance_m", -0.1, "must be >= 0, got -0.1"),
+    (ControllerConfig, "setpoint_lead_s", -0.1, "must be >= 0, got -0.1"),
+    *(
+        (SafetyConfig, f.name, 0.0, "must be > 0, got 0.0")
+        for f in dataclasses.fields(SafetyConfig)
+    ),
+    (PlatformTable, "regular", 2, "must be >= 3, got 2"),
+    (PlatformTable, "edge_length_m", 0.0, "must be > 0, got 0.0"),
+    (PlatformTable, "cable_length_m", 0.0, "must be > 0, got 0.0"),
+    (PlatformTable, "robot_mass_kg", 0.0, "must be > 0, got 0.0"),
+]
+
+_VALID: dict[Any, Any] = {
+    RobotConfig: regular_team(3).robots[0],
+    LoadConfig: LoadConfig(),
+    Weights: Weights(),
+    ConsensusPart: ConsensusPart("position", 1.0),
+    Obstacle: Obstacle((0.0, 0.0, 0.0), 0.5, 1.0),
+    ControllerConfig: ControllerConfig(),
+    SafetyConfig: SafetyConfig(),
+    PlatformTable: PlatformTable(3),
+}
+
+
+@pytest.mark.parametrize(
+    ("cls", "name", "value", "message"), RANGES, ids=[f"{c.__name__}.{n}" for c, n, _, _ in RANGES]
+)
+def test_ranges_beside_their_fields_are_enforced(
+    cls: Any, name: str, value: Any, message: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        dataclasses.replace(_VALID[cls], **{name: value})  # replace builds, so it validates
+    assert str(info.value) == f"{name}: {message} (in {cls.__name__})"
+
+
+def test_every_declared_range_is_in_the_table() -> None:
+    ranged = re.compile(r"\b(Positive|NonNegative|Angle)\b|Field\(")
+    declared = {
+        (cls, f.name)
+        for cls in _VALID
+        for f in dataclasses.fields(cls)
+        if ranged.search(str(f.type))
+    }
+    assert declared == {(cls, name) for cls, name, _, _ in RANGES}
+
+
+def test_numbers_are_strict_and_arrays_ordered() -> None:
+    controller = dataclasses.replace(ControllerConfig(), rate_hz=50, horizon_s=2)
+    assert controller.rate_hz == 50.0 and isinstance(controller.rate_hz, float)
+    bad: Any
+    for bad, words in [(True, "expected a number, got bool True"), ("30", "expected a number")]:
+        with pytest.raises(ConfigError, match=f"^rate_hz: {words}"):
+            dataclasses.replace(controller, rate_hz=bad)
+    with pytest.raises(ConfigError, match=r"^rate_hz: must be finite, got inf"):
+        dataclasses.replace(controller, rate_hz=math.inf)
+    with pytest.raises(ConfigError, match=r"^horizon_steps: expected an integer, got float 20.0"):
+        dataclasses.replace(controller, horizon_steps=20.0)  # type: ignore[arg-type]
+    # a set (or generator) has no fixed order: edges and consensus parts are hashed in order
+    with pytest.raises(ConfigError, match=r"^edges: expected an array, got set"):
+        GraphConfig("edges", {(0, 1), (1, 2)})  # type: ignore[arg-type]
+    centre: Any = [1, 2, 3]  # a TOML array of ints
+    assert Obstacle(centre, 0.1, 0.2).center_m == (1.0, 2.0, 3.0)
+
+
+def test_unknown_keyword_gets_a_suggestion_in_code_too() -> None:
+    misspelt: dict[str, Any] = {"horizon": 1.0}
+    with pytest.raises(ConfigError) as info:
+        ControllerConfig(**misspelt)
+    assert (
+        str(info.value)
+        == "horizon: unknown key 'horizon'; did you mean 'horizon_s'? (in ControllerConfig)"
+    )
+
+
+def test_configs_stay_frozen_hashable_dataclasses() -> None:
+    team = _custom_team()
+    assert dataclasses.is_dataclass(team) and [f.name for f in dataclasses.fields(team)] == [
+        "name",
+        "robots",
+        "load",
+        "controller",
+        "graph",
+        "safety",
+    ]
+    with pytest.raises(dataclasses.FrozenInstanceError):
+        team.name = "x"  # type: ignore[misc]
+    same = team_from_dict(team_to_dict(team))
+    assert same == team and hash(same) == hash(team) and repr(same) == repr(team)
+    assert copy.deepcopy(team) == team
+    assert pickle.loads(pickle.dumps(team)) == team
+
+
 # --------------------------------------------------------------------------
 # Safety section (docs/design.md §8)
 # --------------------------------------------------------------------------
@@ -515,7 +735,7 @@ def test_load_team_names_the_bad_safety_key(tmp_path: Path) -> None:
         load_team(bad)
 
 
-# validate_team on dataclasses built in code
+# Teams built in code
 
 
 def _replace_controller(**changes: Any) -> TeamConfig:
@@ -523,45 +743,62 @@ def _replace_controller(**changes: Any) -> TeamConfig:
     return dataclasses.replace(team, controller=dataclasses.replace(team.controller, **changes))
 
 
+# The dataclasses check themselves when they are built (their constructor, which
+# dataclasses.replace calls), so a bad value is refused where it is made: the key is the
+# field of the class being built and the source names that class. (validate_team used to
+# find these afterwards, naming the key from the team down.)
 @pytest.mark.parametrize(
-    ("team", "key"),
+    ("build", "key", "source"),
     [
-        (_replace_controller(horizon_steps=1), "controller.horizon_steps"),
-        (_replace_controller(consensus=(ConsensusPart("velocity", 1.0),)), "controller.consensus"),
-        (_replace_controller(alpha_max_rad=0.5), "controller.alpha_min_rad"),
-        (_replace_controller(solve_mode="fast"), "controller.solve_mode"),
-        (dataclasses.replace(regular_team(3), name="a.b"), "name"),
-        (dataclasses.replace(regular_team(3), robots=regular_team(3).robots[:2]), "robots"),
+        (lambda: _replace_controller(horizon_steps=1), "horizon_steps", "ControllerConfig"),
         (
-            dataclasses.replace(regular_team(3), load=LoadConfig(mass_kg=True)),
-            "load.mass_kg",
+            lambda: _replace_controller(consensus=(ConsensusPart("velocity", 1.0),)),
+            "consensus",
+            "ControllerConfig",
         ),
+        (lambda: _replace_controller(alpha_max_rad=0.5), "alpha_min_rad", "ControllerConfig"),
+        (lambda: _replace_controller(solve_mode="fast"), "solve_mode", "ControllerConfig"),
+        (lambda: dataclasses.replace(regular_team(3), name="a.b"), "name", "TeamConfig"),
         (
-            dataclasses.replace(regular_team(3), safety=SafetyConfig(mocap_timeout_s=0.0)),
-            "safety.mocap_timeout_s",
+            lambda: dataclasses.replace(regular_team(3), robots=regular_team(3).robots[:2]),
+            "robots",
+            "TeamConfig",
         ),
+        (lambda: LoadConfig(mass_kg=True), "mass_kg", "LoadConfig"),
+        (lambda: SafetyConfig(mocap_timeout_s=0.0), "mocap_timeout_s", "SafetyConfig"),
         (
-            dataclasses.replace(regular_team(3), safety=SafetyConfig(plan_reuse_s=2.0)),
+            lambda: dataclasses.replace(regular_team(3), safety=SafetyConfig(plan_reuse_s=2.0)),
             "safety.plan_reuse_s",
+            "TeamConfig",
         ),
         (
-            dataclasses.replace(regular_team(3), graph=GraphConfig("edges", ((0, 1), (0, 1)))),
-            "graph.edges[1]",
-        ),
-        (
-            dataclasses.replace(
-                regular_team(3),
-                robots=(*regular_team(3).robots[:2], RobotConfig(((0.5, 0, 0), (0.5, 0, 0)))),
+            lambda: dataclasses.replace(
+                regular_team(3), graph=GraphConfig("edges", ((0, 1), (0, 1)))
             ),
-            "robots[2].attach_points_m",
+            "graph.edges[1]",
+            "TeamConfig",
         ),
+        (lambda: RobotConfig(((0.5, 0, 0), (0.5, 0, 0))), "attach_points_m", "RobotConfig"),
     ],
 )
-def test_validate_team_rejects_code_built_teams(team: TeamConfig, key: str) -> None:
+def test_code_built_configs_are_checked_where_they_are_made(
+    build: Callable[[], object], key: str, source: str
+) -> None:
+    with pytest.raises(ConfigError) as info:
+        build()
+    assert info.value.key == key
+    assert str(info.value) == f"{key}: {info.value.message} (in {source})"
+
+
+def test_validate_team_checks_the_whole_team_again() -> None:
+    team = regular_team(3)
+    validate_team(team)
+    # Only a change behind the frozen dataclass's back gets past the constructor.
+    object.__setattr__(team.controller, "horizon_steps", 1)
     with pytest.raises(ConfigError) as info:
         validate_team(team)
-    assert info.value.key == key
-    assert str(info.value).startswith(f"{key}: ")
+    assert info.value.key == "controller.horizon_steps"
+    assert str(info.value) == "controller.horizon_steps: must be >= 2, got 1"
 
 
 def test_regular_team_rejects_bad_arguments() -> None:

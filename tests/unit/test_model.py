@@ -2,11 +2,13 @@
 
 from __future__ import annotations
 
+from types import SimpleNamespace
+
 import casadi as ca
 import numpy as np
 import pytest
 
-from onboard.config import regular_team
+from onboard.config import cable_circle, regular_team
 from onboard.core import model, symbolic
 from onboard.core import quaternion as quat
 
@@ -36,7 +38,7 @@ def test_unequal_cables_give_the_intersection_circle() -> None:
     from onboard.config import RobotConfig
 
     robot = RobotConfig(((0.5, 0.2, 0.0), (0.1, 0.6, 0.05)), (1.0, 1.3))
-    circle = model.cable_circle(robot)
+    circle = cable_circle(robot)
     for alpha in np.linspace(0, 2 * np.pi, 9):
         p = circle.point(alpha)
         assert abs(np.linalg.norm(p - robot.attach_points_m[0]) - 1.0) < 1e-12
@@ -44,10 +46,10 @@ def test_unequal_cables_give_the_intersection_circle() -> None:
 
 
 def test_unreachable_geometry_is_rejected() -> None:
-    from onboard.config import RobotConfig
-
+    # RobotConfig refuses such a robot itself; the geometry alone must refuse it too.
+    robot = SimpleNamespace(attach_points_m=((0, 0, 0), (3.0, 0, 0)), cable_lengths_m=(1.0, 1.0))
     with pytest.raises(ValueError, match="taut"):
-        model.cable_circle(RobotConfig(((0, 0, 0), (3.0, 0, 0)), (1.0, 1.0)))
+        cable_circle(robot)  # type: ignore[arg-type]
 
 
 @pytest.mark.parametrize("n", [3, 6])
