@@ -75,7 +75,7 @@ RECORDER_WRITER = textwrap.dedent(
     import sys, time
     import numpy as np
     from groundstation.recorder import Recorder
-    from onboard.protocol import messages
+    from onboard.protocol import keys, messages
     from pathlib import Path
     from onboard.config import load_team
     toml = Path("onboard/config/teams/paper3.toml")

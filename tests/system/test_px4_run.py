@@ -39,7 +39,7 @@ from tests.conftest import free_tcp_port, free_udp_port
 pytest.importorskip("sitl.plants.world", reason="the MuJoCo world is needed for flycrane-sitl run")
 
 REPO = Path(__file__).resolve().parents[2]
-TEAM_FILE = REPO / "onboard" / "teams" / "paper3.toml"
+TEAM_FILE = REPO / "onboard" / "config" / "teams" / "paper3.toml"
 N_VEHICLES = 3
 
 pytestmark = pytest.mark.timeout(90)
