@@ -4,23 +4,30 @@ counters, error replies and key expressions; no network library, no network.
 :class:`Inbox` hands samples from whatever thread the library calls back on to
 the event loop without blocking it: a bounded queue per subscription, drop the
 oldest when the loop falls behind, and count. :class:`Declaration` is what
-``subscribe``, ``serve``, ``liveliness`` and ``watch_liveliness`` return;
-:class:`DeclarationOwner` keeps a bus's live ones so that closing the bus
-undeclares the rest. :func:`validate_key_expr` / :func:`key_expr_includes` are
-the subset of Zenoh key expressions both buses support.
+``subscribe``, ``serve``, ``liveliness`` and ``watch_liveliness`` return.
+:class:`BusBase` is the part of a bus that does not depend on what carries the
+messages: the open/closed state, key checks, subscription and watcher queues,
+servers and their "busy" limit, running a server's handler, counters, and the
+live declarations that closing the bus undeclares. :func:`validate_key_expr` /
+:func:`key_expr_includes` are the subset of Zenoh key expressions both buses
+support.
 """
 
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import inspect
 import json
 import logging
+import math
 import threading
+from abc import ABC, abstractmethod
 from collections import deque
 from collections.abc import Awaitable, Callable
-from dataclasses import dataclass
-from typing import Any, Generic, TypeVar
+from dataclasses import dataclass, field
+from types import TracebackType
+from typing import Any, Generic, Self, TypeVar
 
 from onboard.io.ports import QueryHandler, SampleHandler
 
@@ -331,31 +338,274 @@ class Counters:
             self.values["delivered"] += inbox.delivered
         self.values["handler_errors"] += inbox.errors
 
-    def snapshot(self, samples: list[Inbox[Any]], events: list[Inbox[Any]]) -> BusStats:
+    def snapshot(
+        self, samples: list[Inbox[Any]], events: list[Inbox[Any]], servers: list[Server]
+    ) -> BusStats:
         live = Counters()
         live.values = dict(self.values)
         for inbox in samples:
             live.fold_inbox(inbox, events=False)
         for inbox in events:
             live.fold_inbox(inbox, events=True)
+        live.add("queries_rejected", sum(server.rejected for server in servers))
         return BusStats(**live.values)
 
 
-def sample_inbox(
-    loop: asyncio.AbstractEventLoop, handler: SampleHandler, capacity: int, name: str
-) -> Inbox[tuple[str, bytes]]:
-    """The bounded queue that hands (key, payload) samples to ``handler`` on the loop."""
-    return Inbox(loop, lambda item: handler(item[0], item[1]), capacity=capacity, name=name)
+@dataclass(eq=False)
+class Server:
+    """A declared server: its handler and the queries it is answering.
 
-
-class DeclarationOwner:
-    """What both buses share: the set of live declarations and how one is made.
-
-    A declaration removes itself from the set when closed; ``close()`` of the
-    bus closes whatever is left.
+    ``pending`` and ``rejected`` change under ``lock`` (Zenoh's callback thread
+    admits queries; the loop's thread finishes them).
     """
 
-    _declarations: set[Declaration]
+    key: str
+    handler: QueryHandler
+    max_pending: int
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    pending: int = 0
+    #: Queries answered "busy" not yet folded into the bus's counters.
+    rejected: int = 0
+    closed: bool = False
+    tasks: set[asyncio.Task[None]] = field(default_factory=set)
+
+    def admit(self) -> bool:
+        """Count one more query pending; False (and one more rejected) at ``max_pending``."""
+        with self.lock:
+            if self.pending >= self.max_pending:
+                self.rejected += 1
+                return False
+            self.pending += 1
+            return True
+
+    def finish(self) -> None:
+        """One pending query is over (answered, cancelled or dropped)."""
+        with self.lock:
+            self.pending -= 1
+
+
+_Item = TypeVar("_Item")
+
+
+class BusBase(ABC):
+    """The part of :class:`onboard.io.ports.Bus` that both buses share.
+
+    A bus says how a subscription, a liveliness watcher and a server are
+    attached to what carries its messages (:meth:`_attach_subscriber`,
+    :meth:`_attach_watcher`, :meth:`_attach_server`, each returning what
+    detaches it again) and how it lets go of that medium on close
+    (:meth:`_disconnect`); this class keeps the queues, the servers, the
+    counters and the live declarations. Use a bus from its loop's thread.
+    """
+
+    def __init__(
+        self,
+        loop: asyncio.AbstractEventLoop | None,
+        *,
+        queue_capacity: int,
+        max_pending_queries: int,
+        queue_names: str,
+        closed_message: str,
+    ) -> None:
+        if queue_capacity < 1:
+            raise ValueError(f"queue_capacity must be >= 1, got {queue_capacity}")
+        self._loop = loop if loop is not None else asyncio.get_running_loop()
+        self._queue_capacity = queue_capacity
+        self._max_pending = max_pending_queries
+        #: How the queues of this bus are named in logs (before "subscriber <key_expr>").
+        self._queue_names = queue_names
+        self._closed_message = closed_message
+        self._closed = False
+        self._counters = Counters()
+        #: The queues of the open subscriptions and watchers, with their key expressions.
+        self._sample_inboxes: dict[Inbox[tuple[str, bytes]], str] = {}
+        self._event_inboxes: dict[Inbox[tuple[str, bool]], str] = {}
+        self._servers: list[Server] = []
+        self._declarations: set[Declaration] = set()
+
+    # -- what a bus does with its medium --
+
+    @abstractmethod
+    def _attach_subscriber(
+        self, key_expr: str, inbox: Inbox[tuple[str, bytes]]
+    ) -> Callable[[], None]:
+        """Start pushing the samples matching ``key_expr`` into ``inbox``."""
+
+    @abstractmethod
+    def _attach_watcher(self, key_expr: str, inbox: Inbox[tuple[str, bool]]) -> Callable[[], None]:
+        """Start pushing (key, alive) into ``inbox`` for tokens matching ``key_expr``,
+        those alive already first."""
+
+    @abstractmethod
+    def _attach_server(self, server: Server) -> Callable[[], None]:
+        """Start handing the queries on ``server.key`` to ``server``."""
+
+    @abstractmethod
+    async def _disconnect(self) -> None:
+        """Let go of the medium, once everything is undeclared."""
+
+    # -- open / close --
+
+    @property
+    def closed(self) -> bool:
+        return self._closed
+
+    async def close(self) -> None:
+        """Undeclare everything (cancelling queries this bus's servers are still
+        answering), then disconnect. Idempotent."""
+        if self._closed:
+            return
+        self._closed = True
+        for declaration in list(self._declarations):
+            declaration.close()
+        await self._disconnect()
+
+    async def __aenter__(self) -> Self:
+        return self
+
+    async def __aexit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        await self.close()
+
+    # -- subscriptions, watchers, servers --
+
+    def subscribe(
+        self, key_expr: str, handler: SampleHandler, *, capacity: int | None = None
+    ) -> Declaration:
+        """Call ``handler(key, payload)`` in the loop's thread for each matching sample.
+
+        ``capacity`` bounds this subscription's queue (default: the bus's
+        ``queue_capacity``); when full, the oldest sample is dropped and counted.
+        """
+        self._check_open()
+        validate_key_expr(key_expr)
+        inbox: Inbox[tuple[str, bytes]] = Inbox(
+            self._loop,
+            lambda item: handler(item[0], item[1]),
+            capacity=capacity or self._queue_capacity,
+            name=f"{self._queue_names} subscriber {key_expr}",
+        )
+        detach = self._attach_subscriber(key_expr, inbox)
+        return self._declare_queue("subscriber", key_expr, inbox, self._sample_inboxes, detach)
+
+    def watch_liveliness(
+        self, key_expr: str, handler: LivelinessHandler, *, capacity: int | None = None
+    ) -> Declaration:
+        """Call ``handler(key, alive)`` in the loop's thread as tokens matching
+        ``key_expr`` appear (True) and disappear (False); tokens already alive are
+        reported first."""
+        self._check_open()
+        validate_key_expr(key_expr)
+        inbox: Inbox[tuple[str, bool]] = Inbox(
+            self._loop,
+            lambda item: handler(item[0], item[1]),
+            capacity=capacity or DEFAULT_EVENT_CAPACITY,
+            name=f"{self._queue_names} liveliness watcher {key_expr}",
+        )
+        detach = self._attach_watcher(key_expr, inbox)
+        return self._declare_queue(
+            "liveliness watcher", key_expr, inbox, self._event_inboxes, detach
+        )
+
+    def serve(self, key: str, handler: QueryHandler) -> Declaration:
+        """Answer queries on the concrete ``key`` with ``await handler(payload)``.
+
+        The handler runs in the loop's thread. An exception (or a result that is
+        not bytes) is logged and answered with an error reply; the server keeps
+        serving.
+        """
+        self._check_open()
+        validate_key_expr(key, concrete=True)
+        server = Server(key, handler, self._max_pending)
+        detach = self._attach_server(server)
+        self._servers.append(server)
+
+        def undeclare() -> None:
+            server.closed = True
+            with contextlib.suppress(ValueError):
+                self._servers.remove(server)
+            with server.lock:
+                self._counters.add("queries_rejected", server.rejected)
+                server.rejected = 0
+            detach()
+            for task in list(server.tasks):
+                task.cancel()
+
+        return self._declare("server", key, undeclare)
+
+    async def query(self, key_expr: str, payload: bytes, timeout_s: float) -> list[bytes]:
+        """Payloads of every reply (error replies included, see ``query_replies``)."""
+        return [r.payload for r in await self.query_replies(key_expr, payload, timeout_s)]
+
+    @abstractmethod
+    async def query_replies(
+        self, key_expr: str, payload: bytes, timeout_s: float
+    ) -> list[QueryReply]:
+        """Every reply to ``payload`` from the servers matching ``key_expr`` within
+        ``timeout_s``, in arrival order; returns early once all have answered."""
+
+    # -- counters --
+
+    def stats(self) -> BusStats:
+        """A snapshot of this bus's counters."""
+        return self._counters.snapshot(
+            list(self._sample_inboxes), list(self._event_inboxes), list(self._servers)
+        )
+
+    @property
+    def dropped_samples(self) -> int:
+        """Samples dropped so far because a subscription queue was full."""
+        return self.stats().dropped
+
+    # -- for the buses --
+
+    def _check_open(self) -> None:
+        if self._closed:
+            raise BusClosedError(self._closed_message)
+
+    def _check_query(self, key_expr: str, timeout_s: float) -> None:
+        """Refuse a query the bus cannot send; count the others as sent."""
+        self._check_open()
+        validate_key_expr(key_expr)
+        if not (math.isfinite(timeout_s) and timeout_s > 0):
+            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
+        self._counters.add("queries_sent")
+
+    def _admit(self, server: Server) -> QueryReply | None:
+        """Take a query in (None), or the "busy" error reply to send at once."""
+        if server.admit():
+            return None
+        logger.warning("%s: %d queries pending, answering busy", server.key, server.pending)
+        return QueryReply(server.key, error_payload(server.key, "busy"), False)
+
+    async def _run_server(self, server: Server, payload: bytes) -> QueryReply:
+        """The reply of ``server``'s handler to an admitted query, counted."""
+        reply = await run_query_handler(server.key, server.handler, payload)
+        self._counters.add("queries_served")
+        if not reply.ok:
+            self._counters.add("query_errors")
+        return reply
+
+    def _declare_queue(
+        self,
+        kind: str,
+        key_expr: str,
+        inbox: Inbox[_Item],
+        queues: dict[Inbox[_Item], str],
+        detach: Callable[[], None],
+    ) -> Declaration:
+        queues[inbox] = key_expr
+
+        def undeclare() -> None:
+            queues.pop(inbox, None)
+            self._counters.fold_inbox(inbox, events=queues is self._event_inboxes)
+            detach()
+
+        return self._declare(kind, key_expr, undeclare, inbox)
 
     def _declare(
         self,
@@ -364,6 +614,9 @@ class DeclarationOwner:
         undeclare: Callable[[], None],
         inbox: Inbox[Any] | None = None,
     ) -> Declaration:
+        """A declaration that leaves the bus's live ones when closed (``close()`` of
+        the bus closes whatever is left)."""
+
         def undeclare_and_forget() -> None:
             self._declarations.discard(declaration)
             undeclare()
@@ -372,21 +625,6 @@ class DeclarationOwner:
         self._declarations.add(declaration)
         logger.debug("%s declared on %s", kind, key_expr)
         return declaration
-
-
-def liveliness_inbox(
-    loop: asyncio.AbstractEventLoop,
-    handler: LivelinessHandler,
-    capacity: int | None,
-    name: str,
-) -> Inbox[tuple[str, bool]]:
-    """The bounded queue that hands (key, alive) liveliness events to ``handler`` on the loop."""
-    return Inbox(
-        loop,
-        lambda item: handler(item[0], item[1]),
-        capacity=capacity or DEFAULT_EVENT_CAPACITY,
-        name=name,
-    )
 
 
 async def run_query_handler(key: str, handler: QueryHandler, payload: bytes) -> QueryReply:

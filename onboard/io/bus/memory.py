@@ -33,33 +33,23 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import random
 from collections.abc import Callable
-from dataclasses import dataclass, field
 from functools import partial
 from typing import TYPE_CHECKING
 
 from onboard.io.bus.common import (
     DEFAULT_MAX_PENDING_QUERIES,
     DEFAULT_QUEUE_CAPACITY,
-    BusClosedError,
-    BusStats,
-    Counters,
+    BusBase,
     Declaration,
-    DeclarationOwner,
     Inbox,
-    LivelinessHandler,
     QueryReply,
-    error_payload,
+    Server,
     key_expr_includes,
-    liveliness_inbox,
-    run_query_handler,
-    sample_inbox,
     validate_key_expr,
 )
 from onboard.io.bus.impair import Impairment, LinkStats, _Link
-from onboard.io.ports import QueryHandler, SampleHandler
 
 if TYPE_CHECKING:
     from onboard.io.ports import Bus
@@ -68,16 +58,6 @@ logger = logging.getLogger(__name__)
 
 
 # --- the in-process network ---------------------------------------------------------------
-
-
-@dataclass(eq=False)
-class _Server:
-    key: str
-    handler: QueryHandler
-    max_pending: int
-    pending: int = 0
-    tasks: set[asyncio.Task[None]] = field(default_factory=set)
-    closed: bool = False
 
 
 class MemoryNetwork:
@@ -248,7 +228,7 @@ class MemoryNetwork:
 
             self._send(sender.name, bus.name, deliver)
 
-    def _servers(self, key_expr: str) -> list[tuple[MemoryBus, _Server]]:
+    def _servers(self, key_expr: str) -> list[tuple[MemoryBus, Server]]:
         return [
             (bus, server)
             for bus in self._buses.values()
@@ -258,7 +238,7 @@ class MemoryNetwork:
 
     def _token_changed(self, owner: MemoryBus, key: str, alive: bool) -> None:
         for bus in list(self._buses.values()):
-            for inbox_expr, inbox in bus._watchers:
+            for inbox, inbox_expr in bus._event_inboxes.items():
                 if key_expr_includes(inbox_expr, key):
                     self._send(owner.name, bus.name, partial(inbox.push, (key, alive)), lossy=False)
 
@@ -275,7 +255,7 @@ class MemoryNetwork:
             del self._buses[bus.name]
 
 
-class MemoryBus(DeclarationOwner):
+class MemoryBus(BusBase):
     """One member of a :class:`MemoryNetwork`; implements :class:`onboard.io.ports.Bus`.
 
     Create it with :meth:`MemoryNetwork.bus` inside the running loop, and use it
@@ -293,20 +273,16 @@ class MemoryBus(DeclarationOwner):
         queue_capacity: int = DEFAULT_QUEUE_CAPACITY,
         max_pending_queries: int = DEFAULT_MAX_PENDING_QUERIES,
     ) -> None:
-        if queue_capacity < 1:
-            raise ValueError(f"queue_capacity must be >= 1, got {queue_capacity}")
+        super().__init__(
+            loop,
+            queue_capacity=queue_capacity,
+            max_pending_queries=max_pending_queries,
+            queue_names=name,
+            closed_message=f"memory bus {name} is closed",
+        )
         self.name = name
         self._network = network
-        self._loop = loop
-        self._queue_capacity = queue_capacity
-        self._max_pending = max_pending_queries
-        self._closed = False
-        self._counters = Counters()
-        self._subscriptions: list[tuple[str, Inbox[tuple[str, bytes]]]] = []
-        self._watchers: list[tuple[str, Inbox[tuple[str, bool]]]] = []
-        self._servers: list[_Server] = []
         self._tokens: list[str] = []
-        self._declarations: set[Declaration] = set()
 
     # -- Bus --
 
@@ -316,47 +292,6 @@ class MemoryBus(DeclarationOwner):
         validate_key_expr(key, concrete=True)
         self._counters.add("published")
         self._network._publish(self, key, bytes(payload))
-
-    def subscribe(
-        self, key_expr: str, handler: SampleHandler, *, capacity: int | None = None
-    ) -> Declaration:
-        """Call ``handler(key, payload)`` on the loop for each matching sample.
-
-        ``capacity`` bounds the queue (drop oldest; default: the bus's).
-        """
-        self._check_open()
-        validate_key_expr(key_expr)
-        inbox = sample_inbox(
-            self._loop,
-            handler,
-            capacity or self._queue_capacity,
-            f"{self.name} subscriber {key_expr}",
-        )
-        entry = (key_expr, inbox)
-        self._subscriptions.append(entry)
-
-        def undeclare() -> None:
-            with contextlib.suppress(ValueError):
-                self._subscriptions.remove(entry)
-            self._counters.fold_inbox(inbox, events=False)
-
-        return self._declare("subscriber", key_expr, undeclare, inbox)
-
-    def serve(self, key: str, handler: QueryHandler) -> Declaration:
-        """Answer queries matching the concrete ``key`` with ``await handler(payload)``."""
-        self._check_open()
-        validate_key_expr(key, concrete=True)
-        server = _Server(key, handler, self._max_pending)
-        self._servers.append(server)
-
-        def undeclare() -> None:
-            server.closed = True
-            with contextlib.suppress(ValueError):
-                self._servers.remove(server)
-            for task in list(server.tasks):
-                task.cancel()
-
-        return self._declare("server", key, undeclare)
 
     async def wait_serving(self, key: str, timeout_s: float) -> bool:
         """Wait until some member serves ``key`` (False after ``timeout_s``)."""
@@ -370,20 +305,12 @@ class MemoryBus(DeclarationOwner):
             await asyncio.sleep(0.01)
         return True
 
-    async def query(self, key_expr: str, payload: bytes, timeout_s: float) -> list[bytes]:
-        """Payloads of every reply (error replies included) within ``timeout_s``."""
-        return [r.payload for r in await self.query_replies(key_expr, payload, timeout_s)]
-
     async def query_replies(
         self, key_expr: str, payload: bytes, timeout_s: float
     ) -> list[QueryReply]:
         """Every reply within ``timeout_s``, in arrival order; returns early once all
         matching servers have answered."""
-        self._check_open()
-        validate_key_expr(key_expr)
-        if not (math.isfinite(timeout_s) and timeout_s > 0):
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
-        self._counters.add("queries_sent")
+        self._check_query(key_expr, timeout_s)
         servers = self._network._servers(key_expr)
         replies: list[QueryReply] = []
         done = self._loop.create_future()
@@ -411,7 +338,7 @@ class MemoryBus(DeclarationOwner):
 
             def request_arrives(
                 bus: MemoryBus = bus,
-                server: _Server = server,
+                server: Server = server,
                 answer_back: Callable[[QueryReply | None], None] = answer_back,
             ) -> None:
                 bus._handle_query(server, request, answer_back)
@@ -438,71 +365,35 @@ class MemoryBus(DeclarationOwner):
 
         return self._declare("token", key, undeclare)
 
-    def watch_liveliness(
-        self, key_expr: str, handler: LivelinessHandler, *, capacity: int | None = None
-    ) -> Declaration:
-        """Call ``handler(key, alive)`` on the loop as tokens matching ``key_expr``
-        appear and disappear; tokens alive already are reported first."""
-        self._check_open()
-        validate_key_expr(key_expr)
-        inbox = liveliness_inbox(
-            self._loop, handler, capacity, f"{self.name} liveliness watcher {key_expr}"
-        )
+    # -- the network is what carries the messages --
+
+    def _attach_subscriber(
+        self, key_expr: str, inbox: Inbox[tuple[str, bytes]]
+    ) -> Callable[[], None]:
+        return _nothing  # the network routes to the bus's queues
+
+    def _attach_watcher(self, key_expr: str, inbox: Inbox[tuple[str, bool]]) -> Callable[[], None]:
         for owner, key in self._network._tokens(key_expr):
             arrive = partial(inbox.push, (key, True))
             self._network._send(owner.name, self.name, arrive, lossy=False)
-        entry = (key_expr, inbox)
-        self._watchers.append(entry)
+        return _nothing  # later changes: the network routes to the bus's queues
 
-        def undeclare() -> None:
-            with contextlib.suppress(ValueError):
-                self._watchers.remove(entry)
-            self._counters.fold_inbox(inbox, events=True)
+    def _attach_server(self, server: Server) -> Callable[[], None]:
+        return _nothing  # the network finds the bus's servers
 
-        return self._declare("liveliness watcher", key_expr, undeclare, inbox)
-
-    def stats(self) -> BusStats:
-        return self._counters.snapshot(
-            [i for _, i in self._subscriptions], [i for _, i in self._watchers]
-        )
-
-    @property
-    def dropped_samples(self) -> int:
-        """Samples dropped so far because a subscription queue was full."""
-        return self.stats().dropped
-
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    async def close(self) -> None:
-        """Undeclare everything and leave the network (idempotent)."""
-        if self._closed:
-            return
-        self._closed = True
-        for declaration in list(self._declarations):
-            declaration.close()
+    async def _disconnect(self) -> None:
+        """Leave the network."""
         self._network._remove(self)
         logger.debug("memory bus %s closed: %s", self.name, self.stats())
 
-    async def __aenter__(self) -> MemoryBus:
-        return self
-
-    async def __aexit__(self, *exc_info: object) -> None:
-        await self.close()
-
-    # -- internals --
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusClosedError(f"memory bus {self.name} is closed")
-
     def _matching_inboxes(self, key: str) -> list[Inbox[tuple[str, bytes]]]:
-        return [inbox for expr, inbox in self._subscriptions if key_expr_includes(expr, key)]
+        return [
+            inbox for inbox, expr in self._sample_inboxes.items() if key_expr_includes(expr, key)
+        ]
 
     def _handle_query(
         self,
-        server: _Server,
+        server: Server,
         payload: bytes,
         answer_back: Callable[[QueryReply | None], None],
     ) -> None:
@@ -510,33 +401,32 @@ class MemoryBus(DeclarationOwner):
         if server.closed or self._closed:
             answer_back(None)
             return
-        if server.pending >= server.max_pending:
-            self._counters.add("queries_rejected")
-            logger.warning("%s: %d queries pending, answering busy", server.key, server.pending)
-            answer_back(QueryReply(server.key, error_payload(server.key, "busy"), False))
+        busy = self._admit(server)
+        if busy is not None:
+            answer_back(busy)
             return
-        server.pending += 1
         task = self._loop.create_task(self._answer(server, payload, answer_back))
         server.tasks.add(task)
         task.add_done_callback(server.tasks.discard)
 
     async def _answer(
         self,
-        server: _Server,
+        server: Server,
         payload: bytes,
         answer_back: Callable[[QueryReply | None], None],
     ) -> None:
         try:
-            reply = await run_query_handler(server.key, server.handler, payload)
+            reply = await self._run_server(server, payload)
         except asyncio.CancelledError:
             answer_back(None)
             raise
         finally:
-            server.pending -= 1
-        self._counters.add("queries_served")
-        if not reply.ok:
-            self._counters.add("query_errors")
+            server.finish()
         answer_back(reply)
+
+
+def _nothing() -> None:
+    pass
 
 
 if TYPE_CHECKING:

@@ -46,10 +46,8 @@ from __future__ import annotations
 import asyncio
 import concurrent.futures
 import logging
-import math
 import threading
-from collections.abc import Generator
-from dataclasses import dataclass, field
+from collections.abc import Callable, Generator
 from types import TracebackType
 from typing import TYPE_CHECKING, Any, cast
 
@@ -58,22 +56,14 @@ import zenoh
 from onboard.io.bus.common import (
     DEFAULT_MAX_PENDING_QUERIES,
     DEFAULT_QUEUE_CAPACITY,
-    BusClosedError,
-    BusStats,
-    Counters,
+    BusBase,
     Declaration,
-    DeclarationOwner,
     Inbox,
-    LivelinessHandler,
     QueryReply,
-    error_payload,
+    Server,
     error_reply_key,
-    liveliness_inbox,
-    run_query_handler,
-    sample_inbox,
     validate_key_expr,
 )
-from onboard.io.ports import QueryHandler, SampleHandler
 
 if TYPE_CHECKING:
     from onboard.io.ports import Bus
@@ -92,25 +82,15 @@ QUERY_GRACE_S = 1.0
 SERVING_POLL_S = 0.02
 
 
-@dataclass(eq=False)
-class _Server:
-    key: str
-    handler: QueryHandler
-    max_pending: int
-    lock: threading.Lock = field(default_factory=threading.Lock)
-    pending: int = 0
-    rejected: int = 0
-    closed: bool = False
-    tasks: set[asyncio.Task[None]] = field(default_factory=set)
-
-
-class ZenohBus(DeclarationOwner):
+class ZenohBus(BusBase):
     """:class:`onboard.io.ports.Bus` over a Zenoh session (see the module docstring).
 
     Use from the thread of the event loop it was opened on. ``publish``,
     ``subscribe``, ``serve``, ``liveliness`` and ``watch_liveliness`` raise
     ``ValueError`` for a key expression outside the supported subset and
-    :class:`BusClosedError` once the bus is closed.
+    :class:`BusClosedError` once the bus is closed. A peer that dies without
+    undeclaring its liveliness tokens disappears for watchers when its Zenoh
+    lease expires.
     """
 
     def __init__(
@@ -123,21 +103,17 @@ class ZenohBus(DeclarationOwner):
         query_workers: int = DEFAULT_QUERY_WORKERS,
         owns_session: bool = True,
     ) -> None:
-        if queue_capacity < 1:
-            raise ValueError(f"queue_capacity must be >= 1, got {queue_capacity}")
+        super().__init__(
+            loop,
+            queue_capacity=queue_capacity,
+            max_pending_queries=max_pending_queries,
+            queue_names="zenoh",
+            closed_message="Zenoh bus is closed",
+        )
         self._session = session
-        self._loop = loop if loop is not None else asyncio.get_running_loop()
-        self._queue_capacity = queue_capacity
-        self._max_pending = max_pending_queries
         self._owns_session = owns_session
-        self._closed = False
-        self._counters = Counters()
         self._publishers: dict[str, zenoh.Publisher] = {}
         self._publishers_lock = threading.Lock()
-        self._sample_inboxes: set[Inbox[tuple[str, bytes]]] = set()
-        self._event_inboxes: set[Inbox[tuple[str, bool]]] = set()
-        self._servers: set[_Server] = set()
-        self._declarations: set[Declaration] = set()
         self._query_pool = concurrent.futures.ThreadPoolExecutor(
             max_workers=query_workers, thread_name_prefix="zenoh-bus-query"
         )
@@ -160,21 +136,9 @@ class ZenohBus(DeclarationOwner):
         """The underlying session (for what the Bus protocol does not cover)."""
         return self._session
 
-    @property
-    def closed(self) -> bool:
-        return self._closed
-
-    async def close(self) -> None:
-        """Undeclare everything, close the session (if owned) and stop the workers.
-
-        Idempotent; never raises (failures are logged). Queries still being
-        answered by this bus's servers are cancelled.
-        """
-        if self._closed:
-            return
-        self._closed = True
-        for declaration in list(self._declarations):
-            declaration.close()
+    async def _disconnect(self) -> None:
+        """Undeclare the publishers, close the session (if owned) and stop the workers;
+        never raises (failures are logged)."""
         with self._publishers_lock:
             publishers = list(self._publishers.values())
             self._publishers.clear()
@@ -191,17 +155,6 @@ class ZenohBus(DeclarationOwner):
         self._query_pool.shutdown(wait=False, cancel_futures=True)
         self._reply_pool.shutdown(wait=False, cancel_futures=True)
         logger.info("Zenoh bus closed: %s", self.stats())
-
-    async def __aenter__(self) -> ZenohBus:
-        return self
-
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        await self.close()
 
     # -- publish / subscribe --
 
@@ -226,78 +179,31 @@ class ZenohBus(DeclarationOwner):
                 logger.debug("publisher declared on %s", key)
         return publisher
 
-    def subscribe(
-        self, key_expr: str, handler: SampleHandler, *, capacity: int | None = None
-    ) -> Declaration:
-        """Call ``handler(key, payload)`` in the loop's thread for each matching sample.
-
-        ``capacity`` bounds this subscription's queue (default: the bus's
-        ``queue_capacity``); when full, the oldest sample is dropped and counted.
-        """
-        self._check_open()
-        validate_key_expr(key_expr)
-        inbox = sample_inbox(
-            self._loop, handler, capacity or self._queue_capacity, f"zenoh subscriber {key_expr}"
-        )
-
+    def _attach_subscriber(
+        self, key_expr: str, inbox: Inbox[tuple[str, bytes]]
+    ) -> Callable[[], None]:
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh-python's callback thread
             if sample.kind == zenoh.SampleKind.PUT:
                 inbox.push((str(sample.key_expr), sample.payload.to_bytes()))
 
-        subscriber = self._session.declare_subscriber(key_expr, on_sample)
-        self._sample_inboxes.add(inbox)
-
-        def undeclare() -> None:
-            self._sample_inboxes.discard(inbox)
-            self._counters.fold_inbox(inbox, events=False)
-            subscriber.undeclare()
-
-        return self._declare("subscriber", key_expr, undeclare, inbox)
+        return self._session.declare_subscriber(key_expr, on_sample).undeclare
 
     # -- queries --
 
-    def serve(self, key: str, handler: QueryHandler) -> Declaration:
-        """Answer queries on the concrete ``key`` with ``await handler(payload)``.
-
-        The handler runs in the loop's thread. An exception (or a result that is
-        not bytes) is logged and answered with an error reply.
-        """
-        self._check_open()
-        validate_key_expr(key, concrete=True)
-        server = _Server(key, handler, self._max_pending)
-
+    def _attach_server(self, server: Server) -> Callable[[], None]:
         def on_query(query: zenoh.Query) -> None:  # zenoh-python's callback thread
             self._on_query(server, query)
 
-        queryable = self._session.declare_queryable(key, on_query)
-        self._servers.add(server)
+        return self._session.declare_queryable(server.key, on_query).undeclare
 
-        def undeclare() -> None:
-            server.closed = True
-            self._servers.discard(server)
-            with server.lock:
-                self._counters.add("queries_rejected", server.rejected)
-                server.rejected = 0
-            queryable.undeclare()
-            for task in list(server.tasks):
-                task.cancel()
-
-        return self._declare("server", key, undeclare)
-
-    def _on_query(self, server: _Server, query: zenoh.Query) -> None:
+    def _on_query(self, server: Server, query: zenoh.Query) -> None:
         """A query arrived (callback thread): hand it to the loop, never wait for it."""
         if server.closed or self._closed:
             _finalize(query)
             return
-        with server.lock:
-            busy = server.pending >= server.max_pending
-            if busy:
-                server.rejected += 1
-            else:
-                server.pending += 1
-        if busy:
-            logger.warning("%s: %d queries pending, answering busy", server.key, server.pending)
-            _reply(query, server.key, error_payload(server.key, "busy"), ok=False)
+        busy = self._admit(server)
+        if busy is not None:
+            _reply(query, busy.key, busy.payload, ok=False)
             return
         payload = query.payload.to_bytes() if query.payload is not None else b""
         coro = self._answer(server, query, payload)
@@ -305,11 +211,10 @@ class ZenohBus(DeclarationOwner):
             asyncio.run_coroutine_threadsafe(coro, self._loop)
         except RuntimeError:  # the loop is closed
             coro.close()
-            with server.lock:
-                server.pending -= 1
+            server.finish()
             _finalize(query)
 
-    async def _answer(self, server: _Server, query: zenoh.Query, payload: bytes) -> None:
+    async def _answer(self, server: Server, query: zenoh.Query, payload: bytes) -> None:
         """Run the handler (loop thread) and send its reply from the reply pool."""
         task = asyncio.current_task()
         if task is not None:
@@ -319,19 +224,15 @@ class ZenohBus(DeclarationOwner):
                 _finalize(query)
                 return
             try:
-                reply = await run_query_handler(server.key, server.handler, payload)
+                reply = await self._run_server(server, payload)
             except asyncio.CancelledError:
                 self._submit_reply(query, None)
                 raise
-            self._counters.add("queries_served")
-            if not reply.ok:
-                self._counters.add("query_errors")
             self._submit_reply(query, reply)
         finally:
             if task is not None:
                 server.tasks.discard(task)
-            with server.lock:
-                server.pending -= 1
+            server.finish()
 
     def _submit_reply(self, query: zenoh.Query, reply: QueryReply | None) -> None:
         """Reply (None: just finalise) off the loop; inline if the pool is gone."""
@@ -365,10 +266,6 @@ class ZenohBus(DeclarationOwner):
         finally:
             querier.undeclare()
 
-    async def query(self, key_expr: str, payload: bytes, timeout_s: float) -> list[bytes]:
-        """Payloads of every reply (error replies included, see :meth:`query_replies`)."""
-        return [r.payload for r in await self.query_replies(key_expr, payload, timeout_s)]
-
     async def query_replies(
         self, key_expr: str, payload: bytes, timeout_s: float
     ) -> list[QueryReply]:
@@ -378,11 +275,7 @@ class ZenohBus(DeclarationOwner):
         there is none). Error replies have ``ok`` False and the JSON of
         :func:`~onboard.io.bus.memory.error_payload` as payload.
         """
-        self._check_open()
-        validate_key_expr(key_expr)
-        if not (math.isfinite(timeout_s) and timeout_s > 0):
-            raise ValueError(f"timeout_s must be > 0, got {timeout_s!r}")
-        self._counters.add("queries_sent")
+        self._check_query(key_expr, timeout_s)
         replies: list[QueryReply] = []
         future = self._loop.run_in_executor(
             self._query_pool, self._get_blocking, key_expr, bytes(payload), timeout_s, replies
@@ -435,56 +328,14 @@ class ZenohBus(DeclarationOwner):
         token = self._session.liveliness().declare_token(key)
         return self._declare("token", key, token.undeclare)
 
-    def watch_liveliness(
-        self, key_expr: str, handler: LivelinessHandler, *, capacity: int | None = None
-    ) -> Declaration:
-        """Call ``handler(key, alive)`` in the loop's thread as tokens matching
-        ``key_expr`` appear (True) and disappear (False); tokens already alive are
-        reported first. A peer that dies without undeclaring disappears when its
-        Zenoh lease expires."""
-        self._check_open()
-        validate_key_expr(key_expr)
-        inbox = liveliness_inbox(
-            self._loop, handler, capacity, f"zenoh liveliness watcher {key_expr}"
-        )
-
+    def _attach_watcher(self, key_expr: str, inbox: Inbox[tuple[str, bool]]) -> Callable[[], None]:
         def on_sample(sample: zenoh.Sample) -> None:  # zenoh-python's callback thread
             inbox.push((str(sample.key_expr), sample.kind == zenoh.SampleKind.PUT))
 
         subscriber = self._session.liveliness().declare_subscriber(
             key_expr, on_sample, history=True
         )
-        self._event_inboxes.add(inbox)
-
-        def undeclare() -> None:
-            self._event_inboxes.discard(inbox)
-            self._counters.fold_inbox(inbox, events=True)
-            subscriber.undeclare()
-
-        return self._declare("liveliness watcher", key_expr, undeclare, inbox)
-
-    # -- counters --
-
-    def stats(self) -> BusStats:
-        """A snapshot of this bus's counters."""
-        snapshot = self._counters.snapshot(list(self._sample_inboxes), list(self._event_inboxes))
-        rejected = sum(server.rejected for server in list(self._servers))
-        if not rejected:
-            return snapshot
-        values = dict(vars(snapshot))
-        values["queries_rejected"] += rejected
-        return BusStats(**values)
-
-    @property
-    def dropped_samples(self) -> int:
-        """Samples dropped so far because a subscription queue was full."""
-        return self.stats().dropped
-
-    # -- internals --
-
-    def _check_open(self) -> None:
-        if self._closed:
-            raise BusClosedError("Zenoh bus is closed")
+        return subscriber.undeclare
 
 
 class _OpeningBus:
