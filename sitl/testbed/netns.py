@@ -64,10 +64,10 @@ import time
 from collections.abc import Iterable, Sequence
 from dataclasses import asdict, dataclass
 from pathlib import Path
-from types import TracebackType
 from typing import Any
 
 from onboard.io.zenoh_config import peer_config
+from sitl.testbed.lifecycle import StartStop
 
 #: Namespace names: ``fc<pid>x<tag>-h`` / ``fc<pid>x<tag>-a<i>``.
 NAME_RE = re.compile(r"^fc(?P<pid>\d+)x(?P<tag>[0-9a-f]{4})-(?:h|a\d+)$")
@@ -426,7 +426,7 @@ table inet {t} {{
 """
 
 
-class TestNet:
+class TestNet(StartStop):
     """Context manager: the namespaces, bridges, veths and nftables tables of a :class:`NetPlan`."""
 
     __test__ = False  # not a pytest class
@@ -448,23 +448,8 @@ class TestNet:
         self.plan = NetPlan(tag, n_agents, zp, mp, canon, via_relay)
         self._made: list[str] = []
 
-    def __enter__(self) -> TestNet:
-        try:
-            self.up()
-        except BaseException:
-            self.down()
-            raise
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.down()
-
-    def up(self) -> None:
+    def start(self) -> None:
+        """Make the namespaces, bridges, veths and tables; wait until the links forward."""
         remove_stale()
         p = self.plan
         h = p.harness
@@ -510,7 +495,7 @@ class TestNet:
                 return
             time.sleep(0.05)
 
-    def down(self) -> None:
+    def stop(self) -> None:
         """Kill what still runs inside and delete every namespace made (never raises)."""
         for name in reversed(self._made):
             with contextlib.suppress(Exception):
@@ -545,7 +530,7 @@ def describe(plan: NetPlan) -> dict[str, Any]:
     }
 
 
-class IsolatedHost:
+class IsolatedHost(StartStop):
     """Context manager: one network namespace with only its own loopback up.
 
     Processes started with :meth:`argv` there see a machine of their own: the
@@ -559,22 +544,14 @@ class IsolatedHost:
     def __init__(self) -> None:
         self.name = f"fc{os.getpid()}x{random.randrange(1 << 16):04x}-h"
 
-    def __enter__(self) -> IsolatedHost:
+    def start(self) -> None:
+        """Make the namespace and bring its loopback up."""
         remove_stale()
         _run(["ip", "netns", "add", self.name])
-        try:
-            _run(["ip", "-n", self.name, "link", "set", "lo", "up"])
-        except BaseException:
-            self.__exit__(None, None, None)
-            raise
-        return self
+        _run(["ip", "-n", self.name, "link", "set", "lo", "up"])
 
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    def stop(self) -> None:
+        """Kill what still runs inside and delete the namespace (never raises)."""
         with contextlib.suppress(Exception):
             _kill_inside(self.name)
         with contextlib.suppress(Exception):

@@ -24,11 +24,11 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from types import TracebackType
 from typing import Protocol
 
 from onboard.config import load_team
 from onboard.io.zenoh_config import peer_config
+from sitl.testbed.lifecycle import StartStop
 
 #: Where Linux allocates the source ports of outgoing connections (fallback).
 EPHEMERAL_PORTS = (32768, 60999)
@@ -102,7 +102,7 @@ class StackNetwork(Protocol):
 
 
 @dataclass
-class Stack:
+class Stack(StartStop):
     """Context manager running the SITL and one onboard service per robot."""
 
     team_file: Path
@@ -146,22 +146,6 @@ class Stack:
             self.zenoh_configs[name] = path
 
     # -- lifecycle ----------------------------------------------------------------
-    def __enter__(self) -> Stack:
-        try:
-            self._start()
-        except BaseException:
-            self.stop()
-            raise
-        return self
-
-    def __exit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
-        self.stop()
-
     def _spawn(self, name: str, argv: list[str]) -> Member:
         log_path = self.workdir / f"{name}.log"
         log = log_path.open("wb")
@@ -176,7 +160,8 @@ class Stack:
         self.members.append(member)
         return member
 
-    def _start(self) -> None:
+    def start(self) -> None:
+        """Spawn the SITL (and wait until its vehicles are ready), then one agent per robot."""
         py = sys.executable
         sitl = self._spawn(
             "sitl",
