@@ -21,14 +21,6 @@ from onboard.core.reference import TrajectorySpec
 from onboard.protocol import messages
 
 TEAM_FILE = TEAMS_DIR / "paper3.toml"
-T0 = 1.7e9
-P0 = np.array([0.5, -0.2, 1.0])
-OFFSET = np.array([0.01, 0.0, 0.0])  # constant position error [m]
-YAW_ERR_DEG = 2.0
-RATE_HZ = 50.0
-N_SAMPLES = 200
-BAD_ALPHA_SAMPLES = 7
-SOLVE_MS = [float(k) for k in range(1, 31)]
 
 # --- SITL -------------------------------------------------------------------------------
 
