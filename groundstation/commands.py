@@ -21,7 +21,7 @@ import json
 import re
 import time
 import uuid
-from collections.abc import Collection, Mapping, Sequence
+from collections.abc import Callable, Collection, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Final, cast
 
@@ -280,28 +280,43 @@ async def collect_statuses(
     return latest
 
 
-def readiness_problems(team: TeamConfig, statuses: Mapping[int, messages.AgentStatus]) -> list[str]:
-    """Why the team may not start a trajectory (empty when it may): every agent
-    heard, in HOVER, no ``peer_lost`` alert, autopilot and MoCap health true."""
+def agent_problems(
+    team: TeamConfig,
+    statuses: Mapping[int, messages.AgentStatus],
+    mode: str,
+    check: Callable[[messages.AgentStatus], list[str]],
+) -> list[str]:
+    """What keeps the team from going on, agent by agent (empty: nothing): an agent
+    not heard, not in ``mode``, or whatever ``check`` finds wrong in its status."""
     problems = []
     for i in range(team.n_robots):
         s = statuses.get(i)
         if s is None:
             problems.append(f"agent {i}: no status heard")
             continue
-        if s.mode != "HOVER":
-            problems.append(f"agent {i}: in {s.mode}, not HOVER")
-        lost = [a for a in s.alerts if _PEER_LOST_RE.match(a)]
-        problems += [f"agent {i}: {a}" for a in lost]
-        for flag in REQUIRED_HEALTH:
-            if not s.health.get(flag, False):
-                state = "missing" if flag not in s.health else "false"
-                problems.append(f"agent {i}: health {flag} {state}")
-        problems += [
-            f"agent {i}: health {flag} false"
-            for flag, good in sorted(s.health.items())
-            if not good and flag not in REQUIRED_HEALTH
-        ]
+        if s.mode != mode:
+            problems.append(f"agent {i}: in {s.mode}, not {mode}")
+        problems += [f"agent {i}: {problem}" for problem in check(s)]
+    return problems
+
+
+def readiness_problems(team: TeamConfig, statuses: Mapping[int, messages.AgentStatus]) -> list[str]:
+    """Why the team may not start a trajectory (empty when it may): every agent
+    heard, in HOVER, no ``peer_lost`` alert, autopilot and MoCap health true."""
+    return agent_problems(team, statuses, "HOVER", _flight_problems)
+
+
+def _flight_problems(s: messages.AgentStatus) -> list[str]:
+    problems = [a for a in s.alerts if _PEER_LOST_RE.match(a)]
+    for flag in REQUIRED_HEALTH:
+        if not s.health.get(flag, False):
+            state = "missing" if flag not in s.health else "false"
+            problems.append(f"health {flag} {state}")
+    problems += [
+        f"health {flag} false"
+        for flag, good in sorted(s.health.items())
+        if not good and flag not in REQUIRED_HEALTH
+    ]
     return problems
 
 

@@ -219,16 +219,11 @@ def _all_in(
 
 def launch_problems(team: TeamConfig, statuses: Mapping[int, messages.AgentStatus]) -> list[str]:
     """Why the team may not launch (empty when it may): every agent heard, IDLE, healthy."""
-    problems = []
-    for i in range(team.n_robots):
-        s = statuses.get(i)
-        if s is None:
-            problems.append(f"agent {i}: no status heard")
-            continue
-        if s.mode != "IDLE":
-            problems.append(f"agent {i}: in {s.mode}, not IDLE")
-        problems += [f"agent {i}: health {k} false" for k, ok in sorted(s.health.items()) if not ok]
-    return problems
+    return commands.agent_problems(team, statuses, "IDLE", _unhealthy)
+
+
+def _unhealthy(s: messages.AgentStatus) -> list[str]:
+    return [f"health {k} false" for k, ok in sorted(s.health.items()) if not ok]
 
 
 async def arm(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
