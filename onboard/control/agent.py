@@ -30,17 +30,19 @@ from onboard.core.solver import SolverOptions, StepInfo
 FloatArray = NDArray[np.float64]
 
 
-class DistributedAgent:
-    """Robot ``index``'s share of the DNMPC."""
+class AgentBase:
+    """What either kind of agent holds: the MPC that robot ``index``'s computer
+    solves, the consensus parts z of its load plan, the dual q (one row per
+    node), the neighbours' latest z_j, and the figures of the last solve."""
 
-    def __init__(self, team: TeamConfig, index: int, options: SolverOptions | None = None) -> None:
+    def __init__(
+        self, team: TeamConfig, index: int, mpc: Mpc, agent_neighbours: tuple[int, ...]
+    ) -> None:
         self.index = index
-        self.mpc: Mpc = local_mpc(team, index, options)
+        self.mpc = mpc
         self.consensus = admm.ConsensusLayout.from_parts(team.controller.consensus)
-        self.neighbours = neighbours(graph_edges(team.graph, team.n_robots), team.n_robots)[index]
-        H = team.controller.horizon_steps
-        #: Dual variable q_i of (16)-(17), one row per node.
-        self.q = np.zeros((H, self.consensus.n_z))
+        self.neighbours = agent_neighbours
+        self.q = np.zeros((team.controller.horizon_steps, self.consensus.n_z))
         self.z: FloatArray | None = None
         self.z_neighbours: dict[int, FloatArray] = {}
         self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
@@ -52,13 +54,33 @@ class DistributedAgent:
         self.z_neighbours = {}
         self.q[:] = 0.0
 
+    def _set_reference(self, reference: ReferenceSample) -> None:
+        """The tick's reference (after its initial state); z from the plan, the first time."""
+        self.mpc.set_reference(reference)
+        if self.z is None:
+            self.z = self.consensus.select(self.mpc.consensus_full())
+
+    def _solve(self) -> FloatArray:
+        """Solve the MPC as it is set up; returns the new z."""
+        self.last_info = self.mpc.step()
+        self.z = self.consensus.select(self.mpc.consensus_full())
+        return self.z
+
+
+class DistributedAgent(AgentBase):
+    """Robot ``index``'s share of the DNMPC; q is q_i of (16)-(17)."""
+
+    def __init__(self, team: TeamConfig, index: int, options: SolverOptions | None = None) -> None:
+        edges = graph_edges(team.graph, team.n_robots)
+        super().__init__(
+            team, index, local_mpc(team, index, options), neighbours(edges, team.n_robots)[index]
+        )
+
     def begin_tick(
         self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
     ) -> None:
         self.mpc.set_state(load, [robot])
-        self.mpc.set_reference(reference)
-        if self.z is None:
-            self.z = self.consensus.select(self.mpc.consensus_full())
+        self._set_reference(reference)
 
     def _neighbour_z(self) -> list[FloatArray]:
         assert self.z is not None
@@ -70,9 +92,7 @@ class DistributedAgent:
         assert self.z is not None, "begin_tick first"
         W, G = admm.primal_terms(self.consensus, self.q, self.z, self._neighbour_z())
         self.mpc.set_admm(W, G)
-        self.last_info = self.mpc.step()
-        self.z = self.consensus.select(self.mpc.consensus_full())
-        return self.z
+        return self._solve()
 
     def receive(self, j: int, z: FloatArray) -> None:
         """A neighbour's consensus vector for the current iteration."""

@@ -39,40 +39,31 @@ import numpy as np
 from numpy.typing import NDArray
 
 from onboard.config import TeamConfig
-from onboard.control.agent import DistributedAgent
+from onboard.control.agent import AgentBase, DistributedAgent
 from onboard.core import admm
-from onboard.core.mpc import LoadMeasurement, Mpc, RobotMeasurement, centralized_mpc
+from onboard.core.mpc import LoadMeasurement, RobotMeasurement, centralized_mpc
 from onboard.core.reference import ReferenceSample
-from onboard.core.solver import SolverOptions, StepInfo
+from onboard.core.solver import SolverOptions
 
 FloatArray = NDArray[np.float64]
 
 
-class CentralizedAgent:
-    """Robot ``index`` flying its share of the centralized plan (8)."""
+class CentralizedAgent(AgentBase):
+    """Robot ``index`` flying its share of the centralized plan (8).
+
+    Its neighbours are the agents whose liveness it depends on: every other
+    robot, since the plan assumes each of them flies its part (the graph is not
+    used). z is the configured consensus parts of the load plan, for logs and
+    comparisons; q stays zero ((8) has no dual variable; same shape as the
+    distributed q_i) and ``z_neighbours`` empty (nothing is received). After
+    :meth:`reset` the next tick starts from the nominal configuration.
+    """
 
     def __init__(self, team: TeamConfig, index: int, options: SolverOptions | None = None) -> None:
         if not 0 <= index < team.n_robots:
             raise IndexError(f"robot index {index} out of range 0..{team.n_robots - 1}")
-        self.index = index
-        self.mpc: Mpc = centralized_mpc(team, options)
-        self.consensus = admm.ConsensusLayout.from_parts(team.controller.consensus)
-        #: The agents whose liveness this one depends on: every other robot, since
-        #: the plan assumes each of them flies its part (the graph is not used).
-        self.neighbours = tuple(j for j in range(team.n_robots) if j != index)
-        H = team.controller.horizon_steps
-        #: Kept at zero: (8) has no dual variable (same shape as the distributed q_i).
-        self.q = np.zeros((H, self.consensus.n_z))
-        #: The configured consensus parts of the load plan, for logs and comparisons.
-        self.z: FloatArray | None = None
-        #: Always empty: nothing is received.
-        self.z_neighbours: dict[int, FloatArray] = {}
-        self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
-
-    def reset(self) -> None:
-        """Forget the plan: the next tick starts clean (from the nominal configuration)."""
-        self.mpc.w = None
-        self.z = None
+        others = tuple(j for j in range(team.n_robots) if j != index)
+        super().__init__(team, index, centralized_mpc(team, options), others)
 
     def begin_tick(
         self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
@@ -87,9 +78,7 @@ class CentralizedAgent:
         if self.mpc.w is not None or not self._near_nominal(load, robot):
             robots[self.index] = robot
         self.mpc.set_state(load, robots)
-        self.mpc.set_reference(reference)
-        if self.z is None:
-            self.z = self.consensus.select(self.mpc.consensus_full())
+        self._set_reference(reference)
 
     def _near_nominal(self, load: LoadMeasurement, robot: RobotMeasurement) -> bool:
         nominal = self.mpc.nominal_robot_state(self.index, load)
@@ -99,9 +88,7 @@ class CentralizedAgent:
     def primal(self) -> FloatArray:
         """One solve of (8) in the configured mode; returns the load plan's consensus parts."""
         assert self.z is not None, "begin_tick first"
-        self.last_info = self.mpc.step()
-        self.z = self.consensus.select(self.mpc.consensus_full())
-        return self.z
+        return self._solve()
 
     def receive(self, j: int, z: FloatArray) -> None:
         """Nothing to agree on: another agent's vector is ignored."""
