@@ -48,7 +48,6 @@ import concurrent.futures
 import logging
 import threading
 from collections.abc import Callable, Generator
-from types import TracebackType
 from typing import TYPE_CHECKING, Any, cast
 
 import zenoh
@@ -368,12 +367,7 @@ class _OpeningBus:
         self._bus = await self._open()
         return self._bus
 
-    async def __aexit__(
-        self,
-        exc_type: type[BaseException] | None,
-        exc: BaseException | None,
-        tb: TracebackType | None,
-    ) -> None:
+    async def __aexit__(self, *exc: object) -> None:
         if self._bus is not None:
             await self._bus.close()
 
