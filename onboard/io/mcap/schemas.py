@@ -215,6 +215,20 @@ GENERIC_SCHEMA: Final = {
 _NUMBER_ARRAY: dict[str, Any] = {"type": "array", "items": {"type": ["number", "null"]}}
 
 
+def _consensus_schema(direction: str) -> dict[str, Any]:
+    """The schema of a consensus message ``direction`` ("sent" or "received")."""
+    return _object(
+        "flycrane.consensus",
+        f"A consensus message {direction} (docs/design.md §6).",
+        {
+            "tick": {"type": "integer"},
+            "iteration": {"type": "integer"},
+            "agent": {"type": "integer"},
+            "z": _NUMBER_ARRAY | {"description": "z, node-major"},
+        },
+    )
+
+
 #: JSON schemas of the service's topics. They describe the expected fields for
 #: tools (Foxglove lists fields from them) without constraining the writer:
 #: every field is optional and extra fields are allowed.
@@ -233,26 +247,8 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
             "z": {"type": "array", "description": "own consensus vector (H x n_z)"},
         },
     ),
-    "consensus/tx": _object(
-        "flycrane.consensus",
-        "A consensus message sent (docs/design.md §6).",
-        {
-            "tick": {"type": "integer"},
-            "iteration": {"type": "integer"},
-            "agent": {"type": "integer"},
-            "z": _NUMBER_ARRAY | {"description": "z, node-major"},
-        },
-    ),
-    "consensus/rx": _object(
-        "flycrane.consensus",
-        "A consensus message received (docs/design.md §6).",
-        {
-            "tick": {"type": "integer"},
-            "iteration": {"type": "integer"},
-            "agent": {"type": "integer"},
-            "z": _NUMBER_ARRAY | {"description": "z, node-major"},
-        },
-    ),
+    "consensus/tx": _consensus_schema("sent"),
+    "consensus/rx": _consensus_schema("received"),
     "status": _object(
         "flycrane.status", "The agent's status publication.", {"mode": {"type": "string"}}
     ),
