@@ -14,9 +14,6 @@
 
 from __future__ import annotations
 
-import asyncio
-from collections.abc import Awaitable, Callable
-
 import numpy as np
 import pytest
 
@@ -199,17 +196,6 @@ class SkewedTeam(Team):
             self.services.append(s)
 
 
-def _run_team(team: Team, body: Callable[[Team], Awaitable[None]]) -> None:
-    async def main() -> None:
-        try:
-            await body(team)
-        finally:
-            for s in team.services:
-                s.stop_io()
-
-    asyncio.run(main())
-
-
 def _skew_alerts(team: Team) -> list[str]:
     return [
         a.detail
@@ -233,7 +219,7 @@ def test_clock_skew_on_the_bus(offset_s: float, alerted: bool) -> None:
             assert peers == {0, 2}
         assert t.modes() == [Mode.HOVER] * 3
 
-    _run_team(SkewedTeam(offset_s), body)
+    run(body, SkewedTeam(offset_s))
 
 
 def test_a_neighbour_in_hold_takes_the_team_to_hold() -> None:

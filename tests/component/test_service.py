@@ -196,6 +196,13 @@ class Team:
             await self.step()
         raise AssertionError(f"{what}: modes {self.modes()}")
 
+    async def stays_put(self, ticks: int = 10) -> None:
+        """Over ``ticks`` more ticks no vehicle moves."""
+        rest = [v.p.copy() for v in self.vehicles]
+        await self.step(ticks)
+        for v, p in zip(self.vehicles, rest, strict=True):
+            np.testing.assert_allclose(v.p, p, atol=1e-12)
+
     async def hover(self) -> None:
         await self.start()
         await self.step()
@@ -209,9 +216,11 @@ class Team:
         assert self.modes() == [Mode.HOVER] * 3
 
 
-def run(test: Callable[[Team], Awaitable[None]]) -> None:
+def run(test: Callable[[Team], Awaitable[None]], team: Team | None = None) -> None:
+    """``test`` on ``team`` (default: a new :class:`Team`); its services stop after."""
+
     async def main() -> None:
-        t = Team()
+        t = Team() if team is None else team
         try:
             await test(t)
         finally:
@@ -249,10 +258,7 @@ def test_mocap_dropout_sends_the_team_to_hold() -> None:
         for v, p in zip(t.vehicles, held, strict=True):
             np.testing.assert_allclose(v.p, p, atol=1e-4)
             assert not v.v.any()
-        rest = [v.p.copy() for v in t.vehicles]
-        await t.step(10)
-        for v, p in zip(t.vehicles, rest, strict=True):
-            np.testing.assert_allclose(v.p, p, atol=1e-12)
+        await t.stays_put()
 
     run(body)
 
@@ -320,10 +326,7 @@ def test_hold_while_tracking_brakes_to_a_stop_then_holds() -> None:
         assert np.all(steps <= 1e-9), steps.max()
         assert np.all(steps >= -decel * t.period * (1 + 1e-5)), steps.min(axis=1)
         assert np.all(sp[-1] == 0.0)
-        rest = [v.p.copy() for v in t.vehicles]
-        await t.step(10)
-        for v, p in zip(t.vehicles, rest, strict=True):
-            np.testing.assert_allclose(v.p, p, atol=1e-12)
+        await t.stays_put()
 
     run(body)
 
