@@ -58,6 +58,16 @@ def _others_accept(m: Mission, rid: str, now_s: float, peers: tuple[int, ...] = 
         m.peer_command(j, rid, now_s)
 
 
+def _takeoff_proposed() -> Mission:
+    """Armed with the team (request a1); ``takeoff`` (t1) proposed at T0 + 2."""
+    m = _idle()
+    assert m.command("arm", T0 + 1.0, request_id="a1").ok
+    _others_accept(m, "a1", T0 + 1.1)
+    m.armed(True, T0 + 1.5)
+    assert m.command("takeoff", T0 + 2.0, request_id="t1").ok
+    return m
+
+
 def test_arm_waits_for_the_team_then_arms() -> None:
     m = _idle()
     reply = m.command("arm", T0 + 1.0, request_id="a1")
@@ -70,11 +80,7 @@ def test_arm_waits_for_the_team_then_arms() -> None:
 
 
 def test_one_agent_refusing_takeoff_lifts_nobody() -> None:
-    m = _idle()
-    assert m.command("arm", T0 + 1.0, request_id="a1").ok
-    _others_accept(m, "a1", T0 + 1.1)
-    m.armed(True, T0 + 1.5)
-    assert m.command("takeoff", T0 + 2.0, request_id="t1").ok
+    m = _takeoff_proposed()
     # agent 1 accepts; agent 2 refused (its status keeps the arm's id)
     m.peer_command(1, "t1", T0 + 2.1)
     m.peer_command(2, "a1", T0 + 2.1)
@@ -91,11 +97,7 @@ def test_one_agent_refusing_takeoff_lifts_nobody() -> None:
 
 
 def test_a_command_that_can_no_longer_be_carried_out_is_dropped() -> None:
-    m = _idle()
-    assert m.command("arm", T0 + 1.0, request_id="a1").ok
-    _others_accept(m, "a1", T0 + 1.1)
-    m.armed(True, T0 + 1.5)
-    assert m.command("takeoff", T0 + 2.0, request_id="t1").ok
+    m = _takeoff_proposed()
     m.armed(False, T0 + 2.1)  # PX4 disarmed (COM_DISARM_PRFLT) meanwhile
     _others_accept(m, "t1", T0 + 2.2)
     assert m.mode is Mode.IDLE and m.pending_command is None
