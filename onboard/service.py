@@ -31,7 +31,7 @@ import math
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import NDArray
@@ -55,6 +55,8 @@ from onboard.protocol import codec, keys, messages
 
 FloatArray = NDArray[np.float64]
 log = logging.getLogger(__name__)
+
+_Msg = TypeVar("_Msg")
 
 #: Speed of the take-off ramp from the ground to the lifted configuration [m/s].
 TAKEOFF_SPEED_MPS = 0.3
@@ -209,11 +211,17 @@ class OnboardService:
     def _count_bad(self, reason: str) -> None:
         self.bad_messages[reason] = self.bad_messages.get(reason, 0) + 1
 
-    def _on_mocap(self, key: str, payload: bytes) -> None:
+    def _decode(self, decode: Callable[[bytes], _Msg], payload: bytes, reason: str) -> _Msg | None:
+        """``decode(payload)``, or None for a malformed message (counted under ``reason``)."""
         try:
-            sample = messages.PoseSample.from_json(payload)
+            return decode(payload)
         except messages.MessageError:
-            self._count_bad("mocap")
+            self._count_bad(reason)
+            return None
+
+    def _on_mocap(self, key: str, payload: bytes) -> None:
+        sample = self._decode(messages.PoseSample.from_json, payload, "mocap")
+        if sample is None:
             return
         now = self.clock.time()
         accepted = self.estimator.add(sample.t_s, sample.p, sample.q, now)
@@ -226,12 +234,9 @@ class OnboardService:
 
     def _on_own_pose(self, key: str, payload: bytes) -> None:
         """Forward this drone's MoCap pose to the autopilot as external vision."""
-        try:
-            sample = messages.PoseSample.from_json(payload)
-        except messages.MessageError:
-            self._count_bad("mocap")
-            return
-        self._forward_vision(sample)
+        sample = self._decode(messages.PoseSample.from_json, payload, "mocap")
+        if sample is not None:
+            self._forward_vision(sample)
 
     def _forward_vision(self, sample: messages.PoseSample) -> None:
         if not self._connected or len(self._vision_tasks) > 4:
@@ -275,10 +280,8 @@ class OnboardService:
             self.supervisor.peer_presence(int(agent), alive, self.clock.time())
 
     def _on_status(self, key: str, payload: bytes) -> None:
-        try:
-            status = messages.AgentStatus.from_json(payload)
-        except messages.MessageError:
-            self._count_bad("status")
+        status = self._decode(messages.AgentStatus.from_json, payload, "status")
+        if status is None:
             return
         j = status.agent_id
         if j in self._team:
