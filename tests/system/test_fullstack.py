@@ -31,14 +31,19 @@ pytestmark = pytest.mark.timeout(300)
 TEAM = TEAMS_DIR / "paper3.toml"
 
 
-@pytest.fixture
-def stack(tmp_path: Path) -> Iterator[Stack]:
-    with Stack(TEAM, tmp_path, onboard_args=("--no-compile",)) as s:
+def _running(stack: Stack) -> Iterator[Stack]:
+    """``stack`` started for a fixture; its logs are printed if it fails."""
+    with stack as s:
         try:
             yield s
         except BaseException:
             print(s.logs())
             raise
+
+
+@pytest.fixture
+def stack(tmp_path: Path) -> Iterator[Stack]:
+    yield from _running(Stack(TEAM, tmp_path, onboard_args=("--no-compile",)))
 
 
 def test_mission_arm_takeoff_line_land(stack: Stack) -> None:
@@ -60,12 +65,7 @@ def vision_stack(tmp_path: Path) -> Iterator[Stack]:
     """Autopilots that need external vision for local position; agents forward MoCap."""
     sitl = ("--vision-timeout", "0.5")
     onboard = ("--no-compile", "--forward-vision")
-    with Stack(TEAM, tmp_path, onboard_args=onboard, sitl_args=sitl) as s:
-        try:
-            yield s
-        except BaseException:
-            print(s.logs())
-            raise
+    yield from _running(Stack(TEAM, tmp_path, onboard_args=onboard, sitl_args=sitl))
 
 
 def test_faults_on_a_hovering_team(vision_stack: Stack) -> None:
