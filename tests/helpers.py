@@ -3,14 +3,29 @@
 from __future__ import annotations
 
 import dataclasses
+import os
 
 import numpy as np
+from hypothesis import HealthCheck, settings
 
 from onboard.config import ControllerConfig, TeamConfig, regular_team
 from onboard.core import model
 from onboard.core import quaternion as quat
 from onboard.core.mpc import LoadMeasurement, Mpc, RobotMeasurement
 from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
+
+
+def fuzz_settings(*suppress: HealthCheck) -> settings:
+    """Hypothesis settings of the property tests: ``FLYCRANE_FUZZ_EXAMPLES`` examples
+    each (default 200), no deadline, no example database, derandomized on CI;
+    ``suppress`` these health checks."""
+    return settings(
+        max_examples=int(os.environ.get("FLYCRANE_FUZZ_EXAMPLES", "200")),
+        deadline=None,
+        derandomize=bool(os.environ.get("CI")),
+        database=None,
+        suppress_health_check=list(suppress),
+    )
 
 
 def team(n: int = 3, **controller: object) -> TeamConfig:

@@ -35,7 +35,7 @@ from typing import Any
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 from mcap.reader import make_reader
 from mcap.writer import Writer
@@ -51,20 +51,13 @@ from onboard.protocol.truth import decode_truth
 from onboard.service import OnboardService
 from sitl.testbed import fuzz
 from tests.component.test_service import KinematicVehicle, ManualClock
-from tests.helpers import team
+from tests.helpers import fuzz_settings, team
 
 pytestmark = pytest.mark.timeout(300)
 
 REPO = Path(__file__).resolve().parents[2]
 
-EXAMPLES = int(os.environ.get("FLYCRANE_FUZZ_EXAMPLES", "200"))
-FUZZ = settings(
-    max_examples=EXAMPLES,
-    deadline=None,
-    derandomize=bool(os.environ.get("CI")),
-    database=None,
-    suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large],
-)
+FUZZ = fuzz_settings(HealthCheck.too_slow, HealthCheck.data_too_large)
 #: Inputs tried per property (printed at the end of the module).
 CASES: Counter[str] = Counter()
 

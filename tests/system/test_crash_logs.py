@@ -31,7 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
+from hypothesis import HealthCheck, given
 from hypothesis import strategies as st
 
 from groundstation.recorder import Recorder
@@ -39,20 +39,14 @@ from groundstation.report import read_recording
 from onboard.config import regular_team
 from onboard.io.mcap import TickLog, log_files, read_records
 from onboard.protocol import keys, messages
+from tests.helpers import fuzz_settings
 
 pytestmark = pytest.mark.timeout(180)
 
 REPO = Path(__file__).resolve().parents[2]
 RATE_HZ = 100.0
 T0 = 1_760_000_000.0
-EXAMPLES = int(os.environ.get("FLYCRANE_FUZZ_EXAMPLES", "200"))
-CUTS = settings(
-    max_examples=EXAMPLES,
-    deadline=None,
-    derandomize=bool(os.environ.get("CI")),
-    database=None,
-    suppress_health_check=[HealthCheck.function_scoped_fixture, HealthCheck.too_slow],
-)
+CUTS = fuzz_settings(HealthCheck.function_scoped_fixture, HealthCheck.too_slow)
 
 # The writers, as a crash-prone process uses them: real classes, default crash settings.
 TICKLOG_WRITER = textwrap.dedent(
