@@ -202,20 +202,9 @@ def generate_team_certs(
     start = (now or dt.datetime.now(dt.UTC)) - BACKDATE
     end = start + BACKDATE + dt.timedelta(days=days)
     ca_key = ec.generate_private_key(ec.SECP256R1())
-    ca_name = x509.Name(
-        [
-            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "flycrane"),
-            x509.NameAttribute(NameOID.COMMON_NAME, common_name(team.name, "ca")),
-        ]
-    )
+    ca_name = _name(team.name, "ca")
     ca_cert = (
-        x509.CertificateBuilder()
-        .subject_name(ca_name)
-        .issuer_name(ca_name)
-        .public_key(ca_key.public_key())
-        .serial_number(x509.random_serial_number())
-        .not_valid_before(start)
-        .not_valid_after(end)
+        _certificate(ca_name, ca_name, ca_key, start, end)
         .add_extension(x509.BasicConstraints(ca=True, path_length=0), critical=True)
         .add_extension(_key_usage(cert_sign=True), critical=True)
         .add_extension(x509.SubjectKeyIdentifier.from_public_key(ca_key.public_key()), False)
@@ -226,20 +215,8 @@ def generate_team_certs(
     ca_ski = ca_cert.extensions.get_extension_for_class(x509.SubjectKeyIdentifier).value
     for member, (key_path, cert_path) in paths.members.items():
         key = ec.generate_private_key(ec.SECP256R1())
-        subject = x509.Name(
-            [
-                x509.NameAttribute(NameOID.ORGANIZATION_NAME, "flycrane"),
-                x509.NameAttribute(NameOID.COMMON_NAME, common_name(team.name, member)),
-            ]
-        )
         cert = (
-            x509.CertificateBuilder()
-            .subject_name(subject)
-            .issuer_name(ca_name)
-            .public_key(key.public_key())
-            .serial_number(x509.random_serial_number())
-            .not_valid_before(start)
-            .not_valid_after(end)
+            _certificate(_name(team.name, member), ca_name, key, start, end)
             .add_extension(x509.BasicConstraints(ca=False, path_length=None), critical=True)
             .add_extension(_key_usage(cert_sign=False), critical=True)
             .add_extension(
@@ -297,6 +274,35 @@ def secure_team_configs(
             verify_name_on_connect=verify_name_on_connect,
         )
     return out
+
+
+def _name(team_name: str, member: str) -> x509.Name:
+    return x509.Name(
+        [
+            x509.NameAttribute(NameOID.ORGANIZATION_NAME, "flycrane"),
+            x509.NameAttribute(NameOID.COMMON_NAME, common_name(team_name, member)),
+        ]
+    )
+
+
+def _certificate(
+    subject: x509.Name,
+    issuer: x509.Name,
+    key: ec.EllipticCurvePrivateKey,
+    start: dt.datetime,
+    end: dt.datetime,
+) -> x509.CertificateBuilder:
+    """``key``'s certificate for ``subject`` by ``issuer``, valid from ``start`` to ``end``,
+    with a random serial number; extensions and the signature still to add."""
+    return (
+        x509.CertificateBuilder()
+        .subject_name(subject)
+        .issuer_name(issuer)
+        .public_key(key.public_key())
+        .serial_number(x509.random_serial_number())
+        .not_valid_before(start)
+        .not_valid_after(end)
+    )
 
 
 def _key_usage(cert_sign: bool) -> x509.KeyUsage:
