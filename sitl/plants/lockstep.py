@@ -20,7 +20,6 @@ from onboard.config import TeamConfig
 from onboard.core import quaternion as quat
 from onboard.core.model import robot_positions, team_circles
 from onboard.core.reference import Trajectory
-from sitl.plants.lowlevel import Gains
 from sitl.plants.vehicle import Setpoint, VehicleState
 from sitl.plants.world import (
     PLATE_HALF_THICKNESS_M,
@@ -71,7 +70,7 @@ class LiftPlan:
 
 
 class Lockstep:
-    """The World plus direct setpoint calls, stepped synchronously.
+    """``world`` plus direct setpoint calls, stepped synchronously.
 
     ``step(dt_s)`` requires ``dt_s`` to be a whole multiple of the physics step
     (ValueError otherwise); the low-level controllers run on their own fixed
@@ -79,49 +78,37 @@ class Lockstep:
     False; armed drones without a setpoint idle on the ground.
     """
 
-    def __init__(
-        self,
-        team: TeamConfig,
-        *,
-        seed: int = 0,
-        mismatch: Mismatch | None = None,
-        wind: Wind | None = None,
-        timestep_s: float = 0.001,
-        lowlevel_rate_hz: float = 250.0,
-        gains: Gains | None = None,
-        armed: bool = True,
-    ) -> None:
-        self.team = team
-        self.world = World(
-            team,
-            seed=seed,
-            mismatch=mismatch,
-            wind=wind,
-            timestep_s=timestep_s,
-            lowlevel_rate_hz=lowlevel_rate_hz,
-            gains=gains,
-        )
-        self._circles = team_circles(team)
+    def __init__(self, world: World, *, armed: bool = True) -> None:
+        self.team = world.team
+        self.world = world
+        self._circles = team_circles(self.team)
         if armed:
             self.arm(True)
 
     @classmethod
     def for_rate(
-        cls, team: TeamConfig, rate_hz: float, *, lowlevel_steps: int = 4, **kwargs: object
+        cls,
+        team: TeamConfig,
+        rate_hz: float,
+        *,
+        lowlevel_steps: int = 4,
+        armed: bool = True,
+        **kwargs: object,
     ) -> Lockstep:
         """A lockstep plant whose physics step divides the control period 1/``rate_hz``.
 
         The physics step is :func:`~sitl.plants.world.physics_timestep_for` (≤ 1 ms) and
         the low-level controllers run every ``lowlevel_steps`` physics steps
-        (≈ 250 Hz by default). Other keyword arguments go to the constructor.
+        (≈ 250 Hz by default). Other keyword arguments go to :class:`World`.
         """
         timestep = physics_timestep_for(rate_hz)
-        return cls(
+        world = World(
             team,
             timestep_s=timestep,
             lowlevel_rate_hz=1.0 / (lowlevel_steps * timestep),
             **kwargs,  # type: ignore[arg-type]
         )
+        return cls(world, armed=armed)
 
     # -- plant API ----------------------------------------------------------------
 

@@ -33,7 +33,7 @@ def _compile(team: TeamConfig, **kwargs: object) -> mujoco.MjModel:
 @pytest.fixture(scope="module")
 def lifted() -> Lockstep:
     """The paper's team after a lift to 1 m and 1 s of hold."""
-    plant = Lockstep(regular_team(3))
+    plant = Lockstep(World(regular_team(3)))
     plant.lift()
     plant.step(1.0)
     return plant
@@ -109,7 +109,7 @@ def test_initial_state_load_on_ground_cables_slack() -> None:
 
 
 def test_armed_idle_stays_on_ground() -> None:
-    plant = Lockstep(regular_team(3))
+    plant = Lockstep(World(regular_team(3)))
     plant.step(1.0)
     thrust = plant.world.rotor_thrusts().sum(axis=1)
     weight = np.array([r.mass_kg * GRAVITY_MPS2 for r in plant.team.robots])
@@ -146,7 +146,7 @@ def test_cables_never_overstretch_under_hover_load(lifted: Lockstep) -> None:
 
 def test_cable_stretch_bounded_with_heavier_load() -> None:
     """Even with 3x the configured load (unknown to the drones) the cables hold."""
-    plant = Lockstep(regular_team(3), mismatch=Mismatch(load_mass_scale=3.0))
+    plant = Lockstep(World(regular_team(3), mismatch=Mismatch(load_mass_scale=3.0)))
     worst = 0.0
 
     def watch(p: Lockstep) -> None:
@@ -168,7 +168,7 @@ def test_controller_step_must_be_whole_physics_steps() -> None:
     for bad in (0.0015, 0.0005, 0.0, -0.01, 1.0 / 30.0):
         with pytest.raises(ValueError, match="whole multiple"):
             world.steps_for(bad)
-    plant = Lockstep(team)
+    plant = Lockstep(World(team))
     with pytest.raises(ValueError, match="whole multiple"):
         plant.step(1.0 / 30.0)
     with pytest.raises(ValueError, match="whole multiple"):
@@ -204,7 +204,7 @@ def test_lift_settles_quickly_with_taut_cables() -> None:
 
 
 def test_truth_and_vehicle_boundary() -> None:
-    plant = Lockstep(regular_team(3), armed=False)
+    plant = Lockstep(World(regular_team(3)), armed=False)
     truth = plant.truth()
     assert truth.cable_tensions_n.shape == (3, 2) and truth.cable_taut.dtype == bool
     assert len(truth.vehicles) == 3 and truth.t_s == 0.0
@@ -227,7 +227,7 @@ def test_wind_is_seeded_and_pushes() -> None:
     wind = Wind(mean_mps=(4.0, 0.0, 0.0), gust_std_mps=1.0)
 
     def run(seed: int) -> np.ndarray:
-        plant = Lockstep(team, wind=wind, seed=seed)
+        plant = Lockstep(World(team, wind=wind, seed=seed))
         plant.hold(plant.robot_states()[0] + np.array([0.0, 0.0, 1.0]))
         plant.step(2.0)
         return plant.robot_states()[0]

@@ -17,6 +17,7 @@ from dataclasses import dataclass
 
 from onboard.config import regular_team
 from sitl.plants.lockstep import Lockstep
+from sitl.plants.world import World
 
 #: Period of the outer step loop (what a 50 Hz setpoint stream would use) [s].
 STEP_DT_S = 0.02
@@ -39,7 +40,7 @@ class PhysicsFigure:
 
 def measure(n_robots: int, seconds: float, *, seed: int = 0) -> PhysicsFigure:
     """Lift the load with ``n_robots`` drones, then time ``seconds`` of hover."""
-    plant = Lockstep(regular_team(n_robots, name=f"bench{n_robots}"), seed=seed)
+    plant = Lockstep(World(regular_team(n_robots, name=f"bench{n_robots}"), seed=seed))
     plant.lift()
     steps = max(1, round(seconds / STEP_DT_S))
     t0 = time.perf_counter()

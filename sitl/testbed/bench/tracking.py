@@ -29,7 +29,7 @@ from onboard.config import regular_team
 from sitl.plants.lockstep import LIFT_CLIMB_S, LIFT_HEIGHT_M, LIFT_TAUTEN_S, Lockstep
 from sitl.plants.lowlevel import team_airframes
 from sitl.plants.vehicle import Setpoint
-from sitl.plants.world import SoloDrone
+from sitl.plants.world import SoloDrone, World
 
 FloatArray = NDArray[np.float64]
 
@@ -149,7 +149,7 @@ def lift_settling(
     seed: int = 0,
 ) -> LiftResult:
     """Figure (b): lift with plain position setpoints, then watch the hold."""
-    plant = Lockstep(regular_team(n_robots, name="lift"), seed=seed)
+    plant = Lockstep(World(regular_team(n_robots, name="lift"), seed=seed))
     plan = plant.lift(height_m, tauten_s=tauten_s, climb_s=climb_s)
     t_hold = plant.time_s
     speeds: list[float] = []
