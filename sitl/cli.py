@@ -20,6 +20,11 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
         "sitl.testbed.bench.closed_loop:main",
         "closed-loop tracking figures",
     ),
+    (
+        ("bench", "kick"),
+        "sitl.testbed.bench.kick:main",
+        "formation separation and α before, during and after a kick",
+    ),
     (("bench", "physics"), "sitl.testbed.bench.physics:main", "lockstep physics real-time factor"),
     (("bench", "tracking"), "sitl.testbed.bench.tracking:main", "low-level controller tracking"),
     (

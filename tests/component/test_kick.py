@@ -16,6 +16,7 @@ from onboard.config import TEAMS_DIR, load_team
 from onboard.core import formation
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.core.solver import SolverOptions
+from sitl.testbed.bench.kick import hovering_plant
 from sitl.testbed.closed_loop import (
     CentralizedTeam,
     ClosedLoopLog,
@@ -33,10 +34,7 @@ NOMINAL_SEPARATION_M = 0.886
 
 
 def _hovering_plant() -> object:
-    from sitl.plants.lockstep import lifted_plant
-
-    hover = make_trajectory(TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}))
-    return lifted_plant(TEAM, hover)
+    return hovering_plant(TEAM)
 
 
 def _separations(log: ClosedLoopLog) -> np.ndarray:
