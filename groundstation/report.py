@@ -45,7 +45,12 @@ Load pose (``rms_pos_m``, ``max_pos_m``, ``rms_ori_deg``, ``max_ori_deg``)
     between two robots, and the range of the cable angles. A formation that
     collapses while the load tracks shows here, not in the load figures.
 
-JSON keys are those above plus ``tracking_samples``, ``alpha_min_rad``,
+``tracking_samples``, ``tracking_span_s``
+    How many pose samples were scored, and the time from the first to the last
+    of them [s]. The count follows the pose rate (a busy simulator publishes
+    fewer); the span says whether the whole window was covered.
+
+JSON keys are those above plus ``alpha_min_rad``,
 ``alpha_max_rad``, ``consensus_residual_p50_m``, ``consensus_residual_max_m``
 (over the same statuses as the solve times) and ``pose_source``
 (``sim/truth``, ``mocap`` or ``null``); NaN is written as ``null``.
@@ -124,6 +129,7 @@ class Metrics:
     solve_ms_p99: float = NAN
     deadline_miss_ratio: float = NAN
     tracking_samples: int = 0
+    tracking_span_s: float = 0.0
     alpha_min_rad: float = NAN
     alpha_max_rad: float = NAN
     min_separation_m: float = NAN
@@ -209,6 +215,7 @@ def metrics_from_samples(
     c = team.controller
     circles = model.team_circles(team)
     pos: list[float] = []
+    scored_t: list[float] = []
     ori: list[float] = []
     alphas: list[FloatArray] = []
     clearance: list[float] = []
@@ -225,6 +232,7 @@ def metrics_from_samples(
         if ref is None:
             continue
         pos.append(float(np.linalg.norm(pose.load_p - np.asarray(ref.p))))
+        scored_t.append(pose.t_s)
         ori.append(float(np.degrees(quat.angle_between(pose.load_q, ref.q))))
         alphas.append(model.cable_angles(circles, pose.load_p, pose.load_q, pose.robots_p))
         for o in c.obstacles:
@@ -241,6 +249,7 @@ def metrics_from_samples(
         m.alpha_max_rad = float(a.max())
         m.alpha_violations = int(np.sum((a < c.alpha_min_rad) | (a > c.alpha_max_rad)))
         m.tracking_samples = len(pos)
+        m.tracking_span_s = max(scored_t) - min(scored_t)
     if separation:
         m.min_separation_m = float(np.min(separation))
         fa = np.array(flight_alphas)

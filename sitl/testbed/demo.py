@@ -177,6 +177,7 @@ TABLE_KEYS = (
     "consensus_residual_p50_m",
     "consensus_residual_max_m",
     "tracking_samples",
+    "tracking_span_s",
 )
 
 

@@ -113,6 +113,7 @@ class MissionResult:
     #: Longest stretch an agent's tick held its event loop (CPU time) [ms].
     block_max_ms: float = float("nan")
     tracking_samples: int = 0
+    tracking_span_s: float = 0.0
     commands: list[str] = field(default_factory=list)
 
     def as_dict(self) -> dict[str, Any]:
@@ -276,7 +277,7 @@ def tracking(
     result.alpha_min_rad, result.alpha_max_rad = m.alpha_min_rad, m.alpha_max_rad
     result.alpha_violations = m.alpha_violations
     result.min_separation_m = m.min_separation_m
-    result.tracking_samples = m.tracking_samples
+    result.tracking_samples, result.tracking_span_s = m.tracking_samples, m.tracking_span_s
 
 
 def tick_figures(result: MissionResult, log_dir: Path) -> None:

@@ -117,6 +117,7 @@ def test_report_gives_the_exact_metrics_of_a_synthetic_recording(tmp_path: Path)
     m = report(rec)
     assert m.pose_source == "sim/truth"
     assert m.tracking_samples == N_SAMPLES
+    assert m.tracking_span_s == pytest.approx((N_SAMPLES - 1) / RATE_HZ, abs=1e-6)
     assert m.rms_pos_m == pytest.approx(0.01, abs=1e-9)
     assert m.max_pos_m == pytest.approx(0.01, abs=1e-9)
     assert m.rms_ori_deg == pytest.approx(YAW_ERR_DEG, abs=1e-5)

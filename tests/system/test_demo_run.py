@@ -47,7 +47,7 @@ def test_demo_line_end_to_end(tmp_path: Path, capsys: pytest.CaptureFixture[str]
     )
     # ground truth over the whole 10 s line (~100 Hz; fewer when the machine is busy)
     assert doc["duration_s"] == 10.0 and doc["pose_source"] == "sim/truth"
-    assert doc["tracking_samples"] >= 20 * doc["duration_s"]
+    assert doc["tracking_samples"] > 0 and doc["tracking_span_s"] > 9.5
     assert json.loads((out / "report.json").read_text()) == doc
     # the report table was printed, with the acceptance lines
     assert "rms_pos_m" in captured.out and "line / distributed / N = 3: completed" in captured.out

@@ -49,7 +49,7 @@ def stack(tmp_path: Path) -> Iterator[Stack]:
 def test_mission_arm_takeoff_line_land(stack: Stack) -> None:
     result = asyncio.run(fly(stack))
     # generous versions of the figures `flycrane-sitl bench mission` reports
-    assert result.tracking_samples > 500
+    assert result.tracking_span_s > 9.5, result  # the whole 10 s line was scored
     assert result.rms_pos_m < 0.10 and result.max_pos_m < 0.20, result
     assert result.max_ori_deg < 15.0, result
     assert result.alpha_violations == 0, result

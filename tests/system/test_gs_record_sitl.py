@@ -64,11 +64,9 @@ def test_record_report_on_a_hovering_sitl_team(tmp_path: Path) -> None:
     got = report(rec)
     direct = metrics_from_samples(team, poses_from_truth(obs.truth, team.n_robots), refs)
     assert got.pose_source == "sim/truth"
-    # every truth sample from the reference's start on was scored (how many depends on how fast
-    # the busy machine let the simulator publish; the span of simulated time does not)
-    tracked = [t for t, _ in rec.truth if t >= refs[0].start_time_s]
-    assert tracked and tracked[-1] - tracked[0] > 4.0, tracked[:1] + tracked[-1:]
-    assert got.tracking_samples >= 0.9 * len(tracked)
+    # the 6 s after the start were scored (how many samples depends on how fast the busy
+    # machine let the simulator publish; the span they cover does not)
+    assert got.tracking_span_s > 4.0 and direct.tracking_span_s > 4.0
     assert abs(got.tracking_samples - direct.tracking_samples) < 0.1 * direct.tracking_samples
     assert got.rms_pos_m == pytest.approx(direct.rms_pos_m, abs=5e-3)
     assert got.max_pos_m == pytest.approx(direct.max_pos_m, abs=5e-3)

@@ -138,7 +138,7 @@ def test_the_readme_flight_by_hand_is_safe(flight: Flight) -> None:
     assert rep.returncode == 0, rep.stdout + rep.stderr
     m = json.loads(out.read_text())
     assert m["pose_source"] == "sim/truth"
-    assert m["tracking_samples"] > 1000  # the transfer, the circle
+    assert m["tracking_span_s"] > 20.0  # the transfer, the 20 s circle
     for key, limit in ACCEPTANCE.items():
         assert m[key] <= limit, (key, m)
     assert m["alpha_violations"] == 0, m
