@@ -544,9 +544,6 @@ class OnboardService:
             return
         assert intent.reference is not None and intent.start_time_s is not None
         now = self.clock.time()
-        if load is None:
-            load = dnmpc.bridge(now, self.estimator.newest_time_s)
-            self.stats.bridged_ticks = dnmpc.bridged_ticks
         start = dnmpc.begin(
             intent.reference,
             intent.start_time_s,
@@ -555,7 +552,9 @@ class OnboardService:
             telemetry.velocity_mps,
             t_tick,
             now,
+            self.estimator.newest_time_s,
         )
+        self.stats.bridged_ticks = dnmpc.bridged_ticks
         if start.entered:
             self.supervisor.consensus_expected(self._consensus, now)
         loop = asyncio.get_running_loop()

@@ -16,7 +16,8 @@ warm start across ticks: on (re)entering the DNMPC the agent restarts clean;
 otherwise its plan and copies move to this tick's time (ticks may have been
 skipped on a busy machine: never one period assumed). Without a load estimate
 (a MoCap gap shorter than ``mocap_timeout_s``) the tick flies on the plan's
-own prediction of the load (:meth:`bridge`), counted in ``bridged_ticks``.
+own prediction of the load at this tick (:meth:`_bridge`, after the plan moved),
+counted in ``bridged_ticks``.
 """
 
 from __future__ import annotations
@@ -88,8 +89,15 @@ class DnmpcTick:
         robot_v: FloatArray,
         t_tick: float,
         now: float,
+        newest_sample_s: float | None = None,
     ) -> TickStart:
-        """Warm start (or restart), measure, sample the reference, begin the agent's tick."""
+        """Warm start (or restart), measure, sample the reference, begin the agent's tick.
+
+        Without a load estimate (``load`` None) the load is bridged from the plan
+        *after* it moved to this tick's time: node 0 of the unshifted plan is the
+        load of the previous tick (``newest_sample_s``: the newest MoCap capture,
+        for the estimate's age).
+        """
         c = self.team.controller
         if self._trajectory is None or self._trajectory[0] != reference:
             self._trajectory = (reference, make_trajectory(reference))
@@ -102,14 +110,14 @@ class DnmpcTick:
             self.agent.end_tick(t_tick - self.plan_t_s)
         self.plan_t_s = t_tick
         if load is None:
-            load = self.bridge(now)
+            load = self._bridge(now, newest_sample_s)
         load_m, robot_m = agent_measurement(self.circle, load, robot_p, robot_v)
         self.agent.begin_tick(load_m, robot_m, ref)
         self._ok = True
         iterations = c.admm_iterations if self.distributed else 1
         return TickStart(load_m, robot_m, ref, entered, iterations)
 
-    def bridge(self, now: float, newest_sample_s: float | None = None) -> LoadEstimate:
+    def _bridge(self, now: float, newest_sample_s: float | None = None) -> LoadEstimate:
         """The load as the shifted plan predicts it now (:meth:`Mpc.predicted_load`).
 
         Rides a MoCap gap longer than the estimator's extrapolation but shorter

@@ -21,11 +21,15 @@ LOAD = LoadEstimate(
 
 
 class _Mpc:
+    """A plan whose load moves along x at 1 m/s: node 0 is where it is after the shifts."""
+
     def __init__(self) -> None:
         self.w: Any = None
+        self.shifted_s = 0.0
 
     def predicted_load(self) -> tuple[np.ndarray, ...]:
-        return np.array([0.1, 0.0, 1.0]), np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)
+        p = np.array([0.1 + self.shifted_s, 0.0, 1.0])
+        return p, np.array([1.0, 0, 0, 0]), np.zeros(3), np.zeros(3)
 
 
 class StubAgent:
@@ -43,6 +47,7 @@ class StubAgent:
 
     def end_tick(self, dt_s: float) -> None:
         self.calls.append(("shift", round(dt_s, 6)))
+        self.mpc.shifted_s += dt_s
 
     def begin_tick(self, load: Any, robot: Any, ref: Any) -> None:
         self.calls.append(("begin", tuple(load.p)))
@@ -81,8 +86,10 @@ def test_a_mocap_gap_flies_on_the_plans_prediction_of_the_load() -> None:
     t = _tick(agent)
     t.begin(HOVER, 10.0, LOAD, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.0, 10.0)
     assert t.can_start(None)
-    start = t.begin(HOVER, 10.0, None, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.03, 10.03)
-    assert tuple(start.load.p) == (0.1, 0.0, 1.0) and t.bridged_ticks == 1
+    start = t.begin(HOVER, 10.0, None, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.03, 10.03, 9.99)
+    # the prediction at this tick: the plan moved 0.03 s first (not last tick's load)
+    np.testing.assert_allclose(start.load.p, [0.13, 0.0, 1.0])
+    assert t.bridged_ticks == 1
 
 
 def test_a_failed_solve_sends_the_old_plan_only_while_reuse_is_allowed() -> None:
