@@ -428,7 +428,7 @@ class OnboardService:
         flying_dnmpc = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
         if load is not None and telemetry is not None and flying_dnmpc:
             alpha = agent_measurement(
-                self.circle, load, telemetry.position_m, telemetry.velocity_mps
+                self.circle, load, _robot_at(telemetry, load.t_s), telemetry.velocity_mps
             )[1].alpha
             R = quat.to_rotation_matrix(load.q)
             self.agent.mpc.set_formation(
@@ -548,7 +548,7 @@ class OnboardService:
             intent.reference,
             intent.start_time_s,
             load,
-            telemetry.position_m,
+            _robot_at(telemetry, now),
             telemetry.velocity_mps,
             t_tick,
             now,
@@ -759,9 +759,19 @@ class OnboardService:
         sup = self.supervisor.status(now)
         tel = self._last_telemetry
         load = self.estimator.estimate(now)
+        # the robot where it is at ``now`` (the status's time), not where the newest
+        # telemetry found it: on a busy computer that is tenths of a second older, and
+        # a peer judging separation from it sees a moving robot where it was
+        robot_p = (
+            None
+            if tel is None
+            else formation.carried(
+                tel.position_m, tel.velocity_mps, tel.t_s, now, POSITION_MAX_AGE_S
+            )
+        )
         alpha = None
-        if tel is not None and load is not None:
-            alpha = agent_measurement(self.circle, load, tel.position_m, tel.velocity_mps)[1].alpha
+        if tel is not None and robot_p is not None and load is not None:
+            alpha = agent_measurement(self.circle, load, robot_p, tel.velocity_mps)[1].alpha
         rejected = {k: v for k, v in self.exchange.decoder.counters.items() if k != "accepted"}
         rejected |= self.bad_messages
         return messages.AgentStatus(
@@ -784,8 +794,8 @@ class OnboardService:
             deadline_misses=self.exchange.stats.deadline_misses,
             consensus_residual_m=self.stats.consensus_residual_m,
             rejected_messages=rejected,
-            robot_p=None if tel is None else tel.position_m,
-            robot_v=None if tel is None else tel.velocity_mps,
+            robot_p=robot_p,
+            robot_v=None if robot_p is None or tel is None else tel.velocity_mps,
             alpha_rad=alpha,
             load_p=None if load is None else load.p,
             load_q=None if load is None else load.q,
@@ -813,3 +823,15 @@ class OnboardService:
             load_p=states[:, 0:3],
             load_q=states[:, 3:7] / np.linalg.norm(states[:, 3:7], axis=1, keepdims=True),
         ).to_json()
+
+
+def _robot_at(telemetry: VehicleTelemetry, t_s: float) -> FloatArray:
+    """Where the robot is at ``t_s``: its newest telemetry carried along its velocity
+    (:func:`onboard.core.formation.carried`). A busy computer reads telemetry late; a
+    robot at 1.5 m/s is 15 cm from where telemetry 0.1 s old found it, which with the
+    load estimate (taken at ``t_s``) would make a wrong α."""
+    p = formation.carried(
+        telemetry.position_m, telemetry.velocity_mps, telemetry.t_s, t_s, math.inf
+    )
+    assert p is not None  # never too old for an infinite age
+    return p

@@ -115,6 +115,17 @@ def alpha_ceiling(
     return good
 
 
+def carried(
+    position_m: ArrayLike, velocity_mps: ArrayLike, t_s: float, now_s: float, max_age_s: float
+) -> FloatArray | None:
+    """A robot seen at ``position_m`` moving at ``velocity_mps`` at ``t_s``, carried along
+    its velocity to ``now_s``; None when the sighting is older than ``max_age_s``."""
+    age = now_s - t_s
+    if not age <= max_age_s:
+        return None
+    return np.asarray(position_m, dtype=float) + np.asarray(velocity_mps, dtype=float) * age
+
+
 class RobotPositions:
     """The newest known position of every robot of the team, from whichever source is newest
     (the own autopilot, a peer's status), for the formation guards.
@@ -148,11 +159,10 @@ class RobotPositions:
 
     def fresh(self, now_s: float) -> dict[int, FloatArray]:
         """Robot → position at ``now_s``, for the positions no older than ``max_age_s``."""
-        return {
-            j: p + v * (now_s - t)
-            for j, (t, p, v) in self._latest.items()
-            if now_s - t <= self._max_age_s
+        carried_now = {
+            j: carried(p, v, t, now_s, self._max_age_s) for j, (t, p, v) in self._latest.items()
         }
+        return {j: p for j, p in carried_now.items() if p is not None}
 
     def closest(self, now_s: float) -> tuple[float, int, int] | None:
         """(distance, i, j) of the closest two robots with fresh positions (None: < 2 known)."""

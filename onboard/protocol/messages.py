@@ -50,7 +50,7 @@ key                       type              meaning
 ``consensus_residual_m``  number ≥ 0        last tick's max |z_i − z_j| over neighbours
                                             (:func:`onboard.core.admm.disagreement`)
 ``rejected_messages``     {string: int}     dropped peer messages by reason, counts ≥ 0 (≤ 64)
-``robot_p``               pos [3] | null    robot position
+``robot_p``               pos [3] | null    robot position at ``t_s`` (null: no telemetry in 0.5 s)
 ``robot_v``               [3] | null        robot velocity, world [m/s]
 ``alpha_rad``             number | null     cable-circle angle α_i [rad]
 ``load_p``                pos [3] | null    estimated load position

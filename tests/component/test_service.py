@@ -53,13 +53,16 @@ class KinematicVehicle:
         self.mode = "HOLD"
         self.connected = True
         self.setpoints = 0
+        #: How old the telemetry is when it is read (a busy computer) [s].
+        self.telemetry_age_s = 0.0
 
     async def connect(self, timeout_s: float) -> None:
         self.connected = True
 
     def telemetry(self) -> VehicleTelemetry:
+        age = self.telemetry_age_s
         return VehicleTelemetry(
-            self.clock.time(), self.p.copy(), self.v.copy(), quat.IDENTITY.copy(),
+            self.clock.time() - age, self.p - age * self.v, self.v.copy(), quat.IDENTITY.copy(),
             self.armed, self.in_air, self.mode, True,
         )  # fmt: skip
 
@@ -241,6 +244,29 @@ def test_illegal_command_is_refused_and_changes_nothing() -> None:
         bad = await t.services[0]._on_command(b'{"kind": "command", "name": 3}')
         assert not messages.CommandReply.from_json(bad).ok
         assert t.services[0].bad_messages["command"] == 1
+
+    run(body)
+
+
+def test_a_status_places_its_robot_at_the_status_time_not_the_telemetry_time() -> None:
+    """Telemetry read 0.2 s late of a robot moving at 1 m/s: the status carries the
+    position to its own time, so that a peer does not judge separation from where the
+    robot was (a false separation HOLD on a busy machine); older than 0.5 s: left out."""
+
+    async def body(t: Team) -> None:
+        await t.start()
+        v = t.vehicles[0]
+        v.v = np.array([1.0, 0.0, 0.0])
+        v.telemetry_age_s = 0.2
+        await t.step()
+        now = t.clock.time()
+        status = messages.AgentStatus.from_json(t.services[0].status(now))
+        assert status.t_s == now and status.robot_p is not None
+        np.testing.assert_allclose(status.robot_p, v.p, atol=1e-9)
+        v.telemetry_age_s = 0.6
+        await t.step()
+        status = messages.AgentStatus.from_json(t.services[0].status(t.clock.time()))
+        assert status.robot_p is None and status.robot_v is None
 
     run(body)
 
