@@ -177,6 +177,15 @@ class ClosedLoopLog:
     failures: int = 0
 
 
+def make_controller(
+    kind: str, team: TeamConfig, options: SolverOptions | None = None
+) -> DistributedTeam | CentralizedTeam:
+    """The team's controller by ``kind``: ``distributed`` (16)-(17) or ``centralized`` (8)."""
+    return (
+        DistributedTeam(team, options) if kind == "distributed" else CentralizedTeam(team, options)
+    )
+
+
 def run_closed_loop(
     team: TeamConfig,
     trajectory: Trajectory,

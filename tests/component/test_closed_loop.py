@@ -12,9 +12,8 @@ from onboard.core.reference import TrajectorySpec, make_trajectory
 from sitl import cli
 from sitl.plants.kinematic import KinematicPlant, cableless
 from sitl.testbed.closed_loop import (
-    CentralizedTeam,
-    DistributedTeam,
     initial_plant_state,
+    make_controller,
     metrics,
     run_closed_loop,
 )
@@ -26,7 +25,7 @@ def test_kinematic_circle_is_tracked(kind: str) -> None:
     t = cableless(team(3))
     traj = make_trajectory(TrajectorySpec("circle", {}))
     plant = KinematicPlant(t, *initial_plant_state(t, traj))
-    ctl = DistributedTeam(t) if kind == "distributed" else CentralizedTeam(t)
+    ctl = make_controller(kind, t)
     log = run_closed_loop(t, traj, plant, ctl, 4.0)
     m = metrics(t, log)
     assert m["solver_failures"] == 0

@@ -18,9 +18,9 @@ from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.core.solver import SolverOptions
 from sitl.testbed.bench.kick import hovering_plant
 from sitl.testbed.closed_loop import (
-    CentralizedTeam,
     ClosedLoopLog,
     DistributedTeam,
+    make_controller,
     run_closed_loop,
 )
 
@@ -53,9 +53,7 @@ def _assert_came_back(log: ClosedLoopLog, last_s: float = 2.0) -> None:
 def test_the_formation_comes_back_after_a_far_start(kind: str) -> None:
     plant = _hovering_plant()
     circle = make_trajectory(TrajectorySpec("circle", {}))  # starts 1.36 m from the load
-    team = (
-        DistributedTeam(TEAM, OPTIONS) if kind == "distributed" else CentralizedTeam(TEAM, OPTIONS)
-    )
+    team = make_controller(kind, TEAM, OPTIONS)
     log = run_closed_loop(TEAM, circle, plant, team, 28.0)  # the circle, then 8 s at its end
     assert log.failures == 0
     _assert_came_back(log)

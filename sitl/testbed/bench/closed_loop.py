@@ -20,11 +20,10 @@ from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
 from onboard.core.solver import SolverOptions
 from sitl.plants.kinematic import KinematicPlant, cableless
 from sitl.testbed.closed_loop import (
-    CentralizedTeam,
     ClosedLoopLog,
-    DistributedTeam,
     Plant,
     initial_plant_state,
+    make_controller,
     metrics,
     run_closed_loop,
 )
@@ -75,11 +74,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     trajectory = make_trajectory(spec)
     plant = make_plant(args.plant, team, trajectory, args.seed)
     options = SolverOptions(compile=not args.no_compile)
-    controller = (
-        DistributedTeam(team, options)
-        if args.controller == "distributed"
-        else CentralizedTeam(team, options)
-    )
+    controller = make_controller(args.controller, team, options)
     log = run_closed_loop(team, trajectory, plant, controller, args.duration or duration)
     out: dict[str, Any] = metrics(team, log)
     out |= {

@@ -23,14 +23,14 @@ from onboard.config import TEAMS_DIR, TeamConfig, load_team
 from onboard.core import formation
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.core.solver import SolverOptions
+from sitl.testbed.bench.closed_loop import SCENARIOS
 from sitl.testbed.closed_loop import (
-    CentralizedTeam,
     ClosedLoopLog,
-    DistributedTeam,
+    make_controller,
     run_closed_loop,
 )
 
-HOVER = TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]})
+HOVER = SCENARIOS["hover"][0]
 #: The velocity the ``push`` kick adds to robot 1 [m/s].
 PUSH_M_S = (1.2, 0.0, 0.4)
 #: Windows (name, from, to) [s] after the kick.
@@ -59,11 +59,7 @@ def window(log: ClosedLoopLog, lo: float, hi: float) -> dict[str, float]:
 
 def run(team: TeamConfig, controller: str, kick: str, no_compile: bool) -> dict[str, Any]:
     options = SolverOptions(compile=not no_compile)
-    ctl = (
-        DistributedTeam(team, options)
-        if controller == "distributed"
-        else CentralizedTeam(team, options)
-    )
+    ctl = make_controller(controller, team, options)
     plant = hovering_plant(team)
     before = run_closed_loop(team, make_trajectory(HOVER), plant, ctl, 3.0)
     if kick == "push":
