@@ -180,6 +180,7 @@ class OnboardService:
         self._timeline: list[float] = []
         self._logged_mode: Mode | None = None
         self._layout_mismatch_s: float | None = None  # last consensus with another team hash
+        self._cpu_mark: tuple[int, float] | None = None  # (tick, process CPU s) last logged
 
     # -- wiring -----------------------------------------------------------------
     def start_io(self) -> None:
@@ -703,9 +704,19 @@ class OnboardService:
                 "timeline_s": self._timeline,
                 "loop_lag_max_s": self.stats.loop_lag_max_s,
                 "block_max_s": self.stats.block_max_s,
+                "cpu_ms": self._cpu_ms_per_tick(tick),
             },
         )
         self.stats.loop_lag_max_s = self.stats.block_max_s = 0.0
+
+    def _cpu_ms_per_tick(self, tick: int) -> float | None:
+        """The process's CPU time (every thread: solver, callbacks, MAVSDK, Zenoh) per tick
+        period since the last logged tick; None for the first one."""
+        now, mark = time.process_time(), self._cpu_mark
+        self._cpu_mark = (tick, now)
+        if mark is None or tick <= mark[0]:
+            return None
+        return 1e3 * (now - mark[1]) / (tick - mark[0])
 
     async def _lag_monitor(self, stop: asyncio.Event) -> None:
         """Measure how late the event loop runs a 10 ms timer (wall time: this

@@ -44,6 +44,10 @@ Figures of a run (JSON ``report.json``; NaN is ``null``): the keys of
     (before ``land``).
 ``solve_ms_per_iteration_p50``
     Median over the window's DNMPC statuses of ``solve_ms / admm_iterations``.
+``tick_latency_ms_p50`` / ``_p99``, ``first_send_ms_p50``, ``cpu_ms_per_tick_p50`` / ``_p99``,
+``loop_lag_max_ms``, ``block_max_ms``, ``dnmpc_ticks``
+    From the agents' tick logs (``logs/``), the ticks that began in the window
+    (:mod:`sitl.testbed.ticks`).
 
 and ``scenario``, ``agents``, ``graph``, ``controller``, ``completed`` (the
 mission landed with every agent IDLE), ``passed``, ``acceptance`` (one entry
@@ -95,6 +99,7 @@ from onboard.config import (
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.protocol import messages
+from sitl.testbed import ticks
 from sitl.testbed.bench.closed_loop import PAPER_OBSTACLE  # the paper's sphere (§IV-B2)
 from sitl.testbed.mission import FlightLog, FlightPlan, MissionError, Observer, fly_mission
 from sitl.testbed.stack import Stack
@@ -174,6 +179,12 @@ TABLE_KEYS = (
     "solve_ms_p99",
     "solve_ms_per_iteration_p50",
     "deadline_miss_ratio",
+    "tick_latency_ms_p50",
+    "tick_latency_ms_p99",
+    "first_send_ms_p50",
+    "cpu_ms_per_tick_p50",
+    "cpu_ms_per_tick_p99",
+    "loop_lag_max_ms",
     "consensus_residual_p50_m",
     "consensus_residual_max_m",
     "tracking_samples",
@@ -393,6 +404,9 @@ def score_run(run: Run) -> dict[str, Any]:
         if flight is not None and flight.trajectory is not None:
             reference, land_s = flight.trajectory, flight.land_s
             out |= scenario_figures(team, poses, rec.statuses, reference, land_s, source)
+            window = (reference.start_time_s, reference.start_time_s + out["duration_s"])
+            timing = ticks.tick_figures(run.out_dir / "logs", window)
+            out |= {k: _finite_or_none(v) for k, v in timing.items() if out.get(k) is None}
         try:
             plot_recording(rec, run.out_dir)  # also of a failed flight: what happened
         except (ValueError, IndexError) as exc:

@@ -37,6 +37,7 @@ from onboard.config import TEAMS_DIR, TeamConfig
 from onboard.core.reference import TrajectorySpec
 from onboard.protocol import keys, messages
 from onboard.protocol.truth import decode_truth
+from sitl.testbed import ticks
 from sitl.testbed.stack import Stack
 
 FloatArray = NDArray[np.float64]
@@ -104,14 +105,20 @@ class MissionResult:
     alpha_violations: int = 0
     min_separation_m: float = float("nan")
     landed_disarmed: bool = False
-    deadline_miss_ratio: float = float("nan")
-    setpoint_latency_p99_ms: float = float("nan")
     solve_ms_p50: float = float("nan")
-    dnmpc_ticks: int = 0
+    #: The tick logs' figures (:mod:`sitl.testbed.ticks`, NaN without tick logs).
+    tick_latency_ms_p50: float = float("nan")
+    tick_latency_ms_p99: float = float("nan")
+    first_send_ms_p50: float = float("nan")
+    cpu_ms_per_tick_p50: float = float("nan")
+    cpu_ms_per_tick_p99: float = float("nan")
+    solve_ms_per_iteration_p50: float = float("nan")
+    deadline_miss_ratio: float = float("nan")
     #: Longest event-loop stall of any agent while it ran the DNMPC (wall time) [ms].
     loop_lag_max_ms: float = float("nan")
     #: Longest stretch an agent's tick held its event loop (CPU time) [ms].
     block_max_ms: float = float("nan")
+    dnmpc_ticks: int = 0
     tracking_samples: int = 0
     tracking_span_s: float = 0.0
     commands: list[str] = field(default_factory=list)
@@ -281,29 +288,9 @@ def tracking(
 
 
 def tick_figures(result: MissionResult, log_dir: Path) -> None:
-    """Deadline misses, tick-start → setpoint latency and solve times from the tick logs."""
-    from onboard.io.mcap import read_records
-
-    latencies, solves, lags, busy = [], [], [], []
-    missed = iterations = ticks = 0
-    if not log_dir.exists():
-        return
-    for rec in read_records(log_dir, topics=["tick"]):
-        r = rec.record
-        ticks += 1
-        missed += int(r.get("missed_iterations", 0))
-        iterations += int(r.get("iterations", 0))
-        latencies.append(float(r.get("latency_s", np.nan)))
-        solves.append(float(r.get("solve_ms", np.nan)))
-        lags.append(float(r.get("loop_lag_max_s", np.nan)))
-        busy.append(float(r.get("block_max_s", np.nan)))
-    if ticks:
-        result.dnmpc_ticks = ticks
-        result.deadline_miss_ratio = missed / max(1, iterations)
-        result.setpoint_latency_p99_ms = float(1e3 * np.nanpercentile(latencies, 99))
-        result.solve_ms_p50 = float(np.nanmedian(solves))
-        result.loop_lag_max_ms = float(1e3 * np.nanmax(lags))
-        result.block_max_ms = float(1e3 * np.nanmax(busy))
+    """The tick logs' figures (:func:`sitl.testbed.ticks.tick_figures`)."""
+    for key, value in ticks.tick_figures(log_dir).items():
+        setattr(result, key, int(value) if key == "dnmpc_ticks" else value)
 
 
 def main(argv: Sequence[str]) -> int:
