@@ -33,10 +33,6 @@ QpBackend = Literal["hpipm", "osqp", "qrqp"]
 log = logging.getLogger(__name__)
 
 
-#: HPIPM's interior-point mode (its own presets: speed_abs, speed, balance, robust).
-HPIPM_MODE = "speed_abs"
-
-
 @dataclass(frozen=True)
 class SolverOptions:
     """How the QP of each SQP step is solved."""
@@ -122,10 +118,7 @@ class OcpSolver:
                 # With the plugin's default 1e8 the IPM stalls at iter_max on this
                 # OCP; 1e4 (far outside any physical value here) converges in ~5.
                 "inf": 1e4,
-                # "speed_abs": absolute tolerances, no extra refinement. On recorded
-                # circle and spiral calls it solves 18-19 % faster than "robust" with
-                # the same u0 error against IPOPT (docs/solver.md, bench solver).
-                "hpipm": {"iter_max": 50, "mode": HPIPM_MODE},
+                "hpipm": {"iter_max": 50, "mode": "robust"},
             }
         elif self.options.qp == "osqp":
             opts |= {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6}}

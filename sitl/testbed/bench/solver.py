@@ -158,19 +158,13 @@ def main(argv: Sequence[str]) -> int:
     any_solver = recorded.inner
     u0_ref, ipopt_times = converged_references(any_solver, calls)
     backends: dict[str, dict[str, Any]] = {}
-    robust = (("hpipm", {"iter_max": 50, "mode": "robust"}),)  # HPIPM's careful preset
     candidates = {
         "hpipm": replace(options, compile=False),
-        "hpipm-robust": replace(options, compile=False, qp_options=robust),
         "osqp": SolverOptions(qp="osqp"),
         "qrqp": SolverOptions(qp="qrqp"),
     }
     if options.compile:
-        candidates = {
-            "hpipm+C": options,
-            "hpipm+C-robust": replace(options, qp_options=robust),
-            **candidates,
-        }
+        candidates = {"hpipm+C": options, **candidates}
     for name, opt in candidates.items():
         backends[name] = replay(shared_solver(layout, team_bounds(base), opt), calls, u0_ref)
     chosen = "hpipm+C" if options.compile else "hpipm"
@@ -207,12 +201,12 @@ def print_report(r: dict[str, Any], sizes: list[int], graphs: list[str]) -> None
     ratios = ", ".join(f"{g}: {v:.3f}" for g, v in r["scaling_ratio"].items())
     print(f"per-agent median N={max(sizes)} / N={min(sizes)}: {ratios}")
     print(f"\nBack-ends on {r['replayed_calls']} recorded warm-started calls (agent 0):")
-    print(f"{'backend':>14} {'median ms':>10} {'p90 ms':>8} {'u0 error':>10} {'failures':>9}")
+    print(f"{'backend':>10} {'median ms':>10} {'p90 ms':>8} {'u0 error':>10} {'failures':>9}")
     for name, b in r["backends"].items():
         print(
-            f"{name:>14} {b['median']:>10.3f} {b['p90']:>8.3f} {b['u0_error']:>10.2e} "
+            f"{name:>10} {b['median']:>10.3f} {b['p90']:>8.3f} {b['u0_error']:>10.2e} "
             f"{b['failures']:>9d}"
         )
     ip = r["ipopt_agent_ms"]
-    print(f"{'ipopt':>14} {ip['median']:>10.3f} {ip['p90']:>8.3f} {'(reference)':>10}")
+    print(f"{'ipopt':>10} {ip['median']:>10.3f} {ip['p90']:>8.3f} {'(reference)':>10}")
     print(f"\nrti_u0_error ({r['qp_backend']}): {r['rti_u0_error']:.2e}")
