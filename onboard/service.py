@@ -144,7 +144,7 @@ class OnboardService:
         self.mission = Mission(team, index, now)
         self._logged_transition: object = None
         # a neighbour's iterations still arrive in time while its clock lags ours by less
-        skew_tolerance = TICK_BUDGET * self.period_s - c.admm_iterations * (
+        skew_tolerance = TICK_BUDGET * self.period_s - c.iterations_per_tick * (
             team.safety.iteration_deadline_s
         )
         self._team = tuple(j for j in range(team.n_robots) if j != index)
@@ -161,7 +161,9 @@ class OnboardService:
         self.estimator = LoadEstimator()
         self.lift = LiftDetector(team.safety, team.load.initial_position_m[2])
         self.exchange = ConsensusExchange(
-            codec.ConsensusDecoder.for_agent(team, index), self.agent.neighbours, c.admm_iterations
+            codec.ConsensusDecoder.for_agent(team, index),
+            self.agent.neighbours,
+            c.iterations_per_tick,
         )
         self._consensus_arrived = asyncio.Event()
         self.team_hash = codec.team_hash(team)
@@ -562,7 +564,11 @@ class OnboardService:
         solve_s = 0.0
         missed_iterations = 0
         timeline: list[float] = []  # per iteration: sent, heard everyone (s after tick start)
+        pipelined = self._consensus and c.schedule == "pipelined"
         for it in range(start.iterations):
+            if pipelined:  # (17) with the pair of tick k − 1 both ends hold, then (16)
+                self._pipelined_inputs(tick)
+                dnmpc.dual(self.agent.z_neighbours)
             t0, cpu0 = time.perf_counter(), time.thread_time()
             z, _ = dnmpc.primal()
             solve_s += time.perf_counter() - t0
@@ -571,6 +577,10 @@ class OnboardService:
                 continue  # nothing to exchange: every agent solves the same problem (8)
             self._send_consensus(tick, it, z, last=it == start.iterations - 1)
             timeline.append(self.clock.time() - t_tick)
+            if pipelined:  # nothing waits: the neighbours use z in the next tick
+                missed_iterations += 1 if self.exchange.stats.last_missing else 0
+                timeline.append(self.clock.time() - t_tick)
+                continue
             self.exchange.begin(tick, it)
             await self._gather(self._deadline(loop, t_tick, it), loop)
             timeline.append(self.clock.time() - t_tick)
@@ -614,14 +624,32 @@ class OnboardService:
             latency,
         )
 
-    def _shift_late(self, tick: int) -> dict[int, FloatArray]:
-        """The neighbours' late vectors (:meth:`ConsensusExchange.take_late`), each
-        shifted from its tick to ``tick`` like the plan (:func:`admm.shift_nodes`)."""
+    def _shift_late(
+        self, tick: int, late: dict[int, codec.ConsensusMessage] | None = None
+    ) -> dict[int, FloatArray]:
+        """The neighbours' late vectors (default :meth:`ConsensusExchange.take_late`),
+        each shifted from its tick to ``tick`` like the plan (:func:`admm.shift_nodes`)."""
         nodes_per_tick = self.period_s / self.team.controller.dt_s
-        return {
-            j: admm.shift_nodes(m.z, (tick - m.tick) * nodes_per_tick)
-            for j, m in self.exchange.take_late().items()
-        }
+        if late is None:
+            late = self.exchange.take_late()
+        return {j: admm.shift_nodes(m.z, (tick - m.tick) * nodes_per_tick) for j, m in late.items()}
+
+    def _pipelined_inputs(self, tick: int) -> None:
+        """Pipelined schedule: the neighbours' vectors of tick − 1
+        (:meth:`ConsensusExchange.take_previous`), shifted to ``tick``, taken without
+        waiting; a neighbour without one is a miss and the deadline policy decides."""
+        ex = self.exchange
+        ex.begin(tick, 0)
+        previous = self._shift_late(tick, ex.take_previous())
+        missing = tuple(j for j in self.agent.neighbours if j not in previous)
+        now = self.clock.time()
+        self.supervisor.consensus_fresh(ex.in_time(), now)
+        if ex.record_misses(missing):
+            self.supervisor.deadline_missed(missing, now)
+        policy = self.team.controller.deadline_policy
+        self.agent.z_neighbours = apply_policy(
+            policy, previous, {}, missing, self.agent.z_neighbours
+        )
 
     async def _gather(self, deadline: float, loop: asyncio.AbstractEventLoop) -> None:
         """Wait until every neighbour's vector of the exchange's slot is here, or ``deadline``."""

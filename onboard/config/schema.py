@@ -48,6 +48,7 @@ GraphKind = Literal["complete", "ring", "line", "edges"]
 SolveMode = Literal["rti", "converged"]
 DeadlinePolicy = Literal["wait", "reuse_last", "drop"]
 ControllerKind = Literal["distributed", "centralized"]
+Schedule = Literal["synchronous", "pipelined"]
 
 #: Number of consensus numbers per node contributed by each part (docs/design.md §5).
 CONSENSUS_PART_SIZE: dict[str, int] = {"position": 3, "velocity": 3, "angular_velocity": 3}
@@ -246,6 +247,18 @@ class ControllerConfig:
     #: load measurement and flies its own robot's part; no consensus messages, one
     #: solve per tick (admm_iterations, deadline_policy and the graph unused).
     kind: ControllerKind = "distributed"
+    #: How the DNMPC's ADMM meets the ticks (docs/design.md §5). "synchronous": the
+    #: paper's Algorithm 1, admm_iterations rounds of (16)-(17) per tick, each waiting
+    #: for the neighbours' vectors until its deadline; the duals restart every tick.
+    #: "pipelined": one primal and one dual step per tick with each neighbour's newest
+    #: vector (its previous tick's, shifted like the plan); nothing waits, the setpoint
+    #: follows one solve, and the duals carry over from tick to tick (admm_iterations
+    #: and the slow-link rule unused).
+    schedule: Schedule = "synchronous"
+    #: Pipelined schedule: the carried duals fade with this time constant. A lost or
+    #: late vector makes the two dual steps of an edge differ; the difference would
+    #: act on the agreed load plan for good if carried unchanged [s].
+    dual_memory_s: Positive = 0.5
 
     @model_validator(mode="after")
     def _consistent(self) -> ControllerConfig:
@@ -256,6 +269,13 @@ class ControllerConfig:
     def dt_s(self) -> float:
         """Shooting interval Δt = T/H."""
         return self.horizon_s / self.horizon_steps
+
+    @property
+    def iterations_per_tick(self) -> int:
+        """Primal solves per tick: K synchronous, 1 pipelined or centralized."""
+        if self.kind == "centralized" or self.schedule == "pipelined":
+            return 1
+        return self.admm_iterations
 
     @property
     def n_z(self) -> int:

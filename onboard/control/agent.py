@@ -7,7 +7,7 @@ z_i to the neighbours: the in-memory lockstep loop in tests and benchmarks,
 the Zenoh service on the drone. A tick is::
 
     agent.begin_tick(load, robot, reference)
-    for k in range(K):
+    for k in range(K):               # K = 1 on the pipelined schedule
         z = agent.primal()           # (16) — send z to the neighbours
         agent.receive(j, z_j) …      # from each neighbour
         agent.dual()                 # (17)
@@ -16,6 +16,8 @@ the Zenoh service on the drone. A tick is::
 """
 
 from __future__ import annotations
+
+import math
 
 import numpy as np
 from numpy.typing import NDArray
@@ -75,6 +77,10 @@ class DistributedAgent(AgentBase):
         super().__init__(
             team, index, local_mpc(team, index, options), neighbours(edges, team.n_robots)[index]
         )
+        c = team.controller
+        #: Pipelined schedule: q_i carries over from tick to tick (:meth:`end_tick`).
+        self.carry_duals = c.schedule == "pipelined"
+        self.dual_memory_s = c.dual_memory_s
 
     def begin_tick(
         self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
@@ -114,9 +120,10 @@ class DistributedAgent(AgentBase):
         return self.mpc.robot_setpoint(0, t_ahead_s)
 
     def end_tick(self, dt_s: float) -> None:
-        """Shift plan and consensus copies ``dt_s`` ahead (warm start); the dual restarts at 0.
+        """Shift plan and consensus copies ``dt_s`` ahead (warm start); the dual restarts at 0
+        (synchronous schedule) or is shifted likewise and fades (pipelined).
 
-        Each tick's K iterations of (16)-(17) start from q_i = 0. Carrying q_i
+        Synchronous: each tick's K iterations of (16)-(17) start from q_i = 0. Carrying q_i
         over would be a warm start too, but it buys nothing measurable (lockstep
         MuJoCo spiral: 10.7 mm RMS with it, 10.2 mm without; consensus residual
         2.2 vs 2.4 mm) and it makes lost or late messages costly: with a stale
@@ -125,10 +132,19 @@ class DistributedAgent(AgentBase):
         standing force on the agreed load plan (full stack at 38 % deadline
         misses: the load held 45 cm short of the line's end). Restarted, a lost
         message can bias one tick only.
+
+        Pipelined: one iteration per tick cannot start from q_i = 0 (the dual
+        would never act), so q_i carries over, shifted with the plan, and is
+        multiplied by exp(−dt/``dual_memory_s``): Σ_i q_i, zero while every
+        vector arrives (each edge's two dual steps cancel), decays by the same
+        factor after a lost or late vector instead of holding its offset.
         """
         nodes = dt_s / self.mpc.team.controller.dt_s
         self.mpc.shift(dt_s)
-        self.q[:] = 0.0
+        if self.carry_duals:
+            self.q = admm.shift_nodes(self.q, nodes) * math.exp(-dt_s / self.dual_memory_s)
+        else:
+            self.q[:] = 0.0
         if self.z is not None:
             self.z = admm.shift_nodes(self.z, nodes)
         self.z_neighbours = {j: admm.shift_nodes(z, nodes) for j, z in self.z_neighbours.items()}

@@ -26,6 +26,10 @@ the one its plan ends the tick on) is used in tick k + 1 when it arrives there
 tick k's last iteration on is *in time* at k + 1 (:meth:`in_time`, the
 supervisor's late-consensus rule). Nothing older is used.
 
+**The pipelined schedule** (``controller.schedule = "pipelined"``, one iteration
+per tick, nothing waits) uses in tick k each neighbour's vector of tick k − 1
+(:meth:`take_previous`), slow link or not; a neighbour without one is a miss.
+
 Why so narrow (each measured on the full stack, ``flycrane-sitl faults``, circle):
 
 * using any late vector up to a tick old: at 50 ms delay (vectors 1.5–2 ticks
@@ -154,6 +158,21 @@ class ConsensusExchange:
             self._used[j] = (m.tick, m.iteration)
         return out
 
+    def take_previous(self) -> dict[int, ConsensusMessage]:
+        """Pipelined schedule: each neighbour's vector of the previous tick (after
+        :meth:`begin` of this tick's slot), slow link or not, if not handed out before.
+
+        Only that tick's: its dual step pairs it with our own vector of the same
+        tick, the pair the neighbour's dual step uses too. A vector of this tick
+        (a faster neighbour) stays for the next one; older ones are not used.
+        """
+        previous = self._slot[0] - 1
+        out = {j: m for j, m in self._late.items() if m.tick == previous}
+        self._late = {}
+        for j, m in out.items():
+            self._used[j] = (m.tick, m.iteration)
+        return out
+
     def in_time(self) -> tuple[int, ...]:
         """Neighbours heard from the previous tick's last iteration on (or newer)."""
         window = self._window
@@ -163,8 +182,10 @@ class ConsensusExchange:
         have = self._inbox.get(self._slot, {})
         return tuple(j for j in self.neighbours if j not in have)
 
-    def record_misses(self) -> tuple[int, ...]:
-        missing = self.missing()
+    def record_misses(self, missing: tuple[int, ...] | None = None) -> tuple[int, ...]:
+        """Count a miss of the neighbours ``missing`` (default: those without a fresh vector
+        for the current slot)."""
+        missing = self.missing() if missing is None else missing
         self.stats.last_missing = missing
         if missing:
             self.stats.deadline_misses += 1

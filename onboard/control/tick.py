@@ -52,7 +52,7 @@ class TickStart:
     reference: ReferenceSample
     #: True when the DNMPC starts (again) this tick: the agent restarted clean.
     entered: bool
-    #: Primal solves this tick (K distributed, 1 centralized).
+    #: Primal solves this tick (K synchronous, 1 pipelined or centralized).
     iterations: int
 
 
@@ -63,7 +63,6 @@ class DnmpcTick:
         self.team = team
         self.agent = agent
         self.circle = circle
-        self.distributed = team.controller.kind == "distributed"
         #: Whether the DNMPC ran last tick (False: the next begin restarts the agent).
         self.active = False
         #: Wall time of node 0 of the agent's plan.
@@ -114,7 +113,7 @@ class DnmpcTick:
         load_m, robot_m = agent_measurement(self.circle, load, robot_p, robot_v)
         self.agent.begin_tick(load_m, robot_m, ref)
         self._ok = True
-        iterations = c.admm_iterations if self.distributed else 1
+        iterations = c.iterations_per_tick
         return TickStart(load_m, robot_m, ref, entered, iterations)
 
     def _bridge(self, now: float, newest_sample_s: float | None = None) -> LoadEstimate:

@@ -67,7 +67,7 @@ class DistributedTeam:
         """One control tick; each agent's compute is its CPU time (as if on its own core)."""
         compute = [0.0] * len(self.agents)
         self.begin(load, robots, ref, compute)
-        for _ in range(self.team.controller.admm_iterations):
+        for _ in range(self.team.controller.iterations_per_tick):
             self.iterate(compute)
         lead = self.team.controller.setpoint_lead_s
         setpoints = [a.setpoint(lead) for a in self.agents]
@@ -101,17 +101,26 @@ class DistributedTeam:
     def iterate(self, compute: list[float] | None = None) -> None:
         """One ADMM iteration of every agent: primal (16), exchange, dual (17).
 
+        Pipelined schedule: the dual step (17) first, with the own and neighbours'
+        vectors of the previous tick (shifted by ``end_tick``), then the primal (16);
+        this tick's vectors are received for the next tick, as on the drones, where
+        they arrive only after the solve.
         Adds each agent's CPU time to ``compute[i]`` when given.
         """
+        pipelined = self.team.controller.schedule == "pipelined"
         zs = []
         for i, agent in enumerate(self.agents):
             t0 = time.thread_time()
+            if pipelined:
+                agent.dual()
             zs.append(agent.primal())
             if compute is not None:
                 compute[i] += time.thread_time() - t0
         for agent in self.agents:
             for j in agent.neighbours:
                 agent.receive(j, zs[j])
+        if pipelined:
+            return
         for i, agent in enumerate(self.agents):
             t0 = time.thread_time()
             agent.dual()

@@ -581,6 +581,7 @@ RANGES: list[tuple[Any, str, Any, str]] = [
     (ControllerConfig, "a_max_mps2", 0.0, "must be > 0, got 0.0"),
     (ControllerConfig, "v_max_mps", 0.0, "must be > 0, got 0.0"),
     (ControllerConfig, "rate_hz", 0.0, "must be > 0, got 0.0"),
+    (ControllerConfig, "dual_memory_s", 0.0, "must be > 0, got 0.0"),
     (ControllerConfig, "admm_iterations", 0, "must be >= 1, got 0"),
     (ControllerConfig, "converged_tol", 0.0, "must be > 0, got 0.0"),
     (ControllerConfig, "converged_max_iter", 0, "must be >= 1, got 0"),

@@ -59,14 +59,24 @@ def make_plant(kind: str, team: TeamConfig, trajectory: Trajectory, seed: int) -
     raise ValueError(f"unknown plant {kind!r}")
 
 
+def with_controller(team: TeamConfig, **overrides: Any) -> TeamConfig:
+    """``team`` with the controller keys given (falsy values leave a key as it is),
+    validated like a team file's."""
+    given = {k: v for k, v in overrides.items() if v}
+    if not given:
+        return team
+    ctl = dataclasses.replace(team.controller, **given)
+    return dataclasses.replace(team, controller=ctl)
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     if args.team:
         base = load_team(args.team)
     else:
         base = regular_team(args.agents, graph=GraphConfig(args.graph))
-    if args.admm_iterations:
-        ctl = dataclasses.replace(base.controller, admm_iterations=args.admm_iterations)
-        base = dataclasses.replace(base, controller=ctl)
+    base = with_controller(
+        base, admm_iterations=args.admm_iterations, schedule=args.schedule, rate_hz=args.rate_hz
+    )
     team = scenario_team(base, args.scenario)
     if args.plant == "kinematic":
         team = cableless(team)
@@ -85,6 +95,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         "graph": team.graph.kind,
         "rate_hz": team.controller.rate_hz,
         "admm_iterations": team.controller.admm_iterations,
+        "schedule": team.controller.schedule,
     }
     if team.controller.obstacles:
         out["min_obstacle_distance_m"] = min_obstacle_distance(team, log)
@@ -111,6 +122,8 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--graph", choices=["complete", "ring", "line"], default="complete")
     ap.add_argument("--team", help="team TOML file (overrides --agents/--graph)")
     ap.add_argument("--admm-iterations", type=int, default=0, help="override K")
+    ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
+    ap.add_argument("--rate-hz", type=float, default=0.0, help="override controller.rate_hz")
     ap.add_argument("--duration", type=float, default=0.0, help="seconds (default: scenario)")
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--no-compile", action="store_true", help="do not compile to C")
