@@ -247,14 +247,15 @@ class ControllerConfig:
     #: load measurement and flies its own robot's part; no consensus messages, one
     #: solve per tick (admm_iterations, deadline_policy and the graph unused).
     kind: ControllerKind = "distributed"
-    #: How the DNMPC's ADMM meets the ticks (docs/design.md §5). "synchronous": the
-    #: paper's Algorithm 1, admm_iterations rounds of (16)-(17) per tick, each waiting
-    #: for the neighbours' vectors until its deadline; the duals restart every tick.
-    #: "pipelined": one primal and one dual step per tick with each neighbour's newest
-    #: vector (its previous tick's, shifted like the plan); nothing waits, the setpoint
-    #: follows one solve, and the duals carry over from tick to tick (admm_iterations
-    #: and the slow-link rule unused).
-    schedule: Schedule = "synchronous"
+    #: How the DNMPC's ADMM meets the ticks (docs/design.md §5). "pipelined": one dual
+    #: and one primal step per tick with each neighbour's vector of the previous tick
+    #: (shifted like the plan); nothing waits, the setpoint follows one solve, and the
+    #: duals carry over from tick to tick (admm_iterations and the slow-link rule
+    #: unused). "synchronous": the paper's Algorithm 1, admm_iterations rounds of
+    #: (16)-(17) per tick, each waiting for the neighbours' vectors until its deadline;
+    #: the duals restart every tick. Pipelined is the default: on a loaded 2-core
+    #: machine it kept the deadlines the synchronous one missed (docs/results.md).
+    schedule: Schedule = "pipelined"
     #: Pipelined schedule: the carried duals fade with this time constant. A lost or
     #: late vector makes the two dual steps of an edge differ; the difference would
     #: act on the agreed load plan for good if carried unchanged [s].

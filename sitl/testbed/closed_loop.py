@@ -8,9 +8,10 @@ interface works: the kinematic plant here, the MuJoCo lockstep world in SITL.
 
 from __future__ import annotations
 
+import dataclasses
 import time
 from dataclasses import dataclass, field
-from typing import Literal, Protocol
+from typing import Any, Literal, Protocol
 
 import numpy as np
 from numpy.typing import NDArray
@@ -193,6 +194,16 @@ def make_controller(
     return (
         DistributedTeam(team, options) if kind == "distributed" else CentralizedTeam(team, options)
     )
+
+
+def with_controller(team: TeamConfig, **overrides: Any) -> TeamConfig:
+    """``team`` with the controller keys given (None, 0 or "" leave a key as it is),
+    validated like a team file's (a bad value raises ``ConfigError`` naming the key)."""
+    given = {k: v for k, v in overrides.items() if v}
+    if not given:
+        return team
+    ctl = dataclasses.replace(team.controller, **given)
+    return dataclasses.replace(team, controller=ctl)
 
 
 def run_closed_loop(

@@ -87,6 +87,7 @@ import numpy as np
 from groundstation import report as gs_report
 from onboard.config import (
     TEAMS_DIR,
+    ConfigError,
     ControllerKind,
     GraphConfig,
     GraphKind,
@@ -101,6 +102,7 @@ from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.protocol import messages
 from sitl.testbed import ticks
 from sitl.testbed.bench.closed_loop import PAPER_OBSTACLE  # the paper's sphere (§IV-B2)
+from sitl.testbed.closed_loop import with_controller
 from sitl.testbed.mission import FlightLog, FlightPlan, MissionError, Observer, fly_mission
 from sitl.testbed.stack import Stack
 
@@ -199,10 +201,14 @@ class DemoError(RuntimeError):
 # --- team -----------------------------------------------------------------------------
 
 
-def build_team(agents: int, graph: str, controller: str, scenario: Scenario) -> TeamConfig:
-    """The team flown: ``paper3`` for N = 3 on the complete graph, else the regular N-gon;
-    the scenario's obstacles; ``controller.kind``."""
-    if agents == 3 and graph == "complete":
+def build_team(
+    agents: int, graph: str, controller: str, scenario: Scenario, team_file: str | None = None
+) -> TeamConfig:
+    """The team flown: ``team_file`` if given, else ``paper3`` for N = 3 on the complete
+    graph, else the regular N-gon; the scenario's obstacles; ``controller.kind``."""
+    if team_file is not None:
+        team = load_team(team_file)
+    elif agents == 3 and graph == "complete":
         team = load_team(TEAMS_DIR / "paper3.toml")
     else:
         try:
@@ -508,6 +514,9 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--out", help="output directory (default ./demo-out/<scenario>-<controller>)")
     ap.add_argument("--json", metavar="PATH", help="also write the report JSON here")
     ap.add_argument("--compile", action="store_true", help="compile the OCP to C onboard")
+    ap.add_argument("--team", metavar="FILE", help="fly this team file (default: the scenario's)")
+    ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
+    ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
     args = ap.parse_args(list(argv))
     scenario = SCENARIOS[args.scenario]
     controller = args.controller or scenario.default_controller
@@ -518,12 +527,16 @@ def main(argv: Sequence[str]) -> int:
             Run(
                 scenario,
                 kind,
-                build_team(args.agents, args.graph, kind, scenario),
+                with_controller(
+                    build_team(args.agents, args.graph, kind, scenario, args.team),
+                    schedule=args.schedule,
+                    rate_hz=args.rate_hz,
+                ),
                 out_dir / kind if controller == "both" else out_dir,
             )
             for kind in kinds
         ]
-    except (DemoError, ValueError) as exc:
+    except (DemoError, ValueError, ConfigError) as exc:
         ap.error(str(exc))
     previous = signal.signal(signal.SIGTERM, _terminate)
     results = []

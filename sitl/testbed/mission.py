@@ -33,11 +33,12 @@ from numpy.typing import NDArray
 
 from groundstation import flight as gs_flight
 from groundstation import report
-from onboard.config import TEAMS_DIR, TeamConfig
+from onboard.config import TEAMS_DIR, ConfigError, TeamConfig, dump_team_toml, load_team
 from onboard.core.reference import TrajectorySpec
 from onboard.protocol import keys, messages
 from onboard.protocol.truth import decode_truth
 from sitl.testbed import ticks
+from sitl.testbed.closed_loop import with_controller
 from sitl.testbed.stack import Stack
 
 FloatArray = NDArray[np.float64]
@@ -298,12 +299,21 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--team", default=str(TEAMS_DIR / "paper3.toml"))
     ap.add_argument("--workdir", help="keep logs and configs here (default: a temp dir)")
     ap.add_argument("--compile", action="store_true", help="compile the OCP to C onboard")
+    ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
+    ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
     ap.add_argument("--json", metavar="PATH")
     args = ap.parse_args(list(argv))
+    try:
+        team = with_controller(load_team(args.team), schedule=args.schedule, rate_hz=args.rate_hz)
+    except ConfigError as exc:
+        ap.error(str(exc))
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(args.workdir or tmp)
+        workdir.mkdir(parents=True, exist_ok=True)
+        team_file = workdir / "team.toml"
+        team_file.write_text(dump_team_toml(team), encoding="utf-8")
         onboard_args = () if args.compile else ("--no-compile",)
-        with Stack(Path(args.team), workdir, onboard_args=onboard_args) as stack:
+        with Stack(team_file, workdir, onboard_args=onboard_args) as stack:
             result = asyncio.run(fly(stack))
             codes = stack.returncodes()
     out = result.as_dict() | {"returncodes": codes}

@@ -31,11 +31,12 @@ def pipelined(cfg: TeamConfig, **controller: Any) -> TeamConfig:
     return dataclasses.replace(cfg, controller=ctl)
 
 
-def test_schedule_defaults_to_synchronous_and_a_bad_one_names_the_key() -> None:
+def test_schedule_defaults_to_pipelined_and_a_bad_one_names_the_key() -> None:
     cfg = team(3)
-    assert cfg.controller.schedule == "synchronous"
-    assert cfg.controller.iterations_per_tick == cfg.controller.admm_iterations == 3
-    assert pipelined(cfg).controller.iterations_per_tick == 1
+    assert cfg.controller.schedule == "pipelined"
+    assert cfg.controller.iterations_per_tick == 1
+    sync = dataclasses.replace(cfg.controller, schedule="synchronous")
+    assert sync.iterations_per_tick == sync.admm_iterations == 3
     raw = team_to_dict(cfg)
     raw["controller"]["schedule"] = "pipeline"
     with pytest.raises(ConfigError) as err:

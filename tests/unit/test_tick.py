@@ -73,7 +73,7 @@ def test_entering_restarts_then_each_tick_shifts_by_the_time_elapsed() -> None:
     assert not t.can_start(None)  # no load and no plan: nothing to fly on
     robot = np.array([0.5, 0.0, 2.0])
     first = t.begin(HOVER, 10.0, LOAD, robot, np.zeros(3), 10.0, 10.0)
-    assert first.entered and first.iterations == TEAM.controller.admm_iterations
+    assert first.entered and first.iterations == TEAM.controller.iterations_per_tick == 1
     t.begin(HOVER, 10.0, LOAD, robot, np.zeros(3), 10.1, 10.1)  # 3 ticks later (busy machine)
     assert agent.calls[0] == "reset" and agent.calls[2] == ("shift", 0.1)
     t.stop()

@@ -26,6 +26,7 @@ from sitl.testbed.closed_loop import (
     make_controller,
     metrics,
     run_closed_loop,
+    with_controller,
 )
 
 #: Scenario → (trajectory spec, duration [s]) of the paper's §IV runs.
@@ -57,16 +58,6 @@ def make_plant(kind: str, team: TeamConfig, trajectory: Trajectory, seed: int) -
 
         return lifted_plant(team, trajectory, seed=seed)
     raise ValueError(f"unknown plant {kind!r}")
-
-
-def with_controller(team: TeamConfig, **overrides: Any) -> TeamConfig:
-    """``team`` with the controller keys given (falsy values leave a key as it is),
-    validated like a team file's."""
-    given = {k: v for k, v in overrides.items() if v}
-    if not given:
-        return team
-    ctl = dataclasses.replace(team.controller, **given)
-    return dataclasses.replace(team, controller=ctl)
 
 
 def run(args: argparse.Namespace) -> dict[str, Any]:
