@@ -146,7 +146,7 @@ def test_bad_options_are_named(
 
 
 def test_probe_replays_the_tick_and_leaves_the_closed_loop_alone() -> None:
-    t = cableless(team(3))  # the kinematic plant has no cables
+    t = cableless(team(3, schedule="synchronous"))  # no cables: the kinematic plant
     traj = make_trajectory(TrajectorySpec("circle", {}))
     K = t.controller.admm_iterations
 

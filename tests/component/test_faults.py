@@ -14,6 +14,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
@@ -273,6 +275,12 @@ def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
     async def body(t: Team) -> None:
         await t.hover()
         names = _impair_peer_links(t, Impairment(loss=0.2, seed=7))
+
+        def peer_links() -> tuple[int, int]:  # (lost, sent) between agents so far
+            stats = [st for (a, b), st in t.net.all_link_stats().items() if {a, b} <= set(names)]
+            return sum(st.lost for st in stats), sum(st.sent for st in stats)
+
+        before = peer_links()
         misses0 = [s.exchange.stats.deadline_misses for s in t.services]
         await t.step(60)
         assert t.modes() == [Mode.HOVER] * 3
@@ -280,25 +288,25 @@ def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
             s.exchange.stats.deadline_misses - m for s, m in zip(t.services, misses0, strict=True)
         ]
         assert all(m > 0 for m in misses), misses  # counted: the loss shows in status
-        lost = sum(st.lost for st in t.net.all_link_stats().values())
-        sent = sum(
-            st.sent for (a, b), st in t.net.all_link_stats().items() if a in names and b in names
-        )
-        assert 0.1 < lost / sent < 0.3
+        lost, sent = (now - then for now, then in zip(peer_links(), before, strict=True))
+        assert 0.1 < lost / sent < 0.3  # of what was sent while the links were lossy
 
     run(body)
 
 
 def test_a_wire_slower_than_an_iteration_pipelines_the_consensus() -> None:
-    """40 ms on every peer link: every vector misses its iteration's deadline, but
-    tick k's last vectors arrive within tick k + 1 and are flown on there, so the
-    team keeps flying past ``peer_late_s`` (it used to hold) and reports the misses.
+    """Synchronous schedule, 40 ms on every peer link: every vector misses its
+    iteration's deadline, but tick k's last vectors arrive within tick k + 1 and are
+    flown on there (the slow-link rule), so the team keeps flying past
+    ``peer_late_s`` (it used to hold) and reports the misses.
 
     (In lockstep the clock stands still during a tick while the deadlines run in
     loop time, so a tick whose iterations all miss lasts about 80 ms of loop time:
     the delays here are relative to that, not to T.)"""
 
     async def body(t: Team) -> None:
+        ctl = dataclasses.replace(t.cfg.controller, schedule="synchronous")
+        t.cfg = dataclasses.replace(t.cfg, controller=ctl)
         await t.hover()
         _impair_peer_links(t, Impairment(delay_s=0.04))
         misses0 = [s.stats.missed_iterations for s in t.services]

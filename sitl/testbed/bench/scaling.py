@@ -5,7 +5,8 @@ mujoco`` (:func:`sitl.testbed.closed_loop.run_closed_loop` on the lockstep MuJoC
 :func:`sitl.plants.lockstep.lifted_plant`, no sockets): the regular N-robot platform
 of :func:`onboard.config.regular_team` (the 0.866 m edge is kept, so a bigger N
 is a bigger platform), with the paper's controller parameters (30 Hz, H = 20,
-K = 3 ADMM iterations per tick, docs/design.md §5).
+K = 3 ADMM iterations per tick on the paper's synchronous schedule,
+docs/design.md §5: the bench counts the iterations a tick needs to agree).
 
 Scenario
     ``line`` (paper §IV-B.2): a 10 s time-polynomial line from [0, 0, 0.675] to
@@ -82,6 +83,7 @@ from sitl.testbed.closed_loop import (
     TickResult,
     metrics,
     run_closed_loop,
+    with_controller,
 )
 
 SCENARIO = "line"
@@ -191,7 +193,10 @@ def run_row(
     seed: int = 0,
 ) -> Row:
     """Fly one configuration on the MuJoCo lockstep plant; its row of the table."""
-    team = regular_team(n, graph=GraphConfig(graph or "complete"))  # type: ignore[arg-type]
+    team = with_controller(
+        regular_team(n, graph=GraphConfig(graph or "complete")),  # type: ignore[arg-type]
+        schedule="synchronous",
+    )
     trajectory = make_trajectory(SCENARIOS[SCENARIO][0])
     plant = make_plant("mujoco", team, trajectory, seed)
     skip_s = min(SKIP_S, duration_s / 2)
