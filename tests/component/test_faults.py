@@ -294,6 +294,12 @@ def test_loss_on_the_bus_is_ridden_through_and_reported() -> None:
     run(body)
 
 
+def _synchronous(t: Team) -> None:
+    """Fly ``t`` on the paper's synchronous schedule (its deadlines and slow-link rule)."""
+    ctl = dataclasses.replace(t.cfg.controller, schedule="synchronous")
+    t.cfg = dataclasses.replace(t.cfg, controller=ctl)
+
+
 def test_a_wire_slower_than_an_iteration_pipelines_the_consensus() -> None:
     """Synchronous schedule, 40 ms on every peer link: every vector misses its
     iteration's deadline, but tick k's last vectors arrive within tick k + 1 and are
@@ -305,8 +311,7 @@ def test_a_wire_slower_than_an_iteration_pipelines_the_consensus() -> None:
     the delays here are relative to that, not to T.)"""
 
     async def body(t: Team) -> None:
-        ctl = dataclasses.replace(t.cfg.controller, schedule="synchronous")
-        t.cfg = dataclasses.replace(t.cfg, controller=ctl)
+        _synchronous(t)
         await t.hover()
         _impair_peer_links(t, Impairment(delay_s=0.04))
         misses0 = [s.stats.missed_iterations for s in t.services]
@@ -322,11 +327,16 @@ def test_a_wire_slower_than_an_iteration_pipelines_the_consensus() -> None:
 
 
 def test_a_network_too_slow_for_the_deadlines_holds_the_team() -> None:
-    """300 ms on every peer link (several lockstep ticks, see above): every vector
-    is older than the previous tick's last one when it arrives, so the team holds
-    instead of running ADMM on stale copies."""
+    """Synchronous schedule, 300 ms on every peer link (several lockstep ticks, see
+    above): every vector is older than the previous tick's last one when it arrives,
+    so the team holds instead of running ADMM on stale copies.
+
+    (Pipelined ticks wait for nothing, so in lockstep 300 ms of loop time would be
+    dozens of ticks of the manual clock and the statuses too would come "seconds"
+    late: the pipelined case is the full stack's ``delay-50`` fault row.)"""
 
     async def body(t: Team) -> None:
+        _synchronous(t)
         await t.hover()
         _impair_peer_links(t, Impairment(delay_s=0.3))
         late_s = t.cfg.safety.peer_late_s
