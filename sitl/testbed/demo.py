@@ -51,7 +51,8 @@ Figures of a run (JSON ``report.json``; NaN is ``null``): the keys of
 
 and ``scenario``, ``agents``, ``graph``, ``controller``, ``completed`` (the
 mission landed with every agent IDLE), ``passed``, ``acceptance`` (one entry
-per figure), ``reference`` (the scored announcement), ``land_s``, ``error``,
+per figure; a figure of a flight that did not complete is never ``ok`` and is
+printed ``NOT JUDGED``), ``reference`` (the scored announcement), ``land_s``, ``error``,
 ``out_dir``, ``files``.
 
 Output directory (default ``./demo-out/<scenario>-<controller>``): ``team.toml``,
@@ -121,11 +122,19 @@ class Criterion:
     op: Literal["<=", ">="]
     limit: float
 
-    def check(self, value: Any) -> dict[str, Any]:
-        ok = isinstance(value, int | float) and math.isfinite(value)
+    def check(self, value: Any, completed: bool = True) -> dict[str, Any]:
+        """The verdict on ``value``; a figure of a run that did not complete never passes."""
+        ok = completed and isinstance(value, int | float) and math.isfinite(value)
         if ok:
             ok = value <= self.limit if self.op == "<=" else value >= self.limit
-        return {"figure": self.key, "op": self.op, "limit": self.limit, "value": value, "ok": ok}
+        return {
+            "figure": self.key,
+            "op": self.op,
+            "limit": self.limit,
+            "value": value,
+            "ok": ok,
+            "completed": completed,
+        }
 
 
 TRACKING = (
@@ -419,7 +428,7 @@ def score_run(run: Run) -> dict[str, Any]:
             if completed:
                 raise
             out["plot_error"] = f"{type(exc).__name__}: {exc}"
-    checks = [c.check(out.get(c.key)) for c in run.scenario.acceptance]
+    checks = [c.check(out.get(c.key), completed) for c in run.scenario.acceptance]
     out |= {
         "scenario": run.scenario.name,
         "agents": team.n_robots,
@@ -488,8 +497,10 @@ def format_runs(runs: Sequence[dict[str, Any]]) -> str:
 
 
 def _check_line(c: dict[str, Any]) -> str:
-    verdict = "PASS" if c["ok"] else "FAIL"
-    return f"  {verdict} {c['figure']} = {_cell(c['value'])} (must be {c['op']} {c['limit']:g})"
+    line = f"{c['figure']} = {_cell(c['value'])} (must be {c['op']} {c['limit']:g})"
+    if not c.get("completed", True):
+        return f"  NOT JUDGED {line}: the flight did not complete"
+    return f"  {'PASS' if c['ok'] else 'FAIL'} {line}"
 
 
 # --- command --------------------------------------------------------------------------
@@ -568,11 +579,12 @@ def summarise_both(results: Sequence[dict[str, Any]]) -> dict[str, Any]:
     """``{"runs": [distributed, centralized], "rms_ratio": …}`` with the ratio's acceptance."""
     d, c = (r.get("rms_pos_m") for r in results)
     ratio = d / c if isinstance(d, float) and isinstance(c, float) and c > 0 else None
-    check = Criterion("rms_ratio", "<=", RMS_RATIO_LIMIT).check(ratio)
+    completed = all(r["completed"] for r in results)
+    check = Criterion("rms_ratio", "<=", RMS_RATIO_LIMIT).check(ratio, completed)
     return {
         "runs": list(results),
         "rms_ratio": ratio,
         "acceptance": [check],
-        "completed": all(r["completed"] for r in results),
+        "completed": completed,
         "passed": check["ok"] and all(r["passed"] for r in results),
     }

@@ -138,6 +138,7 @@ def test_criteria_fail_on_missing_or_non_finite_values() -> None:
     assert demo.Criterion("d", ">=", 0.98).check(0.98)["ok"]
     assert not demo.Criterion("d", ">=", 0.98).check(0.97)["ok"]
     assert not demo.Criterion("alpha_violations", "<=", 0).check(1)["ok"]
+    assert not crit.check(0.01, completed=False)["ok"]  # a figure of a failed flight
 
 
 def test_both_controllers_ratio_and_side_by_side_table() -> None:
@@ -160,6 +161,18 @@ def test_both_controllers_ratio_and_side_by_side_table() -> None:
     assert not demo.summarise_both([run("distributed", 0.01, False), run("centralized", 0.02)])[
         "passed"
     ]
+    # two failed flights: a ratio of 0.09 is computed, and never printed as a pass
+    failed = [run("distributed", 0.002), run("centralized", 0.022)]
+    for r in failed:
+        r["completed"] = r["passed"] = False
+    doc = demo.summarise_both(failed)
+    assert doc["rms_ratio"] == pytest.approx(0.0909, abs=1e-4) and not doc["passed"]
+    assert not doc["acceptance"][0]["ok"]
+    line = demo._check_line(doc["acceptance"][0])
+    assert "PASS" not in line and line.startswith("  NOT JUDGED rms_ratio = ")
+    assert demo._check_line(demo.Criterion("rms_pos_m", "<=", 0.03).check(0.01)).startswith(
+        "  PASS rms_pos_m = 0.01"
+    )
     table = demo.format_runs([run("distributed", 0.030), run("centralized", 0.025)])
     header, rms_row = table.splitlines()[:2]
     assert header.split() == ["distributed", "centralized", "ratio"]
