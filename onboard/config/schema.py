@@ -310,7 +310,8 @@ class SafetyConfig:
     peer_lost_s: Positive = 0.5
     #: A neighbour that is heard but none of whose consensus vectors was in time
     #: (from the previous tick's last iteration on, :mod:`onboard.control.exchange`) for
-    #: this long is lost too (docs/design.md §8). The duals restart each tick, so late
+    #: this long is lost too (docs/design.md §8). The duals restart each tick
+    #: (synchronous) or fade with ``controller.dual_memory_s`` (pipelined), so late
     #: vectors only blur the agreement; this is for a link (or peer) too slow to
     #: cooperate at all, not for a busy moment [s].
     peer_late_s: Positive = 2.0
