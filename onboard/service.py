@@ -567,8 +567,9 @@ class OnboardService:
         pipelined = self._consensus and c.schedule == "pipelined"
         for it in range(start.iterations):
             if pipelined:  # (17) with the pair of tick k − 1 both ends hold, then (16)
-                self._pipelined_inputs(tick)
-                dnmpc.dual(self.agent.z_neighbours)
+                neighbours, missing = self._pipelined_inputs(tick)
+                missed_iterations += 1 if missing else 0
+                dnmpc.dual(neighbours)
             t0, cpu0 = time.perf_counter(), time.thread_time()
             z, _ = dnmpc.primal()
             solve_s += time.perf_counter() - t0
@@ -578,27 +579,15 @@ class OnboardService:
             self._send_consensus(tick, it, z, last=it == start.iterations - 1)
             timeline.append(self.clock.time() - t_tick)
             if pipelined:  # nothing waits: the neighbours use z in the next tick
-                missed_iterations += 1 if self.exchange.stats.last_missing else 0
                 timeline.append(self.clock.time() - t_tick)
                 continue
             self.exchange.begin(tick, it)
             await self._gather(self._deadline(loop, t_tick, it), loop)
             timeline.append(self.clock.time() - t_tick)
             missing = self.exchange.record_misses()
-            late = self._shift_late(tick)
-            self.supervisor.consensus_fresh(self.exchange.in_time(), self.clock.time())
-            if missing:
-                missed_iterations += 1
-                self.supervisor.deadline_missed(missing, self.clock.time())
-            dnmpc.dual(
-                apply_policy(
-                    c.deadline_policy,
-                    self.exchange.fresh(),
-                    late,
-                    missing,
-                    self.agent.z_neighbours,
-                )
-            )
+            late = self._shift_late(tick, self.exchange.take_late())
+            missed_iterations += 1 if missing else 0
+            dnmpc.dual(self._settle(self.exchange.fresh(), late, missing))
         ok = dnmpc.ok
         self.supervisor.solve_result(ok, ok, self.clock.time())
         self.stats.solve_ms = 1e3 * solve_s
@@ -625,31 +614,39 @@ class OnboardService:
         )
 
     def _shift_late(
-        self, tick: int, late: dict[int, codec.ConsensusMessage] | None = None
+        self, tick: int, late: dict[int, codec.ConsensusMessage]
     ) -> dict[int, FloatArray]:
-        """The neighbours' late vectors (default :meth:`ConsensusExchange.take_late`),
-        each shifted from its tick to ``tick`` like the plan (:func:`admm.shift_nodes`)."""
+        """The neighbours' vectors ``late`` (:meth:`ConsensusExchange.take_late` or
+        :meth:`~ConsensusExchange.take_previous`), each shifted from its tick to ``tick``
+        like the plan (:func:`admm.shift_nodes`)."""
         nodes_per_tick = self.period_s / self.team.controller.dt_s
-        if late is None:
-            late = self.exchange.take_late()
         return {j: admm.shift_nodes(m.z, (tick - m.tick) * nodes_per_tick) for j, m in late.items()}
 
-    def _pipelined_inputs(self, tick: int) -> None:
+    def _settle(
+        self,
+        fresh: dict[int, FloatArray],
+        late: dict[int, FloatArray],
+        missing: tuple[int, ...],
+    ) -> dict[int, FloatArray]:
+        """An exchange slot is over: tell the supervisor who was in time and who missed,
+        and return the neighbours' vectors the deadline policy keeps (either schedule)."""
+        now = self.clock.time()
+        self.supervisor.consensus_fresh(self.exchange.in_time(), now)
+        if missing:
+            self.supervisor.deadline_missed(missing, now)
+        policy = self.team.controller.deadline_policy
+        return apply_policy(policy, fresh, late, missing, self.agent.z_neighbours)
+
+    def _pipelined_inputs(self, tick: int) -> tuple[dict[int, FloatArray], tuple[int, ...]]:
         """Pipelined schedule: the neighbours' vectors of tick − 1
         (:meth:`ConsensusExchange.take_previous`), shifted to ``tick``, taken without
-        waiting; a neighbour without one is a miss and the deadline policy decides."""
+        waiting; a neighbour without one is a miss and the deadline policy decides.
+        Returns the vectors to use and the neighbours that missed."""
         ex = self.exchange
         ex.begin(tick, 0)
         previous = self._shift_late(tick, ex.take_previous())
-        missing = tuple(j for j in self.agent.neighbours if j not in previous)
-        now = self.clock.time()
-        self.supervisor.consensus_fresh(ex.in_time(), now)
-        if ex.record_misses(missing):
-            self.supervisor.deadline_missed(missing, now)
-        policy = self.team.controller.deadline_policy
-        self.agent.z_neighbours = apply_policy(
-            policy, previous, {}, missing, self.agent.z_neighbours
-        )
+        missing = ex.record_misses(tuple(j for j in self.agent.neighbours if j not in previous))
+        return self._settle(previous, {}, missing), missing
 
     async def _gather(self, deadline: float, loop: asyncio.AbstractEventLoop) -> None:
         """Wait until every neighbour's vector of the exchange's slot is here, or ``deadline``."""

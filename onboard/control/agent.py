@@ -77,10 +77,6 @@ class DistributedAgent(AgentBase):
         super().__init__(
             team, index, local_mpc(team, index, options), neighbours(edges, team.n_robots)[index]
         )
-        c = team.controller
-        #: Pipelined schedule: q_i carries over from tick to tick (:meth:`end_tick`).
-        self.carry_duals = c.schedule == "pipelined"
-        self.dual_memory_s = c.dual_memory_s
 
     def begin_tick(
         self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
@@ -139,10 +135,11 @@ class DistributedAgent(AgentBase):
         vector arrives (each edge's two dual steps cancel), decays by the same
         factor after a lost or late vector instead of holding its offset.
         """
-        nodes = dt_s / self.mpc.team.controller.dt_s
+        c = self.mpc.team.controller
+        nodes = dt_s / c.dt_s
         self.mpc.shift(dt_s)
-        if self.carry_duals:
-            self.q = admm.shift_nodes(self.q, nodes) * math.exp(-dt_s / self.dual_memory_s)
+        if c.schedule == "pipelined":
+            self.q = admm.shift_nodes(self.q, nodes) * math.exp(-dt_s / c.dual_memory_s)
         else:
             self.q[:] = 0.0
         if self.z is not None:
