@@ -15,11 +15,9 @@ import numpy as np
 import pytest
 
 from onboard.config import ConfigError, TeamConfig, team_from_dict, team_to_dict
-from onboard.control.mission import Mode
-from onboard.core.reference import make_trajectory
 from onboard.protocol import messages
 from sitl.testbed.closed_loop import DistributedTeam
-from tests.component.test_central_service import Records
+from tests.component.test_central_service import Records, fly_line
 from tests.component.test_service import Team, run
 from tests.helpers import hover_reference, hover_state, team
 
@@ -100,16 +98,7 @@ def test_pipelined_team_solves_once_per_tick_without_waiting_and_tracks_a_line()
         logs = Records()
         await t.hover()
         t.services[1].tick_log = logs
-        spec, start = await t.start_line([0.5, 1.0, 0.1], 4.0)
-        trajectory = make_trajectory(spec)
-        errors = []
-        for _ in range(round((trajectory.duration_s + 1.0) / t.period)):
-            await t.step()
-            tau = t.clock.time() - start
-            if 0.0 <= tau < trajectory.duration_s:
-                assert t.modes() == [Mode.TRACKING] * 3
-                errors.append(float(np.linalg.norm(t.p_load - trajectory.sample(tau).p)))
-        assert t.modes() == [Mode.HOVER] * 3
+        line = await fly_line(t)  # TRACKING along the line, HOVER after it
         ticks = [r for topic, _, r in logs.rows if topic == "tick"]
         assert len(ticks) > 100
         assert all(r["iterations"] == 1 and len(r["timeline_s"]) == 2 for r in ticks)
@@ -121,10 +110,10 @@ def test_pipelined_team_solves_once_per_tick_without_waiting_and_tracks_a_line()
             assert status.admm_iterations == 1
             assert not status.alerts, status.alerts
             assert float(np.max(np.abs(s.agent.q))) > 0.0  # the duals carried over
-        err = np.array(errors)
-        rms, worst = float(np.sqrt(np.mean(err**2))), float(np.max(err))
+        rms, worst = line.rms_m, line.max_m
         print(f"\npipelined line 1.1 m / 4 s: load RMS {1e3 * rms:.1f} mm, max {1e3 * worst:.1f}")
         # the bounds of the synchronous and centralized runs (test_central_service)
+        assert line.samples > 100 and line.consensus_messages > 0
         assert rms < 0.03 and worst < 0.05, (rms, worst)
 
     run(body)
