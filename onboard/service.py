@@ -425,7 +425,8 @@ class OnboardService:
                 self.index, telemetry.position_m, telemetry.t_s, telemetry.velocity_mps
             )
         guarded = self.mission.mode in GUARDED_MODES
-        closest = self.positions.closest(now)
+        s = self.team.safety
+        closest = self.positions.closest_stop(now, s.hold_decel_mps2, s.separation_reaction_s)
         self.supervisor.separation(closest if guarded else None)
         alpha = None
         flying_dnmpc = self.mission.mode in (Mode.HOVER, Mode.TRACKING)

@@ -335,8 +335,13 @@ class SafetyConfig:
     #: Status alerts when α_i comes within this of a bound of (5); α_i beyond a bound
     #: by more than this → HOLD [rad].
     alpha_margin_rad: Positive = 0.05
-    #: Two robots closer than this (MoCap, or a peer's reported position) → HOLD [m].
+    #: Two robots that would come closer than this if HOLD's brake began
+    #: ``separation_reaction_s`` from now (their positions and velocities: the own
+    #: autopilot's, the peers' statuses) → HOLD now, so that they stop this far apart [m].
     min_separation_m: Positive = 0.5
+    #: The separation guard's reaction time: a tick to see it, the peers' tick to hear
+    #: the HOLD, the autopilot's lag behind the brake's setpoint [s].
+    separation_reaction_s: Positive = 0.2
     #: A ``start`` whose start time is further in the future than this is refused [s].
     max_start_delay_s: Positive = 30.0
     #: A ``start`` whose trajectory begins farther than this from the measured load

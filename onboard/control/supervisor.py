@@ -84,6 +84,7 @@ from typing import Any
 
 from onboard.config import SafetyConfig
 from onboard.control.agreement import TeamExpectation
+from onboard.core.formation import Closest
 
 
 class FaultKind(enum.Enum):
@@ -256,8 +257,8 @@ class Supervisor:
         #: Where the others must be (the mission's expectation), their accepted command ids.
         self._expectation: TeamExpectation | None = None
         self._peer_command_ids: dict[int, str] = {}
-        #: Closest pair of robots (distance, i, j), when known.
-        self._separation: tuple[float, int, int] | None = None
+        #: The pair of robots that would come closest braking now, when known.
+        self._separation: Closest | None = None
         self._start(now_s)
 
     def _start(self, now_s: float) -> None:
@@ -320,10 +321,11 @@ class Supervisor:
         """Where the other agents must be now (the mission's, each tick); None: anywhere."""
         self._expectation = expectation
 
-    def separation(self, closest: tuple[float, int, int] | None) -> None:
-        """The closest two robots of the team right now (distance [m], i, j), or None
-        when unknown or irrelevant (on the ground): SEPARATION below
-        ``safety.min_separation_m``."""
+    def separation(self, closest: Closest | None) -> None:
+        """The two robots that would come closest if HOLD's brake began now
+        (:meth:`onboard.core.formation.RobotPositions.closest_stop`), or None when unknown
+        or irrelevant (on the ground): SEPARATION when their stopping gap is below
+        ``safety.min_separation_m``, so that the HOLD stops them before they are that close."""
         self._separation = closest
 
     def _stopped(self, j: int, now_s: float) -> str | None:
@@ -522,12 +524,13 @@ class Supervisor:
                         f"(timeout {TELEMETRY_TIMEOUT_S:g} s)",
                     )
                 )
-        if self._separation is not None and not self._separation[0] >= s.min_separation_m:
-            d, i, j = self._separation
+        if self._separation is not None and not self._separation.stopping_m >= s.min_separation_m:
+            d, gap, i, j = self._separation
+            closing = "" if gap >= d else f" and would close to {gap:.2f} m braking"
             faults.append(
                 Fault(
                     FaultKind.SEPARATION,
-                    f"robots {i} and {j} are {d:.2f} m apart (min_separation_m = "
+                    f"robots {i} and {j} are {d:.2f} m apart{closing} (min_separation_m = "
                     f"{s.min_separation_m:g})",
                 )
             )

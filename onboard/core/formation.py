@@ -12,13 +12,16 @@ it as an upper bound of α_i (:meth:`onboard.core.mpc.Mpc.set_formation`), so no
 brings two robots closer than ``controller.min_separation_m``.
 :func:`close_robots` says which robots can come that close at all (the
 others never constrain robot i). :func:`min_separation` is the figure the
-supervisor, the report and the monitor watch.
+report and the monitor watch; the supervisor watches :func:`stopping_gaps`, the
+separation the robots keep if they begin HOLD's brake now (they close while
+they brake, and a guard that waits for the gap itself fires too late).
 """
 
 from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -29,6 +32,8 @@ FloatArray = NDArray[np.float64]
 
 #: Cable angles sampled over [α_min, α_max] by :func:`alpha_ceiling` and :func:`close_robots`.
 SAMPLES = 61
+#: Longest time step at which :func:`stopping_gaps` samples the robots' brakes [s].
+STOP_STEP_S = 0.01
 #: Bisection steps of :func:`alpha_ceiling` between two samples (22 mrad / 2^10 ≈ 0.02 mrad).
 BISECTIONS = 10
 
@@ -115,6 +120,46 @@ def alpha_ceiling(
     return good
 
 
+def stopping_gaps(
+    positions_m: ArrayLike, velocities_mps: ArrayLike, decel_mps2: float, reaction_s: float
+) -> FloatArray:
+    """(N, N) smallest distances [m] between robots that each fly on at their velocity for
+    ``reaction_s`` and then brake along it at ``decel_mps2`` to a stop (HOLD's brake,
+    :class:`onboard.core.brake.Brake`), the stop included; inf on the diagonal.
+
+    Each entry is at most today's distance. The paths are sampled every
+    :data:`STOP_STEP_S` at most; near a minimum the distance is flat, so the
+    sampled minimum is within a millimetre of the true one at the speeds of a
+    flight (tests/unit/test_formation.py). Vectorised over all pairs: about
+    0.1 ms for a team of three.
+    """
+    p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
+    v = np.asarray(velocities_mps, dtype=float).reshape(-1, 3)
+    speed = np.linalg.norm(v, axis=1)
+    stop_s = speed / decel_mps2
+    horizon = reaction_s + float(stop_s.max(initial=0.0))
+    t = np.linspace(0.0, horizon, max(2, math.ceil(horizon / STOP_STEP_S) + 1))[:, None]
+    braking = np.clip(t - reaction_s, 0.0, stop_s[None, :])  # (T, N) time spent braking
+    # distance along each robot's own straight line: v·fly + |v| τ − ½ a τ²
+    along = speed * np.minimum(t, reaction_s) + speed * braking - 0.5 * decel_mps2 * braking**2
+    unit = np.divide(v, speed[:, None], out=np.zeros_like(v), where=speed[:, None] > 0)
+    paths = p[None] + along[:, :, None] * unit[None]  # (T, N, 3)
+    gaps = np.linalg.norm(paths[:, :, None, :] - paths[:, None, :, :], axis=3).min(axis=0)
+    gaps[np.diag_indices(len(p))] = np.inf
+    return gaps
+
+
+class Closest(NamedTuple):
+    """The pair of robots that would come closest in a HOLD begun now (:func:`stopping_gaps`)."""
+
+    #: Their distance now [m].
+    distance_m: float
+    #: The smallest distance while both brake to a stop [m] (≤ ``distance_m``).
+    stopping_m: float
+    i: int
+    j: int
+
+
 def carried(
     position_m: ArrayLike, velocity_mps: ArrayLike, t_s: float, now_s: float, max_age_s: float
 ) -> FloatArray | None:
@@ -175,3 +220,16 @@ class RobotPositions:
                 if best is None or d < best[0]:
                     best = (d, i, j)
         return best
+
+    def closest_stop(self, now_s: float, decel_mps2: float, reaction_s: float) -> Closest | None:
+        """The pair of fresh positions with the smallest :func:`stopping_gaps` entry (None: < 2
+        known)."""
+        fresh = self.fresh(now_s)
+        if len(fresh) < 2:
+            return None
+        ids = sorted(fresh)
+        p = np.array([fresh[j] for j in ids])
+        gaps = stopping_gaps(p, [self._latest[j][2] for j in ids], decel_mps2, reaction_s)
+        a, b = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
+        i, j = sorted((int(a), int(b)))
+        return Closest(float(np.linalg.norm(p[i] - p[j])), float(gaps[i, j]), ids[i], ids[j])

@@ -117,3 +117,34 @@ def test_two_robots_too_close_hold_the_team() -> None:
         assert any("separation" in r for r in reasons), reasons
 
     run(body)
+
+
+def test_a_robot_closing_fast_holds_the_team_before_it_is_too_close() -> None:
+    """Robot 1 still 0.7 m from robot 0 (beyond min_separation_m) holds nobody; closing on
+    it at 1.2 m/s it could not stop in time, so the team holds while it is still that far."""
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        p0 = t.vehicles[0].p.copy()
+        toward = p0 - t.vehicles[1].p
+        toward /= np.linalg.norm(toward)
+        near = p0 - 0.7 * toward
+
+        def place(speed_mps: float) -> None:
+            t.vehicles[1].p, t.vehicles[1].v = near.copy(), speed_mps * toward
+
+        for _ in range(30):  # a second at 0.7 m, at rest
+            place(0.0)
+            await t.step()
+        assert t.modes() == [Mode.HOVER] * 3, [s.mission.reason for s in t.services]
+        for _ in range(30):
+            place(1.2)
+            await t.step()
+            if all(m is Mode.HOLD for m in t.modes()):
+                break
+        assert all(m is Mode.HOLD for m in t.modes()), t.modes()
+        reasons = [s.mission.reason for s in t.services]
+        assert any("0.70 m apart and would close to" in r for r in reasons), reasons
+
+    run(body)
+

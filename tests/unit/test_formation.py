@@ -9,6 +9,7 @@ import pytest
 
 from onboard.config import TEAMS_DIR, ConfigError, load_team, regular_team, validate_team
 from onboard.core import formation, model
+from onboard.core.brake import Brake
 from onboard.core.mpc import LoadMeasurement, RobotMeasurement, local_mpc
 from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
 
@@ -111,3 +112,62 @@ def test_positions_are_carried_to_now_along_their_velocity() -> None:
     assert (i, j) == (0, 1) and d == pytest.approx(0.886)
     r.update(2, [0.0, 0.0, 0.0], 10.0, [float("inf"), 0.0, 0.0])  # non-finite: ignored
     assert set(r.fresh(10.0)) == {0, 1}
+
+
+def _brake_path(
+    p: np.ndarray, v: np.ndarray, decel: float, reaction: float, t: float
+) -> np.ndarray:
+    if t < reaction:
+        return p + v * t
+    return Brake.start(p + v * reaction, v, decel).sample(t - reaction)[0]
+
+
+def test_stopping_gap_is_the_closest_the_two_brakes_come() -> None:
+    rng = np.random.default_rng(7)
+    decel = 1.5
+    for case in range(20):
+        p_i, p_j, v_i, v_j = (rng.normal(size=3) for _ in range(4))
+        if case % 4 == 0:
+            v_j = np.zeros(3)  # one robot at rest
+        reaction = float(rng.uniform(0.0, 0.4))
+        ts = np.linspace(0.0, 4.0, 20001)
+        sampled = min(
+            float(
+                np.linalg.norm(
+                    _brake_path(p_i, v_i, decel, reaction, t)
+                    - _brake_path(p_j, v_j, decel, reaction, t)
+                )
+            )
+            for t in ts
+        )
+        gaps = formation.stopping_gaps([p_i, p_j], [v_i, v_j], decel, reaction)
+        assert gaps[0, 1] == gaps[1, 0] == pytest.approx(sampled, abs=1e-3)
+        assert np.isinf(gaps[0, 0])
+
+
+def test_stopping_gap_of_a_robot_closing_on_a_still_one() -> None:
+    # 1-D: d − v·reaction − v²/(2a); robots moving together or apart keep today's distance
+    def gap(p_i: list[float], v_i: list[float], p_j: list[float], v_j: list[float]) -> float:
+        return float(formation.stopping_gaps([p_i, p_j], [v_i, v_j], 1.5, 0.2)[0, 1])
+
+    assert gap([0, 0, 1], [0.6, 0, 0], [1, 0, 1], [0, 0, 0]) == pytest.approx(
+        1.0 - 0.6 * 0.2 - 0.6**2 / 3.0
+    )
+    v = [1.5, 0.3, 0.0]
+    assert gap([0, 0, 1], v, [0.886, 0, 1], v) == pytest.approx(0.886)
+    assert gap([0, 0, 1], [-1, 0, 0], [0.886, 0, 1], [1, 0, 0]) == pytest.approx(0.886)
+
+
+def test_closest_stop_names_the_pair_that_closes_not_the_nearest_pair() -> None:
+    positions = formation.RobotPositions(3, max_age_s=0.5)
+    positions.update(0, [0.0, 0.0, 1.0], 10.0, [0.0, 0.0, 0.0])
+    positions.update(1, [0.7, 0.0, 1.0], 10.0, [0.0, 0.0, 0.0])  # nearest, but still
+    positions.update(2, [0.0, 1.0, 1.0], 10.0, [0.0, -1.2, 0.0])  # farther, closing fast
+    closest = positions.closest_stop(10.0, 1.5, 0.2)
+    assert closest is not None
+    assert (closest.i, closest.j) == (0, 2)
+    assert closest.distance_m == pytest.approx(1.0)
+    assert closest.stopping_m == pytest.approx(1.0 - 1.2 * 0.2 - 1.2**2 / 3.0)
+    positions.update(2, [0.0, 1.0, 1.0], 10.0, [0.0, 0.0, 0.0])  # equal time: news replaces
+    still = positions.closest_stop(10.0, 1.5, 0.2)
+    assert still is not None and (still.i, still.j, still.stopping_m) == (0, 1, pytest.approx(0.7))

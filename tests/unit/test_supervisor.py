@@ -10,6 +10,7 @@ import pytest
 from onboard.config import SafetyConfig
 from onboard.control.agreement import TeamExpectation
 from onboard.control.supervisor import AlertKind, Fault, FaultKind, Supervisor
+from onboard.core.formation import Closest
 
 T0 = 1000.0  # supervisor start [s]
 MS = 1e-3
@@ -339,14 +340,26 @@ def test_a_peer_acting_on_the_same_team_command_is_not_stopped() -> None:
 def test_two_robots_too_close_is_a_fault_until_they_part() -> None:
     sup = _sup()
     _feed_all(sup, T0 + 1.0)
-    sup.separation((SAFETY.min_separation_m + MS, 0, 1))
+    far = SAFETY.min_separation_m + MS
+    sup.separation(Closest(far, far, 0, 1))
     assert sup.check(T0 + 1.0) == []
-    sup.separation((SAFETY.min_separation_m - MS, 0, 2))
+    near = SAFETY.min_separation_m - MS
+    sup.separation(Closest(near, near, 0, 2))
     faults = sup.check(T0 + 1.0)
     assert _kinds(faults) == [(FaultKind.SEPARATION, None)]
     assert "robots 0 and 2" in faults[0].detail
     sup.separation(None)  # on the ground: not judged
     assert sup.check(T0 + 1.0) == []
+
+
+def test_robots_that_would_close_below_the_minimum_while_braking_are_a_fault_now() -> None:
+    sup = _sup()
+    _feed_all(sup, T0 + 1.0)
+    apart = SAFETY.min_separation_m + 0.2  # still far enough apart, but closing
+    sup.separation(Closest(apart, SAFETY.min_separation_m - MS, 1, 2))
+    faults = sup.check(T0 + 1.0)
+    assert _kinds(faults) == [(FaultKind.SEPARATION, None)]
+    assert "would close to" in faults[0].detail
 
 
 def test_alpha_beyond_its_bound_by_the_margin_is_a_fault() -> None:
