@@ -13,6 +13,9 @@ is active. Figures (PNG, :data:`FIGURES`):
 ``robot_speed``       |v_i| of every robot (ground truth, else the agents' status)
 ``solver``            solve time and consensus residual per agent
 ``path_3d``           3D paths of load and robots, obstacles as spheres
+
+With ``--ticks LOGS`` also one agent's tick timeline from its tick log
+(:mod:`groundstation.timeline`, ``tick_timeline_agent<i>.png``).
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ from typing import Any
 
 import numpy as np
 
+from groundstation import timeline
 from groundstation.report import ActiveReference, Recording, read_recording
 from onboard.config import load_team
 from onboard.core import model
@@ -201,15 +205,32 @@ def plot_recording(rec: Recording, out_dir: str | os.PathLike[str]) -> list[Path
 
 
 def plot_main(argv: Sequence[str]) -> int:
-    """``flycrane-gs plot FILE.mcap -o DIR [--team FILE]``: prints each file written."""
+    """``flycrane-gs plot [FILE.mcap] -o DIR [--team FILE] [--ticks LOGS [--agent I]]``:
+    prints each file written."""
     ap = argparse.ArgumentParser(prog="flycrane-gs plot", description=__doc__.split("\n")[0])
-    ap.add_argument("recording", help="MCAP file written by flycrane-gs record")
+    ap.add_argument("recording", nargs="?", help="MCAP file written by flycrane-gs record")
     ap.add_argument("-o", "--output", required=True, help="directory for the PNG files")
     ap.add_argument("--team", help="team TOML (default: the one stored in the recording)")
+    ap.add_argument(
+        "--ticks",
+        metavar="LOGS",
+        help="an agent's tick log (a file, or the directory of agent<i>-*.mcap): "
+        "also draw its tick timeline (groundstation.timeline)",
+    )
+    ap.add_argument("--agent", type=int, default=0, help="whose tick log in LOGS (default 0)")
     args = ap.parse_args(list(argv))
-    rec = read_recording(args.recording, load_team(args.team) if args.team else None)
-    if rec.team is None:
-        ap.error("the recording has no team metadata: pass --team")
-    for path in plot_recording(rec, args.output):
-        print(path)
+    if args.recording is None and args.ticks is None:
+        ap.error("give a recording, --ticks LOGS, or both")
+    if args.recording is not None:
+        rec = read_recording(args.recording, load_team(args.team) if args.team else None)
+        if rec.team is None:
+            ap.error("the recording has no team metadata: pass --team")
+        for path in plot_recording(rec, args.output):
+            print(path)
+    if args.ticks is not None:
+        try:
+            ticks = timeline.tick_times(timeline.agent_records(args.ticks, args.agent))
+            print(timeline.plot_tick_timeline(_pyplot(), ticks, args.output, args.agent))
+        except (FileNotFoundError, ValueError) as exc:
+            ap.error(f"--ticks {args.ticks}: {exc}")
     return 0

@@ -179,6 +179,9 @@ class OnboardService:
         self._tick = 0
         self._connected = False
         self._last_telemetry: VehicleTelemetry | None = None
+        #: The last DNMPC tick's timings after its start [s]: inputs ready for the first
+        #: solve, then per iteration (vector sent, everyone heard).
+        self._prepared_s = 0.0
         self._timeline: list[float] = []
         self._logged_mode: Mode | None = None
         self._layout_mismatch_s: float | None = None  # last consensus with another team hash
@@ -558,6 +561,7 @@ class OnboardService:
             now,
             self.estimator.newest_time_s,
         )
+        self._prepared_s = self.clock.time() - t_tick
         self.stats.bridged_ticks = dnmpc.bridged_ticks
         if start.entered:
             self.supervisor.consensus_expected(self._consensus, now)
@@ -727,6 +731,7 @@ class OnboardService:
                 "controller": self.team.controller.kind,
                 "setpoint_sent": sent,
                 "latency_s": latency_s,
+                "prepared_s": self._prepared_s,
                 "timeline_s": self._timeline,
                 "loop_lag_max_s": self.stats.loop_lag_max_s,
                 "block_max_s": self.stats.block_max_s,
