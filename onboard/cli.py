@@ -4,6 +4,12 @@
 
     flycrane-onboard run --team FILE --id I [--mavlink URL] [--zenoh-config FILE]
                          [--log-dir DIR] [--no-compile]
+    flycrane-onboard warmup --team FILE --id I
+
+``warmup`` compiles robot I's OCP linearisation to C into the code-generation
+cache (``$FLYCRANE_CACHE/codegen``, else ``~/.cache/flycrane/codegen``) and
+exits; ``run`` then loads it instead of compiling while the autopilot and the
+peers wait. The systemd unit runs it before the service (``ExecStartPre=``).
 
 Test-only options (the fault matrix; never on a drone in service):
 ``--clock-offset-s S`` runs the service on this machine's clock shifted by S
@@ -52,6 +58,10 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
         help="send this drone's MoCap pose (mocap/uav<id>) to the autopilot as external vision",
     )
     run.add_argument("--log-level", default="INFO")
+    warmup = sub.add_parser("warmup", help="compile the OCP to C into the cache, then exit")
+    warmup.add_argument("--team", required=True, help="team TOML file")
+    warmup.add_argument("--id", type=int, required=True, help="robot index 0..N-1")
+    warmup.add_argument("--log-level", default="INFO")
     test = run.add_argument_group("test only (fault injection, see onboard.inject)")
     test.add_argument(
         "--clock-offset-s",
@@ -89,10 +99,37 @@ def main(argv: Sequence[str] | None = None) -> int:
             f"{team.name!r}, got {args.id}\n"
         )
         return 2
+    if args.command == "warmup":
+        return warmup(team, args.id)
     try:
         return asyncio.run(serve(team, args))
     except KeyboardInterrupt:
         return 0
+
+
+def warmup(team: TeamConfig, index: int) -> int:
+    """Build robot ``index``'s solver with the compiled linearisation (filling the cache);
+    1 with the reason when it cannot be compiled (no C compiler, a failing build)."""
+    import subprocess
+    import time
+
+    from onboard.control.central import make_agent
+    from onboard.core.codegen import cache_dir
+
+    t0 = time.perf_counter()
+    try:
+        make_agent(team, index, SolverOptions(compile=True))
+    except (RuntimeError, OSError, subprocess.CalledProcessError) as exc:
+        sys.stderr.write(f"flycrane-onboard warmup: cannot compile the OCP: {exc}\n")
+        return 1
+    log.info(
+        "%s controller of robot %d ready in %.1f s (cache %s)",
+        team.controller.kind,
+        index,
+        time.perf_counter() - t0,
+        cache_dir(),
+    )
+    return 0
 
 
 async def serve(team: TeamConfig, args: argparse.Namespace) -> int:

@@ -147,4 +147,3 @@ def test_a_robot_closing_fast_holds_the_team_before_it_is_too_close() -> None:
         assert any("0.70 m apart and would close to" in r for r in reasons), reasons
 
     run(body)
-

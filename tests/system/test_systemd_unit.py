@@ -255,6 +255,12 @@ def test_exec_start_is_accepted_by_the_cli(unit: Unit) -> None:
         assert args.mavlink == env["FLYCRANE_MAVLINK"]
         assert args.zenoh_config == env["FLYCRANE_ZENOH_CONFIG"]
         assert args.log_dir == env["FLYCRANE_LOG_DIR"] == "/var/log/flycrane/onboard-0"
+    # The warm-up before it compiles the same robot's OCP of the same team file.
+    pre = shlex.split(specifiers(one(unit, "Service", "ExecStartPre"), "0"))
+    assert pre[0] == expand_exec_start(unit, {}, "0")[0]
+    env = runtime_environment(unit, example, instance="0")
+    args = cli.parse_args([env["FLYCRANE_TEAM"] if t == "${FLYCRANE_TEAM}" else t for t in pre[1:]])
+    assert (args.command, args.id, args.team) == ("warmup", 0, env["FLYCRANE_TEAM"])
     # Unit defaults alone: an empty Zenoh config, which the CLI takes as Zenoh's defaults.
     assert runtime_environment(unit, {}, "0")["FLYCRANE_ZENOH_CONFIG"] == ""
 
