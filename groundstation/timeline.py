@@ -1,12 +1,15 @@
 """One agent's tick timeline from its tick log (``flycrane-gs plot --ticks LOGS``).
 
 Each DNMPC ``tick`` record (:mod:`onboard.io.mcap.ticklog`) holds, in seconds
-after the tick's start: ``prepared_s`` (inputs ready for the first solve),
+after the tick's start k·T: ``started_s`` (the event loop ran the tick),
+``prepared_s`` (inputs ready for the first solve),
 ``timeline_s`` (per ADMM iteration: own vector sent, every neighbour heard or
 the deadline passed) and ``latency_s`` (setpoint handed to MAVSDK). From them
 :func:`tick_spans` rebuilds where the tick went:
 
-``prepare``  tick start → inputs ready (measurements, reference, warm start)
+``late``     tick start → the event loop runs the tick (timer lag, other work)
+``prepare``  → inputs ready (telemetry, MoCap estimate, guards, mission,
+             reference, warm start)
 ``solve``    iteration k's dual and primal steps and the send
              (from the previous iteration's end, or ``prepare``'s)
 ``wait``     vector sent → neighbours heard (none in the pipelined schedule)
@@ -32,6 +35,7 @@ from onboard.io.mcap import log_files, read_records
 
 #: Colours of the spans, and their order in the legend.
 SPAN_COLOURS = {
+    "late": "lightgray",
     "prepare": "tab:gray",
     "solve": "tab:blue",
     "wait": "tab:orange",
@@ -47,6 +51,7 @@ class TickTimes:
 
     tick: int
     t_s: float
+    started_s: float
     prepared_s: float
     timeline_s: tuple[float, ...]
     latency_s: float
@@ -58,29 +63,26 @@ class TickTimes:
 
 def tick_times(records: Iterable[Any]) -> list[TickTimes]:
     """The timings of every ``tick`` record that has them, in tick order (older logs
-    without ``prepared_s`` or with a malformed timeline are skipped)."""
+    without ``started_s`` / ``prepared_s`` or with a malformed timeline are skipped)."""
     out = []
     for rec in records:
         r = rec.record
+        numbers = [r.get(k) for k in ("started_s", "prepared_s", "latency_s")]
         timeline = r.get("timeline_s")
-        prepared, latency = r.get("prepared_s"), r.get("latency_s")
-        if not (isinstance(prepared, int | float) and isinstance(latency, int | float)):
-            continue
         if not isinstance(timeline, list) or len(timeline) % 2:
             continue
-        if not all(isinstance(x, int | float) for x in timeline):
+        if not all(isinstance(x, int | float) for x in (*numbers, *timeline)):
             continue
-        out.append(
-            TickTimes(
-                int(r.get("tick", 0)), rec.t_s, float(prepared), tuple(timeline), float(latency)
-            )
-        )
+        started, prepared, latency = (float(x) for x in numbers)
+        timeline_s = tuple(float(x) for x in timeline)
+        tick = int(r.get("tick", 0))
+        out.append(TickTimes(tick, rec.t_s, started, prepared, timeline_s, latency))
     return sorted(out, key=lambda t: t.tick)
 
 
 def tick_spans(t: TickTimes) -> list[tuple[str, float, float]]:
     """(kind, start, end) of the tick's spans, seconds after its start, in order."""
-    spans = [("prepare", 0.0, t.prepared_s)]
+    spans = [("late", 0.0, t.started_s), ("prepare", t.started_s, t.prepared_s)]
     at = t.prepared_s
     for sent, heard in zip(t.timeline_s[::2], t.timeline_s[1::2], strict=True):
         spans.append(("solve", at, sent))
@@ -94,9 +96,7 @@ def tick_spans(t: TickTimes) -> list[tuple[str, float, float]]:
 def period_s(ticks: Sequence[TickTimes]) -> float:
     """The control period, from the ticks' start times and indices (median)."""
     steps = [
-        (b.t_s - a.t_s) / (b.tick - a.tick)
-        for a, b in itertools.pairwise(ticks)
-        if b.tick > a.tick
+        (b.t_s - a.t_s) / (b.tick - a.tick) for a, b in itertools.pairwise(ticks) if b.tick > a.tick
     ]
     return float(np.median(steps)) if steps else float("nan")
 
@@ -126,19 +126,22 @@ def plot_tick_timeline(
     shown = ticks[mid : mid + TICKS_SHOWN]
     fig, (top, bottom) = plt.subplots(2, 1, figsize=(9, 8), gridspec_kw={"height_ratios": [3, 2]})
     labelled: set[str] = set()
+    k0 = shown[0].tick
     for row, t in enumerate(shown):
         for kind, a, b in tick_spans(t):
             top.barh(
-                t.tick, 1e3 * (b - a), left=1e3 * a, height=0.8, color=SPAN_COLOURS[kind],
+                t.tick - k0, 1e3 * (b - a), left=1e3 * a, height=0.8, color=SPAN_COLOURS[kind],
                 label=None if kind in labelled else kind,
             )  # fmt: skip
             labelled.add(kind)
         sends = [1e3 * s for s in t.timeline_s[::2]]
-        top.plot(sends, [t.tick] * len(sends), "k|", markersize=8, label=None if row else "sent")
+        top.plot(
+            sends, [t.tick - k0] * len(sends), "k|", markersize=8, label=None if row else "sent"
+        )
     if np.isfinite(period_ms):
         top.axvline(period_ms, color="r", linestyle="--", label=f"period {period_ms:.1f} ms")
     top.set_xlabel("ms after the tick start")
-    top.set_ylabel("tick")
+    top.set_ylabel(f"tick − {k0}")
     top.invert_yaxis()
     top.set_title(f"agent {agent}: ticks {shown[0].tick}–{shown[-1].tick}")
     top.legend(loc="lower right", fontsize="small")

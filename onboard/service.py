@@ -179,8 +179,9 @@ class OnboardService:
         self._tick = 0
         self._connected = False
         self._last_telemetry: VehicleTelemetry | None = None
-        #: The last DNMPC tick's timings after its start [s]: inputs ready for the first
-        #: solve, then per iteration (vector sent, everyone heard).
+        #: The last tick's timings after its start k·T [s]: the loop ran it, its inputs
+        #: were ready for the first solve, then per iteration (vector sent, everyone heard).
+        self._started_s = 0.0
         self._prepared_s = 0.0
         self._timeline: list[float] = []
         self._logged_mode: Mode | None = None
@@ -370,6 +371,7 @@ class OnboardService:
         cpu0 = time.thread_time()
         now = self.clock.time()
         lag = now - t_tick
+        self._started_s = lag
         telemetry = self._feed_autopilot(now)
         if telemetry is not None:  # our setpoints must still move the vehicle
             flying = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
@@ -731,6 +733,7 @@ class OnboardService:
                 "controller": self.team.controller.kind,
                 "setpoint_sent": sent,
                 "latency_s": latency_s,
+                "started_s": self._started_s,
                 "prepared_s": self._prepared_s,
                 "timeline_s": self._timeline,
                 "loop_lag_max_s": self.stats.loop_lag_max_s,

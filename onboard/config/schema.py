@@ -336,8 +336,9 @@ class SafetyConfig:
     #: by more than this → HOLD [rad].
     alpha_margin_rad: Positive = 0.05
     #: Two robots that would come closer than this if HOLD's brake began
-    #: ``separation_reaction_s`` from now (their positions and velocities: the own
-    #: autopilot's, the peers' statuses) → HOLD now, so that they stop this far apart [m].
+    #: ``separation_reaction_s`` from now (their positions and relative velocity: the own
+    #: autopilot's, the peers' statuses; :func:`onboard.core.formation.stopping_gaps`)
+    #: → HOLD now, so that they stop apart [m].
     min_separation_m: Positive = 0.5
     #: The separation guard's reaction time: a tick to see it, the peers' tick to hear
     #: the HOLD, the autopilot's lag behind the brake's setpoint [s].

@@ -13,8 +13,9 @@ brings two robots closer than ``controller.min_separation_m``.
 :func:`close_robots` says which robots can come that close at all (the
 others never constrain robot i). :func:`min_separation` is the figure the
 report and the monitor watch; the supervisor watches :func:`stopping_gaps`, the
-separation the robots keep if they begin HOLD's brake now (they close while
-they brake, and a guard that waits for the gap itself fires too late).
+separation two robots that close on each other keep if HOLD's brake begins now
+(they go on closing while they brake, and a guard that waits for the gap itself
+fires too late).
 """
 
 from __future__ import annotations
@@ -32,8 +33,6 @@ FloatArray = NDArray[np.float64]
 
 #: Cable angles sampled over [α_min, α_max] by :func:`alpha_ceiling` and :func:`close_robots`.
 SAMPLES = 61
-#: Longest time step at which :func:`stopping_gaps` samples the robots' brakes [s].
-STOP_STEP_S = 0.01
 #: Bisection steps of :func:`alpha_ceiling` between two samples (22 mrad / 2^10 ≈ 0.02 mrad).
 BISECTIONS = 10
 
@@ -123,28 +122,33 @@ def alpha_ceiling(
 def stopping_gaps(
     positions_m: ArrayLike, velocities_mps: ArrayLike, decel_mps2: float, reaction_s: float
 ) -> FloatArray:
-    """(N, N) smallest distances [m] between robots that each fly on at their velocity for
-    ``reaction_s`` and then brake along it at ``decel_mps2`` to a stop (HOLD's brake,
-    :class:`onboard.core.brake.Brake`), the stop included; inf on the diagonal.
+    """(N, N) smallest distances [m] the robots come to if HOLD's brake began ``reaction_s``
+    from now, their relative velocity carried on meanwhile; inf on the diagonal.
 
-    Each entry is at most today's distance. The paths are sampled every
-    :data:`STOP_STEP_S` at most; near a minimum the distance is flat, so the
-    sampled minimum is within a millimetre of the true one at the speeds of a
-    flight (tests/unit/test_formation.py). Vectorised over all pairs: about
-    0.1 ms for a team of three.
+    Each robot of a pair flies on for ``reaction_s``, then brakes (HOLD,
+    :class:`onboard.core.brake.Brake`); stopping from |v| at ``decel_mps2`` it
+    covers what it would in half its stop time T = |v| / a at |v|. The pair's
+    relative motion is taken as their relative velocity Δv held over
+    S = reaction_s + max(T_i, T_j) / 2: robots that hang on one rigid load
+    brake as one formation (the cables keep a faster robot from running on
+    past a slower one), so what they do to each other is what Δv does, not
+    what each robot's own stopping line would. A translating or turning
+    formation (Δv = 0, or Δv ⊥ Δp) never closes; a pair closing at speed c
+    comes c·S nearer. The minimum of |Δp + Δv s| over s ∈ [0, S] is exact.
+    Each entry is at most today's distance.
     """
     p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
     v = np.asarray(velocities_mps, dtype=float).reshape(-1, 3)
-    speed = np.linalg.norm(v, axis=1)
-    stop_s = speed / decel_mps2
-    horizon = reaction_s + float(stop_s.max(initial=0.0))
-    t = np.linspace(0.0, horizon, max(2, math.ceil(horizon / STOP_STEP_S) + 1))[:, None]
-    braking = np.clip(t - reaction_s, 0.0, stop_s[None, :])  # (T, N) time spent braking
-    # distance along each robot's own straight line: v·fly + |v| τ − ½ a τ²
-    along = speed * np.minimum(t, reaction_s) + speed * braking - 0.5 * decel_mps2 * braking**2
-    unit = np.divide(v, speed[:, None], out=np.zeros_like(v), where=speed[:, None] > 0)
-    paths = p[None] + along[:, :, None] * unit[None]  # (T, N, 3)
-    gaps = np.linalg.norm(paths[:, :, None, :] - paths[:, None, :, :], axis=3).min(axis=0)
+    half_stop = 0.5 * np.linalg.norm(v, axis=1) / decel_mps2
+    horizon = reaction_s + np.maximum(half_stop[:, None], half_stop[None, :])  # (N, N)
+    dp = p[:, None, :] - p[None, :, :]
+    dv = v[:, None, :] - v[None, :, :]
+    closing = -(dp * dv).sum(axis=2)
+    speed2 = (dv * dv).sum(axis=2)
+    s = np.clip(
+        np.divide(closing, speed2, out=np.zeros_like(closing), where=speed2 > 0), 0, horizon
+    )
+    gaps = np.linalg.norm(dp + dv * s[:, :, None], axis=2)
     gaps[np.diag_indices(len(p))] = np.inf
     return gaps
 

@@ -17,6 +17,7 @@ def _synchronous(k: int) -> dict[str, object]:
     # three iterations: solve 2 ms, wait 4 ms each; the setpoint 1 ms after the last
     return {
         "tick": k,
+        "started_s": 0.0005,
         "prepared_s": 0.001,
         "timeline_s": [0.003, 0.007, 0.009, 0.013, 0.015, 0.019],
         "latency_s": 0.020,
@@ -24,7 +25,13 @@ def _synchronous(k: int) -> dict[str, object]:
 
 
 def _pipelined(k: int) -> dict[str, object]:
-    return {"tick": k, "prepared_s": 0.001, "timeline_s": [0.003, 0.003], "latency_s": 0.004}
+    return {
+        "tick": k,
+        "started_s": 0.0,
+        "prepared_s": 0.001,
+        "timeline_s": [0.003, 0.003],
+        "latency_s": 0.004,
+    }
 
 
 def _write(directory: Path, records: list[dict[str, object]], agent: int = 1) -> None:
@@ -41,7 +48,8 @@ def test_spans_rebuild_where_the_tick_went(tmp_path: Path) -> None:
     assert [t.tick for t in ticks] == [5, 6]  # the malformed record is skipped
     sync, pipe = ticks
     assert timeline.tick_spans(sync) == [
-        ("prepare", 0.0, 0.001),
+        ("late", 0.0, 0.0005),
+        ("prepare", 0.0005, 0.001),
         ("solve", 0.001, 0.003),
         ("wait", 0.003, 0.007),
         ("solve", 0.007, 0.009),
@@ -52,6 +60,7 @@ def test_spans_rebuild_where_the_tick_went(tmp_path: Path) -> None:
     ]
     # pipelined: nothing waits, the setpoint follows the one solve
     assert timeline.tick_spans(pipe) == [
+        ("late", 0.0, 0.0),
         ("prepare", 0.0, 0.001),
         ("solve", 0.001, 0.003),
         ("finish", 0.003, 0.004),

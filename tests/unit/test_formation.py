@@ -9,7 +9,6 @@ import pytest
 
 from onboard.config import TEAMS_DIR, ConfigError, load_team, regular_team, validate_team
 from onboard.core import formation, model
-from onboard.core.brake import Brake
 from onboard.core.mpc import LoadMeasurement, RobotMeasurement, local_mpc
 from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
 
@@ -114,35 +113,30 @@ def test_positions_are_carried_to_now_along_their_velocity() -> None:
     assert set(r.fresh(10.0)) == {0, 1}
 
 
-def _brake_path(
-    p: np.ndarray, v: np.ndarray, decel: float, reaction: float, t: float
-) -> np.ndarray:
-    if t < reaction:
-        return p + v * t
-    return Brake.start(p + v * reaction, v, decel).sample(t - reaction)[0]
-
-
-def test_stopping_gap_is_the_closest_the_two_brakes_come() -> None:
+def test_stopping_gap_is_the_closest_the_relative_motion_comes() -> None:
     rng = np.random.default_rng(7)
-    decel = 1.5
-    for case in range(20):
+    decel, reaction = 1.5, 0.2
+    for _ in range(20):
         p_i, p_j, v_i, v_j = (rng.normal(size=3) for _ in range(4))
-        if case % 4 == 0:
-            v_j = np.zeros(3)  # one robot at rest
-        reaction = float(rng.uniform(0.0, 0.4))
-        ts = np.linspace(0.0, 4.0, 20001)
-        sampled = min(
-            float(
-                np.linalg.norm(
-                    _brake_path(p_i, v_i, decel, reaction, t)
-                    - _brake_path(p_j, v_j, decel, reaction, t)
-                )
-            )
-            for t in ts
-        )
+        horizon = reaction + max(np.linalg.norm(v_i), np.linalg.norm(v_j)) / (2 * decel)
+        s = np.linspace(0.0, horizon, 20001)[:, None]
+        sampled = np.linalg.norm((p_i - p_j) + (v_i - v_j) * s, axis=1).min()
         gaps = formation.stopping_gaps([p_i, p_j], [v_i, v_j], decel, reaction)
-        assert gaps[0, 1] == gaps[1, 0] == pytest.approx(sampled, abs=1e-3)
+        assert gaps[0, 1] == gaps[1, 0] == pytest.approx(sampled, abs=1e-6)
+        assert gaps[0, 1] <= np.linalg.norm(p_i - p_j) + 1e-12
         assert np.isinf(gaps[0, 0])
+
+
+def test_a_turning_formation_never_closes() -> None:
+    # the load turning at 1 rad/s under the three robots of the paper's platform, and
+    # flying on at 1.5 m/s: robots at different speeds, no pair closing
+    nominal = np.array([c.point(C.alpha_nominal_rad) for c in CIRCLES])
+    centre = nominal.mean(axis=0)
+    v = np.cross([0.0, 0.0, 1.0], nominal - centre) + np.array([1.5, 0.0, 0.0])
+    gaps = formation.stopping_gaps(nominal, v, 1.5, 0.2)
+    apart = np.linalg.norm(nominal[:, None] - nominal[None], axis=2)
+    off = ~np.eye(3, dtype=bool)
+    np.testing.assert_allclose(gaps[off], apart[off])
 
 
 def test_stopping_gap_of_a_robot_closing_on_a_still_one() -> None:

@@ -253,6 +253,7 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
             "controller": {"type": "string"},
             "setpoint_sent": {"type": "boolean"},
             "solve_ms": {**_NUM, "description": "wall time of the tick's primal solves"},
+            "started_s": {**_NUM, "description": "tick start k*T -> the loop runs the tick"},
             "prepared_s": {**_NUM, "description": "tick start -> inputs ready to solve"},
             "timeline_s": {
                 "type": "array",
