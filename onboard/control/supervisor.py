@@ -524,8 +524,11 @@ class Supervisor:
                         f"(timeout {TELEMETRY_TIMEOUT_S:g} s)",
                     )
                 )
-        if self._separation is not None and not self._separation.stopping_m >= s.min_separation_m:
-            d, gap, i, j = self._separation
+        closest = self._separation
+        if closest is not None and not min(closest.distance_m, closest.stopping_m) >= (
+            s.min_separation_m
+        ):
+            d, gap, i, j = closest
             closing = "" if gap >= d else f" and would close to {gap:.2f} m braking"
             faults.append(
                 Fault(

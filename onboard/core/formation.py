@@ -20,7 +20,9 @@ fires too late).
 
 from __future__ import annotations
 
+import itertools
 import math
+from collections import deque
 from collections.abc import Sequence
 from typing import NamedTuple
 
@@ -119,6 +121,23 @@ def alpha_ceiling(
     return good
 
 
+def closing_gap(dp: FloatArray, dv: FloatArray, horizon_s: ArrayLike) -> FloatArray:
+    """min over s ∈ [0, horizon] of |dp + dv s| (broadcast over leading axes of the (…, 3)
+    relative positions ``dp`` and velocities ``dv``): how close a pair comes in that time."""
+    closing = -(dp * dv).sum(axis=-1)
+    speed2 = (dv * dv).sum(axis=-1)
+    s = np.divide(closing, speed2, out=np.zeros_like(closing), where=speed2 > 0)
+    s = np.clip(s, 0.0, horizon_s)
+    return np.asarray(np.linalg.norm(dp + dv * s[..., None], axis=-1), dtype=float)
+
+
+def stop_horizon_s(
+    speed_i: ArrayLike, speed_j: ArrayLike, decel_mps2: float, reaction_s: float
+) -> FloatArray:
+    """S = reaction_s + max(T_i, T_j) / 2 with T = |v| / a (:func:`stopping_gaps`)."""
+    return np.asarray(reaction_s + 0.5 * np.maximum(speed_i, speed_j) / decel_mps2, dtype=float)
+
+
 def stopping_gaps(
     positions_m: ArrayLike, velocities_mps: ArrayLike, decel_mps2: float, reaction_s: float
 ) -> FloatArray:
@@ -129,26 +148,19 @@ def stopping_gaps(
     :class:`onboard.core.brake.Brake`); stopping from |v| at ``decel_mps2`` it
     covers what it would in half its stop time T = |v| / a at |v|. The pair's
     relative motion is taken as their relative velocity Δv held over
-    S = reaction_s + max(T_i, T_j) / 2: robots that hang on one rigid load
-    brake as one formation (the cables keep a faster robot from running on
-    past a slower one), so what they do to each other is what Δv does, not
-    what each robot's own stopping line would. A translating or turning
-    formation (Δv = 0, or Δv ⊥ Δp) never closes; a pair closing at speed c
-    comes c·S nearer. The minimum of |Δp + Δv s| over s ∈ [0, S] is exact.
-    Each entry is at most today's distance.
+    S = reaction_s + max(T_i, T_j) / 2 (:func:`stop_horizon_s`): robots that
+    hang on one rigid load brake as one formation (the cables keep a faster
+    robot from running on past a slower one), so what they do to each other is
+    what Δv does, not what each robot's own stopping line would. A translating
+    or turning formation (Δv = 0, or Δv ⊥ Δp) never closes; a pair closing at
+    speed c comes c·S nearer (:func:`closing_gap`, exact). Each entry is at
+    most today's distance.
     """
     p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
     v = np.asarray(velocities_mps, dtype=float).reshape(-1, 3)
-    half_stop = 0.5 * np.linalg.norm(v, axis=1) / decel_mps2
-    horizon = reaction_s + np.maximum(half_stop[:, None], half_stop[None, :])  # (N, N)
-    dp = p[:, None, :] - p[None, :, :]
-    dv = v[:, None, :] - v[None, :, :]
-    closing = -(dp * dv).sum(axis=2)
-    speed2 = (dv * dv).sum(axis=2)
-    s = np.clip(
-        np.divide(closing, speed2, out=np.zeros_like(closing), where=speed2 > 0), 0, horizon
-    )
-    gaps = np.linalg.norm(dp + dv * s[:, :, None], axis=2)
+    speed = np.linalg.norm(v, axis=1)
+    horizon = stop_horizon_s(speed[:, None], speed[None, :], decel_mps2, reaction_s)
+    gaps = closing_gap(p[:, None, :] - p[None, :, :], v[:, None, :] - v[None, :, :], horizon)
     gaps[np.diag_indices(len(p))] = np.inf
     return gaps
 
@@ -158,7 +170,9 @@ class Closest(NamedTuple):
 
     #: Their distance now [m].
     distance_m: float
-    #: The smallest distance while both brake to a stop [m] (≤ ``distance_m``).
+    #: The smallest distance while both brake to a stop [m] (from their sightings at one
+    #: time, :meth:`RobotPositions.closest_stop`: may differ from ``distance_m``, which
+    #: carries each sighting to now on its own).
     stopping_m: float
     i: int
     j: int
@@ -176,42 +190,72 @@ def carried(
 
 
 class RobotPositions:
-    """The newest known position of every robot of the team, from whichever source is newest
-    (the own autopilot, a peer's status), for the formation guards.
+    """The last second of every robot's positions and velocities, from whichever source
+    reported them (the own autopilot, a peer's status), for the formation guards.
 
     A position is carried to the time asked for along its velocity when one is
     known (a status is up to a tenth of a second old, and robots flying side by
     side at 1.5 m/s would otherwise look 15 cm closer or farther than they are).
     A position older than ``max_age_s`` is not used: a robot nobody has seen
     lately is left out of :meth:`closest` rather than judged where it was.
+
+    :meth:`closest_stop` compares two robots at one time, the older of their
+    newest sightings (the fresher robot's state interpolated from its
+    history): a status 0.2 s old taken on a turn at 2 m/s² has a velocity
+    0.4 m/s off the robot's present one, and against a fresh own velocity
+    that would look like the pair closing. What happened since is covered by
+    a longer horizon instead.
     """
+
+    #: Sightings kept per robot (the own autopilot's at the tick rate: about a second).
+    HISTORY = 32
 
     def __init__(self, n_robots: int, max_age_s: float) -> None:
         self._n = n_robots
         self._max_age_s = max_age_s
-        self._latest: dict[int, tuple[float, FloatArray, FloatArray]] = {}
+        self._history: dict[int, deque[tuple[float, FloatArray, FloatArray]]] = {}
 
     def update(
         self, j: int, position_m: ArrayLike, t_s: float, velocity_mps: ArrayLike | None = None
     ) -> None:
         """Robot ``j`` was at ``position_m`` (moving at ``velocity_mps``) at time ``t_s``;
-        older news than held, a robot outside the team and non-finite values are ignored."""
+        older news than held, a robot outside the team and non-finite values are ignored
+        (news as old as the newest replaces it)."""
         p = np.asarray(position_m, dtype=float)
         v = np.zeros(3) if velocity_mps is None else np.asarray(velocity_mps, dtype=float)
         if not (0 <= j < self._n) or p.shape != (3,) or v.shape != (3,):
             return
         if not (np.all(np.isfinite(p)) and np.all(np.isfinite(v)) and math.isfinite(t_s)):
             return
-        held = self._latest.get(j)
-        if held is None or t_s >= held[0]:
-            self._latest[j] = (t_s, p, v)
+        history = self._history.setdefault(j, deque(maxlen=self.HISTORY))
+        if history and t_s < history[-1][0]:
+            return
+        if history and t_s == history[-1][0]:
+            history.pop()
+        history.append((t_s, p, v))
+
+    def _latest(self, now_s: float) -> dict[int, tuple[float, FloatArray, FloatArray]]:
+        out = {}
+        for j, history in self._history.items():
+            t, p, v = history[-1]
+            if now_s - t <= self._max_age_s:
+                out[j] = (t, p, v)
+        return out
+
+    def _at(self, j: int, t_s: float) -> tuple[FloatArray, FloatArray]:
+        """Robot ``j``'s position and velocity at ``t_s`` (at most its newest sighting):
+        interpolated between the two sightings around it, carried back from the oldest."""
+        history = self._history[j]
+        for (t0, p0, v0), (t1, p1, v1) in itertools.pairwise(reversed(history)):
+            if t1 <= t_s:  # reversed: (t0, ·) is the later sighting
+                w = (t_s - t1) / (t0 - t1) if t0 > t1 else 1.0
+                return p1 + w * (p0 - p1), v1 + w * (v0 - v1)
+        t, p, v = history[0]
+        return p + v * (t_s - t), v
 
     def fresh(self, now_s: float) -> dict[int, FloatArray]:
         """Robot → position at ``now_s``, for the positions no older than ``max_age_s``."""
-        carried_now = {
-            j: carried(p, v, t, now_s, self._max_age_s) for j, (t, p, v) in self._latest.items()
-        }
-        return {j: p for j, p in carried_now.items() if p is not None}
+        return {j: p + v * (now_s - t) for j, (t, p, v) in self._latest(now_s).items()}
 
     def closest(self, now_s: float) -> tuple[float, int, int] | None:
         """(distance, i, j) of the closest two robots with fresh positions (None: < 2 known)."""
@@ -226,14 +270,21 @@ class RobotPositions:
         return best
 
     def closest_stop(self, now_s: float, decel_mps2: float, reaction_s: float) -> Closest | None:
-        """The pair of fresh positions with the smallest :func:`stopping_gaps` entry (None: < 2
-        known)."""
+        """The pair of fresh robots that would come closest if HOLD's brake began
+        ``reaction_s`` from now (:func:`stopping_gaps`, each pair compared at the older of
+        its two newest sightings, the horizon longer by that age); None: < 2 known."""
+        latest = self._latest(now_s)
         fresh = self.fresh(now_s)
-        if len(fresh) < 2:
-            return None
-        ids = sorted(fresh)
-        p = np.array([fresh[j] for j in ids])
-        gaps = stopping_gaps(p, [self._latest[j][2] for j in ids], decel_mps2, reaction_s)
-        a, b = np.unravel_index(int(np.argmin(gaps)), gaps.shape)
-        i, j = sorted((int(a), int(b)))
-        return Closest(float(np.linalg.norm(p[i] - p[j])), float(gaps[i, j]), ids[i], ids[j])
+        ids = sorted(latest)
+        best: Closest | None = None
+        for a, i in enumerate(ids):
+            for j in ids[a + 1 :]:
+                t = min(latest[i][0], latest[j][0])
+                (p_i, v_i), (p_j, v_j) = self._at(i, t), self._at(j, t)
+                speeds = float(np.linalg.norm(v_i)), float(np.linalg.norm(v_j))
+                horizon = (now_s - t) + stop_horizon_s(*speeds, decel_mps2, reaction_s)
+                gap = float(closing_gap(p_i - p_j, v_i - v_j, horizon))
+                if best is None or gap < best.stopping_m:
+                    distance = float(np.linalg.norm(fresh[i] - fresh[j]))
+                    best = Closest(distance, gap, i, j)
+        return best

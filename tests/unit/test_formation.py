@@ -165,3 +165,28 @@ def test_closest_stop_names_the_pair_that_closes_not_the_nearest_pair() -> None:
     positions.update(2, [0.0, 1.0, 1.0], 10.0, [0.0, 0.0, 0.0])  # equal time: news replaces
     still = positions.closest_stop(10.0, 1.5, 0.2)
     assert still is not None and (still.i, still.j, still.stopping_m) == (0, 1, pytest.approx(0.7))
+
+
+def test_a_stale_status_on_a_turn_is_compared_at_its_own_time() -> None:
+    # two robots 0.7 m apart fly one turn together (2.25 m/s² centripetal); robot 0's
+    # autopilot is read every tick, robot 1's status is 0.2 s old
+    omega, speed = 1.5, 1.5
+
+    def state(t: float, offset: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        v = speed * np.array([np.cos(omega * t), np.sin(omega * t), 0.0])
+        p = speed / omega * np.array([np.sin(omega * t), 1.0 - np.cos(omega * t), 0.0])
+        return p + offset, v
+
+    o0, o1 = np.array([0.0, 0.0, 1.0]), np.array([0.0, -0.7, 1.0])
+    positions = formation.RobotPositions(2, max_age_s=0.5)
+    for t in np.arange(9.7, 10.2 + 1e-9, 1 / 30):
+        positions.update(0, *state(float(t), o0)[:1], float(t), state(float(t), o0)[1])
+    positions.update(1, state(10.0, o1)[0], 10.0, state(10.0, o1)[1])
+    now = 10.2
+    closest = positions.closest_stop(now, 1.5, 0.2)
+    assert closest is not None
+    assert closest.stopping_m == pytest.approx(0.7, abs=0.01)  # they are not closing
+    # the same sightings taken as of now (newest velocity of each) would look like closing
+    p = [state(now, o0)[0], positions.fresh(now)[1]]
+    mixed = formation.stopping_gaps(p, [state(now, o0)[1], state(10.0, o1)[1]], 1.5, 0.2)
+    assert mixed[0, 1] < 0.6

@@ -348,6 +348,8 @@ def test_two_robots_too_close_is_a_fault_until_they_part() -> None:
     faults = sup.check(T0 + 1.0)
     assert _kinds(faults) == [(FaultKind.SEPARATION, None)]
     assert "robots 0 and 2" in faults[0].detail
+    sup.separation(Closest(near, far, 0, 2))  # too close now, whatever the prediction
+    assert _kinds(sup.check(T0 + 1.0)) == [(FaultKind.SEPARATION, None)]
     sup.separation(None)  # on the ground: not judged
     assert sup.check(T0 + 1.0) == []
 
