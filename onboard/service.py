@@ -431,7 +431,7 @@ class OnboardService:
             )
         guarded = self.mission.mode in GUARDED_MODES
         s = self.team.safety
-        closest = self.positions.closest_stop(now, s.hold_decel_mps2, s.separation_reaction_s)
+        closest = self.positions.closest_ahead(now, s.separation_lookahead_s)
         self.supervisor.separation(closest if guarded else None)
         alpha = None
         flying_dnmpc = self.mission.mode in (Mode.HOVER, Mode.TRACKING)

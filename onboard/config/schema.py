@@ -335,14 +335,14 @@ class SafetyConfig:
     #: Status alerts when α_i comes within this of a bound of (5); α_i beyond a bound
     #: by more than this → HOLD [rad].
     alpha_margin_rad: Positive = 0.05
-    #: Two robots that would come closer than this if HOLD's brake began
-    #: ``separation_reaction_s`` from now (their positions and relative velocity: the own
-    #: autopilot's, the peers' statuses; :func:`onboard.core.formation.stopping_gaps`)
-    #: → HOLD now, so that they stop apart [m].
+    #: Two robots closer than this now, or within ``separation_lookahead_s`` at their
+    #: relative velocity (positions and velocities: the own autopilot's, the peers'
+    #: statuses; :func:`onboard.core.formation.gaps_ahead`) → HOLD [m].
     min_separation_m: Positive = 0.5
-    #: The separation guard's reaction time: a tick to see it, the peers' tick to hear
-    #: the HOLD, the autopilot's lag behind the brake's setpoint [s].
-    separation_reaction_s: Positive = 0.2
+    #: How far ahead the separation guard carries a pair's relative velocity: a pair
+    #: went on closing for about this long after the measured HOLDs (0.12 m at 0.4 m/s,
+    #: docs/results.md) [s].
+    separation_lookahead_s: Positive = 0.3
     #: A ``start`` whose start time is further in the future than this is refused [s].
     max_start_delay_s: Positive = 30.0
     #: A ``start`` whose trajectory begins farther than this from the measured load

@@ -257,7 +257,7 @@ class Supervisor:
         #: Where the others must be (the mission's expectation), their accepted command ids.
         self._expectation: TeamExpectation | None = None
         self._peer_command_ids: dict[int, str] = {}
-        #: The pair of robots that would come closest braking now, when known.
+        #: The pair of robots that would come closest within the look-ahead, when known.
         self._separation: Closest | None = None
         self._start(now_s)
 
@@ -322,9 +322,9 @@ class Supervisor:
         self._expectation = expectation
 
     def separation(self, closest: Closest | None) -> None:
-        """The two robots that would come closest if HOLD's brake began now
-        (:meth:`onboard.core.formation.RobotPositions.closest_stop`), or None when unknown
-        or irrelevant (on the ground): SEPARATION when their stopping gap is below
+        """The two robots that come closest now or within the look-ahead
+        (:meth:`onboard.core.formation.RobotPositions.closest_ahead`), or None when unknown
+        or irrelevant (on the ground): SEPARATION when either distance is below
         ``safety.min_separation_m``, so that the HOLD stops them before they are that close."""
         self._separation = closest
 
@@ -525,11 +525,11 @@ class Supervisor:
                     )
                 )
         closest = self._separation
-        if closest is not None and not min(closest.distance_m, closest.stopping_m) >= (
+        if closest is not None and not min(closest.distance_m, closest.ahead_m) >= (
             s.min_separation_m
         ):
             d, gap, i, j = closest
-            closing = "" if gap >= d else f" and would close to {gap:.2f} m braking"
+            closing = "" if gap >= d else f" and closing to {gap:.2f} m"
             faults.append(
                 Fault(
                     FaultKind.SEPARATION,

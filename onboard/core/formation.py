@@ -12,10 +12,10 @@ it as an upper bound of α_i (:meth:`onboard.core.mpc.Mpc.set_formation`), so no
 brings two robots closer than ``controller.min_separation_m``.
 :func:`close_robots` says which robots can come that close at all (the
 others never constrain robot i). :func:`min_separation` is the figure the
-report and the monitor watch; the supervisor watches :func:`stopping_gaps`, the
-separation two robots that close on each other keep if HOLD's brake begins now
-(they go on closing while they brake, and a guard that waits for the gap itself
-fires too late).
+report and the monitor watch; the supervisor also watches :func:`gaps_ahead`,
+how close two robots that close on each other come within a short look-ahead
+(they go on closing for a while after a HOLD, and a guard that waits for the
+gap itself fires too late).
 """
 
 from __future__ import annotations
@@ -131,49 +131,35 @@ def closing_gap(dp: FloatArray, dv: FloatArray, horizon_s: ArrayLike) -> FloatAr
     return np.asarray(np.linalg.norm(dp + dv * s[..., None], axis=-1), dtype=float)
 
 
-def stop_horizon_s(
-    speed_i: ArrayLike, speed_j: ArrayLike, decel_mps2: float, reaction_s: float
-) -> FloatArray:
-    """S = reaction_s + max(T_i, T_j) / 2 with T = |v| / a (:func:`stopping_gaps`)."""
-    return np.asarray(reaction_s + 0.5 * np.maximum(speed_i, speed_j) / decel_mps2, dtype=float)
+def gaps_ahead(positions_m: ArrayLike, velocities_mps: ArrayLike, lookahead_s: float) -> FloatArray:
+    """(N, N) smallest distances [m] the robots come to within ``lookahead_s`` at their
+    present relative velocities; inf on the diagonal (:func:`closing_gap`, exact).
 
-
-def stopping_gaps(
-    positions_m: ArrayLike, velocities_mps: ArrayLike, decel_mps2: float, reaction_s: float
-) -> FloatArray:
-    """(N, N) smallest distances [m] the robots come to if HOLD's brake began ``reaction_s``
-    from now, their relative velocity carried on meanwhile; inf on the diagonal.
-
-    Each robot of a pair flies on for ``reaction_s``, then brakes (HOLD,
-    :class:`onboard.core.brake.Brake`); stopping from |v| at ``decel_mps2`` it
-    covers what it would in half its stop time T = |v| / a at |v|. The pair's
-    relative motion is taken as their relative velocity Δv held over
-    S = reaction_s + max(T_i, T_j) / 2 (:func:`stop_horizon_s`): robots that
-    hang on one rigid load brake as one formation (the cables keep a faster
-    robot from running on past a slower one), so what they do to each other is
-    what Δv does, not what each robot's own stopping line would. A translating
-    or turning formation (Δv = 0, or Δv ⊥ Δp) never closes; a pair closing at
-    speed c comes c·S nearer (:func:`closing_gap`, exact). Each entry is at
-    most today's distance.
+    The separation guard's look-ahead: robots that hang on one rigid load move
+    as one formation, so what they do to each other is what their relative
+    velocity Δv does. A translating or turning formation (Δv = 0, or Δv ⊥ Δp)
+    never closes; a pair closing at speed c comes c·``lookahead_s`` nearer.
+    ``safety.separation_lookahead_s`` is how long a closing went on after the
+    HOLDs that were measured (``docs/results.md``). Each entry is at most
+    today's distance.
     """
     p = np.asarray(positions_m, dtype=float).reshape(-1, 3)
     v = np.asarray(velocities_mps, dtype=float).reshape(-1, 3)
-    speed = np.linalg.norm(v, axis=1)
-    horizon = stop_horizon_s(speed[:, None], speed[None, :], decel_mps2, reaction_s)
-    gaps = closing_gap(p[:, None, :] - p[None, :, :], v[:, None, :] - v[None, :, :], horizon)
+    gaps = closing_gap(p[:, None, :] - p[None, :, :], v[:, None, :] - v[None, :, :], lookahead_s)
     gaps[np.diag_indices(len(p))] = np.inf
     return gaps
 
 
 class Closest(NamedTuple):
-    """The pair of robots that would come closest in a HOLD begun now (:func:`stopping_gaps`)."""
+    """The pair of robots that would come closest within the guard's look-ahead
+    (:func:`gaps_ahead`)."""
 
     #: Their distance now [m].
     distance_m: float
-    #: The smallest distance while both brake to a stop [m] (from their sightings at one
-    #: time, :meth:`RobotPositions.closest_stop`: may differ from ``distance_m``, which
+    #: The smallest distance within the look-ahead [m] (from their sightings at one
+    #: time, :meth:`RobotPositions.closest_ahead`: may differ from ``distance_m``, which
     #: carries each sighting to now on its own).
-    stopping_m: float
+    ahead_m: float
     i: int
     j: int
 
@@ -199,7 +185,7 @@ class RobotPositions:
     A position older than ``max_age_s`` is not used: a robot nobody has seen
     lately is left out of :meth:`closest` rather than judged where it was.
 
-    :meth:`closest_stop` compares two robots at one time, the older of their
+    :meth:`closest_ahead` compares two robots at one time, the older of their
     newest sightings (the fresher robot's state interpolated from its
     history): a status 0.2 s old taken on a turn at 2 m/s² has a velocity
     0.4 m/s off the robot's present one, and against a fresh own velocity
@@ -269,10 +255,10 @@ class RobotPositions:
                     best = (d, i, j)
         return best
 
-    def closest_stop(self, now_s: float, decel_mps2: float, reaction_s: float) -> Closest | None:
-        """The pair of fresh robots that would come closest if HOLD's brake began
-        ``reaction_s`` from now (:func:`stopping_gaps`, each pair compared at the older of
-        its two newest sightings, the horizon longer by that age); None: < 2 known."""
+    def closest_ahead(self, now_s: float, lookahead_s: float) -> Closest | None:
+        """The pair of fresh robots that would come closest within ``lookahead_s``
+        (:func:`gaps_ahead`, each pair compared at the older of its two newest
+        sightings, the look-ahead longer by that age); None: < 2 known."""
         latest = self._latest(now_s)
         fresh = self.fresh(now_s)
         ids = sorted(latest)
@@ -281,10 +267,7 @@ class RobotPositions:
             for j in ids[a + 1 :]:
                 t = min(latest[i][0], latest[j][0])
                 (p_i, v_i), (p_j, v_j) = self._at(i, t), self._at(j, t)
-                speeds = float(np.linalg.norm(v_i)), float(np.linalg.norm(v_j))
-                horizon = (now_s - t) + stop_horizon_s(*speeds, decel_mps2, reaction_s)
-                gap = float(closing_gap(p_i - p_j, v_i - v_j, horizon))
-                if best is None or gap < best.stopping_m:
-                    distance = float(np.linalg.norm(fresh[i] - fresh[j]))
-                    best = Closest(distance, gap, i, j)
+                gap = float(closing_gap(p_i - p_j, v_i - v_j, (now_s - t) + lookahead_s))
+                if best is None or gap < best.ahead_m:
+                    best = Closest(float(np.linalg.norm(fresh[i] - fresh[j])), gap, i, j)
         return best

@@ -144,6 +144,6 @@ def test_a_robot_closing_fast_holds_the_team_before_it_is_too_close() -> None:
                 break
         assert all(m is Mode.HOLD for m in t.modes()), t.modes()
         reasons = [s.mission.reason for s in t.services]
-        assert any("0.70 m apart and would close to" in r for r in reasons), reasons
+        assert any("0.70 m apart and closing to" in r for r in reasons), reasons
 
     run(body)

@@ -113,15 +113,14 @@ def test_positions_are_carried_to_now_along_their_velocity() -> None:
     assert set(r.fresh(10.0)) == {0, 1}
 
 
-def test_stopping_gap_is_the_closest_the_relative_motion_comes() -> None:
+def test_gaps_ahead_are_the_closest_the_relative_motion_comes() -> None:
     rng = np.random.default_rng(7)
-    decel, reaction = 1.5, 0.2
     for _ in range(20):
         p_i, p_j, v_i, v_j = (rng.normal(size=3) for _ in range(4))
-        horizon = reaction + max(np.linalg.norm(v_i), np.linalg.norm(v_j)) / (2 * decel)
-        s = np.linspace(0.0, horizon, 20001)[:, None]
+        lookahead = float(rng.uniform(0.05, 1.0))
+        s = np.linspace(0.0, lookahead, 20001)[:, None]
         sampled = np.linalg.norm((p_i - p_j) + (v_i - v_j) * s, axis=1).min()
-        gaps = formation.stopping_gaps([p_i, p_j], [v_i, v_j], decel, reaction)
+        gaps = formation.gaps_ahead([p_i, p_j], [v_i, v_j], lookahead)
         assert gaps[0, 1] == gaps[1, 0] == pytest.approx(sampled, abs=1e-6)
         assert gaps[0, 1] <= np.linalg.norm(p_i - p_j) + 1e-12
         assert np.isinf(gaps[0, 0])
@@ -133,38 +132,37 @@ def test_a_turning_formation_never_closes() -> None:
     nominal = np.array([c.point(C.alpha_nominal_rad) for c in CIRCLES])
     centre = nominal.mean(axis=0)
     v = np.cross([0.0, 0.0, 1.0], nominal - centre) + np.array([1.5, 0.0, 0.0])
-    gaps = formation.stopping_gaps(nominal, v, 1.5, 0.2)
+    gaps = formation.gaps_ahead(nominal, v, 0.3)
     apart = np.linalg.norm(nominal[:, None] - nominal[None], axis=2)
     off = ~np.eye(3, dtype=bool)
     np.testing.assert_allclose(gaps[off], apart[off])
 
 
-def test_stopping_gap_of_a_robot_closing_on_a_still_one() -> None:
-    # 1-D: d − v·reaction − v²/(2a); robots moving together or apart keep today's distance
+def test_gap_ahead_of_a_robot_closing_on_a_still_one() -> None:
+    # 1-D: d − v·lookahead; robots moving together or apart keep today's distance
     def gap(p_i: list[float], v_i: list[float], p_j: list[float], v_j: list[float]) -> float:
-        return float(formation.stopping_gaps([p_i, p_j], [v_i, v_j], 1.5, 0.2)[0, 1])
+        return float(formation.gaps_ahead([p_i, p_j], [v_i, v_j], 0.3)[0, 1])
 
-    assert gap([0, 0, 1], [0.6, 0, 0], [1, 0, 1], [0, 0, 0]) == pytest.approx(
-        1.0 - 0.6 * 0.2 - 0.6**2 / 3.0
-    )
+    assert gap([0, 0, 1], [0.6, 0, 0], [1, 0, 1], [0, 0, 0]) == pytest.approx(1.0 - 0.6 * 0.3)
+    assert gap([0, 0, 1], [6.0, 0, 0], [1, 0, 1], [0, 0, 0]) == pytest.approx(0.0)  # they meet
     v = [1.5, 0.3, 0.0]
     assert gap([0, 0, 1], v, [0.886, 0, 1], v) == pytest.approx(0.886)
     assert gap([0, 0, 1], [-1, 0, 0], [0.886, 0, 1], [1, 0, 0]) == pytest.approx(0.886)
 
 
-def test_closest_stop_names_the_pair_that_closes_not_the_nearest_pair() -> None:
+def test_closest_ahead_names_the_pair_that_closes_not_the_nearest_pair() -> None:
     positions = formation.RobotPositions(3, max_age_s=0.5)
     positions.update(0, [0.0, 0.0, 1.0], 10.0, [0.0, 0.0, 0.0])
     positions.update(1, [0.7, 0.0, 1.0], 10.0, [0.0, 0.0, 0.0])  # nearest, but still
     positions.update(2, [0.0, 1.0, 1.0], 10.0, [0.0, -1.2, 0.0])  # farther, closing fast
-    closest = positions.closest_stop(10.0, 1.5, 0.2)
+    closest = positions.closest_ahead(10.0, 0.3)
     assert closest is not None
     assert (closest.i, closest.j) == (0, 2)
     assert closest.distance_m == pytest.approx(1.0)
-    assert closest.stopping_m == pytest.approx(1.0 - 1.2 * 0.2 - 1.2**2 / 3.0)
+    assert closest.ahead_m == pytest.approx(1.0 - 1.2 * 0.3)
     positions.update(2, [0.0, 1.0, 1.0], 10.0, [0.0, 0.0, 0.0])  # equal time: news replaces
-    still = positions.closest_stop(10.0, 1.5, 0.2)
-    assert still is not None and (still.i, still.j, still.stopping_m) == (0, 1, pytest.approx(0.7))
+    still = positions.closest_ahead(10.0, 0.3)
+    assert still is not None and (still.i, still.j, still.ahead_m) == (0, 1, pytest.approx(0.7))
 
 
 def test_a_stale_status_on_a_turn_is_compared_at_its_own_time() -> None:
@@ -183,10 +181,10 @@ def test_a_stale_status_on_a_turn_is_compared_at_its_own_time() -> None:
         positions.update(0, *state(float(t), o0)[:1], float(t), state(float(t), o0)[1])
     positions.update(1, state(10.0, o1)[0], 10.0, state(10.0, o1)[1])
     now = 10.2
-    closest = positions.closest_stop(now, 1.5, 0.2)
+    closest = positions.closest_ahead(now, 0.3)
     assert closest is not None
-    assert closest.stopping_m == pytest.approx(0.7, abs=0.01)  # they are not closing
+    assert closest.ahead_m == pytest.approx(0.7, abs=0.01)  # they are not closing
     # the same sightings taken as of now (newest velocity of each) would look like closing
     p = [state(now, o0)[0], positions.fresh(now)[1]]
-    mixed = formation.stopping_gaps(p, [state(now, o0)[1], state(10.0, o1)[1]], 1.5, 0.2)
+    mixed = formation.gaps_ahead(p, [state(now, o0)[1], state(10.0, o1)[1]], 0.3)
     assert mixed[0, 1] < 0.6

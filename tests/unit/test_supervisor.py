@@ -361,7 +361,7 @@ def test_robots_that_would_close_below_the_minimum_while_braking_are_a_fault_now
     sup.separation(Closest(apart, SAFETY.min_separation_m - MS, 1, 2))
     faults = sup.check(T0 + 1.0)
     assert _kinds(faults) == [(FaultKind.SEPARATION, None)]
-    assert "would close to" in faults[0].detail
+    assert "closing to" in faults[0].detail
 
 
 def test_alpha_beyond_its_bound_by_the_margin_is_a_fault() -> None:
