@@ -238,8 +238,9 @@ class ControllerConfig:
     cable_feedforward: Boolean = True
     #: Setpoints are read from the plan this far past the moment they are sent.
     #: The autopilot holds each one until the next (1/rate_hz later) and lags
-    #: it a little; reading ahead by about a third of the period cancels most
-    #: of that (MuJoCo SITL, 30 Hz: circle RMS 17 → 7 mm) [s].
+    #: it a little. The best lead shrinks with the period, about T/2 − 6.7 ms
+    #: (lockstep MuJoCo, circle and spiral: 10 ms at 30 Hz, circle RMS 15 → 6 mm;
+    #: 3 ms at 50 Hz; 0 at 100 Hz, docs/results.md): set it with ``rate_hz`` [s].
     setpoint_lead_s: NonNegative = 0.01
     #: Which controller flies the team: "distributed", the DNMPC of §III-B (local
     #: problems (16), ADMM (17) with the graph neighbours), or "centralized", the

@@ -525,10 +525,8 @@ class Supervisor:
                     )
                 )
         closest = self._separation
-        if closest is not None and not min(closest.distance_m, closest.ahead_m) >= (
-            s.min_separation_m
-        ):
-            d, gap, i, j = closest
+        if closest is not None and not closest.ahead_m >= s.min_separation_m:
+            d, gap, _, i, j = closest
             closing = "" if gap >= d else f" and closing to {gap:.2f} m"
             faults.append(
                 Fault(

@@ -152,14 +152,14 @@ def gaps_ahead(positions_m: ArrayLike, velocities_mps: ArrayLike, lookahead_s: f
 
 class Closest(NamedTuple):
     """The pair of robots that would come closest within the guard's look-ahead
-    (:func:`gaps_ahead`)."""
+    (:meth:`RobotPositions.closest_ahead`)."""
 
-    #: Their distance now [m].
+    #: Their distance at ``t_s`` [m].
     distance_m: float
-    #: The smallest distance within the look-ahead [m] (from their sightings at one
-    #: time, :meth:`RobotPositions.closest_ahead`: may differ from ``distance_m``, which
-    #: carries each sighting to now on its own).
+    #: The smallest distance from ``t_s`` to the end of the look-ahead [m] (≤ ``distance_m``).
     ahead_m: float
+    #: When both were seen: the older of their newest sightings [s].
+    t_s: float
     i: int
     j: int
 
@@ -187,10 +187,10 @@ class RobotPositions:
 
     :meth:`closest_ahead` compares two robots at one time, the older of their
     newest sightings (the fresher robot's state interpolated from its
-    history): a status 0.2 s old taken on a turn at 2 m/s² has a velocity
-    0.4 m/s off the robot's present one, and against a fresh own velocity
-    that would look like the pair closing. What happened since is covered by
-    a longer horizon instead.
+    history): a status 0.3 s old taken on a turn at 2 m/s², carried to now on
+    a straight line, is 9 cm off and its velocity 0.6 m/s off, and against
+    the fresh own state that would look like the pair closing. What happened
+    since is covered by a longer look-ahead instead.
     """
 
     #: Sightings kept per robot (the own autopilot's at the tick rate: about a second).
@@ -260,7 +260,6 @@ class RobotPositions:
         (:func:`gaps_ahead`, each pair compared at the older of its two newest
         sightings, the look-ahead longer by that age); None: < 2 known."""
         latest = self._latest(now_s)
-        fresh = self.fresh(now_s)
         ids = sorted(latest)
         best: Closest | None = None
         for a, i in enumerate(ids):
@@ -269,5 +268,5 @@ class RobotPositions:
                 (p_i, v_i), (p_j, v_j) = self._at(i, t), self._at(j, t)
                 gap = float(closing_gap(p_i - p_j, v_i - v_j, (now_s - t) + lookahead_s))
                 if best is None or gap < best.ahead_m:
-                    best = Closest(float(np.linalg.norm(fresh[i] - fresh[j])), gap, i, j)
+                    best = Closest(float(np.linalg.norm(p_i - p_j)), gap, t, i, j)
         return best
