@@ -176,8 +176,9 @@ def carried(
 
 
 class RobotPositions:
-    """The last second of every robot's positions and velocities, from whichever source
-    reported them (the own autopilot, a peer's status), for the formation guards.
+    """The last :data:`HISTORY` sightings (position, velocity) of every robot, from
+    whichever source reported them (the own autopilot, a peer's status), for the
+    formation guards.
 
     A position is carried to the time asked for along its velocity when one is
     known (a status is up to a tenth of a second old, and robots flying side by
