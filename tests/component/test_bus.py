@@ -660,8 +660,12 @@ async def _received_under(faults: Impairment, n: int = 2000) -> tuple[list[int],
         b.subscribe("t/x", lambda k, p: got.append(from_u32(p)), capacity=n)
         for i in range(n):
             a.publish("t/x", u32(i))
-        await until(lambda: len(got) == network.link_stats("a", "b").delivered)
-        await asyncio.sleep(0.01)
+
+        def settled() -> bool:  # every sample lost or handed over (not: a busy loop's pause)
+            st = network.link_stats("a", "b")
+            return st.lost + st.delivered == n and len(got) == st.delivered
+
+        await until(settled)
         return got, network.link_stats("a", "b")
 
 
