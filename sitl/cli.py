@@ -32,6 +32,7 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
         "sitl.testbed.mission:main",
         "full-stack flight: SITL + N onboard services",
     ),
+    (("control",), "sitl.control:main", "send a simulator control (push, dropout, pilot, ...)"),
     (
         ("faults",),
         "sitl.testbed.campaign:main",

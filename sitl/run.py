@@ -25,8 +25,10 @@ MoCap publication (load and drones; ground truth goes on) for D seconds of
 simulation time from its arrival, like a motion-capture system that loses its
 cameras; ``{"push": {"vehicle": I, "dv_mps": [x, y, z]}}`` kicks drone I;
 ``{"sensor_fault": {"vehicle": I, "sensor": "gyro", "faulty": true}}`` fails a
-sensor of autopilot I, so that its pre-arm checks refuse arming as PX4's do. A
-malformed or unknown control is logged, counted and ignored.
+sensor of autopilot I, so that its pre-arm checks refuse arming as PX4's do;
+``{"rc_override": {"vehicle": I}}`` is drone I's pilot moving the sticks: its
+autopilot switches to Position mode (:meth:`sitl.px4.autopilot.AutopilotCore.rc_override`).
+A malformed or unknown control is logged, counted and ignored.
 
 Timestamps: the UNIX time of a sample is the wall-clock time at start plus
 the elapsed *simulation* time, so with ``--realtime-factor`` ≠ 1 message
@@ -201,7 +203,16 @@ class SensorFault:
     faulty: bool
 
 
-SimControl = MocapDropout | Push | SensorFault
+@dataclass(frozen=True)
+class RcOverride:
+    """``{"rc_override": {"vehicle": I}}``: drone I's pilot takes over with the sticks."""
+
+    vehicle: int
+
+
+SimControl = MocapDropout | Push | SensorFault | RcOverride
+#: The controls that act on one vehicle (an object with "vehicle").
+_VEHICLE_CONTROLS = ("push", "sensor_fault", "rc_override")
 
 
 def _vehicle(obj: dict[str, Any], where: str, n_vehicles: int) -> int:
@@ -220,7 +231,7 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
     if not isinstance(obj, dict) or len(obj) != 1:
         raise ValueError(
             "sim control: must be a JSON object with one of the keys "
-            "'mocap_dropout_s', 'push', 'sensor_fault'"
+            "'mocap_dropout_s', 'push', 'sensor_fault', 'rc_override'"
         )
     ((kind, value),) = obj.items()
     where = f"sim control.{kind}"
@@ -229,12 +240,14 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
         if isinstance(d, bool) or not isinstance(d, int | float) or not 0.0 < d <= MAX_DROPOUT_S:
             raise ValueError(f"{where}: must be in (0, {MAX_DROPOUT_S:g}], got {d!r}")
         return MocapDropout(float(d))
-    if kind not in ("push", "sensor_fault") or not isinstance(value, dict):
+    if kind not in _VEHICLE_CONTROLS or not isinstance(value, dict):
         raise ValueError(
             f"sim control: unknown control {kind!r} (or not an object); expected "
-            "'mocap_dropout_s', 'push' or 'sensor_fault'"
+            "'mocap_dropout_s', 'push', 'sensor_fault' or 'rc_override'"
         )
     vehicle = _vehicle(value, where, n_vehicles)
+    if kind == "rc_override":
+        return RcOverride(vehicle)
     if kind == "push":
         dv = value.get("dv_mps")
         if not (
@@ -341,6 +354,9 @@ class _Outputs:
         elif isinstance(ctl, Push):
             self._world.push(ctl.vehicle, ctl.dv_mps)
             logger.info("vehicle %d pushed by %s m/s", ctl.vehicle, list(ctl.dv_mps))
+        elif isinstance(ctl, RcOverride):
+            decision = self._cores[ctl.vehicle].rc_override(self._sim_now_s)
+            logger.info("vehicle %d: pilot's sticks moved: %s", ctl.vehicle, decision)
         else:
             self._cores[ctl.vehicle].inject_fault(ctl.sensor, ctl.faulty)
             state = "faulty" if ctl.faulty else "healthy"

@@ -12,7 +12,14 @@ Behaviour, PX4-like (PX4 parameter names in brackets):
   TAKEOFF (climb to ``takeoff_altitude_m`` above home [MIS_TAKEOFF_ALT], then
   HOLD there), LAND (descend at ``land_speed_mps`` [MPC_LAND_SPEED]; disarm
   ``land_disarm_delay_s`` [COM_DISARM_LAND] after touchdown), OFFBOARD (track
-  the streamed setpoints). The vehicle boots disarmed in HOLD.
+  the streamed setpoints), POSCTL (Position: the pilot flies; the simulator
+  has no sticks, so they stay centred and the vehicle holds where the mode
+  began, as PX4's position mode does). The vehicle boots disarmed in HOLD.
+- **The pilot** (:meth:`AutopilotCore.rc_override`): moving the sticks takes
+  an armed vehicle out of OFFBOARD or an AUTO mode into POSCTL with "Pilot
+  took over using sticks", as PX4 does with COM_RC_OVERRIDE allowing both;
+  any MAVLink client (a second ground station) may select a mode too. Only a
+  new mode command leaves POSCTL: streamed setpoints never do.
 - **Arming** is refused unless the vehicle is healthy (finite state, no
   injected sensor fault), on the ground and level (tilt ≤ ``max_arm_tilt_rad``),
   and, in OFFBOARD, the setpoint stream is alive. ``force`` skips the checks,
@@ -67,6 +74,7 @@ class FlightMode(enum.Enum):
     TAKEOFF = "takeoff"
     LAND = "land"
     OFFBOARD = "offboard"
+    POSCTL = "posctl"
 
 
 class CommandResult(enum.IntEnum):
@@ -407,10 +415,22 @@ class AutopilotCore:
             return self.land(now_s)
         if mode is FlightMode.HOLD:
             return self.hold(now_s)
+        if mode is FlightMode.POSCTL:
+            self._enter(now_s, FlightMode.POSCTL)
+            return Decision(CommandResult.ACCEPTED)
         if not self.offboard_available(now_s):
             return self._deny(now_s, "Switching to Offboard denied: no setpoint stream > 2 Hz")
         if self._mode is not FlightMode.OFFBOARD:
             self._enter(now_s, FlightMode.OFFBOARD)
+        return Decision(CommandResult.ACCEPTED)
+
+    def rc_override(self, now_s: float) -> Decision:
+        """The pilot moves the sticks: armed and not already in POSCTL → POSCTL."""
+        if not self._armed:
+            return self._deny(now_s, "Stick input ignored: disarmed")
+        if self._mode is not FlightMode.POSCTL:
+            self._enter(now_s, FlightMode.POSCTL)
+            self._info(now_s, "Pilot took over using sticks")
         return Decision(CommandResult.ACCEPTED)
 
     def hold(self, now_s: float) -> Decision:
@@ -565,7 +585,7 @@ class AutopilotCore:
         """Issue the setpoint of the current mode (only when armed)."""
         if not self._armed:
             return
-        if self._mode is FlightMode.HOLD:
+        if self._mode in (FlightMode.HOLD, FlightMode.POSCTL):
             yaw = _yaw_of(state)
             self._yaw_hold_rad = yaw
             position = np.array(state.position_m, dtype=float)

@@ -76,6 +76,7 @@ _MODE_TO_PX4: dict[FlightMode, tuple[int, int]] = {
     FlightMode.TAKEOFF: (PX4_MAIN_AUTO, PX4_AUTO_TAKEOFF),
     FlightMode.LAND: (PX4_MAIN_AUTO, PX4_AUTO_LAND),
     FlightMode.OFFBOARD: (PX4_MAIN_OFFBOARD, 0),
+    FlightMode.POSCTL: (PX4_MAIN_POSCTL, 0),
 }
 
 #: ARM_DISARM param2 that forces arming / disarming (PX4, MAVSDK).
@@ -393,6 +394,8 @@ class MavlinkEndpoint:
         sub = int(p[2]) if math.isfinite(p[2]) else 0
         if main == PX4_MAIN_OFFBOARD:
             return self.core.set_mode(now_s, FlightMode.OFFBOARD)
+        if main == PX4_MAIN_POSCTL:
+            return self.core.set_mode(now_s, FlightMode.POSCTL)
         if main == PX4_MAIN_AUTO:
             mode = {
                 PX4_AUTO_LOITER: FlightMode.HOLD,

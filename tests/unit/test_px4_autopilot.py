@@ -297,6 +297,34 @@ def test_offboard_loss_failsafe(action: str, expected: FlightMode, timeout_s: fl
         assert sim.core.set_mode(sim.t, FlightMode.OFFBOARD).accepted
 
 
+def test_the_pilots_sticks_take_offboard_over_and_setpoints_never_take_it_back() -> None:
+    sim = Sim()
+    assert not sim.core.rc_override(0.0).accepted  # disarmed: nothing to take over
+    sim.core.arm(0.0)
+    cmd = hover_command(1.0)
+    sim.core.offboard_setpoint(0.0, cmd)
+    sim.core.set_mode(0.0, FlightMode.OFFBOARD)
+    sim.run(3.0, setpoint_hz=20.0, command=cmd)
+    sim.core.drain_status_texts()
+    assert sim.core.rc_override(sim.t).accepted
+    assert sim.core.mode is FlightMode.POSCTL
+    assert [s.text for s in sim.core.drain_status_texts()] == ["Pilot took over using sticks"]
+    here = sim.vehicle.p.copy()
+    sim.run(2.0, setpoint_hz=20.0, command=hover_command(2.0))  # the service streams on
+    assert sim.core.mode is FlightMode.POSCTL  # ... in vain
+    assert np.linalg.norm(sim.vehicle.p - here) < 0.05  # sticks centred: it holds
+    assert sim.core.stats.failsafes == 0
+    assert sim.core.set_mode(sim.t, FlightMode.LAND).accepted  # a mode command leaves it
+
+
+def test_a_second_client_may_select_position_mode() -> None:
+    sim = Sim()
+    sim.core.arm(0.0)
+    assert sim.core.set_mode(0.0, FlightMode.POSCTL).accepted
+    assert sim.core.mode is FlightMode.POSCTL
+    assert sim.core.landed_state() is LandedState.ON_GROUND
+
+
 def test_arming_in_offboard_needs_the_stream() -> None:
     vehicle = StaticVehicle(landed())
     core = AutopilotCore(vehicle)

@@ -7,7 +7,7 @@ import json
 import numpy as np
 import pytest
 
-from sitl.run import MocapDropout, Push, SensorFault, parse_control
+from sitl.run import MocapDropout, Push, RcOverride, SensorFault, parse_control
 
 
 def _parse(obj: object, n: int = 3) -> object:
@@ -19,6 +19,7 @@ def test_every_control_kind_is_parsed() -> None:
     assert _parse({"push": {"vehicle": 1, "dv_mps": [1, 0, 0.5]}}) == Push(1, (1.0, 0.0, 0.5))
     fault = {"sensor_fault": {"vehicle": 2, "sensor": "gyro", "faulty": True}}
     assert _parse(fault) == SensorFault(2, "gyro", True)
+    assert _parse({"rc_override": {"vehicle": 0}}) == RcOverride(0)
 
 
 @pytest.mark.parametrize(
@@ -37,6 +38,8 @@ def test_every_control_kind_is_parsed() -> None:
         ({"push": {"vehicle": 0, "dv_mps": [9, 0, 0]}}, r"push\.dv_mps: at most 5"),
         ({"sensor_fault": {"vehicle": 0, "sensor": "sonar", "faulty": True}}, r"sensor: must"),
         ({"sensor_fault": {"vehicle": 0, "sensor": "gyro", "faulty": 1}}, r"faulty: must"),
+        ({"rc_override": {"vehicle": 5}}, r"rc_override\.vehicle: must be an integer"),
+        ({"rc_override": 1}, "unknown control 'rc_override' \\(or not an object\\)"),
     ],
 )
 def test_bad_controls_are_refused_with_the_key(obj: object, match: str) -> None:
