@@ -232,7 +232,8 @@ class TeamView:
             if s is None:
                 continue
             if state.hold_since_s is not None:
-                out.append(f"agent {i}: HOLD entered {now_s - state.hold_since_s:.1f} s ago")
+                why = f": {s.reason}" if s.reason else ""
+                out.append(f"agent {i}: HOLD entered {now_s - state.hold_since_s:.1f} s ago{why}")
             if s.alpha_rad is not None and self.alpha_near_bound(s.alpha_rad):
                 out.append(
                     f"agent {i}: alpha {s.alpha_rad:.3f} rad near a bound "

@@ -60,6 +60,9 @@ _Msg = TypeVar("_Msg")
 
 #: Speed of the take-off ramp from the ground to the lifted configuration [m/s].
 TAKEOFF_SPEED_MPS = 0.3
+#: An autopilot message this recent explains a flight-mode change (PX4 sends its
+#: message with the change; the mode arrives with the next 1 Hz heartbeat) [s].
+STATUS_TEXT_RECENT_S = 3.0
 STATUS_PERIOD_S = 0.1
 #: Share of the control period the ADMM iterations may use; the rest is for
 #: sending the setpoint and for scheduling jitter.
@@ -172,6 +175,8 @@ class OnboardService:
         self._subs: list[Subscription] = []
         self._executed: MissionIntent | None = None
         self._ramp: tuple[float, Trajectory] | None = None
+        #: TAKEOFF: OFFBOARD was requested (once per take-off; docs/design.md §8).
+        self._offboard_requested = False
         #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
         self._brake: tuple[MissionIntent, float, Brake] | None = None
         self._announced: tuple[Mode, tuple[str, str]] | None = None
@@ -471,6 +476,7 @@ class OnboardService:
             self.mission.armed(telemetry.armed, now)
             self.mission.in_air(telemetry.in_air, now)
             self.mission.robot_position(telemetry.position_m, now)
+            self.mission.flight_mode(telemetry.flight_mode, _recent_text(telemetry, now), now)
         self._last_telemetry = telemetry
         return telemetry
 
@@ -526,11 +532,13 @@ class OnboardService:
             self._ramp = (now, make_trajectory(spec))
             self._yaw_rad = float(quat.to_euler(telemetry.attitude)[2])
             self.lift.reset()
+            self._offboard_requested = False
         t0, ramp = self._ramp
         s = ramp.sample(now - t0)
         await self.autopilot.set_setpoint(s.p, s.v, s.a, self._yaw_rad)
-        if telemetry.flight_mode != "OFFBOARD":
-            await self.autopilot.start_offboard()
+        if not self._offboard_requested:  # once: a mode someone else picks later stands
+            await self.autopilot.start_offboard()  # (a refusal raises: retried next tick)
+            self._offboard_requested = True
 
     async def _dnmpc_tick(
         self,
@@ -868,6 +876,14 @@ class OnboardService:
             load_p=states[:, 0:3],
             load_q=states[:, 3:7] / np.linalg.norm(states[:, 3:7], axis=1, keepdims=True),
         ).to_json()
+
+
+def _recent_text(telemetry: VehicleTelemetry, now_s: float) -> str:
+    """The autopilot's newest message if it is recent enough to explain a mode change."""
+    text = telemetry.status_text
+    if text is None or not now_s - text[0] <= STATUS_TEXT_RECENT_S:
+        return ""
+    return f"autopilot: {text[1]}"
 
 
 def _robot_at(telemetry: VehicleTelemetry, t_s: float) -> FloatArray:

@@ -344,6 +344,9 @@ class SafetyConfig:
     #: went on closing for about this long after the measured HOLDs (0.12 m at 0.4 m/s,
     #: docs/results.md) [s].
     separation_lookahead_s: Positive = 0.3
+    #: TAKEOFF not done (load lifted and settled) this long after it began → LANDING.
+    #: A take-off of the example teams lasts 10–15 s [s].
+    takeoff_timeout_s: Positive = 40.0
     #: A ``start`` whose start time is further in the future than this is refused [s].
     max_start_delay_s: Positive = 30.0
     #: A ``start`` whose trajectory begins farther than this from the measured load

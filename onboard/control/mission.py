@@ -44,7 +44,8 @@ TAKEOFF       ``TAKEOFF_TO(target)``: this robot alone, under plain position
               (:func:`takeoff_targets`: constraint (4) at the load's resting
               position raised by ``safety.takeoff_height_m``, identity attitude,
               α_i = α^d) and so lifts it. → HOVER on
-              :meth:`~Mission.load_lifted_and_settled` (see :class:`LiftDetector`).
+              :meth:`~Mission.load_lifted_and_settled` (see :class:`LiftDetector`);
+              → LANDING if that has not come within ``safety.takeoff_timeout_s``.
 HOVER         ``RUN_DNMPC`` with a constant ``hover`` reference: at the lifted pose
               after take-off, at the final pose of the trajectory after TRACKING.
 TRACKING      ``RUN_DNMPC(spec, start_time_s)``; → HOVER once ``start_time_s +
@@ -53,7 +54,8 @@ HOLD          ``POSITION_HOLD(target)``: from where the robot was when HOLD
               began, the service brakes it to a stop along its velocity and
               holds there (:mod:`onboard.core.brake`); ``target`` is None until a
               position is known: send nothing, the autopilot's own
-              offboard-loss failsafe holds.
+              offboard-loss failsafe holds. ``NONE`` once the service has
+              *yielded* (below): the vehicle is someone else's.
 LANDING       ``LAND`` (the autopilot's land mode); → IDLE on touch-down.
 ABORT         ``LAND`` while in the air (or not known to be on the ground), then
               ``DISARM``; ``KILL`` (flight termination) instead if requested.
@@ -62,7 +64,17 @@ ABORT         ``LAND`` while in the air (or not known to be on the ground), then
 ============  ====================================================================
 
 TAKEOFF, HOVER, TRACKING, HOLD go to IDLE whenever the autopilot reports the
-vehicle on the ground *and* disarmed (a failsafe landed it). Every mode but
+vehicle on the ground *and* disarmed (a failsafe landed it).
+
+The pilot and the autopilot outrank the service (docs/design.md §8). In those
+four modes the service flies the vehicle in the autopilot's OFFBOARD mode,
+which it requests once per take-off. Once the autopilot has reported OFFBOARD,
+any other flight mode (:meth:`~Mission.flight_mode`) was chosen by someone
+else — the pilot's RC, a PX4 failsafe, another ground station — and the
+service *yields*: HOLD with intent ``NONE`` (no setpoints, offboard never
+requested again), the reason naming the mode and the autopilot's message. The
+neighbours see the HOLD and stop too. Only an operator's ``land`` or
+``abort`` acts on the vehicle again (or the pilot lands it: IDLE). Every mode but
 ABORT goes to CONNECTING when the autopilot link drops, and rejoins as above;
 ABORT stays latched across the loss.
 
@@ -114,6 +126,9 @@ from onboard.core import quaternion as quat
 from onboard.core.model import robot_positions, team_circles
 from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
 from onboard.protocol.modes import Mode
+
+#: Modes in which the service flies the vehicle in the autopilot's OFFBOARD mode.
+OFFBOARD_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD})
 
 #: Default time the autopilot has to report armed after ``arm`` [s].
 ARM_TIMEOUT_S = 5.0
@@ -357,6 +372,10 @@ class Mission:
         self._reference_start_s = now_s
         self._reference_end_s = math.inf
         self._kill = False  # ABORT
+        #: The autopilot has reported OFFBOARD since the service last asked for it.
+        self._offboard_seen = False
+        #: The flight mode someone else chose, once the service has yielded to it.
+        self._yielded: str | None = None
 
         self._last_fault: tuple[FaultKind, str, float] | None = None
         self._faults_received = 0
@@ -456,6 +475,8 @@ class Mission:
                 start_time_s=self._reference_start_s,
             )
         if mode is Mode.HOLD:
+            if self._yielded is not None:
+                return Intent(IntentKind.NONE)
             return Intent(IntentKind.POSITION_HOLD, target_m=self._hold_target)
         if mode is Mode.LANDING:
             return Intent(IntentKind.LAND)
@@ -749,6 +770,31 @@ class Mission:
             self._hold_target = p
         self._advance(now_s)
 
+    def flight_mode(self, flight_mode: str, cause: str, now_s: float) -> None:
+        """The autopilot's flight mode as it reports it, MAVSDK's name (each telemetry
+        snapshot); ``cause`` is its newest message (STATUSTEXT) or "".
+
+        In :data:`OFFBOARD_MODES`, once OFFBOARD has been reported, another flight
+        mode makes the service yield (module docstring).
+        """
+        if self._mode not in OFFBOARD_MODES or self._yielded is not None:
+            return
+        if flight_mode == "OFFBOARD":
+            self._offboard_seen = True
+        elif self._offboard_seen:
+            self._yielded = flight_mode
+            why = f" ({cause})" if cause else " (no message from the autopilot)"
+            self._enter_hold(
+                now_s,
+                f"the autopilot switched to {flight_mode}{why}: not this service's doing, "
+                "so it sends nothing until land or abort",
+            )
+
+    @property
+    def yielded(self) -> str | None:
+        """The flight mode the service yielded to (module docstring), or None."""
+        return self._yielded
+
     def peer_command(self, j: int, command_id: str, now_s: float) -> None:
         """Agent ``j``'s status shows ``command_id`` as its last accepted team command."""
         self._agreement.peer(j, command_id)
@@ -807,9 +853,16 @@ class Mission:
                 )
         elif mode is Mode.LANDING and on_ground:
             self._enter(Mode.IDLE, now_s, "landed")
-        elif mode in (Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD):
+        elif mode in OFFBOARD_MODES:
+            limit = self._safety.takeoff_timeout_s
             if on_ground and self._armed is False:
                 self._enter(Mode.IDLE, now_s, f"on the ground and disarmed in {mode.value}")
+            elif mode is Mode.TAKEOFF and now_s - self._since_s > limit:
+                self._enter(
+                    Mode.LANDING,
+                    now_s,
+                    f"take-off not done within safety.takeoff_timeout_s = {limit:g} s",
+                )
             elif mode is Mode.TRACKING and now_s >= self._reference_end_s:
                 self._enter_hover(self._final_hover(), now_s, "trajectory finished")
 
@@ -866,3 +919,6 @@ class Mission:
             self._resume_landing = False
         if mode is not Mode.ABORT:
             self._kill = False
+        if mode not in OFFBOARD_MODES:
+            self._offboard_seen = False
+            self._yielded = None

@@ -223,6 +223,10 @@ def _read_only(v: FloatArray) -> FloatArray:
     return out
 
 
+#: STATUSTEXT severities logged as warnings (MAVSDK's StatusTextType names).
+_WARNING_SEVERITIES = frozenset({"WARNING", "ERROR", "CRITICAL", "ALERT", "EMERGENCY"})
+
+
 class MavsdkAutopilot:
     """One vehicle's PX4 over MAVSDK (:class:`~onboard.io.ports.Autopilot`), ENU/FLU outside.
 
@@ -259,6 +263,7 @@ class MavsdkAutopilot:
         self._in_air: bool | None = None
         self._flight_mode = "UNKNOWN"
         self._health: Any = None
+        self._status_text: tuple[float, str] | None = None
         self._updated_s = 0.0
         self._snapshot: VehicleTelemetry | None = None
 
@@ -328,6 +333,7 @@ class MavsdkAutopilot:
             ("in_air", tel.subscribe_in_air, self._on_in_air),
             ("flight_mode", tel.subscribe_flight_mode, self._on_flight_mode),
             ("health", tel.subscribe_health, self._on_health),
+            ("status_text", tel.subscribe_status_text, self._on_status_text),
         ]
         for name, subscribe, on_item in streams:
             stats = self.stats.streams.setdefault(name, StreamStats())
@@ -397,6 +403,7 @@ class MavsdkAutopilot:
                 in_air=self._in_air,
                 flight_mode=self._flight_mode,
                 healthy=self._healthy(),
+                status_text=self._status_text,
             )
         return self._snapshot
 
@@ -454,6 +461,16 @@ class MavsdkAutopilot:
             logger.info("autopilot on %s: flight mode %s", self.url, name)
         self._flight_mode = name
         self._touch()
+
+    def _on_status_text(self, status: Any) -> None:
+        """PX4's messages (why it refused a command, changed mode, failsafe): logged, and
+        the newest kept for the snapshot. Not telemetry: ``t_s`` is left alone."""
+        severity = str(getattr(getattr(status, "type", None), "name", "INFO"))
+        text = " ".join(str(getattr(status, "text", "")).split())[:200]
+        level = logging.WARNING if severity in _WARNING_SEVERITIES else logging.INFO
+        logger.log(level, "autopilot on %s says: %s %s", self.url, severity, text)
+        self._status_text = (self._clock(), f"{severity} {text}")
+        self._snapshot = None
 
     def _on_health(self, health: Any) -> None:
         self._health = health

@@ -35,6 +35,9 @@ class VehicleTelemetry:
     flight_mode: str
     #: Health as the autopilot reports it (local position ok, armable, ...).
     healthy: bool
+    #: The autopilot's newest message (MAVLink STATUSTEXT): wall-clock time of its
+    #: arrival (UNIX s) and "SEVERITY text"; None before the first.
+    status_text: tuple[float, str] | None = None
 
 
 class AutopilotError(RuntimeError):

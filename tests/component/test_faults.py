@@ -255,7 +255,7 @@ def test_own_autopilot_failsafe_holds_the_agent_and_then_the_team() -> None:
         await t.hover()
         t.vehicles[1].mode = "HOLD"  # the autopilot's offboard-loss failsafe fired
         await t.until(lambda: t.modes()[1] is Mode.HOLD, 3, "autopilot left offboard")
-        assert "autopilot left OFFBOARD" in t.services[1].mission.reason
+        assert "the autopilot switched to HOLD" in t.services[1].mission.reason
         await t.until(lambda: t.modes() == [Mode.HOLD] * 3, 12, "team hold")
 
     run(body)

@@ -302,6 +302,14 @@ def test_refused_commands_disarm_kill_and_bad_setpoints(start_sitl: Any) -> None
                 await autopilot.arm()
             assert (err.value.call, err.value.result) == ("arm", "COMMAND_DENIED")
             assert not sitl.call(lambda: core.armed)
+            await wait_until(  # PX4 says why (STATUSTEXT), as the operator must see it
+                lambda: (
+                    (tel(autopilot).status_text or (0, ""))[1]
+                    == "WARNING Arming denied: sensor fault (gyro)"
+                ),
+                2.0,
+                "the refusal's message",
+            )
             sitl.call(lambda: core.inject_fault("gyro", False))
             await wait_until(lambda: tel(autopilot).healthy, 2.0, "healthy again")
             # ... and to land while disarmed.
@@ -328,6 +336,58 @@ def test_refused_commands_disarm_kill_and_bad_setpoints(start_sitl: Any) -> None
                 assert not sitl.call(lambda: core.armed)
             await wait_until(lambda: sitl.call(vehicle.state).on_ground, 2.0, "fallen")
             await wait_until(lambda: not tel(autopilot).armed, 2.0, "telemetry: disarmed")
+
+    asyncio.run(main())
+
+
+# --- the pilot ---------------------------------------------------------------------------
+
+
+def _set_mode_posctl(system_id: int) -> bytes:
+    """COMMAND_LONG DO_SET_MODE to Position, as a second ground station sends it."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=250, srcComponent=190)
+    msg = mavlink.MAVLink_command_long_message(
+        system_id, 1, mavlink.MAV_CMD_DO_SET_MODE, 0,
+        mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, 3, 0, 0, 0, 0, 0,
+    )  # fmt: skip
+    return bytes(msg.pack(mav))
+
+
+def test_the_pilot_takes_offboard_over_with_the_sticks_or_a_second_client(
+    start_sitl: Any,
+) -> None:
+    sitl: SitlHandle = start_sitl()
+    core = sitl.service.cores[0]
+
+    async def main() -> None:
+        async with connected_adapter(sitl.base_port) as autopilot:
+            await ready(autopilot)
+            await autopilot.arm()
+            async with SetpointStream(autopilot, (0.0, 0.0, 0.8)) as stream:
+                await autopilot.start_offboard()
+                await wait_until(lambda: tel(autopilot).flight_mode == "OFFBOARD", 2.0, "OFFBOARD")
+                sitl.call(lambda: core.rc_override(core.vehicle.state().t_s))
+                await wait_until(lambda: tel(autopilot).flight_mode == "POSCTL", 2.0, "POSCTL")
+                text = tel(autopilot).status_text
+                assert text is not None and text[1] == "INFO Pilot took over using sticks"
+                assert time.time() - text[0] < 2.0
+                await asyncio.sleep(1.0)  # the setpoints stream on: the pilot keeps it
+                assert sitl.call(lambda: core.mode.value) == "posctl"
+
+                # (what the service must never do) MAVSDK itself stops resending once the
+                # heartbeat has shown another mode for 3 s: a setpoint first, then the mode
+                await stream.send()
+                await autopilot.start_offboard()
+                await wait_until(lambda: tel(autopilot).flight_mode == "OFFBOARD", 2.0, "back")
+                endpoint = sitl.service.links[0].local_address
+                with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as pilot:
+                    pilot.sendto(_set_mode_posctl(1), endpoint)
+                    pilot.settimeout(2.0)
+                    ack = pilot.recv(512)  # the answer goes to the client that asked
+                assert ack and sitl.call(lambda: core.mode.value) == "posctl"
+                await wait_until(lambda: tel(autopilot).flight_mode == "POSCTL", 2.0, "POSCTL")
 
     asyncio.run(main())
 

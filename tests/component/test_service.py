@@ -53,6 +53,9 @@ class KinematicVehicle:
         self.mode = "HOLD"
         self.connected = True
         self.setpoints = 0
+        self.offboard_requests = 0
+        #: The autopilot's newest message (time, text), as MAVSDK hands it on.
+        self.status_text: tuple[float, str] | None = None
         #: How old the telemetry is when it is read (a busy computer) [s].
         self.telemetry_age_s = 0.0
 
@@ -63,7 +66,7 @@ class KinematicVehicle:
         age = self.telemetry_age_s
         return VehicleTelemetry(
             self.clock.time() - age, self.p - age * self.v, self.v.copy(), quat.IDENTITY.copy(),
-            self.armed, self.in_air, self.mode, True,
+            self.armed, self.in_air, self.mode, True, self.status_text,
         )  # fmt: skip
 
     async def arm(self) -> None:
@@ -84,6 +87,7 @@ class KinematicVehicle:
         self.setpoints += 1
 
     async def start_offboard(self) -> None:
+        self.offboard_requests += 1
         self.mode = "OFFBOARD"
 
     async def hold(self) -> None:

@@ -146,3 +146,41 @@ def test_the_readme_flight_by_hand_is_safe(flight: Flight) -> None:
     c = load_team(ROOT / TEAM).controller  # the flight's α stayed inside (5) all along
     assert c.alpha_min_rad <= m["flight_alpha_min_rad"], m
     assert m["flight_alpha_max_rad"] <= c.alpha_max_rad, m
+
+
+def test_the_pilot_taking_a_drone_over_stops_the_team_and_is_never_undone(
+    flight: Flight,
+) -> None:
+    """The same processes; hovering after ``launch``, drone 1's pilot moves the sticks
+    (``flycrane-sitl control``: PX4 switches to POSCTL). The monitor shows agent 1 in
+    HOLD saying why and the others holding with it; the autopilot's own mode log shows
+    no OFFBOARD after the takeover; ``land`` puts every drone down and disarmed."""
+    f = flight
+    f.start("sitl", "flycrane-sitl", "run", "--team", TEAM)
+    for i in range(3):
+        f.start(f"agent{i}", "flycrane-onboard", "run", "--team", TEAM, "--id", str(i))
+    _wait_until_idle(f, 300.0)
+    done = f.run("flycrane-gs", "launch", "--team", TEAM)
+    assert done.returncode == 0, f"{done.stdout}\n{done.stderr}\n{f.logs()}"
+    pilot = '{"rc_override": {"vehicle": 1}}'
+    sent = f.run("flycrane-sitl", "control", "--team", TEAM, pilot, timeout_s=30)
+    assert sent.returncode == 0, sent.stdout + sent.stderr
+    deadline = time.monotonic() + 10.0
+    frame = ""
+    while time.monotonic() < deadline:
+        frame = f.run("flycrane-gs", "monitor", "--team", TEAM, "--once", timeout_s=30).stdout
+        rows = [line for line in frame.splitlines() if line[:1].isdigit()]
+        if len(rows) == 3 and all("| HOLD " in r for r in rows):
+            break
+        time.sleep(0.5)
+    assert "agent 1: HOLD entered" in frame, frame
+    reason = next(line for line in frame.splitlines() if "agent 1: HOLD entered" in line)
+    assert "POSCTL" in reason and "Pilot took over using sticks" in reason, reason
+    time.sleep(3.0)  # the service streams nothing, asks for nothing: the pilot keeps it
+    log = (f.workdir / "sitl.log").read_text(errors="replace").splitlines()
+    took = next(k for k, line in enumerate(log) if "vehicle 1: Pilot took over" in line)
+    assert not [ln for ln in log[took:] if "vehicle 1: mode" in ln and ln.endswith("OFFBOARD")]
+    done = f.run("flycrane-gs", "land", "--team", TEAM)
+    assert done.returncode == 0, f"{done.stdout}\n{done.stderr}\n{f.logs()}"
+    landed = f.run("flycrane-gs", "monitor", "--team", TEAM, "--once", timeout_s=30).stdout
+    assert sum("| IDLE " in line for line in landed.splitlines()) == 3, landed

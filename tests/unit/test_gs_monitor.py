@@ -135,12 +135,13 @@ def test_alpha_near_a_bound_is_marked(team: TeamConfig) -> None:
 
 def test_hold_and_mocap_stale_alerts(team: TeamConfig) -> None:
     view = TeamView(team)
+    why = "the autopilot switched to POSCTL (autopilot: INFO Pilot took over using sticks)"
     feed(view, status(0, mode="HOLD"), NOW - 0.8)
-    feed(view, status(0, mode="HOLD"), NOW)
+    feed(view, status(0, mode="HOLD", reason=why), NOW)
     feed(view, status(1, health={"autopilot": True, "mocap_fresh": False}), NOW)
     feed(view, status(2), NOW)
     text = render(view, NOW, width=200)
-    assert "agent 0: HOLD entered 0.8 s ago" in text
+    assert f"agent 0: HOLD entered 0.8 s ago: {why}" in text
     assert "agent 1: MoCap stale" in text
 
 

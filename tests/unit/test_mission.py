@@ -673,3 +673,65 @@ def test_a_refused_command_triggers_no_pending_transition() -> None:
     f.m.update(late)
     assert f.m.mode is Mode.HOVER
     assert f.m.start(LINE, late, late).ok
+
+
+# --------------------------------------------------------------------------
+# The pilot and the autopilot outrank the service (docs/design.md §8)
+# --------------------------------------------------------------------------
+
+PILOT = "autopilot: INFO Pilot took over using sticks"
+
+
+@pytest.mark.parametrize("mode", [Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD])
+def test_a_flight_mode_someone_else_chose_makes_the_service_yield(mode: Mode) -> None:
+    f = REACH[mode]()
+    f.m.flight_mode("HOLD", "", f.step())  # before OFFBOARD was seen: an old heartbeat
+    assert f.m.mode is mode and f.m.yielded is None
+    f.m.flight_mode("OFFBOARD", "", f.step())
+    f.m.flight_mode("POSCTL", PILOT, f.step())
+    assert f.m.mode is Mode.HOLD and f.m.yielded == "POSCTL"
+    assert "POSCTL" in f.m.reason and "Pilot took over using sticks" in f.m.reason
+    assert f.m.intent == Intent(IntentKind.NONE)  # no setpoints, no offboard request
+    f.m.fault(FaultKind.PEER_LOST, "agent 2 silent", f.step())
+    f.m.flight_mode("OFFBOARD", "", f.step())  # even if someone picks OFFBOARD again
+    assert f.m.hold(f.step()).ok and f.m.intent == Intent(IntentKind.NONE)
+    assert f.m.land(f.step()).ok  # an operator's land acts again
+    assert f.m.mode is Mode.LANDING and f.m.intent == Intent(IntentKind.LAND)
+    assert f.m.yielded is None
+
+
+def test_a_failsafe_mode_counts_as_someone_elses() -> None:
+    f = _hover()
+    f.m.flight_mode("OFFBOARD", "", f.step())
+    f.m.flight_mode("LAND", "", f.step())  # e.g. PX4's offboard-loss failsafe
+    assert f.m.mode is Mode.HOLD and f.m.intent == Intent(IntentKind.NONE)
+    assert "LAND (no message from the autopilot)" in f.m.reason
+
+
+def test_a_pilot_who_lands_the_vehicle_ends_the_flight_in_idle() -> None:
+    f = _tracking()
+    f.m.flight_mode("OFFBOARD", "", f.step())
+    f.m.flight_mode("POSCTL", PILOT, f.step())
+    f.m.landed(f.step())
+    f.m.armed(False, f.step())
+    assert f.m.mode is Mode.IDLE and f.m.yielded is None
+    assert f.m.arm(f.step()).ok
+
+
+@pytest.mark.parametrize("mode", [Mode.IDLE, Mode.ARMED, Mode.LANDING, Mode.ABORT])
+def test_flight_modes_outside_offboard_flight_change_nothing(mode: Mode) -> None:
+    f = REACH[mode]()
+    before = _snapshot(f.m)
+    f.m.flight_mode("OFFBOARD", "", f.step())
+    f.m.flight_mode("POSCTL", PILOT, f.step())
+    assert _snapshot(f.m) == before and f.m.yielded is None
+
+
+def test_a_takeoff_that_does_not_finish_lands() -> None:
+    f = _takeoff()
+    limit = TEAM.safety.takeoff_timeout_s
+    since = f.m.since_s
+    f.m.update(since + limit - MS)
+    assert f.m.mode is Mode.TAKEOFF
+    assert f.m.update(since + limit + MS) == Intent(IntentKind.LAND)
+    assert f.m.mode is Mode.LANDING and "takeoff_timeout_s" in f.m.reason
