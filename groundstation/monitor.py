@@ -31,6 +31,7 @@ import math
 import re
 import shutil
 import sys
+import textwrap
 import time
 from collections import Counter
 from dataclasses import dataclass, field
@@ -349,7 +350,8 @@ def formation_cells(view: TeamView, now_s: float) -> list[str]:
 
 
 def render(view: TeamView, now_s: float, width: int = 120) -> str:
-    """The whole view as plain text (no escapes), every line cut to ``width`` characters."""
+    """The whole view as plain text (no escapes), every line cut to ``width`` characters
+    but the alerts, which wrap."""
     lines = [
         f"flycrane team {view.team.name}: {view.team.n_robots} agents  "
         f"(silent after {view.silent_after_s:g} s; alpha in rad, {ALPHA_MARK} = within "
@@ -361,7 +363,9 @@ def render(view: TeamView, now_s: float, width: int = 120) -> str:
     lines.append(" | ".join(formation_cells(view, now_s)))
     alerts = view.alerts(now_s)
     lines.append(f"alerts: {len(alerts) or 'none'}")
-    lines += [f"  {a}" for a in alerts[:MAX_ALERT_LINES]]
+    width = max(20, width)
+    for a in alerts[:MAX_ALERT_LINES]:  # wrapped, not cut: a HOLD's reason is the news
+        lines += textwrap.wrap(a, width, initial_indent="  ", subsequent_indent="    ")
     if len(alerts) > MAX_ALERT_LINES:
         lines.append(f"  ... and {len(alerts) - MAX_ALERT_LINES} more")
     if view.malformed:
@@ -374,7 +378,6 @@ def render(view: TeamView, now_s: float, width: int = 120) -> str:
         )
     else:
         lines.append("malformed: 0")
-    width = max(20, width)
     return "\n".join(line if len(line) <= width else line[: width - 1] + "~" for line in lines)
 
 

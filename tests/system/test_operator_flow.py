@@ -174,8 +174,9 @@ def test_the_pilot_taking_a_drone_over_stops_the_team_and_is_never_undone(
             break
         time.sleep(0.5)
     assert "agent 1: HOLD entered" in frame, frame
-    reason = next(line for line in frame.splitlines() if "agent 1: HOLD entered" in line)
-    assert "POSCTL" in reason and "Pilot took over using sticks" in reason, reason
+    alerts = " ".join(line.strip() for line in frame.split("alerts:", 1)[1].splitlines())
+    reason = alerts.split("agent 1: HOLD entered", 1)[1].split(" agent ", 1)[0]
+    assert "POSCTL" in reason and "Pilot took over using sticks" in reason, frame
     time.sleep(3.0)  # the service streams nothing, asks for nothing: the pilot keeps it
     log = (f.workdir / "sitl.log").read_text(errors="replace").splitlines()
     took = next(k for k, line in enumerate(log) if "vehicle 1: Pilot took over" in line)

@@ -142,6 +142,11 @@ def test_hold_and_mocap_stale_alerts(team: TeamConfig) -> None:
     feed(view, status(2), NOW)
     text = render(view, NOW, width=200)
     assert f"agent 0: HOLD entered 0.8 s ago: {why}" in text
+    narrow = render(view, NOW, width=60).splitlines()  # the reason wraps, whole
+    start = next(k for k, line in enumerate(narrow) if "agent 0: HOLD" in line)
+    assert all(len(line) <= 60 for line in narrow)
+    wrapped = " ".join(line.strip() for line in narrow[start : start + 4])
+    assert f"agent 0: HOLD entered 0.8 s ago: {why}" in wrapped
     assert "agent 1: MoCap stale" in text
 
 
