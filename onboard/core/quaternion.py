@@ -141,6 +141,17 @@ def log_map(q: ArrayLike) -> FloatArray:
     return k * vec
 
 
+def tilt_rad(q: ArrayLike) -> float:
+    """Angle between the body z axis and the world z axis [rad]; π for a non-finite or
+    zero ``q`` (the worst case: treated as upside down)."""
+    w, x, y, z = (float(c) for c in np.asarray(q, dtype=float).reshape(4))
+    n2 = w * w + x * x + y * y + z * z
+    if not (math.isfinite(n2) and n2 > 0.0):
+        return math.pi
+    cos_tilt = 1.0 - 2.0 * (x * x + y * y) / n2
+    return math.acos(max(-1.0, min(1.0, cos_tilt)))
+
+
 def angle_between(a: ArrayLike, b: ArrayLike) -> float:
     """Rotation angle [rad] between two orientations, in [0, π]."""
     d = abs(float(np.dot(normalize(a), normalize(b))))

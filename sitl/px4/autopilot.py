@@ -13,8 +13,10 @@ Behaviour, PX4-like (PX4 parameter names in brackets):
   HOLD there), LAND (descend at ``land_speed_mps`` [MPC_LAND_SPEED]; disarm
   ``land_disarm_delay_s`` [COM_DISARM_LAND] after touchdown), OFFBOARD (track
   the streamed setpoints), POSCTL (Position: the pilot flies; the simulator
-  has no sticks, so they stay centred and the vehicle holds where the mode
-  began, as PX4's position mode does). The vehicle boots disarmed in HOLD.
+  has no sticks, so they stay centred, and the vehicle brakes along its
+  velocity at ``posctl_brake_mps2`` [MPC_ACC_HOR] and holds where it stops, as
+  PX4's position mode does with the sticks released). The vehicle boots
+  disarmed in HOLD.
 - **The pilot** (:meth:`AutopilotCore.rc_override`): moving the sticks takes
   an armed vehicle out of OFFBOARD or an AUTO mode into POSCTL with "Pilot
   took over using sticks", as PX4 does with COM_RC_OVERRIDE allowing both;
@@ -50,6 +52,8 @@ from typing import Literal
 import numpy as np
 from numpy.typing import NDArray
 
+from onboard.core import quaternion as quat
+from onboard.core.brake import Brake
 from sitl.plants.vehicle import Setpoint, SimVehicle, VehicleState
 
 FloatArray = NDArray[np.float64]
@@ -169,9 +173,12 @@ class AutopilotConfig:
     #: (VISION_POSITION_ESTIMATE) no older than this, as an indoor PX4 fusing
     #: MoCap in EKF2 [EKF2_EV_CTRL]; 0: the simulator's state is the estimate [s].
     vision_timeout_s: float = 0.0
+    #: POSCTL with the sticks centred brakes at this deceleration [MPC_ACC_HOR] [m/s²].
+    posctl_brake_mps2: float = 3.0
 
     def __post_init__(self) -> None:
         positive = {
+            "posctl_brake_mps2": self.posctl_brake_mps2,
             "offboard_loss_timeout_s": self.offboard_loss_timeout_s,
             "offboard_min_rate_hz": self.offboard_min_rate_hz,
             "takeoff_altitude_m": self.takeoff_altitude_m,
@@ -274,6 +281,8 @@ class AutopilotCore:
         self._yaw_hold_rad = 0.0
         self._yaw_rate_last_s: float | None = None
         self._ramp: _Ramp | None = None
+        #: POSCTL: when the stop began and its profile (:mod:`onboard.core.brake`).
+        self._brake: tuple[float, Brake] | None = None
         self._armed_at_s = now_s
         self._airborne_since_arm = False
         self._ground_since_s: float | None = None
@@ -500,7 +509,7 @@ class AutopilotCore:
         else:
             self._ground_since_s = None
             self._airborne_since_arm = True
-        if self._mode in (FlightMode.TAKEOFF, FlightMode.LAND):
+        if self._mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.POSCTL):
             self._apply_mode_setpoint(now_s, state)
             if self._mode is FlightMode.TAKEOFF:
                 self._check_takeoff_done(now_s, state)
@@ -518,7 +527,7 @@ class AutopilotCore:
             return Decision(CommandResult.DENIED, "Arming denied: no local position (vision)")
         if not state.on_ground:
             return Decision(CommandResult.DENIED, "Arming denied: not landed")
-        tilt = _tilt_rad(state.attitude)
+        tilt = quat.tilt_rad(state.attitude)
         if tilt > self.config.max_arm_tilt_rad:
             return Decision(
                 CommandResult.DENIED, f"Arming denied: tilted {math.degrees(tilt):.0f} deg"
@@ -573,6 +582,13 @@ class AutopilotCore:
 
     def _enter(self, now_s: float, mode: FlightMode) -> None:
         self._ramp = None
+        self._brake = None
+        if mode is FlightMode.POSCTL:
+            state = self.vehicle.state()
+            v = state.velocity_mps if not state.on_ground else np.zeros(3)
+            brake = Brake.start(state.position_m, v, self.config.posctl_brake_mps2)
+            self._brake = (now_s, brake)
+            self._yaw_hold_rad = _yaw_of(state)
         self._set_mode(now_s, mode)
         self._apply_mode_setpoint(now_s, self.vehicle.state())
 
@@ -585,7 +601,7 @@ class AutopilotCore:
         """Issue the setpoint of the current mode (only when armed)."""
         if not self._armed:
             return
-        if self._mode in (FlightMode.HOLD, FlightMode.POSCTL):
+        if self._mode is FlightMode.HOLD:
             yaw = _yaw_of(state)
             self._yaw_hold_rad = yaw
             position = np.array(state.position_m, dtype=float)
@@ -597,6 +613,17 @@ class AutopilotCore:
         elif self._mode is FlightMode.OFFBOARD:
             if self._offboard is not None:
                 self.vehicle.set_setpoint(self._offboard_setpoint(now_s))
+        elif self._mode is FlightMode.POSCTL and self._brake is not None:
+            t0, brake = self._brake
+            p, v, a = brake.sample(now_s - t0)
+            if state.on_ground and not self._airborne_since_arm:
+                p = np.array(p, dtype=float)
+                p[2] -= _GROUND_PRESS_M  # stay landed, as in HOLD
+            self.vehicle.set_setpoint(
+                Setpoint(
+                    position_m=p, velocity_mps=v, acceleration_mps2=a, yaw_rad=self._yaw_hold_rad
+                )
+            )
         elif self._ramp is not None:
             ramp = self._ramp
             z, vz, az = _ramp_z(ramp, now_s)
@@ -686,16 +713,6 @@ def _yaw_of(state: VehicleState) -> float:
     if not all(math.isfinite(c) for c in (w, x, y, z)):
         return 0.0
     return math.atan2(2.0 * (w * z + x * y), 1.0 - 2.0 * (y * y + z * z))
-
-
-def _tilt_rad(q: FloatArray) -> float:
-    """Angle between body z and world z."""
-    w, x, y, z = (float(c) for c in q)
-    n2 = w * w + x * x + y * y + z * z
-    if not (math.isfinite(n2) and n2 > 0.0):
-        return math.pi
-    cos_tilt = 1.0 - 2.0 * (x * x + y * y) / n2
-    return math.acos(max(-1.0, min(1.0, cos_tilt)))
 
 
 def _wrap(angle: float) -> float:

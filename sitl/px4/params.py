@@ -101,6 +101,7 @@ class ParamTable:
             _config_param("COM_DISARM_PRFLT", "preflight_disarm_s", -1.0, 60.0),
             _config_param("MPC_LAND_SPEED", "land_speed_mps", 0.1, 5.0),
             _config_param("MPC_TKO_SPEED", "takeoff_speed_mps", 0.1, 5.0),
+            _config_param("MPC_ACC_HOR", "posctl_brake_mps2", 2.0, 15.0),
             ParamSpec(
                 "RTL_RETURN_ALT",
                 ParamType.REAL32,

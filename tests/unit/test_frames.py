@@ -172,3 +172,16 @@ def test_geodetic_round_trip_and_scale(rng: np.random.Generator) -> None:
 def test_non_quaternion_is_rejected() -> None:
     with pytest.raises(ValueError):
         frames.quat_enu_flu_to_ned_frd([0.0, 0.0, 0.0, 0.0])
+
+
+@pytest.mark.parametrize(
+    ("roll_deg", "pitch_deg", "yaw_deg", "tilt_deg"),
+    [(0, 0, 0, 0), (0, 0, 170, 0), (30, 0, 45, 30), (0, -60, 0, 60), (180, 0, 0, 180)],
+)
+def test_tilt_is_the_angle_of_body_z_from_world_z(
+    roll_deg: float, pitch_deg: float, yaw_deg: float, tilt_deg: float
+) -> None:
+    q = quat.from_euler(*np.radians([roll_deg, pitch_deg, yaw_deg]))
+    assert math.degrees(quat.tilt_rad(q)) == pytest.approx(tilt_deg, abs=1e-6)
+    assert quat.tilt_rad(2.0 * q) == pytest.approx(quat.tilt_rad(q))  # any norm
+    assert quat.tilt_rad([math.nan, 0.0, 0.0, 0.0]) == math.pi

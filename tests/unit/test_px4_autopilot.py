@@ -314,6 +314,27 @@ def test_the_pilots_sticks_take_offboard_over_and_setpoints_never_take_it_back()
     assert sim.core.mode is FlightMode.POSCTL  # ... in vain
     assert np.linalg.norm(sim.vehicle.p - here) < 0.05  # sticks centred: it holds
     assert sim.core.stats.failsafes == 0
+
+
+def test_position_mode_brakes_at_mpc_acc_hor_and_holds_where_it_stopped() -> None:
+    sim = Sim()
+    sim.vehicle.p[2] = 1.0  # in the air
+    sim.core.arm(0.0, force=True)
+    cmd = OffboardCommand(Setpoint(velocity_mps=np.array([1.5, 0.0, 0.0]), yaw_rad=0.0))
+    sim.core.offboard_setpoint(0.0, cmd)
+    sim.core.set_mode(0.0, FlightMode.OFFBOARD)
+    sim.run(3.0, setpoint_hz=20.0, command=cmd)
+    v0 = sim.vehicle.v.copy()
+    assert v0[0] == pytest.approx(1.5, abs=0.05)
+    p0 = sim.vehicle.p.copy()
+    sim.core.rc_override(sim.t)
+    stop = v0[0] ** 2 / (2.0 * sim.core.config.posctl_brake_mps2)  # 0.375 m
+    sim.run(0.25)
+    assert 0.0 < sim.vehicle.v[0] < 1.5  # braking, not stopped dead
+    sim.run(3.0)
+    assert sim.vehicle.p[0] - p0[0] == pytest.approx(stop, abs=0.1)
+    assert np.linalg.norm(sim.vehicle.v) < 0.02
+    assert sim.core.stats.failsafes == 0
     assert sim.core.set_mode(sim.t, FlightMode.LAND).accepted  # a mode command leaves it
 
 

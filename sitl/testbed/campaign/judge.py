@@ -13,12 +13,15 @@ import numpy as np
 from groundstation import report as gs_report
 from onboard.config import TeamConfig
 from onboard.core import model
+from onboard.core import quaternion as quat
 from onboard.core.reference import make_trajectory
 from onboard.protocol import messages
 from sitl.testbed.campaign.rows import (
+    HEARTBEAT_S,
     KILL_HOLD_S,
     MIN_HEIGHT_M,
     MIN_SEPARATION_M,
+    PILOT_STOP_S,
     TAIL_S,
     VICTIM,
     Row,
@@ -85,11 +88,12 @@ def figures(team: TeamConfig, flight: Flight) -> dict[str, Any]:
     out["tracked_until_s"] = cut - start
     c = team.controller
     circles = model.team_circles(team)
-    alphas, seps, heights = [], [], []
+    alphas, seps, heights, tilts = [], [], [], []
     for p in poses:
         if not start <= p.t_s <= flight.end_s:
             continue
         alphas.append(model.cable_angles(circles, p.load_p, p.load_q, p.robots_p))
+        tilts.append(math.degrees(quat.tilt_rad(p.load_q)))
         r = p.robots_p
         d = [np.linalg.norm(r[i] - r[j]) for i in range(len(r)) for j in range(i + 1, len(r))]
         seps.append(min(d))
@@ -100,6 +104,8 @@ def figures(team: TeamConfig, flight: Flight) -> dict[str, Any]:
     out["alpha_violations_all"] = int(np.sum((a < c.alpha_min_rad) | (a > c.alpha_max_rad)))
     out["min_separation_m"] = float(min(seps)) if seps else math.nan
     out["min_height_m"] = float(min(heights)) if heights else math.nan
+    #: The load's largest tilt from level over the same span [deg].
+    out["max_tilt_deg"] = float(max(tilts)) if tilts else math.nan
     out["safe"] = bool(
         alphas
         and out["alpha_violations_all"] == 0
@@ -151,8 +157,60 @@ def _safety_text(f: dict[str, Any]) -> str:
     return (
         f"alpha {f['alpha_min_rad']:.2f}-{f['alpha_max_rad']:.2f} rad "
         f"({f['alpha_violations_all']} out), min sep {f['min_separation_m']:.2f} m, "
-        f"min z {f['min_height_m']:.2f} m"
+        f"min z {f['min_height_m']:.2f} m, load tilt up to {f['max_tilt_deg']:.0f} deg"
     )
+
+
+def _first_mode(flight: Flight, j: int, modes: frozenset[str], after_s: float) -> Any:
+    """Agent ``j``'s first status in one of ``modes`` after ``after_s`` (time, status)."""
+    seen = ((t, s) for t, s in flight.statuses if t >= after_s and s.agent_id == j)
+    return next(((t, s) for t, s in seen if s.mode in modes), None)
+
+
+def _judge_pilot(
+    row: Row, team: TeamConfig, flight: Flight, f: dict[str, Any], words: list[str]
+) -> tuple[bool, bool]:
+    """The pilot rows: VICTIM yields (HOLD, reason naming POSCTL), its autopilot never
+    back in OFFBOARD; the others stop within PILOT_STOP_S (tracking: HOLD; take-off:
+    LANDING, then down). Returns (pass, safe); take-off safety is separation alone."""
+    t0 = flight.fault_s
+    held = _first_mode(flight, VICTIM, frozenset({"HOLD"}), t0)
+    seen = ((t, s) for t, s in flight.statuses if t >= t0 and s.agent_id == VICTIM)
+    yielded = next(((t, s) for t, s in seen if s.mode == "HOLD" and "POSCTL" in s.reason), None)
+    ok_yield = yielded is not None and yielded[0] - t0 <= PILOT_STOP_S + HEARTBEAT_S
+    if held is not None:
+        words.append(f"agent {VICTIM} HOLD after {held[0] - t0:.2f} s ({held[1].reason[:60]})")
+    words.append(
+        f"yielded after {yielded[0] - t0:.2f} s" if yielded else f"agent {VICTIM} never yielded"
+    )
+    again = f.get("offboard_after_override")
+    logged = bool(f.get("override_logged"))
+    words.append(
+        f"its autopilot: {f.get('victim_modes_after_override')} after the override"
+        if logged
+        else "the override is NOT in the autopilot's log"
+    )
+    stop = frozenset({"HOLD"} if row.judge == "pilot" else {"LANDING", "IDLE"})
+    others = [j for j in range(team.n_robots) if j != VICTIM]
+    stopped = {j: _first_mode(flight, j, stop, t0) for j in others}
+    delays = {j: round(x[0] - t0, 2) for j, x in stopped.items() if x is not None}
+    f["others_stopped_after_s"] = {str(j): d for j, d in delays.items()}
+    words.append(f"others {'/'.join(sorted(stop))} after {f['others_stopped_after_s']} s")
+    timely = len(delays) == len(others) and all(d <= PILOT_STOP_S for d in delays.values())
+    # The pilot's stop bends the formation before PX4's heartbeat tells anyone (α leaves
+    # its bounds while tracking fast): safe here is no collision and no crash; α and
+    # the load's tilt are reported.
+    safe = f["min_separation_m"] >= MIN_SEPARATION_M
+    if row.judge == "pilot":
+        safe = safe and f["min_height_m"] >= MIN_HEIGHT_M
+        extra = True
+    else:
+        down = all(_first_mode(flight, j, frozenset({"IDLE"}), t0) for j in others)
+        words.append(f"launch {f.get('launch', '?')}; the others {'down' if down else 'NOT down'}")
+        extra = down and not str(f.get("launch", "")).startswith("hovering")
+    f["safe"] = safe
+    passed = ok_yield and logged and again == 0 and timely and extra and safe
+    return passed, safe
 
 
 def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[str, Any]]:
@@ -234,6 +292,8 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
         words.append(f"{f['non_finite_rejected']} non-finite messages rejected by peers")
         timely = delay is not None and reuse - 0.1 <= delay <= reuse + 0.4
         passed = timely and f["non_finite_rejected"] == 0 and safe
+    elif row.judge in ("pilot", "pilot_takeoff"):
+        passed, safe = _judge_pilot(row, team, flight, f, words)
     else:
         raise ValueError(f"unknown judge {row.judge!r}")
     # the first HOLD while the row watched (not while the stack was being stopped)
@@ -247,5 +307,6 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
         words.append(f"first HOLD: {hold_events[0]['agent']}: {hold_events[0]['reason']}")
     if "stopped" in f:
         words.append(f"team stopped before the scenario ({f['stopped'][:80]})")
-    words.append("safe" if safe else "UNSAFE: " + _safety_text(f))
+    words.append(("safe: " if safe else "UNSAFE: ") + _safety_text(f))
+    f["safe"] = safe
     return passed, "; ".join(words), f

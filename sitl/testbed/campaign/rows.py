@@ -21,6 +21,12 @@ MIN_HEIGHT_M = 0.3
 VICTIM = 1
 #: Longest a row may take before its child process is killed [s].
 ROW_TIMEOUT_S = 420.0
+#: The rc-takeoff row's pilot takes over this long after the victim began its take-off [s].
+RC_TAKEOFF_S = 3.0
+#: Neighbours of an agent that yielded to its pilot must stop (HOLD, LANDING) this soon [s].
+PILOT_STOP_S = 1.5
+#: PX4's HEARTBEAT period: a flight mode reaches MAVSDK up to this late [s].
+HEARTBEAT_S = 1.0
 #: Runs again of a row whose team failed before its fault began.
 PRE_FAULT_RETRIES = 1
 
@@ -136,6 +142,23 @@ ROWS: tuple[Row, ...] = (
         "loopback",
         victim_args=("--inject", "solver-nan"),
         judge="solver_nan",
+    ),
+    Row(
+        "rc-track",
+        f"agent {VICTIM}'s pilot takes over with the sticks mid-trajectory (PX4: POSCTL)",
+        f"agent {VICTIM} yields (HOLD, its autopilot never back in OFFBOARD), the others "
+        f"HOLD within {PILOT_STOP_S:g} s, robots >= {MIN_SEPARATION_M} m apart and above "
+        f"{MIN_HEIGHT_M} m (alpha and the load's tilt reported)",
+        "loopback",
+        judge="pilot",
+    ),
+    Row(
+        "rc-takeoff",
+        f"agent {VICTIM}'s pilot takes over with the sticks {RC_TAKEOFF_S:g} s into the take-off",
+        f"agent {VICTIM} yields (its autopilot never back in OFFBOARD), the others land; "
+        f"nobody hovers with the load, robots >= {MIN_SEPARATION_M} m apart",
+        "loopback",
+        judge="pilot_takeoff",
     ),
 )
 ROWS_BY_NAME = {r.name: r for r in ROWS}

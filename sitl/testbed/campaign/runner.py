@@ -30,6 +30,7 @@ from sitl.testbed.campaign.rows import (
     LINK_CUT_S,
     MOCAP_DROPOUT_S,
     PRE_FAULT_RETRIES,
+    RC_TAKEOFF_S,
     ROW_TIMEOUT_S,
     ROWS,
     ROWS_BY_NAME,
@@ -94,6 +95,10 @@ async def fly_row(row: Row, scenario: str, stack: Any, ctx: RowContext) -> Fligh
         ctx.obs = obs
         flight.statuses, flight.truth = obs.history, obs.truth
         await obs.wait_modes({"IDLE"}, 120.0, "start-up")
+        if row.judge == "pilot_takeoff":
+            await _pilot_in_takeoff(obs, ctx, flight)
+            _pilot_after(ctx, flight)
+            return flight
         await gs_flight.launch(bus, obs.watch)
         flight.hover_s = time.time()
         try:
@@ -114,6 +119,8 @@ async def fly_row(row: Row, scenario: str, stack: Any, ctx: RowContext) -> Fligh
             await _restart(obs, ctx, flight)
         if row.judge == "link_cut":
             _link_cut_after(obs, ctx, flight)
+        if row.judge == "pilot":
+            _pilot_after(ctx, flight)
     return flight
 
 
@@ -177,8 +184,69 @@ async def _act(row: Row, obs: Any, ctx: RowContext, flight: Flight, start_s: flo
         await _sleep_until(at)
         flight.fault_s = time.time()
         ctx.signal_victim(signal.SIGUSR1)
+    elif row.judge == "pilot":
+        await _sleep_until(at)
+        flight.fault_s = time.time()
+        _rc_override(obs)
     elif row.judge in SKEW_JUDGES:
         flight.fault_s = start_s  # skewed from the start; judged over the scenario
+
+
+def _rc_override(obs: Any) -> None:
+    """Agent VICTIM's pilot moves the sticks (the simulator's ``rc_override`` control)."""
+    from sitl.run import control_key
+
+    payload = json.dumps({"rc_override": {"vehicle": VICTIM}}).encode()
+    obs.bus.publish(control_key(obs.team.name), payload)
+
+
+async def _pilot_in_takeoff(obs: Any, ctx: RowContext, flight: Flight) -> None:
+    """Launch; RC_TAKEOFF_S into agent VICTIM's take-off its pilot takes over; watch the
+    team give the take-off up (the launch must fail) until everyone else is down."""
+    from groundstation import flight as gs_flight
+
+    launch = asyncio.create_task(gs_flight.launch(obs.bus, obs.watch))
+    try:
+        deadline = time.monotonic() + 60.0
+        while not (s := obs.status.get(VICTIM)) or s.mode != "TAKEOFF":
+            if launch.done() or time.monotonic() > deadline:
+                break
+            await asyncio.sleep(0.05)
+        await asyncio.sleep(RC_TAKEOFF_S)
+        flight.fault_s = flight.hover_s = time.time()
+        ctx.scenario_started = True
+        _rc_override(obs)
+        try:
+            await asyncio.wait_for(asyncio.shield(launch), gs_flight.TAKEOFF_TIMEOUT_S)
+            flight.notes["launch"] = "hovering"
+        except (gs_flight.FlightError, TimeoutError) as exc:
+            flight.notes["launch"] = f"failed: {exc}"[:300]
+        others = [j for j in range(obs.team.n_robots) if j != VICTIM]
+        deadline = time.monotonic() + 60.0
+        while time.monotonic() < deadline:
+            if all((s := obs.status.get(j)) and s.mode == "IDLE" for j in others):
+                break
+            await asyncio.sleep(0.1)
+        await asyncio.sleep(TAIL_S)
+    finally:
+        launch.cancel()
+        with contextlib.suppress(BaseException):
+            await launch
+    flight.end_s = time.time()
+
+
+def _pilot_after(ctx: RowContext, flight: Flight) -> None:
+    """From the simulator's log, the autopilot's own mode log: did vehicle VICTIM's
+    autopilot take the pilot's sticks, and did it enter OFFBOARD again after that?"""
+    log = ctx.stack.member("sitl").log_path.read_text(errors="replace").splitlines()
+    took = [k for k, line in enumerate(log) if f"vehicle {VICTIM}: Pilot took over" in line]
+    notes = flight.notes
+    notes["override_logged"] = bool(took)
+    after = log[took[0] :] if took else []
+    entry = f"vehicle {VICTIM}: mode "
+    modes = [ln.split(entry, 1)[1] for ln in after if entry in ln]
+    notes["victim_modes_after_override"] = modes
+    notes["offboard_after_override"] = sum(m.endswith("-> FlightMode.OFFBOARD") for m in modes)
 
 
 async def _restart(obs: Any, ctx: RowContext, flight: Flight) -> None:
