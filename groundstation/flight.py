@@ -56,6 +56,9 @@ TRANSFER_MIN_S = 3.0
 SETTLE_S = 3.0
 #: How long the autopilots have to report armed after ``arm`` [s] (the agents' own limit is 5 s).
 ARMING_TIMEOUT_S = 6.0
+#: How long ``launch`` waits for every agent to be IDLE and healthy (links to every peer
+#: up: agents just started find each other after the ground station finds them) [s].
+LAUNCH_READY_S = 10.0
 #: How long the take-off may take until every agent hovers [s].
 TAKEOFF_TIMEOUT_S = 90.0
 #: How long the landing may take until every agent is IDLE [s].
@@ -246,9 +249,11 @@ async def launch(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
     wait until the team hovers with the load lifted (:class:`FlightError` otherwise)."""
     team = watch.team
     await watch.heard_all(commands.DEFAULT_TIMEOUT_S)
-    problems = launch_problems(team, watch.statuses)
-    if problems:
-        raise FlightError("launch refused: " + "; ".join(problems))
+    try:  # agents just started may not have found each other yet: give them a moment
+        await watch.until(lambda s: not launch_problems(team, s), LAUNCH_READY_S, "launch")
+    except FlightError:
+        problems = launch_problems(team, watch.statuses)
+        raise FlightError("launch refused: " + ("; ".join(problems) or "not ready")) from None
     await arm(bus, watch, say=say)
     await team_command(bus, watch, "takeoff", lambda s: s.mode in ("TAKEOFF", "HOVER"), say=say)
     say("taking off: the team lifts the load")

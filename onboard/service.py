@@ -837,6 +837,8 @@ class OnboardService:
                 "autopilot": self._connected,
                 # a usable load pose within mocap_timeout_s (the MOCAP_STALE rule)
                 "mocap_fresh": sup.mocap_age_s <= self.team.safety.mocap_timeout_s,
+                # every other member heard within peer_lost_s (the PEER_LOST rule)
+                "peers": not sup.peers_lost,
             },
             alerts=tuple(f"{f.kind.value}: {f.detail}" for f in sup.faults)
             + tuple(f"{a.kind.value}: {a.detail}" for a in sup.alerts)

@@ -1,0 +1,68 @@
+"""``flycrane-gs launch`` waits for a team that has found itself (groundstation.flight),
+on the in-memory bus: agents just started are heard by the ground station before they
+hear each other, and an ``arm`` sent then is dropped by the team (the agreement needs
+every agent to see the others' statuses)."""
+
+from __future__ import annotations
+
+import asyncio
+
+import pytest
+
+from groundstation import flight
+from onboard.io.bus.memory import MemoryNetwork
+from onboard.protocol import keys, messages
+from tests.helpers import team
+
+pytestmark = pytest.mark.timeout(60)
+
+TEAM = team(3)
+
+
+def _status(i: int, peers: bool) -> bytes:
+    health = {"autopilot": True, "mocap_fresh": True, "peers": peers}
+    return messages.AgentStatus(i, "IDLE", 1.8e9, 1, "reuse_last", health=health).to_json()
+
+
+async def _launch_while(peers_of_2: list[bool], monkeypatch: pytest.MonkeyPatch) -> str:
+    """Agent 2's ``peers`` flag over the status rounds; what ``launch`` did."""
+    monkeypatch.setattr(flight, "LAUNCH_READY_S", 1.0)
+    reached: list[str] = []
+
+    async def arm(*_a: object, **_k: object) -> None:
+        reached.append("arm")
+        raise flight.FlightError("stop here")
+
+    monkeypatch.setattr(flight, "arm", arm)
+    net = MemoryNetwork()
+    async with net.bus("gs") as gs, net.bus("agents") as agents:
+        watch = flight.TeamWatch(gs, TEAM)
+
+        async def publish() -> None:
+            for peers in peers_of_2:
+                for i in range(3):
+                    key = keys.status_key(TEAM.name, i)
+                    agents.publish(key, _status(i, peers if i == 2 else True))
+                await asyncio.sleep(0.1)
+
+        task = asyncio.create_task(publish())
+        try:
+            await flight.launch(gs, watch)
+        except flight.FlightError as exc:
+            return f"{reached} {exc}"
+        finally:
+            await task
+            watch.close()
+    return "launched"
+
+
+def test_launch_waits_until_every_agent_hears_the_others(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    out = asyncio.run(_launch_while([False] * 3 + [True] * 12, monkeypatch))
+    assert out == "['arm'] stop here"  # it went on to arm once agent 2 heard the team
+
+
+def test_launch_refuses_a_team_that_does_not_find_itself(monkeypatch: pytest.MonkeyPatch) -> None:
+    out = asyncio.run(_launch_while([False] * 15, monkeypatch))
+    assert out == "[] launch refused: agent 2: health peers false"
