@@ -345,7 +345,7 @@ class SafetyConfig:
     #: docs/results.md) [s].
     separation_lookahead_s: Positive = 0.3
     #: TAKEOFF not done (load lifted and settled) this long after it began → LANDING.
-    #: A take-off of the example teams lasts 10–15 s [s].
+    #: paper3's take-offs in the fault matrix took 11.6–11.9 s (docs/results.md) [s].
     takeoff_timeout_s: Positive = 40.0
     #: A ``start`` whose start time is further in the future than this is refused [s].
     max_start_delay_s: Positive = 30.0
