@@ -54,11 +54,7 @@ def test_the_pilot_taking_over_in_hover_is_never_undone() -> None:
 
 def test_the_pilot_taking_over_during_takeoff_lifts_nobody() -> None:
     async def body(t: Team) -> None:
-        await t.start()
-        await t.step()
-        assert all(r.ok for r in await t.command("arm"))
-        await t.until(lambda: all(v.armed for v in t.vehicles), 5, "arming")
-        await t.step()
+        await t.armed()
         assert all(r.ok for r in await t.command("takeoff"))
         await t.until(lambda: t.modes() == [Mode.TAKEOFF] * 3, 10, "take-off")
         await t.step(45)  # climbing; PX4 reports OFFBOARD

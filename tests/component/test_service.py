@@ -210,13 +210,17 @@ class Team:
         for v, p in zip(self.vehicles, rest, strict=True):
             np.testing.assert_allclose(v.p, p, atol=1e-12)
 
-    async def hover(self) -> None:
+    async def armed(self) -> None:
+        """Start the services and arm the team."""
         await self.start()
         await self.step()
         assert self.modes() == [Mode.IDLE] * 3
         assert all(r.ok for r in await self.command("arm"))
-        await self.until(lambda: all(v.armed for v in self.vehicles), 5, "arming")
+        await self.until(lambda: all(v.armed for v in self.vehicles), 10, "arming")
         await self.step()  # the mission sees the armed telemetry
+
+    async def hover(self) -> None:
+        await self.armed()
         assert all(r.ok for r in await self.command("takeoff")), self.modes()
         await self.until(lambda: self.modes() == [Mode.HOVER] * 3, 30 * 30, "take-off")
         await self.step(15)

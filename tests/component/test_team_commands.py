@@ -24,14 +24,6 @@ class RefusingVehicle(KinematicVehicle):
         raise AutopilotError("arm", "COMMAND_DENIED")
 
 
-async def _armed(t: Team) -> None:
-    await t.start()
-    await t.step()
-    assert all(r.ok for r in await t.command("arm"))
-    await t.until(lambda: all(v.armed for v in t.vehicles), 10, "arming")
-    await t.step()
-
-
 def test_agents_act_only_together_and_a_late_one_joins() -> None:
     """A command sent to two agents only: they accept and wait; nothing moves. The
     third accepting it later (a retry, within team_agree_s) completes the agreement."""
@@ -54,7 +46,7 @@ def test_agents_act_only_together_and_a_late_one_joins() -> None:
 
 def test_a_command_half_received_is_dropped_by_everyone() -> None:
     async def body(t: Team) -> None:
-        await _armed(t)
+        await t.armed()
         await t.command("takeoff", only=(0, 1))  # agent 2 never hears it
         agree = t.cfg.safety.team_agree_s
         await t.step(round(1.5 * agree / t.period))
@@ -87,7 +79,7 @@ def test_an_autopilot_refusing_to_arm_lifts_nobody() -> None:
 
 def test_a_robot_dropping_out_of_the_takeoff_makes_the_others_land() -> None:
     async def body(t: Team) -> None:
-        await _armed(t)
+        await t.armed()
         assert all(r.ok for r in await t.command("takeoff"))
         await t.until(lambda: t.modes() == [Mode.TAKEOFF] * 3, 10, "take-off")
         await t.step(10)  # climbing, the cables not yet taut

@@ -101,18 +101,23 @@ def flight(tmp_path: Path) -> Iterator[Flight]:
             f.stop()
 
 
-def _wait_until_idle(f: Flight, timeout_s: float) -> None:
-    """What the operator does: watch the monitor until every agent is IDLE (the agents
-    compile their OCP to C at start-up)."""
+def _watch_until(f: Flight, mode: str, timeout_s: float, every_s: float = 2.0) -> str:
+    """What the operator does: watch the monitor until every agent is in ``mode``; the
+    last frame seen."""
     deadline = time.monotonic() + timeout_s
     frame = ""
     while time.monotonic() < deadline:
         frame = f.run("flycrane-gs", "monitor", "--team", TEAM, "--once", timeout_s=30).stdout
         rows = [line for line in frame.splitlines() if line[:1].isdigit()]
-        if len(rows) == 3 and all("| IDLE " in r for r in rows):
-            return
-        time.sleep(2.0)
-    raise AssertionError(f"agents not IDLE after {timeout_s} s:\n{frame}\n{f.logs()}")
+        if len(rows) == 3 and all(f"| {mode} " in r for r in rows):
+            return frame
+        time.sleep(every_s)
+    raise AssertionError(f"agents not {mode} after {timeout_s} s:\n{frame}\n{f.logs()}")
+
+
+def _wait_until_idle(f: Flight, timeout_s: float) -> None:
+    """Every agent IDLE (the agents compile their OCP to C at start-up)."""
+    _watch_until(f, "IDLE", timeout_s)
 
 
 def test_the_readme_flight_by_hand_is_safe(flight: Flight) -> None:
@@ -165,14 +170,7 @@ def test_the_pilot_taking_a_drone_over_stops_the_team_and_is_never_undone(
     pilot = '{"rc_override": {"vehicle": 1}}'
     sent = f.run("flycrane-sitl", "control", "--team", TEAM, pilot, timeout_s=30)
     assert sent.returncode == 0, sent.stdout + sent.stderr
-    deadline = time.monotonic() + 10.0
-    frame = ""
-    while time.monotonic() < deadline:
-        frame = f.run("flycrane-gs", "monitor", "--team", TEAM, "--once", timeout_s=30).stdout
-        rows = [line for line in frame.splitlines() if line[:1].isdigit()]
-        if len(rows) == 3 and all("| HOLD " in r for r in rows):
-            break
-        time.sleep(0.5)
+    frame = _watch_until(f, "HOLD", 10.0, every_s=0.5)
     assert "agent 1: HOLD entered" in frame, frame
     alerts = " ".join(line.strip() for line in frame.split("alerts:", 1)[1].splitlines())
     reason = alerts.split("agent 1: HOLD entered", 1)[1].split(" agent ", 1)[0]
