@@ -60,6 +60,10 @@ _Msg = TypeVar("_Msg")
 
 #: Speed of the take-off ramp from the ground to the lifted configuration [m/s].
 TAKEOFF_SPEED_MPS = 0.3
+#: Commands carried out once per intent; a refused one is asked again after
+#: ONE_SHOT_RETRY_S, not every tick (PX4 answers each with a STATUSTEXT) [s].
+ONE_SHOT = frozenset({IntentKind.ARM, IntentKind.DISARM, IntentKind.KILL, IntentKind.LAND})
+ONE_SHOT_RETRY_S = 1.0
 #: An autopilot message this recent explains a flight-mode change (PX4 sends its
 #: message with the change; the mode arrives with the next 1 Hz heartbeat) [s].
 STATUS_TEXT_RECENT_S = 3.0
@@ -177,6 +181,8 @@ class OnboardService:
         self._ramp: tuple[float, Trajectory] | None = None
         #: TAKEOFF: OFFBOARD was requested (once per take-off; docs/design.md §8).
         self._offboard_requested = False
+        #: When a refused one-shot command may be logged again (ONE_SHOT_RETRY_S).
+        self._retry_after_s: dict[IntentKind, float] = {}
         #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
         self._brake: tuple[MissionIntent, float, Brake] | None = None
         self._announced: tuple[Mode, tuple[str, str]] | None = None
@@ -486,6 +492,8 @@ class OnboardService:
         """Carry out the mission's intent; one-shot actions only when it changes."""
         changed = intent != self._executed
         kind = intent.kind
+        if kind in ONE_SHOT and now < self._retry_after_s.get(kind, -math.inf):
+            return  # refused a moment ago: PX4 is asked again once a second, not every tick
         try:
             if kind is IntentKind.ARM and changed:
                 await self.autopilot.arm()
@@ -500,8 +508,12 @@ class OnboardService:
             elif kind is IntentKind.POSITION_HOLD and intent.target_m is not None:
                 await self._hold_step(intent, telemetry, now)
         except AutopilotError as exc:
+            if kind is IntentKind.ARM:
+                text = _recent_text(telemetry, now) if telemetry is not None else ""
+                self.mission.arm_refused(text or str(exc))
             log.warning("%s failed: %s", kind.value, exc)
-            self._executed = None  # try again next tick
+            self._retry_after_s[kind] = now + ONE_SHOT_RETRY_S
+            self._executed = None  # try again (one-shot commands: ONE_SHOT_RETRY_S later)
             return
         self._executed = intent
 

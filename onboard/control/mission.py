@@ -376,6 +376,8 @@ class Mission:
         self._offboard_seen = False
         #: The flight mode someone else chose, once the service has yielded to it.
         self._yielded: str | None = None
+        #: ARMED: why the autopilot refused the last ``arm``.
+        self._arm_refusal = ""
 
         self._last_fault: tuple[FaultKind, str, float] | None = None
         self._faults_received = 0
@@ -770,6 +772,12 @@ class Mission:
             self._hold_target = p
         self._advance(now_s)
 
+    def arm_refused(self, why: str) -> None:
+        """The autopilot refused ``arm`` (PX4's message, or the command's result): the
+        reason of the arm timeout names it."""
+        if self._mode is Mode.ARMED:
+            self._arm_refusal = why
+
     def flight_mode(self, flight_mode: str, cause: str, now_s: float) -> None:
         """The autopilot's flight mode as it reports it, MAVSDK's name (each telemetry
         snapshot); ``cause`` is its newest message (STATUSTEXT) or "".
@@ -848,8 +856,11 @@ class Mission:
             elif self._armed_seen:
                 self._enter(Mode.IDLE, now_s, "autopilot disarmed")
             elif now_s - self._since_s > self._arm_timeout_s:
+                why = f" ({self._arm_refusal})" if self._arm_refusal else ""
                 self._enter(
-                    Mode.IDLE, now_s, f"autopilot did not arm within {self._arm_timeout_s:g} s"
+                    Mode.IDLE,
+                    now_s,
+                    f"autopilot did not arm within {self._arm_timeout_s:g} s{why}",
                 )
         elif mode is Mode.LANDING and on_ground:
             self._enter(Mode.IDLE, now_s, "landed")
@@ -922,3 +933,5 @@ class Mission:
         if mode not in OFFBOARD_MODES:
             self._offboard_seen = False
             self._yielded = None
+        if mode is Mode.ARMED:
+            self._arm_refusal = ""

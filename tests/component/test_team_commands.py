@@ -20,7 +20,11 @@ pytestmark = pytest.mark.timeout(180)
 class RefusingVehicle(KinematicVehicle):
     """An autopilot that refuses to arm (as PX4 does with a failing pre-arm check)."""
 
+    arm_requests = 0
+
     async def arm(self) -> None:
+        self.arm_requests += 1
+        self.status_text = (self.clock.time(), "WARNING Arming denied: sensor fault (gyro)")
         raise AutopilotError("arm", "COMMAND_DENIED")
 
 
@@ -66,7 +70,14 @@ def test_an_autopilot_refusing_to_arm_lifts_nobody() -> None:
         await t.step()
         assert all(r.ok for r in await t.command("arm"))
         # agent 2 gives up after its arm timeout; the others see it IDLE and disarm
-        await t.until(lambda: t.modes()[2] is Mode.IDLE, 30 * 8, "agent 2 gives up arming")
+        await t.until(
+            lambda: "did not arm" in t.services[2].mission.reason, 30 * 8, "agent 2 gives up"
+        )
+        assert t.modes()[2] is Mode.IDLE
+        assert "Arming denied: sensor fault" in t.services[2].mission.reason  # PX4's words
+        refusing = t.vehicles[2]
+        assert isinstance(refusing, RefusingVehicle)
+        assert refusing.arm_requests <= 7  # asked once a second, not every tick
         await t.until(lambda: t.modes() == [Mode.IDLE] * 3, 30 * 3, "the others disarm")
         assert not any(x.armed for x in t.vehicles)
         replies = await t.command("takeoff")
