@@ -181,7 +181,7 @@ class OnboardService:
         self._ramp: tuple[float, Trajectory] | None = None
         #: TAKEOFF: OFFBOARD was requested (once per take-off; docs/design.md §8).
         self._offboard_requested = False
-        #: When a refused one-shot command may be logged again (ONE_SHOT_RETRY_S).
+        #: When a refused one-shot command may be asked again (ONE_SHOT_RETRY_S).
         self._retry_after_s: dict[IntentKind, float] = {}
         #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
         self._brake: tuple[MissionIntent, float, Brake] | None = None
@@ -512,7 +512,8 @@ class OnboardService:
                 text = _recent_text(telemetry, now) if telemetry is not None else ""
                 self.mission.arm_refused(text or str(exc))
             log.warning("%s failed: %s", kind.value, exc)
-            self._retry_after_s[kind] = now + ONE_SHOT_RETRY_S
+            if kind in ONE_SHOT:
+                self._retry_after_s[kind] = now + ONE_SHOT_RETRY_S
             self._executed = None  # try again (one-shot commands: ONE_SHOT_RETRY_S later)
             return
         self._executed = intent

@@ -372,7 +372,7 @@ class Mission:
         self._reference_start_s = now_s
         self._reference_end_s = math.inf
         self._kill = False  # ABORT
-        #: The autopilot has reported OFFBOARD since the service last asked for it.
+        #: The autopilot has reported OFFBOARD since this offboard flight (OFFBOARD_MODES) began.
         self._offboard_seen = False
         #: The flight mode someone else chose, once the service has yielded to it.
         self._yielded: str | None = None

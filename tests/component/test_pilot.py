@@ -54,9 +54,7 @@ def test_the_pilot_taking_over_in_hover_is_never_undone() -> None:
 
 def test_the_pilot_taking_over_during_takeoff_lifts_nobody() -> None:
     async def body(t: Team) -> None:
-        await t.armed()
-        assert all(r.ok for r in await t.command("takeoff"))
-        await t.until(lambda: t.modes() == [Mode.TAKEOFF] * 3, 10, "take-off")
+        await t.taking_off()
         await t.step(45)  # climbing; PX4 reports OFFBOARD
         v = t.vehicles[VICTIM]
         assert v.offboard_requests == 1 and v.mode == "OFFBOARD"

@@ -219,6 +219,12 @@ class Team:
         await self.until(lambda: all(v.armed for v in self.vehicles), 10, "arming")
         await self.step()  # the mission sees the armed telemetry
 
+    async def taking_off(self) -> None:
+        """Start, arm and take off: every agent in TAKEOFF."""
+        await self.armed()
+        assert all(r.ok for r in await self.command("takeoff"))
+        await self.until(lambda: self.modes() == [Mode.TAKEOFF] * 3, 10, "take-off")
+
     async def hover(self) -> None:
         await self.armed()
         assert all(r.ok for r in await self.command("takeoff")), self.modes()

@@ -90,9 +90,7 @@ def test_an_autopilot_refusing_to_arm_lifts_nobody() -> None:
 
 def test_a_robot_dropping_out_of_the_takeoff_makes_the_others_land() -> None:
     async def body(t: Team) -> None:
-        await t.armed()
-        assert all(r.ok for r in await t.command("takeoff"))
-        await t.until(lambda: t.modes() == [Mode.TAKEOFF] * 3, 10, "take-off")
+        await t.taking_off()
         await t.step(10)  # climbing, the cables not yet taut
         t.vehicles[1].armed = False  # PX4 disarmed robot 1 (a failsafe, a pilot, a crash)
         t.vehicles[1].in_air = False

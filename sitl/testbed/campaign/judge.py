@@ -48,12 +48,16 @@ class Flight:
 # --- judging -----------------------------------------------------------------------------
 
 
+def _first_mode(flight: Flight, j: int, modes: frozenset[str], after_s: float) -> Any:
+    """Agent ``j``'s first status in one of ``modes`` after ``after_s`` (time, status)."""
+    seen = ((t, s) for t, s in flight.statuses if t >= after_s and s.agent_id == j)
+    return next(((t, s) for t, s in seen if s.mode in modes), None)
+
+
 def _first_hold(flight: Flight, agents: Sequence[int], after_s: float) -> dict[int, float]:
-    out: dict[int, float] = {}
-    for t, s in flight.statuses:
-        if t >= after_s and s.agent_id in agents and s.agent_id not in out and s.mode == "HOLD":
-            out[s.agent_id] = t
-    return out
+    """When each of ``agents`` first reported HOLD after ``after_s`` (those that did)."""
+    firsts = {j: _first_mode(flight, j, frozenset({"HOLD"}), after_s) for j in agents}
+    return {j: first[0] for j, first in firsts.items() if first is not None}
 
 
 def first_holds(flight: Flight, after_s: float = -math.inf) -> list[dict[str, Any]]:
@@ -159,12 +163,6 @@ def _safety_text(f: dict[str, Any]) -> str:
         f"({f['alpha_violations_all']} out), min sep {f['min_separation_m']:.2f} m, "
         f"min z {f['min_height_m']:.2f} m, load tilt up to {f['max_tilt_deg']:.0f} deg"
     )
-
-
-def _first_mode(flight: Flight, j: int, modes: frozenset[str], after_s: float) -> Any:
-    """Agent ``j``'s first status in one of ``modes`` after ``after_s`` (time, status)."""
-    seen = ((t, s) for t, s in flight.statuses if t >= after_s and s.agent_id == j)
-    return next(((t, s) for t, s in seen if s.mode in modes), None)
 
 
 def _judge_pilot(
