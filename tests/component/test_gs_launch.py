@@ -24,9 +24,12 @@ def _status(i: int, peers: bool) -> bytes:
     return messages.AgentStatus(i, "IDLE", 1.8e9, 1, "reuse_last", health=health).to_json()
 
 
-async def _launch_while(peers_of_2: list[bool], monkeypatch: pytest.MonkeyPatch) -> str:
-    """Agent 2's ``peers`` flag over the status rounds; what ``launch`` did."""
-    monkeypatch.setattr(flight, "LAUNCH_READY_S", 1.0)
+async def _launch_while(
+    peers_of_2: list[bool], ready_s: float, monkeypatch: pytest.MonkeyPatch
+) -> str:
+    """Agent 2's ``peers`` flag over the status rounds, ``launch`` waiting ``ready_s`` for
+    a healthy team; what it did."""
+    monkeypatch.setattr(flight, "LAUNCH_READY_S", ready_s)
     reached: list[str] = []
 
     async def arm(*_a: object, **_k: object) -> None:
@@ -59,10 +62,11 @@ async def _launch_while(peers_of_2: list[bool], monkeypatch: pytest.MonkeyPatch)
 def test_launch_waits_until_every_agent_hears_the_others(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    out = asyncio.run(_launch_while([False] * 3 + [True] * 12, monkeypatch))
+    # a generous wait: launch goes on as soon as the team is healthy, however busy the machine
+    out = asyncio.run(_launch_while([False] * 3 + [True] * 12, 60.0, monkeypatch))
     assert out == "['arm'] stop here"  # it went on to arm once agent 2 heard the team
 
 
 def test_launch_refuses_a_team_that_does_not_find_itself(monkeypatch: pytest.MonkeyPatch) -> None:
-    out = asyncio.run(_launch_while([False] * 15, monkeypatch))
+    out = asyncio.run(_launch_while([False] * 15, 1.0, monkeypatch))
     assert out == "[] launch refused: agent 2: health peers false"
