@@ -1,5 +1,5 @@
 """``flycrane-sitl control JSON``: send one simulator control to a running ``flycrane-sitl
-run`` (:mod:`sitl.run`: a MoCap dropout, a push, a failing sensor, a pilot's sticks).
+run`` (:mod:`sitl.run`: a MoCap dropout, a push, a failing sensor, a pilot's sticks, a battery).
 
 The control is checked as the simulator checks it before it is sent, and sent only once
 the simulator is heard (its ground truth), so that a control never vanishes unseen::

@@ -20,14 +20,19 @@ companion computer (:mod:`sitl.testbed.netns`).
 
 **Simulator control** (for fault and formation tests): a JSON object published
 on ``flycrane/<team>/sim/control`` acts on the simulation (:class:`MocapDropout`,
-:class:`Push`, :class:`SensorFault`). ``{"mocap_dropout_s": D}`` stops every
-MoCap publication (load and drones; ground truth goes on) for D seconds of
-simulation time from its arrival, like a motion-capture system that loses its
-cameras; ``{"push": {"vehicle": I, "dv_mps": [x, y, z]}}`` kicks drone I;
+:class:`Push`, :class:`SensorFault`, :class:`RcOverride`, :class:`Battery`).
+``{"mocap_dropout_s": D}`` stops every MoCap publication (load and drones; ground
+truth goes on) for D seconds of simulation time from its arrival, like a
+motion-capture system that loses its cameras;
+``{"push": {"vehicle": I, "dv_mps": [x, y, z]}}`` kicks drone I;
 ``{"sensor_fault": {"vehicle": I, "sensor": "gyro", "faulty": true}}`` fails a
 sensor of autopilot I, so that its pre-arm checks refuse arming as PX4's do;
 ``{"rc_override": {"vehicle": I}}`` is drone I's pilot moving the sticks: its
-autopilot switches to Position mode (:meth:`sitl.px4.autopilot.AutopilotCore.rc_override`).
+autopilot switches to Position mode (:meth:`sitl.px4.autopilot.AutopilotCore.rc_override`);
+``{"battery": {"vehicle": I, "remaining_pct": X, "drain_pct_per_min": R}}`` sets
+autopilot I's battery charge to X % (0..100) and/or its drain while armed to R %/min
+(0: none; at least one of the two), and its low-battery warnings follow as PX4's do
+(:meth:`sitl.px4.autopilot.AutopilotCore.set_battery`).
 A malformed or unknown control is logged, counted and ignored.
 
 Timestamps: the UNIX time of a sample is the wall-clock time at start plus
@@ -176,6 +181,9 @@ def control_key(team_name: str) -> str:
 MAX_DROPOUT_S = 600.0
 #: Largest velocity change a ``push`` may give a drone [m/s].
 MAX_PUSH_MPS = 5.0
+#: Fastest battery drain a ``battery`` control may ask for [%/min] (full to empty in
+#: 1 s, the shortest SIM_BAT_DRAIN PX4 allows).
+MAX_DRAIN_PCT_PER_MIN = 6000.0
 
 
 @dataclass(frozen=True)
@@ -210,9 +218,22 @@ class RcOverride:
     vehicle: int
 
 
-SimControl = MocapDropout | Push | SensorFault | RcOverride
+@dataclass(frozen=True)
+class Battery:
+    """``{"battery": {"vehicle": I, "remaining_pct": X, "drain_pct_per_min": R}}``:
+    autopilot I's battery charge becomes X % and/or its drain while armed R %/min
+    (None: unchanged; at least one is set)."""
+
+    vehicle: int
+    remaining_pct: float | None = None
+    drain_pct_per_min: float | None = None
+
+
+SimControl = MocapDropout | Push | SensorFault | RcOverride | Battery
 #: The controls that act on one vehicle (an object with "vehicle").
-_VEHICLE_CONTROLS = ("push", "sensor_fault", "rc_override")
+_VEHICLE_CONTROLS = ("push", "sensor_fault", "rc_override", "battery")
+_KINDS = "'mocap_dropout_s', 'push', 'sensor_fault', 'rc_override' or 'battery'"
+_BATTERY_KEYS = ("vehicle", "remaining_pct", "drain_pct_per_min")
 
 
 def _vehicle(obj: dict[str, Any], where: str, n_vehicles: int) -> int:
@@ -229,10 +250,7 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
     except (ValueError, UnicodeDecodeError, RecursionError) as exc:
         raise ValueError(f"sim control: not JSON: {exc}") from None
     if not isinstance(obj, dict) or len(obj) != 1:
-        raise ValueError(
-            "sim control: must be a JSON object with one of the keys "
-            "'mocap_dropout_s', 'push', 'sensor_fault', 'rc_override'"
-        )
+        raise ValueError(f"sim control: must be a JSON object with one of the keys {_KINDS}")
     ((kind, value),) = obj.items()
     where = f"sim control.{kind}"
     if kind == "mocap_dropout_s":
@@ -242,12 +260,13 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
         return MocapDropout(float(d))
     if kind not in _VEHICLE_CONTROLS or not isinstance(value, dict):
         raise ValueError(
-            f"sim control: unknown control {kind!r} (or not an object); expected "
-            "'mocap_dropout_s', 'push', 'sensor_fault' or 'rc_override'"
+            f"sim control: unknown control {kind!r} (or not an object); expected {_KINDS}"
         )
     vehicle = _vehicle(value, where, n_vehicles)
     if kind == "rc_override":
         return RcOverride(vehicle)
+    if kind == "battery":
+        return _parse_battery(value, where, vehicle)
     if kind == "push":
         dv = value.get("dv_mps")
         if not (
@@ -266,6 +285,27 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
     if not isinstance(faulty, bool):
         raise ValueError(f"{where}.faulty: must be true or false, got {faulty!r}")
     return SensorFault(vehicle, sensor, faulty)
+
+
+def _number_in(obj: dict[str, Any], key: str, where: str, hi: float) -> float | None:
+    """``obj[key]`` as a float in [0, hi], None if absent; ValueError naming the key."""
+    if key not in obj:
+        return None
+    x = obj[key]
+    if isinstance(x, bool) or not isinstance(x, int | float) or not 0.0 <= x <= hi:
+        raise ValueError(f"{where}.{key}: must be a number in [0, {hi:g}], got {x!r}")
+    return float(x)
+
+
+def _parse_battery(value: dict[str, Any], where: str, vehicle: int) -> Battery:
+    unknown = sorted(set(value) - set(_BATTERY_KEYS))
+    if unknown:
+        raise ValueError(f"{where}: unknown key {unknown[0]!r}; expected one of {_BATTERY_KEYS}")
+    remaining = _number_in(value, "remaining_pct", where, 100.0)
+    drain = _number_in(value, "drain_pct_per_min", where, MAX_DRAIN_PCT_PER_MIN)
+    if remaining is None and drain is None:
+        raise ValueError(f"{where}: needs 'remaining_pct' and/or 'drain_pct_per_min'")
+    return Battery(vehicle, remaining, drain)
 
 
 def _bodies(truth: Any) -> dict[str, BodyState]:
@@ -320,7 +360,7 @@ class _Outputs:
         cores: Sequence[Any] = (),
     ) -> None:
         self._world = world
-        #: The autopilots (sensor faults).
+        #: The autopilots (sensor faults, the pilot's sticks, batteries).
         self._cores = list(cores)
         self._publisher = publisher
         self._emulator = emulator
@@ -357,6 +397,19 @@ class _Outputs:
         elif isinstance(ctl, RcOverride):
             decision = self._cores[ctl.vehicle].rc_override(self._sim_now_s)
             logger.info("vehicle %d: pilot's sticks moved: %s", ctl.vehicle, decision)
+        elif isinstance(ctl, Battery):
+            core = self._cores[ctl.vehicle]
+            core.set_battery(
+                self._sim_now_s,
+                remaining_pct=ctl.remaining_pct,
+                drain_pct_per_min=ctl.drain_pct_per_min,
+            )
+            logger.info(
+                "vehicle %d: battery %.1f %%, draining %g %%/min while armed",
+                ctl.vehicle,
+                core.battery_remaining_pct,
+                core.config.battery_drain_pct_per_min,
+            )
         else:
             self._cores[ctl.vehicle].inject_fault(ctl.sensor, ctl.faulty)
             state = "faulty" if ctl.faulty else "healthy"

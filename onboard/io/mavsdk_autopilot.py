@@ -223,6 +223,19 @@ def _read_only(v: FloatArray) -> FloatArray:
     return out
 
 
+#: Highest pack voltage taken as real (a 24S high-voltage LiPo is ~105 V) [V].
+_MAX_BATTERY_V = 150.0
+
+
+def _in_range(value: Any, lo: float, hi: float) -> float | None:
+    """``value`` as a float if it is a finite number in [lo, hi], else None."""
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        return None
+    return x if math.isfinite(x) and lo <= x <= hi else None
+
+
 #: STATUSTEXT severities logged as warnings (MAVSDK's StatusTextType names).
 _WARNING_SEVERITIES = frozenset({"WARNING", "ERROR", "CRITICAL", "ALERT", "EMERGENCY"})
 
@@ -264,6 +277,8 @@ class MavsdkAutopilot:
         self._flight_mode = "UNKNOWN"
         self._health: Any = None
         self._status_text: tuple[float, str] | None = None
+        self._battery_pct: float | None = None
+        self._battery_v: float | None = None
         self._updated_s = 0.0
         self._snapshot: VehicleTelemetry | None = None
 
@@ -334,6 +349,7 @@ class MavsdkAutopilot:
             ("flight_mode", tel.subscribe_flight_mode, self._on_flight_mode),
             ("health", tel.subscribe_health, self._on_health),
             ("status_text", tel.subscribe_status_text, self._on_status_text),
+            ("battery", tel.subscribe_battery, self._on_battery),
         ]
         for name, subscribe, on_item in streams:
             stats = self.stats.streams.setdefault(name, StreamStats())
@@ -386,7 +402,8 @@ class MavsdkAutopilot:
         ``t_s`` is the wall time of the newest update of any field; the arrays
         are read-only. ``healthy`` means gyro, accelerometer and magnetometer
         ok and local position ok, and — while disarmed — the pre-arm checks
-        pass (``is_armable``).
+        pass (``is_armable``). ``battery_pct`` / ``battery_v`` are the newest battery
+        report (None until one arrives, or when the autopilot does not know).
         """
         if self._snapshot is None:
             missing = (self._position_m, self._velocity_mps, self._attitude, self._armed)
@@ -404,6 +421,8 @@ class MavsdkAutopilot:
                 flight_mode=self._flight_mode,
                 healthy=self._healthy(),
                 status_text=self._status_text,
+                battery_pct=self._battery_pct,
+                battery_v=self._battery_v,
             )
         return self._snapshot
 
@@ -470,6 +489,17 @@ class MavsdkAutopilot:
         level = logging.WARNING if severity in _WARNING_SEVERITIES else logging.INFO
         logger.log(level, "autopilot on %s says: %s %s", self.url, severity, text)
         self._status_text = (self._clock(), f"{severity} {text}")
+        self._snapshot = None
+
+    def _on_battery(self, battery: Any) -> None:
+        """MAVSDK's battery (BATTERY_STATUS, else SYS_STATUS). In ``mavsdk`` 4.1 (checked
+        against a raw BATTERY_STATUS) ``remaining_percent`` is the MAVLink value as is,
+        0..100, and -1 ("unknown") passes through; NaN or out of range → None. Like the
+        status text it leaves ``t_s`` alone: a 1 Hz housekeeping stream must not make
+        stale kinematics look fresh."""
+        self._battery_pct = _in_range(getattr(battery, "remaining_percent", None), 0.0, 100.0)
+        volts = _in_range(getattr(battery, "voltage_v", None), 0.0, _MAX_BATTERY_V)
+        self._battery_v = volts if volts else None  # 0 V: MAVLink's "no voltage"
         self._snapshot = None
 
     def _on_health(self, health: Any) -> None:

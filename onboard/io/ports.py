@@ -38,6 +38,11 @@ class VehicleTelemetry:
     #: The autopilot's newest message (MAVLink STATUSTEXT): wall-clock time of its
     #: arrival (UNIX s) and "SEVERITY text"; None before the first.
     status_text: tuple[float, str] | None = None
+    #: Battery charge as the autopilot estimates it, 0..100 %; None before the first
+    #: report or when the autopilot does not know (MAVLink's -1).
+    battery_pct: float | None = None
+    #: Battery (pack) voltage [V]; None before the first report or when unknown.
+    battery_v: float | None = None
 
 
 class AutopilotError(RuntimeError):

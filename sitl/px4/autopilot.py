@@ -39,6 +39,29 @@ Behaviour, PX4-like (PX4 parameter names in brackets):
   failsafe mode until it is commanded out of it.
 - Disarmed, only HOLD and OFFBOARD can be selected; TAKEOFF and LAND need the
   vehicle armed.
+- **Battery** (:meth:`AutopilotCore.set_battery`, the ``battery`` simulator
+  control of :mod:`sitl.run`): one 4S LiPo pack. It boots at
+  ``battery_start_pct`` (100 %) and drains at ``battery_drain_pct_per_min``
+  while armed only (the level is kept while disarmed: a pack does not
+  recharge on the ground; PX4's own SITL refills on disarm and never drains
+  below SIM_BAT_MIN_PCT = 50 %, which this fake does not copy, so that low
+  levels can be flown). The default, 8 %/min (full to empty in 12.5 min), is a
+  4S pack hovering a drone with its share of the load for about 12 min; a
+  3-minute demo flight ends at 76 %, far above any threshold. The cell
+  voltage is linear in the charge, 3.5 V empty to 4.2 V full. The warning
+  level follows PX4's battery library: below ``battery_low_frac``
+  [BAT_LOW_THR, 0.15] LOW, below ``battery_critical_frac`` [BAT_CRIT_THR,
+  0.07] CRITICAL, below ``battery_emergency_frac`` [BAT_EMERGEN_THR, 0.05]
+  EMERGENCY; armed it only ever rises, disarmed it follows the charge. Each
+  rise sends PX4's failsafe notice once: "Low battery level, return advised"
+  (WARNING), "Critical battery level, land now" (CRITICAL), "Emergency battery
+  level, land immediately" (EMERGENCY), the texts of PX4's
+  commander/failsafe/framework.cpp (which sends them as MAVLink events; this
+  fake sends them as STATUSTEXT, the channel MAVSDK's status text reads). No
+  mode changes: PX4's default COM_LOW_BAT_ACT is 0 (Warning), so PX4 too only
+  warns (2 would land at critical, 3 return at critical and land at
+  emergency). As PX4's battery check does, arming is refused at CRITICAL and
+  worse ("Arming denied: Low battery").
 """
 
 from __future__ import annotations
@@ -105,11 +128,43 @@ class LandedState(enum.IntEnum):
 class Severity(enum.IntEnum):
     """Status text severity; values are MAVLink's MAV_SEVERITY."""
 
+    EMERGENCY = 0
     CRITICAL = 2
     ERROR = 3
     WARNING = 4
     NOTICE = 5
     INFO = 6
+
+
+class BatteryWarning(enum.IntEnum):
+    """The battery warning level; values are PX4's battery_status.warning
+    (MAVLink's MAV_BATTERY_CHARGE_STATE is this + 1)."""
+
+    NONE = 0
+    LOW = 1
+    CRITICAL = 2
+    EMERGENCY = 3
+
+
+#: Cells of the simulated pack (4S LiPo).
+BATTERY_CELLS = 4
+#: Cell voltage of an empty / a full pack; linear in between [V].
+CELL_EMPTY_V = 3.5
+CELL_FULL_V = 4.2
+
+#: PX4's failsafe notice when the warning rises to each level
+#: (src/modules/commander/failsafe/framework.cpp, ``notifyUser``).
+_BATTERY_NOTICES: dict[BatteryWarning, tuple[Severity, str]] = {
+    BatteryWarning.LOW: (Severity.WARNING, "Low battery level, return advised"),
+    BatteryWarning.CRITICAL: (Severity.CRITICAL, "Critical battery level, land now"),
+    BatteryWarning.EMERGENCY: (Severity.EMERGENCY, "Emergency battery level, land immediately"),
+}
+
+
+def cell_voltage_v(remaining_pct: float) -> float:
+    """Voltage of one cell at ``remaining_pct`` (0..100) of charge, linear [V]."""
+    frac = min(1.0, max(0.0, remaining_pct / 100.0))
+    return CELL_EMPTY_V + (CELL_FULL_V - CELL_EMPTY_V) * frac
 
 
 @dataclass(frozen=True)
@@ -175,6 +230,17 @@ class AutopilotConfig:
     vision_timeout_s: float = 0.0
     #: POSCTL with the sticks centred brakes at this deceleration [MPC_ACC_HOR] [m/s²].
     posctl_brake_mps2: float = 3.0
+    #: Battery charge at boot [%], 0..100.
+    battery_start_pct: float = 100.0
+    #: Battery drain while armed [%/min], >= 0 (0: no drain); 8 = full to empty in
+    #: 12.5 min (module docstring) [SIM_BAT_DRAIN = 6000 / this, in s].
+    battery_drain_pct_per_min: float = 8.0
+    #: LOW below this fraction of charge [BAT_LOW_THR]; > ``battery_critical_frac``.
+    battery_low_frac: float = 0.15
+    #: CRITICAL below this fraction [BAT_CRIT_THR]; > ``battery_emergency_frac``.
+    battery_critical_frac: float = 0.07
+    #: EMERGENCY below this fraction [BAT_EMERGEN_THR]; > 0.
+    battery_emergency_frac: float = 0.05
 
     def __post_init__(self) -> None:
         positive = {
@@ -200,6 +266,25 @@ class AutopilotConfig:
             raise ValueError(
                 f"offboard_loss_action: must be 'hold' or 'land', got {self.offboard_loss_action!r}"
             )
+        if not (math.isfinite(self.battery_start_pct) and 0.0 <= self.battery_start_pct <= 100.0):
+            raise ValueError(
+                f"battery_start_pct: must be in [0, 100], got {self.battery_start_pct!r}"
+            )
+        drain = self.battery_drain_pct_per_min
+        if not (math.isfinite(drain) and drain >= 0.0):
+            raise ValueError(f"battery_drain_pct_per_min: must be finite and >= 0, got {drain!r}")
+        thresholds = (
+            ("battery_emergency_frac", self.battery_emergency_frac),
+            ("battery_critical_frac", self.battery_critical_frac),
+            ("battery_low_frac", self.battery_low_frac),
+        )
+        below = 0.0
+        for key, value in thresholds:
+            if not (math.isfinite(value) and below < value < 1.0):
+                raise ValueError(
+                    f"{key}: must be in ({below:g}, 1) (emergency < critical < low), got {value!r}"
+                )
+            below = value
 
 
 @dataclass(frozen=True)
@@ -287,6 +372,10 @@ class AutopilotCore:
         self._airborne_since_arm = False
         self._ground_since_s: float | None = None
         self._status: list[StatusText] = []
+        self._battery_pct = self.config.battery_start_pct
+        self._battery_last_s = now_s
+        #: Starts at NONE, so a pack that boots low is announced on the first tick.
+        self._battery_warning = BatteryWarning.NONE
         state = self.vehicle.state()
         self._home_m = np.array(state.position_m, dtype=float)
         self._yaw_hold_rad = _yaw_of(state)
@@ -315,6 +404,20 @@ class AutopilotCore:
     def offboard_command(self) -> OffboardCommand | None:
         """The last offboard setpoint received (applied only in OFFBOARD)."""
         return self._offboard
+
+    @property
+    def battery_remaining_pct(self) -> float:
+        """Battery charge [%], 0..100 (as of the last :meth:`tick`)."""
+        return self._battery_pct
+
+    @property
+    def battery_voltage_v(self) -> float:
+        """Pack voltage [V] (:data:`BATTERY_CELLS` cells, :func:`cell_voltage_v`)."""
+        return BATTERY_CELLS * cell_voltage_v(self._battery_pct)
+
+    @property
+    def battery_warning(self) -> BatteryWarning:
+        return self._battery_warning
 
     def landed_state(self) -> LandedState:
         """PX4's land detector, from the simulator's ground contact and the mode."""
@@ -375,6 +478,26 @@ class AutopilotCore:
         """Replace config fields (validated), e.g. from a PARAM_SET."""
         self.config = replace(self.config, **changes)  # type: ignore[arg-type]
 
+    def set_battery(
+        self,
+        now_s: float,
+        *,
+        remaining_pct: float | None = None,
+        drain_pct_per_min: float | None = None,
+    ) -> None:
+        """Set the battery charge [%] and/or its drain while armed [%/min] (the
+        ``battery`` simulator control); the warning level follows at once."""
+        if remaining_pct is not None and not (
+            math.isfinite(remaining_pct) and 0.0 <= remaining_pct <= 100.0
+        ):
+            raise ValueError(f"remaining_pct: must be in [0, 100], got {remaining_pct!r}")
+        self._drain_battery(now_s)  # up to now at the old rate
+        if drain_pct_per_min is not None:
+            self.reconfigure(battery_drain_pct_per_min=float(drain_pct_per_min))
+        if remaining_pct is not None:
+            self._battery_pct = float(remaining_pct)
+        self._update_battery_warning(now_s)
+
     def inject_fault(self, sensor: str, faulty: bool = True) -> None:
         """Mark a sensor (one of :data:`SENSORS`) faulty or healthy again."""
         if sensor not in SENSORS:
@@ -395,6 +518,7 @@ class AutopilotCore:
             check = self._arming_checks(now_s, state)
             if not check.accepted:
                 return self._deny(now_s, check.reason)
+        self._drain_battery(now_s)
         self._armed = True
         self._armed_at_s = now_s
         self._airborne_since_arm = not state.on_ground
@@ -489,7 +613,10 @@ class AutopilotCore:
     # --- time --------------------------------------------------------------------------
 
     def tick(self, now_s: float) -> None:
-        """Advance timers: failsafe, ramps, land detector, auto-disarm. Call often (≥ 50 Hz)."""
+        """Advance timers: battery, failsafe, ramps, land detector, auto-disarm. Call often
+        (≥ 50 Hz)."""
+        self._drain_battery(now_s)
+        self._update_battery_warning(now_s)
         state = self.vehicle.state()
         if self._mode is FlightMode.OFFBOARD:
             last = self._stream.last_s
@@ -534,7 +661,40 @@ class AutopilotCore:
             )
         if self._mode is FlightMode.OFFBOARD and not self.offboard_available(now_s):
             return Decision(CommandResult.DENIED, "Arming denied: offboard signal lost")
+        if self._battery_level() >= BatteryWarning.CRITICAL:
+            return Decision(CommandResult.DENIED, "Arming denied: Low battery")
         return Decision(CommandResult.ACCEPTED)
+
+    def _drain_battery(self, now_s: float) -> None:
+        """Drain the battery over [last call, ``now_s``] if armed all that time."""
+        dt = now_s - self._battery_last_s
+        if self._armed and dt > 0.0:
+            drained = self.config.battery_drain_pct_per_min * dt / 60.0
+            self._battery_pct = max(0.0, self._battery_pct - drained)
+        self._battery_last_s = max(self._battery_last_s, now_s)
+
+    def _battery_level(self) -> BatteryWarning:
+        """The warning level of the charge now (PX4's battery library: strictly below)."""
+        frac, cfg = self._battery_pct / 100.0, self.config
+        if frac < cfg.battery_emergency_frac:
+            return BatteryWarning.EMERGENCY
+        if frac < cfg.battery_critical_frac:
+            return BatteryWarning.CRITICAL
+        if frac < cfg.battery_low_frac:
+            return BatteryWarning.LOW
+        return BatteryWarning.NONE
+
+    def _update_battery_warning(self, now_s: float) -> None:
+        """Armed, the warning only rises (as PX4's battery check); disarmed it follows the
+        charge. Each rise sends PX4's notice for the new level once."""
+        level = self._battery_level()
+        if self._armed:
+            level = max(level, self._battery_warning)
+        if level > self._battery_warning:
+            severity, text = _BATTERY_NOTICES[level]
+            self._emit(now_s, severity, text)
+            logger.warning("vehicle %d: %s (%.1f %%)", self.vehicle.index, text, self._battery_pct)
+        self._battery_warning = level
 
     def _check_takeoff_done(self, now_s: float, state: VehicleState) -> None:
         ramp = self._ramp
@@ -649,6 +809,7 @@ class AutopilotCore:
         return replace(sp, yaw_rad=self._yaw_hold_rad)
 
     def _disarm(self, now_s: float, text: str) -> None:
+        self._drain_battery(now_s)
         self._armed = False
         self._ramp = None
         self._ground_since_s = None
@@ -720,10 +881,14 @@ def _wrap(angle: float) -> float:
 
 
 __all__ = [
+    "BATTERY_CELLS",
+    "CELL_EMPTY_V",
+    "CELL_FULL_V",
     "SENSORS",
     "AutopilotConfig",
     "AutopilotCore",
     "AutopilotStats",
+    "BatteryWarning",
     "CommandResult",
     "Decision",
     "FlightMode",
@@ -733,4 +898,5 @@ __all__ = [
     "OffboardLossAction",
     "Severity",
     "StatusText",
+    "cell_voltage_v",
 ]

@@ -22,6 +22,9 @@ SET_POSITION_TARGET_LOCAL_NED in frames LOCAL_NED (1) and BODY_NED (8) with
 any type_mask made of whole position / velocity / acceleration groups plus
 yaw or yaw rate (MAVSDK's 2552, 2503, 2496, 2048, 3135, 1479); TIMESYNC.
 Telemetry at PX4-SITL-like rates, adjustable by SET_MESSAGE_INTERVAL.
+SYS_STATUS and BATTERY_STATUS carry the core's battery (charge, voltage, and
+in BATTERY_STATUS the per-cell voltages and the charge state); PX4's battery
+notices go out as STATUSTEXT (:mod:`sitl.px4.autopilot`).
 
 Robustness: bytes that are not MAVLink (bad prefix, bad CRC, truncated
 frames) and messages with ids outside the dialect are counted in
@@ -51,6 +54,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from onboard.core import frames
 from sitl.px4 import frames as sim_frames
 from sitl.px4.autopilot import (
+    BATTERY_CELLS,
     AutopilotCore,
     CommandResult,
     Decision,
@@ -134,10 +138,6 @@ DEFAULT_RATES_HZ: dict[int, float] = {
 }
 #: Fastest rate SET_MESSAGE_INTERVAL may ask for [Hz].
 MAX_RATE_HZ = 250.0
-
-_BATTERY_CELLS = 4
-_CELL_MV = 4050
-_BATTERY_REMAINING_PCT = 95
 
 
 @dataclass
@@ -585,9 +585,9 @@ class MavlinkEndpoint:
             present,
             healthy,
             100,
-            _BATTERY_CELLS * _CELL_MV,
+            round(self.core.battery_voltage_v * 1e3),
             -1,
-            _BATTERY_REMAINING_PCT,
+            self._battery_remaining(),
             0,
             0,
             0,
@@ -684,8 +684,13 @@ class MavlinkEndpoint:
             self._boot_us(now_s),
         )
 
+    def _battery_remaining(self) -> int:
+        """The charge as MAVLink's battery_remaining (int8, 0..100 %)."""
+        return max(0, min(100, round(self.core.battery_remaining_pct)))
+
     def _battery_status(self, now_s: float) -> Any:
-        voltages = [_CELL_MV] * _BATTERY_CELLS + [0xFFFF] * (10 - _BATTERY_CELLS)
+        cell_mv = round(self.core.battery_voltage_v * 1e3 / BATTERY_CELLS)
+        voltages = [cell_mv] * BATTERY_CELLS + [0xFFFF] * (10 - BATTERY_CELLS)
         return self._tx.battery_status_encode(
             0,
             mavlink.MAV_BATTERY_FUNCTION_ALL,
@@ -695,7 +700,10 @@ class MavlinkEndpoint:
             -1,
             -1,
             -1,
-            _BATTERY_REMAINING_PCT,
+            self._battery_remaining(),
+            0,
+            # MAV_BATTERY_CHARGE_STATE = PX4's warning + 1 (OK, LOW, CRITICAL, EMERGENCY)
+            int(self.core.battery_warning) + mavlink.MAV_BATTERY_CHARGE_STATE_OK,
         )
 
     def _autopilot_version(self, now_s: float) -> Any:

@@ -5,6 +5,14 @@ Each parameter is backed either by a field of
 behaviour, e.g. MIS_TAKEOFF_ALT or COM_OF_LOSS_T) or by a plain stored value
 (e.g. RTL_RETURN_ALT, which nothing here uses but MAVSDK can read).
 
+Battery (PX4 v1.15 names and defaults): BAT_LOW_THR 0.15, BAT_CRIT_THR 0.07,
+BAT_EMERGEN_THR 0.05 (fractions, ranges of src/lib/battery; emergency <
+critical < low is enforced), SIM_BAT_DRAIN (PX4 SITL's battery simulator: the
+seconds from full to empty while armed; here ``6000 / battery_drain_pct_per_min``,
+0 meaning "no drain", which PX4's minimum of 1 s does not allow) and
+COM_LOW_BAT_ACT, read-only 0 (Warning, PX4's default: the only action
+implemented, see :mod:`sitl.px4.autopilot`).
+
 On the wire REAL32 values travel as floats; INT32 values use PX4's byte-wise
 encoding (the int's four bytes reinterpreted as the float ``param_value``), as
 announced by MAV_PROTOCOL_CAPABILITY_PARAM_ENCODE_BYTEWISE.
@@ -66,6 +74,19 @@ def _set_obl_act(core: AutopilotCore, value: float) -> None:
     core.reconfigure(offboard_loss_action="land" if int(value) == _OBL_ACT_LAND else "hold")
 
 
+#: 100 % / (1 %/min), in s: SIM_BAT_DRAIN = this / battery_drain_pct_per_min.
+_DRAIN_PCT_S = 6000.0
+
+
+def _get_sim_bat_drain(core: AutopilotCore) -> float:
+    rate = core.config.battery_drain_pct_per_min
+    return _DRAIN_PCT_S / rate if rate > 0.0 else 0.0
+
+
+def _set_sim_bat_drain(core: AutopilotCore, value: float) -> None:
+    core.reconfigure(battery_drain_pct_per_min=_DRAIN_PCT_S / value if value > 0.0 else 0.0)
+
+
 def _config_param(name: str, field_name: str, minimum: float, maximum: float) -> ParamSpec:
     """A REAL32 parameter backed by the AutopilotConfig field ``field_name``."""
     return ParamSpec(
@@ -102,6 +123,18 @@ class ParamTable:
             _config_param("MPC_LAND_SPEED", "land_speed_mps", 0.1, 5.0),
             _config_param("MPC_TKO_SPEED", "takeoff_speed_mps", 0.1, 5.0),
             _config_param("MPC_ACC_HOR", "posctl_brake_mps2", 2.0, 15.0),
+            _config_param("BAT_LOW_THR", "battery_low_frac", 0.12, 0.5),
+            _config_param("BAT_CRIT_THR", "battery_critical_frac", 0.05, 0.25),
+            _config_param("BAT_EMERGEN_THR", "battery_emergency_frac", 0.03, 0.1),
+            ParamSpec(
+                "SIM_BAT_DRAIN",
+                ParamType.REAL32,
+                0.0,
+                86400.0,
+                get=_get_sim_bat_drain,
+                set=_set_sim_bat_drain,
+            ),
+            ParamSpec("COM_LOW_BAT_ACT", ParamType.INT32, 0, 3, get=lambda _c: 0.0),
             ParamSpec(
                 "RTL_RETURN_ALT",
                 ParamType.REAL32,

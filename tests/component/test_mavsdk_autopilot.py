@@ -170,7 +170,60 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
             with pytest.raises(ValueError, match="t_s"):
                 await autopilot.forward_vision(math.inf, (0.0, 0.0, 0.0), quat.IDENTITY)
 
+            # The fake PX4's battery, through MAVSDK: 0..100 % and the pack voltage
+            await wait_until(lambda: tel(autopilot).battery_pct == 100.0, 3.0, "battery 100 %")
+            assert tel(autopilot).battery_v == pytest.approx(4 * 4.2, abs=1e-3)
+            core = endpoint.core
+            sitl.call(lambda: core.set_battery(sitl.world.time_s, remaining_pct=4.0))
+            await wait_until(lambda: tel(autopilot).battery_pct == 4.0, 3.0, "battery 4 %")
+            assert tel(autopilot).battery_v == pytest.approx(4 * (3.5 + 0.7 * 0.04), abs=1e-3)
+            await wait_until(
+                lambda: (
+                    (tel(autopilot).status_text or (0, ""))[1]
+                    == "EMERGENCY Emergency battery level, land immediately"
+                ),
+                3.0,
+                "the emergency battery notice",
+            )
+            assert autopilot.stats.streams["battery"].bad_items == 0
+
     asyncio.run(main())
+
+
+def test_battery_reports_become_percent_and_volts_or_none() -> None:
+    """``_on_battery`` on MAVSDK-like items (``mavsdk`` 4.1 passes MAVLink's 0..100 and
+    its -1 "unknown" through): out of range or NaN is None; ``t_s`` is left alone."""
+    from types import SimpleNamespace as Item
+
+    times = iter([1.0, 2.0, 3.0, 4.0, 5.0, 6.0, 7.0, 8.0, 9.0])
+    autopilot = MavsdkAutopilot("udpin://127.0.0.1:1", clock=lambda: next(times))
+    autopilot._on_pv(
+        Item(
+            position=Item(north_m=0, east_m=0, down_m=0),
+            velocity=Item(north_m_s=0, east_m_s=0, down_m_s=0),
+        )
+    )
+    autopilot._on_attitude(Item(w=1.0, x=0.0, y=0.0, z=0.0))
+    autopilot._on_armed(False)
+    autopilot._on_in_air(False)
+    before = tel(autopilot)
+    assert (before.battery_pct, before.battery_v) == (None, None)
+    cases = [
+        ((42.0, 15.2), (42.0, 15.2)),
+        ((0.0, 14.0), (0.0, 14.0)),
+        ((100.0, 16.8), (100.0, 16.8)),
+        ((-1.0, 15.2), (None, 15.2)),  # MAVLink's "unknown"
+        ((math.nan, math.nan), (None, None)),  # MAVSDK's defaults
+        ((100.5, 0.0), (None, None)),  # 0 V: no voltage reported
+        ((50.0, 1e4), (50.0, None)),
+    ]
+    for (pct, volts), expected in cases:
+        autopilot._on_battery(Item(remaining_percent=pct, voltage_v=volts))
+        snapshot = tel(autopilot)
+        assert (snapshot.battery_pct, snapshot.battery_v) == expected, (pct, volts)
+        assert snapshot.t_s == before.t_s
+    autopilot._on_battery(Item())  # fields missing altogether
+    assert (tel(autopilot).battery_pct, tel(autopilot).battery_v) == (None, None)
 
 
 # --- flying: offboard to an ENU target, hold, land ---------------------------------------

@@ -117,6 +117,39 @@ def test_first_poll_streams_everything_with_px4_identity(link: Any) -> None:
     assert ext.landed_state == mavlink.MAV_LANDED_STATE_ON_GROUND
 
 
+def test_battery_telemetry_follows_the_autopilots_battery(link: Any) -> None:
+    endpoint, _, gcs = link
+
+    def battery_msgs(now_s: float) -> tuple[Any, Any]:
+        req = [command(gcs, mavlink.MAV_CMD_REQUEST_MESSAGE, mid) for mid in (1, 147)]
+        msgs = gcs.parse([r for d in req for r in endpoint.handle_datagram(d, now_s)])
+        sys_status = next(m for m in msgs if m.get_type() == "SYS_STATUS")
+        return sys_status, next(m for m in msgs if m.get_type() == "BATTERY_STATUS")
+
+    sys_status, bat = battery_msgs(0.0)
+    assert sys_status.battery_remaining == bat.battery_remaining == 100
+    assert sys_status.voltage_battery == 16800 and bat.voltages[:5] == [4200] * 4 + [0xFFFF]
+    assert bat.charge_state == mavlink.MAV_BATTERY_CHARGE_STATE_OK
+    endpoint.core.set_battery(1.0, remaining_pct=4.0)
+    sys_status, bat = battery_msgs(1.0)
+    assert sys_status.battery_remaining == bat.battery_remaining == 4
+    cell_mv = round(1e3 * (3.5 + 0.7 * 0.04))
+    assert bat.voltages[:4] == [cell_mv] * 4 and sys_status.voltage_battery == 4 * cell_mv
+    assert bat.charge_state == mavlink.MAV_BATTERY_CHARGE_STATE_EMERGENCY
+    texts = [m for m in gcs.parse(endpoint.poll(1.0)) if m.get_type() == "STATUSTEXT"]
+    assert [(m.severity, m.text) for m in texts] == [
+        (mavlink.MAV_SEVERITY_EMERGENCY, "Emergency battery level, land immediately")
+    ]
+    # PX4's battery parameters over the parameter protocol
+    read = gcs.tx.param_request_read_encode(1, 1, b"BAT_CRIT_THR", -1)
+    (value,) = gcs.parse(endpoint.handle_datagram(gcs.pack(read), 1.0))
+    assert value.param_value == pytest.approx(0.07)
+    drain = gcs.tx.param_set_encode(1, 1, b"SIM_BAT_DRAIN", 120.0, mavlink.MAV_PARAM_TYPE_REAL32)
+    (echo,) = gcs.parse(endpoint.handle_datagram(gcs.pack(drain), 1.0))
+    assert echo.param_value == pytest.approx(120.0)
+    assert endpoint.core.config.battery_drain_pct_per_min == pytest.approx(50.0)
+
+
 def test_telemetry_rates_are_px4_like(link: Any) -> None:
     endpoint, _, gcs = link
     counts: dict[str, int] = {}

@@ -13,10 +13,13 @@ from sitl.plants.vehicle import Setpoint, VehicleState
 from sitl.px4.autopilot import (
     AutopilotConfig,
     AutopilotCore,
+    BatteryWarning,
     CommandResult,
     FlightMode,
     LandedState,
     OffboardCommand,
+    Severity,
+    StatusText,
 )
 from sitl.px4.params import ParamTable, ParamType, decode_param_value, encode_param_value
 from tests.conftest import PointMassVehicle
@@ -384,6 +387,168 @@ def test_config_validation() -> None:
         AutopilotConfig(offboard_loss_timeout_s=0.0)
     with pytest.raises(ValueError, match="offboard_loss_action"):
         AutopilotConfig(offboard_loss_action="rtl")  # type: ignore[arg-type]
+
+
+# --- battery -----------------------------------------------------------------------------
+
+#: PX4's failsafe notices (commander/failsafe/framework.cpp).
+LOW_TEXT = "Low battery level, return advised"
+CRITICAL_TEXT = "Critical battery level, land now"
+EMERGENCY_TEXT = "Emergency battery level, land immediately"
+
+
+def battery_texts(core: AutopilotCore) -> list[StatusText]:
+    return [s for s in core.drain_status_texts() if "battery" in s.text]
+
+
+def ground_core(**config: object) -> AutopilotCore:
+    """A landed vehicle that stays armed on the ground (no pre-flight auto-disarm)."""
+    cfg = AutopilotConfig(preflight_disarm_s=0.0, **config)  # type: ignore[arg-type]
+    return AutopilotCore(StaticVehicle(landed()), cfg)
+
+
+def tick_until(core: AutopilotCore, t0: float, t1: float, dt: float = 0.5) -> float:
+    t = t0
+    while t < t1 - 1e-9:
+        t = min(t1, t + dt)
+        core.tick(t)
+    return t
+
+
+def test_battery_drains_at_the_set_rate_while_armed_only() -> None:
+    core = ground_core()  # default 8 %/min, from 100 %
+    assert core.battery_remaining_pct == 100.0
+    assert core.battery_voltage_v == pytest.approx(4 * 4.2)
+    tick_until(core, 0.0, 30.0)  # disarmed: kept
+    assert core.battery_remaining_pct == 100.0
+    assert core.arm(30.0).accepted
+    tick_until(core, 30.0, 90.0)  # one armed minute
+    assert core.battery_remaining_pct == pytest.approx(92.0)
+    assert core.battery_voltage_v == pytest.approx(4 * (3.5 + 0.7 * 0.92))
+    assert core.disarm(90.0).accepted
+    tick_until(core, 90.0, 300.0)  # disarmed again: kept, no recharge
+    assert core.battery_remaining_pct == pytest.approx(92.0)
+    assert core.battery_warning is BatteryWarning.NONE
+    assert battery_texts(core) == []
+
+
+def test_a_three_minute_flight_on_the_defaults_stays_above_every_threshold() -> None:
+    core = ground_core()
+    assert core.arm(0.0).accepted
+    tick_until(core, 0.0, 180.0)
+    assert core.battery_remaining_pct == pytest.approx(76.0)
+    assert core.battery_warning is BatteryWarning.NONE and battery_texts(core) == []
+
+
+def test_each_threshold_sends_px4s_notice_once_and_changes_no_mode() -> None:
+    core = ground_core(battery_drain_pct_per_min=60.0)  # 1 %/s
+    core.set_battery(0.0, remaining_pct=20.0)
+    assert core.arm(0.0).accepted
+    mode = core.mode
+    tick_until(core, 0.0, 30.0, dt=0.1)  # 20 % → 0 %
+    assert core.battery_remaining_pct == 0.0
+    texts = battery_texts(core)
+    assert [(s.severity, s.text) for s in texts] == [
+        (Severity.WARNING, LOW_TEXT),
+        (Severity.CRITICAL, CRITICAL_TEXT),
+        (Severity.EMERGENCY, EMERGENCY_TEXT),
+    ]
+    # strictly below BAT_LOW_THR 0.15, BAT_CRIT_THR 0.07, BAT_EMERGEN_THR 0.05, at 1 %/s
+    assert [s.t_s for s in texts] == pytest.approx([5.1, 13.1, 15.1], abs=0.11)
+    assert core.battery_warning is BatteryWarning.EMERGENCY
+    assert core.armed and core.mode is mode  # COM_LOW_BAT_ACT 0: warn only
+    # armed, the warning only rises: more charge neither clears nor repeats it
+    core.set_battery(31.0, remaining_pct=50.0)
+    tick_until(core, 31.0, 32.0)
+    assert core.battery_warning is BatteryWarning.EMERGENCY and battery_texts(core) == []
+
+
+def test_a_jump_sends_only_the_worst_notice_and_disarmed_the_warning_follows() -> None:
+    core = ground_core()
+    core.set_battery(0.0, remaining_pct=6.0)  # straight to CRITICAL
+    assert [s.text for s in battery_texts(core)] == [CRITICAL_TEXT]
+    core.set_battery(1.0, remaining_pct=40.0)  # disarmed: follows the charge
+    assert core.battery_warning is BatteryWarning.NONE
+    core.set_battery(2.0, remaining_pct=10.0)
+    assert [s.text for s in battery_texts(core)] == [LOW_TEXT]
+
+
+def test_a_pack_that_boots_low_is_announced_on_the_first_tick() -> None:
+    core = ground_core(battery_start_pct=4.0)
+    assert core.battery_remaining_pct == 4.0
+    core.tick(0.02)
+    assert [s.text for s in battery_texts(core)] == [EMERGENCY_TEXT]
+
+
+def test_arming_is_refused_at_critical_battery_and_allowed_at_low() -> None:
+    core = ground_core()
+    core.set_battery(0.0, remaining_pct=6.5)
+    decision = core.arm(0.0)
+    assert decision.result is CommandResult.DENIED and decision.reason == (
+        "Arming denied: Low battery"
+    )
+    assert not core.health(0.0).armable
+    core.set_battery(0.0, remaining_pct=10.0)  # LOW only warns
+    assert core.health(0.0).armable and core.arm(0.0).accepted
+
+
+def test_set_battery_changes_the_rate_from_now_and_checks_its_values() -> None:
+    core = ground_core()
+    assert core.arm(0.0).accepted
+    tick_until(core, 0.0, 30.0)
+    core.set_battery(30.0, drain_pct_per_min=0.0)  # 4 % drained at 8 %/min so far
+    tick_until(core, 30.0, 90.0)
+    assert core.battery_remaining_pct == pytest.approx(96.0)
+    assert core.config.battery_drain_pct_per_min == 0.0
+    with pytest.raises(ValueError, match="remaining_pct"):
+        core.set_battery(90.0, remaining_pct=101.0)
+    with pytest.raises(ValueError, match="battery_drain_pct_per_min"):
+        core.set_battery(90.0, drain_pct_per_min=-1.0)
+    assert core.battery_remaining_pct == pytest.approx(96.0)
+
+
+@pytest.mark.parametrize(
+    ("changes", "match"),
+    [
+        ({"battery_start_pct": 120.0}, "battery_start_pct"),
+        ({"battery_drain_pct_per_min": math.nan}, "battery_drain_pct_per_min"),
+        ({"battery_critical_frac": 0.2}, "battery_low_frac"),  # low must stay above critical
+        ({"battery_emergency_frac": 0.07}, "battery_critical_frac"),
+        ({"battery_emergency_frac": 0.0}, "battery_emergency_frac"),
+    ],
+)
+def test_battery_config_validation(changes: dict[str, float], match: str) -> None:
+    with pytest.raises(ValueError, match=match):
+        AutopilotConfig(**changes)  # type: ignore[arg-type]
+
+
+def test_battery_params_are_px4s() -> None:
+    core = AutopilotCore(StaticVehicle(landed()))
+    table = ParamTable(core, system_id=1)
+
+    def index(name: str) -> int:
+        i = table.index_of(name)
+        assert i is not None, name
+        return i
+
+    defaults = {"BAT_LOW_THR": 0.15, "BAT_CRIT_THR": 0.07, "BAT_EMERGEN_THR": 0.05}
+    for name, value in defaults.items():
+        assert table.value(index(name)) == pytest.approx(value)
+    assert table.set(index("BAT_LOW_THR"), 0.3) and core.config.battery_low_frac == 0.3
+    assert not table.set(index("BAT_CRIT_THR"), 0.04)  # below PX4's range
+    assert table.set(index("BAT_CRIT_THR"), 0.2)
+    assert not table.set(index("BAT_EMERGEN_THR"), 0.11)  # above PX4's range
+    assert table.set(index("BAT_EMERGEN_THR"), 0.1) and core.config.battery_emergency_frac == 0.1
+    assert not table.set(index("BAT_LOW_THR"), 0.15)  # would fall below critical (0.2)
+    assert core.config.battery_low_frac == 0.3
+    drain = index("SIM_BAT_DRAIN")
+    assert table.value(drain) == pytest.approx(750.0)  # 8 %/min: 100 % in 750 s
+    assert table.set(drain, 60.0) and core.config.battery_drain_pct_per_min == pytest.approx(100)
+    assert table.set(drain, 0.0) and core.config.battery_drain_pct_per_min == 0.0
+    assert table.value(drain) == 0.0
+    act = index("COM_LOW_BAT_ACT")
+    assert table.spec(act).type is ParamType.INT32 and table.value(act) == 0
+    assert not table.set(act, 2)  # only PX4's default (warning) is implemented
 
 
 # --- parameters --------------------------------------------------------------------------

@@ -7,7 +7,9 @@ import json
 import numpy as np
 import pytest
 
-from sitl.run import MocapDropout, Push, RcOverride, SensorFault, parse_control
+from sitl.px4.autopilot import AutopilotCore
+from sitl.run import Battery, MocapDropout, Push, RcOverride, SensorFault, parse_control
+from tests.conftest import PointMassVehicle
 
 
 def _parse(obj: object, n: int = 3) -> object:
@@ -20,6 +22,10 @@ def test_every_control_kind_is_parsed() -> None:
     fault = {"sensor_fault": {"vehicle": 2, "sensor": "gyro", "faulty": True}}
     assert _parse(fault) == SensorFault(2, "gyro", True)
     assert _parse({"rc_override": {"vehicle": 0}}) == RcOverride(0)
+    battery = {"battery": {"vehicle": 1, "remaining_pct": 12.5, "drain_pct_per_min": 30}}
+    assert _parse(battery) == Battery(1, 12.5, 30.0)
+    assert _parse({"battery": {"vehicle": 0, "remaining_pct": 0}}) == Battery(0, 0.0, None)
+    assert _parse({"battery": {"vehicle": 2, "drain_pct_per_min": 0}}) == Battery(2, None, 0.0)
 
 
 @pytest.mark.parametrize(
@@ -40,6 +46,16 @@ def test_every_control_kind_is_parsed() -> None:
         ({"sensor_fault": {"vehicle": 0, "sensor": "gyro", "faulty": 1}}, r"faulty: must"),
         ({"rc_override": {"vehicle": 5}}, r"rc_override\.vehicle: must be an integer"),
         ({"rc_override": 1}, "unknown control 'rc_override' \\(or not an object\\)"),
+        ({"battery": 50}, "unknown control 'battery' \\(or not an object\\)"),
+        ({"battery": {"remaining_pct": 50}}, r"battery\.vehicle: must be an integer"),
+        ({"battery": {"vehicle": 0}}, r"battery: needs 'remaining_pct' and/or"),
+        ({"battery": {"vehicle": 0, "remaining_pct": 101}}, r"battery\.remaining_pct: must be"),
+        ({"battery": {"vehicle": 0, "remaining_pct": -1}}, r"battery\.remaining_pct: must be"),
+        ({"battery": {"vehicle": 0, "remaining_pct": "50"}}, r"battery\.remaining_pct: must"),
+        ({"battery": {"vehicle": 0, "remaining_pct": True}}, r"battery\.remaining_pct: must"),
+        ({"battery": {"vehicle": 0, "drain_pct_per_min": -2}}, r"battery\.drain_pct_per_min"),
+        ({"battery": {"vehicle": 0, "drain_pct_per_min": 1e5}}, r"battery\.drain_pct_per_min"),
+        ({"battery": {"vehicle": 0, "remaining": 5}}, r"battery: unknown key 'remaining'"),
     ],
 )
 def test_bad_controls_are_refused_with_the_key(obj: object, match: str) -> None:
@@ -60,3 +76,20 @@ def test_a_push_changes_the_drones_velocity_at_once() -> None:
     np.testing.assert_allclose(world.vehicle_state(0).velocity_mps, 0.0, atol=1e-12)
     with pytest.raises(ValueError, match="finite"):
         world.push(0, [float("nan"), 0.0, 0.0])
+
+
+def test_a_battery_control_reaches_that_vehicles_autopilot() -> None:
+    from types import SimpleNamespace
+
+    from sitl.run import _Outputs
+
+    cores = [AutopilotCore(PointMassVehicle(i)) for i in range(2)]
+    world = SimpleNamespace(vehicles=[None, None], time_s=0.0)
+    outputs = _Outputs(world, None, None, 10.0, None, None, cores=cores)  # type: ignore[arg-type]
+    outputs.control(b'{"battery": {"vehicle": 1, "remaining_pct": 6, "drain_pct_per_min": 3}}')
+    assert cores[1].battery_remaining_pct == 6.0
+    assert cores[1].config.battery_drain_pct_per_min == 3.0
+    assert [s.text for s in cores[1].drain_status_texts()] == ["Critical battery level, land now"]
+    assert cores[0].battery_remaining_pct == 100.0  # the other vehicle is untouched
+    outputs.control(b'{"battery": {"vehicle": 1}}')  # refused, counted, nothing changes
+    assert outputs.bad_controls == 1 and cores[1].battery_remaining_pct == 6.0
