@@ -6,6 +6,7 @@
     flycrane-gs run TRAJECTORY [--param k=v ...] [--start-in S] [--no-wait] [--force] --team FILE
     flycrane-gs land --team FILE ...
     flycrane-gs arm|takeoff|hold|abort --team FILE [--zenoh-config FILE] [--timeout S]
+    flycrane-gs kill [--agent I ...] [--yes] --team FILE [--zenoh-config FILE] [--timeout S]
     flycrane-gs monitor --team FILE [--zenoh-config FILE] [--once]
     flycrane-gs certs --team FILE --out DIR [--days N] [--host [MEMBER=]HOST] [--force]
 
@@ -17,6 +18,12 @@ has accepted it (``onboard.control.agreement``), so the team never splits; they 
 nobody while an agent is absent, and they wait until the team has done them
 (:mod:`groundstation.flight`). ``hold`` and ``abort`` go to every agent that
 is there and act at once.
+
+``kill`` is flight termination: the addressed agents (``--agent``, repeatable;
+default every agent) cut their motors at once, in the air too, and their
+vehicles fall. It asks for confirmation (type ``kill``) unless ``--yes``, and
+refuses to go on without ``--yes`` when there is no terminal to ask on. The
+others see the ABORT and hold (docs/design.md §8).
 
 Without ``--zenoh-config`` every command joins the local default session
 (``onboard.io.zenoh_config.local_config``: the simulator's
@@ -101,6 +108,18 @@ def _parser() -> argparse.ArgumentParser:
         common(p)
         timeout(p)
 
+    kill = sub.add_parser("kill", help="flight termination: motors off at once (asks first)")
+    kill.add_argument(
+        "--agent",
+        type=int,
+        action="append",
+        metavar="I",
+        help="the agent to kill (repeatable; default: every agent)",
+    )
+    kill.add_argument("--yes", action="store_true", help="do not ask for confirmation")
+    common(kill)
+    timeout(kill)
+
     run = sub.add_parser("run", help="start a trajectory on a hovering team")
     run.add_argument(
         "trajectory",
@@ -177,6 +196,10 @@ def main(argv: Sequence[str] | None = None) -> int:
             _err(str(exc))
             return EXIT_USAGE
         args.spec = spec
+    if args.command == "kill":
+        status = _confirm_kill(args, team)
+        if status is not None:
+            return status
     if getattr(args, "timeout", 1.0) <= 0.0:
         _err(f"--timeout: must be > 0, got {args.timeout!r}")
         return EXIT_USAGE
@@ -212,6 +235,11 @@ async def _run(args: argparse.Namespace, team: TeamConfig, config: Any) -> int:
             return EXIT_OK
         if args.command in SIMPLE_COMMANDS:
             answers = await commands.send_command(bus, team, args.command, timeout_s=args.timeout)
+            return _report(answers)
+        if args.command == "kill":
+            answers = await commands.send_command(
+                bus, team, "kill", agents=args.agent, timeout_s=args.timeout
+            )
             return _report(answers)
         return await _fly(bus, team, args)
 
@@ -256,6 +284,34 @@ async def _fly(bus: Any, team: TeamConfig, args: argparse.Namespace) -> int:
     finally:
         watch.close()
     return EXIT_OK
+
+
+def _confirm_kill(args: argparse.Namespace, team: TeamConfig) -> int | None:
+    """Check ``--agent`` and ask before a kill; an exit status to stop with, or None: go."""
+    bad = [i for i in args.agent or () if not 0 <= i < team.n_robots]
+    if bad:
+        _err(f"--agent: must be in 0..{team.n_robots - 1}, got {bad[0]}")
+        return EXIT_USAGE
+    if args.agent:
+        args.agent = sorted(set(args.agent))
+    if args.yes:
+        return None
+    who = "every agent" if not args.agent else "agent " + ", ".join(map(str, args.agent))
+    if not sys.stdin.isatty():
+        _err(f"kill: no terminal to confirm on; add --yes to kill {who}")
+        return EXIT_USAGE
+    prompt = (
+        f"Flight termination of {who} of team {team.name!r}: the motors stop at once "
+        "and the vehicles fall. Type 'kill' to confirm: "
+    )
+    try:
+        answer = input(prompt)
+    except EOFError:
+        answer = ""
+    if answer.strip() != "kill":
+        print("not confirmed: nothing sent")
+        return EXIT_REFUSED
+    return None
 
 
 def _report(answers: Sequence[commands.AgentAnswer]) -> int:

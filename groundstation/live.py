@@ -37,6 +37,7 @@ from foxglove.channels import FrameTransformChannel
 from foxglove.messages import FrameTransform, Quaternion, Timestamp, Vector3
 from mcap.writer import Writer
 
+from groundstation.heartbeat import heartbeat
 from groundstation.recorder import Recorder, RecorderStats, record, team_bus
 from onboard.config import TeamConfig, load_team
 from onboard.io.mcap import schemas
@@ -237,8 +238,9 @@ async def live(
 
     Closes ``view`` (channels and server) on return, also on error or cancellation.
     """
-    try:
-        return await record(bus, view.recorder, duration_s, stop)
+    try:  # an operator is watching: the agents' ground-station watchdog hears it
+        async with heartbeat(bus, view.team, "live"):
+            return await record(bus, view.recorder, duration_s, stop)
     finally:
         view.close()
 

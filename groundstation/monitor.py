@@ -39,6 +39,7 @@ from typing import Final, TextIO
 
 import numpy as np
 
+from groundstation.heartbeat import heartbeat
 from onboard.config import TeamConfig
 from onboard.core import quaternion as quat
 from onboard.core.formation import RobotPositions
@@ -432,12 +433,13 @@ async def run_monitor(
         period = 1.0 / max(refresh_hz, 5.0)
         end = None if duration_s is None else time.monotonic() + duration_s
         stream.write(_HIDE_CURSOR)
-        try:
-            while end is None or time.monotonic() < end:
-                frame = render(view, time.time(), _width(stream))
-                stream.write(_HOME_CLEAR + frame.replace("\n", "\r\n") + "\r\n")
-                stream.flush()
-                await asyncio.sleep(period)
+        try:  # an operator is watching: the agents' ground-station watchdog hears it
+            async with heartbeat(bus, team, "monitor"):
+                while end is None or time.monotonic() < end:
+                    frame = render(view, time.time(), _width(stream))
+                    stream.write(_HOME_CLEAR + frame.replace("\n", "\r\n") + "\r\n")
+                    stream.flush()
+                    await asyncio.sleep(period)
         finally:
             stream.write(_SHOW_CURSOR)
             stream.flush()

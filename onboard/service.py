@@ -43,11 +43,10 @@ from onboard.control.mission import Intent as MissionIntent
 from onboard.control.mission import IntentKind, LiftDetector, Mission, Mode
 from onboard.control.supervisor import Supervisor
 from onboard.control.tick import DnmpcTick
-from onboard.core import admm, formation
+from onboard.core import admm, formation, model
 from onboard.core import quaternion as quat
 from onboard.core.brake import Brake
 from onboard.core.estimator import LoadEstimate, LoadEstimator, agent_measurement
-from onboard.core.model import team_circles
 from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
 from onboard.core.solver import SolverOptions
 from onboard.io.ports import Autopilot, AutopilotError, Bus, Clock, Subscription, VehicleTelemetry
@@ -81,6 +80,8 @@ LAYOUT_ALERT_S = 5.0
 POSITION_MAX_AGE_S = 0.5
 #: Modes in which the formation guards (separation, α) act.
 GUARDED_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING})
+#: Modes in which the load's tilt is judged (LOAD_TILT, LOAD_TIPPED).
+TILT_MODES = frozenset({Mode.HOVER, Mode.TRACKING, Mode.HOLD})
 
 
 @dataclass
@@ -140,7 +141,7 @@ class OnboardService:
         self._notify = notify or (lambda **_: None)
         c = team.controller
         self.period_s = 1.0 / c.rate_hz
-        self.circle = team_circles(team)[index]
+        self.circle = model.team_circles(team)[index]
         self.agent = make_agent(team, index, solver_options)  # controller.kind selects
         #: The sans-IO part of the DNMPC ticks (warm start, measurement, setpoint).
         self.dnmpc = DnmpcTick(team, self.agent, self.circle)
@@ -162,7 +163,7 @@ class OnboardService:
             skew_tolerance_s=max(1e-3, skew_tolerance),
             team=self._team,
         )
-        self.circles = team_circles(team)
+        self.circles = model.team_circles(team)
         #: Where every robot is: own autopilot, the others' statuses (10 Hz).
         self.positions = formation.RobotPositions(team.n_robots, POSITION_MAX_AGE_S)
         self.estimator = LoadEstimator()
@@ -213,6 +214,7 @@ class OnboardService:
                 self._subs.append(self.bus.subscribe(key, self._on_consensus))
         for j in self._team:  # every agent: the team flies together or not at all
             self._subs.append(self.bus.subscribe(keys.status_key(name, j), self._on_status))
+        self._subs.append(self.bus.subscribe(keys.gs_heartbeat_key(name), self._on_gs_heartbeat))
         self._subs.append(self.bus.serve(keys.cmd_key(name, self.index), self._on_command))
         self._subs.append(self.bus.liveliness(keys.alive_key(name, self.index)))
         for j in self._team:  # an agent whose process dies is lost at once
@@ -307,8 +309,15 @@ class OnboardService:
             self.supervisor.peer_heard(j, now)
             self.supervisor.peer_mode(j, status.mode, now, status.command_id)
             self.mission.peer_command(j, status.command_id, now)
+            self.mission.peer_mode(j, status.mode, now)
             if status.robot_p is not None:
                 self.positions.update(j, status.robot_p, status.t_s, status.robot_v)
+
+    def _on_gs_heartbeat(self, key: str, payload: bytes) -> None:
+        """A running ground station is watching: the watchdog judges arrival time (a
+        ground station's clock may be off; docs/design.md §8)."""
+        if self._decode(messages.GsHeartbeat.from_json, payload, "gs_heartbeat") is not None:
+            self.mission.gs_heartbeat(self.clock.time())
 
     async def _on_command(self, payload: bytes) -> bytes:
         now = self.clock.time()
@@ -460,6 +469,36 @@ class OnboardService:
             )
         c = self.team.controller
         self.supervisor.alpha_check(alpha, (c.alpha_min_rad, c.alpha_max_rad))
+        self._guard_envelope(telemetry, load, now)
+
+    def _guard_envelope(
+        self, telemetry: VehicleTelemetry | None, load: LoadEstimate | None, now: float
+    ) -> None:
+        """Feed the battery, load-tilt and slack-cable guards (docs/design.md §8).
+
+        The tilt is judged while the team carries the load (HOVER, TRACKING, and HOLD,
+        where a tilt the HOLD does not right aborts); the slack while the DNMPC keeps
+        the cables taut (HOVER, TRACKING: in TAKEOFF they are slack until the lift).
+        Without a load estimate or telemetry neither is judged: MOCAP_STALE and
+        AUTOPILOT are the faults for that.
+        """
+        mode = self.mission.mode
+        if telemetry is not None:
+            self.supervisor.battery(telemetry.battery_pct)
+        carrying = load is not None and mode in TILT_MODES
+        tilt = math.degrees(quat.tilt_rad(load.q)) if carrying and load is not None else None
+        self.supervisor.load_tilt(tilt, now)
+        slack = None
+        if load is not None and telemetry is not None and mode in (Mode.HOVER, Mode.TRACKING):
+            robot = self.team.robots[self.index]
+            slack = model.cable_slack(
+                _robot_at(telemetry, load.t_s),
+                load.p,
+                load.q,
+                robot.attach_points_m,
+                robot.cable_lengths_m,
+            )
+        self.supervisor.cable_slack(slack, now)
 
     def _nearest_robot_m(self, now: float) -> float | None:
         fresh = self.positions.fresh(now)
@@ -852,6 +891,8 @@ class OnboardService:
                 "mocap_fresh": sup.mocap_age_s <= self.team.safety.mocap_timeout_s,
                 # every other member heard within peer_lost_s (the PEER_LOST rule)
                 "peers": not sup.peers_lost,
+                # a ground station heard within safety.gs_timeout_s (or the watchdog off)
+                "ground_station": self.mission.gs_ok(now),
             },
             alerts=tuple(f"{f.kind.value}: {f.detail}" for f in sup.faults)
             + tuple(f"{a.kind.value}: {a.detail}" for a in sup.alerts)

@@ -186,6 +186,12 @@ def check_safety(s: SafetyConfig, c: ControllerConfig) -> None:
             f"must be 0 (no cap) or >= safety.min_separation_m = {s.min_separation_m!r} "
             f"(plans closer than the HOLD guard would hold the team), got {c.min_separation_m!r}",
         )
+    if not s.battery_land_pct < s.battery_hold_pct:
+        raise ConfigError(
+            "safety.battery_land_pct",
+            f"must be < battery_hold_pct = {s.battery_hold_pct!r} (the team holds before it "
+            f"lands), got {s.battery_land_pct!r}",
+        )
     half_band = (c.alpha_max_rad - c.alpha_min_rad) / 2.0
     if not s.alpha_margin_rad < half_band:
         raise ConfigError(

@@ -304,7 +304,7 @@ class SafetyConfig:
     """Fault thresholds and mission timing of the onboard service (docs/design.md §7, §8).
 
     Read by :mod:`onboard.control.supervisor` (fault detection) and :mod:`onboard.control.mission`
-    (take-off and ``start`` checks). Every value is > 0.
+    (take-off and ``start`` checks). Every value is > 0 but ``gs_timeout_s`` (0: off).
     """
 
     #: A neighbour silent for longer than this is lost → HOLD (docs/design.md §8) [s].
@@ -347,6 +347,30 @@ class SafetyConfig:
     #: TAKEOFF not done (load lifted and settled) this long after it began → LANDING.
     #: paper3's take-offs in the fault matrix took 11.6–11.9 s (docs/results.md) [s].
     takeoff_timeout_s: Positive = 40.0
+    #: The ground-station watchdog (docs/design.md §8): with no heartbeat of a running
+    #: ground station (``flycrane-gs monitor`` or ``live``, 2 Hz) for this long, ``arm``
+    #: and ``start`` are refused and TRACKING holds. 0 turns the watchdog off (a test
+    #: bench without an operator; never for a real team) [s].
+    gs_timeout_s: NonNegative = 3.0
+    #: A HOLD this long ends in a landing (docs/design.md §8): nobody decided to go on,
+    #: and a degraded team is not kept in the air until its batteries run out. Not
+    #: for a vehicle the service yielded to its pilot [s].
+    hold_timeout_s: Positive = 60.0
+    #: Own battery below this → HOLD, the operator is told (docs/design.md §8); ``arm``
+    #: is refused below it. Above PX4's low-battery warning (BAT_LOW_THR, 15 %) so that
+    #: the team stops before PX4's own failsafes act on one drone alone [%].
+    battery_hold_pct: Annotated[Real, Field(gt=0.0, lt=100.0)] = 30.0
+    #: Own battery below this → the team lands (docs/design.md §8) [%].
+    battery_land_pct: Annotated[Real, Field(gt=0.0, lt=100.0)] = 20.0
+    #: The load tilted farther than this from level → HOLD [deg] ...
+    max_load_tilt_deg: Annotated[Real, Field(gt=0.0, lt=180.0)] = 30.0
+    #: ... and still beyond it this long after → ABORT (the HOLD did not right it) [s].
+    load_tilt_abort_s: Positive = 2.0
+    #: A cable whose robot is nearer its attach point than the cable is long by more
+    #: than this is slack: an alert [m] ...
+    slack_cable_margin_m: Positive = 0.05
+    #: ... and HOLD once it has lasted this long [s].
+    slack_cable_s: Positive = 1.0
     #: A ``start`` whose start time is further in the future than this is refused [s].
     max_start_delay_s: Positive = 30.0
     #: A ``start`` whose trajectory begins farther than this from the measured load

@@ -49,19 +49,27 @@ TAKEOFF       ``TAKEOFF_TO(target)``: this robot alone, under plain position
 HOVER         ``RUN_DNMPC`` with a constant ``hover`` reference: at the lifted pose
               after take-off, at the final pose of the trajectory after TRACKING.
 TRACKING      ``RUN_DNMPC(spec, start_time_s)``; → HOVER once ``start_time_s +
-              duration_s`` has passed (never, for an endless trajectory).
+              duration_s`` has passed (never, for an endless trajectory); → HOLD
+              when no ground station has been heard for ``safety.gs_timeout_s``.
 HOLD          ``POSITION_HOLD(target)``: from where the robot was when HOLD
               began, the service brakes it to a stop along its velocity and
               holds there (:mod:`onboard.core.brake`); ``target`` is None until a
               position is known: send nothing, the autopilot's own
               offboard-loss failsafe holds. ``NONE`` once the service has
-              *yielded* (below): the vehicle is someone else's.
+              *yielded* (below): the vehicle is someone else's. → LANDING once
+              it has lasted ``safety.hold_timeout_s``, or when another agent
+              lands (the team goes down together); not when yielded.
 LANDING       ``LAND`` (the autopilot's land mode); → IDLE on touch-down.
 ABORT         ``LAND`` while in the air (or not known to be on the ground), then
               ``DISARM``; ``KILL`` (flight termination) instead if requested.
               ABORT latches: only ``arm``, once on the ground and disarmed,
               leaves it, so every status keeps showing the abort until then.
 ============  ====================================================================
+
+The ground-station watchdog (docs/design.md §8): every running ground station
+(``flycrane-gs monitor``, ``live``) sends a heartbeat (:meth:`~Mission.gs_heartbeat`).
+With ``safety.gs_timeout_s`` > 0, ``arm`` and ``start`` are refused while none
+has been heard for that long, and TRACKING holds: nobody is watching.
 
 TAKEOFF, HOVER, TRACKING, HOLD go to IDLE whenever the autopilot reports the
 vehicle on the ground *and* disarmed (a failsafe landed it).
@@ -91,6 +99,8 @@ start      HOVER → TRACKING, if the trajectory spec is valid
 hold       TAKEOFF, HOVER, TRACKING, LANDING → HOLD.
 land       TAKEOFF, HOVER, TRACKING, HOLD → LANDING.
 abort      any mode → ABORT.
+kill       any mode → ABORT with flight termination (motors off at once, the
+           vehicle falls): the operator's last resort (``flycrane-gs kill``).
 =========  ==================================================================
 
 Commands act on the state as the last event or :meth:`~Mission.update` left
@@ -153,6 +163,7 @@ class Command(enum.Enum):
     HOLD = "hold"
     LAND = "land"
     ABORT = "abort"
+    KILL = "kill"
 
 
 #: Commands that change how the team flies: carried out only once every agent of
@@ -378,6 +389,8 @@ class Mission:
         self._yielded: str | None = None
         #: ARMED: why the autopilot refused the last ``arm``.
         self._arm_refusal = ""
+        #: When a ground station's heartbeat was last heard (None: never).
+        self._gs_heard_s: float | None = None
 
         self._last_fault: tuple[FaultKind, str, float] | None = None
         self._faults_received = 0
@@ -532,8 +545,8 @@ class Mission:
             return self._refuse(f"unknown command {name!r}; expected one of {known}")
         if cmd is Command.START and (spec is None or start_time_s is None):
             return self._refuse("start needs a trajectory spec and a start time")
-        if cmd is Command.ABORT:
-            return self.abort(now_s, kill=kill)
+        if cmd in (Command.ABORT, Command.KILL):
+            return self.abort(now_s, kill=kill or cmd is Command.KILL)
         if cmd is Command.HOLD:
             return self.hold(now_s)
         check = self._check(cmd, now_s, spec, start_time_s)
@@ -581,6 +594,8 @@ class Mission:
                 return self._refuse_in("arm", "IDLE")
             if self._in_air:
                 return self._refuse("the autopilot reports the vehicle in the air")
+            if not self.gs_ok(now_s):
+                return self._refuse(self._gs_silent(now_s))
             return None
         if cmd is Command.TAKEOFF:
             if mode is Mode.TAKEOFF:
@@ -592,6 +607,8 @@ class Mission:
             return None
         if cmd is Command.START:
             assert spec is not None and start_time_s is not None
+            if mode is Mode.HOVER and not self.gs_ok(now_s):
+                return self._refuse(self._gs_silent(now_s))
             return self._check_start(spec, start_time_s, now_s)
         assert cmd is Command.LAND
         if mode is Mode.LANDING:
@@ -803,6 +820,34 @@ class Mission:
         """The flight mode the service yielded to (module docstring), or None."""
         return self._yielded
 
+    def gs_heartbeat(self, now_s: float) -> None:
+        """A running ground station's heartbeat arrived (the watchdog, module docstring)."""
+        self._gs_heard_s = now_s
+
+    def gs_silence_s(self, now_s: float) -> float | None:
+        """Time since the last ground-station heartbeat [s]; None if none was ever heard."""
+        return None if self._gs_heard_s is None else now_s - self._gs_heard_s
+
+    def gs_ok(self, now_s: float) -> bool:
+        """A ground station was heard within ``safety.gs_timeout_s`` (or the watchdog is off)."""
+        limit = self._safety.gs_timeout_s
+        silence = self.gs_silence_s(now_s)
+        return limit == 0.0 or (silence is not None and silence <= limit)
+
+    def _gs_silent(self, now_s: float) -> str:
+        silence = self.gs_silence_s(now_s)
+        heard = "ever" if silence is None else f"for {silence:.1f} s"
+        return (
+            f"no ground-station heartbeat {heard} (safety.gs_timeout_s = "
+            f"{self._safety.gs_timeout_s:g} s): keep flycrane-gs monitor (or live) running"
+        )
+
+    def peer_mode(self, j: int, mode: str, now_s: float) -> None:
+        """Agent ``j``'s status shows ``mode``: a HOLD lands with a peer that lands (the team
+        carries one load: it goes down together, e.g. on a critical battery)."""
+        if mode == Mode.LANDING.value and self._mode is Mode.HOLD and self._yielded is None:
+            self._enter(Mode.LANDING, now_s, f"agent {j} is landing: the team lands together")
+
     def peer_command(self, j: int, command_id: str, now_s: float) -> None:
         """Agent ``j``'s status shows ``command_id`` as its last accepted team command."""
         self._agreement.peer(j, command_id)
@@ -827,11 +872,18 @@ class Mission:
 
     def fault(self, kind: FaultKind, detail: str, now_s: float) -> None:
         """A fault from the supervisor (docs/design.md §8): HOVER, TRACKING → HOLD; TAKEOFF →
-        LANDING (the take-off is given up where the robot is); ARMED → IDLE (disarm)."""
+        LANDING (the take-off is given up where the robot is); ARMED → IDLE (disarm).
+        LOAD_TIPPED (ABORT) and BATTERY_CRITICAL (LANDING) act in HOLD too, but not on a
+        vehicle the service yielded."""
         self._advance(now_s)
         self._last_fault = (kind, detail, now_s)
         self._faults_received += 1
-        if self._mode is Mode.TAKEOFF:
+        own = self._mode in OFFBOARD_MODES and self._yielded is None
+        if kind is FaultKind.LOAD_TIPPED and own:
+            self._enter(Mode.ABORT, now_s, f"fault {kind.value}: {detail}")
+        elif kind is FaultKind.BATTERY_CRITICAL and own:
+            self._enter(Mode.LANDING, now_s, f"fault {kind.value}: {detail}: landing")
+        elif self._mode is Mode.TAKEOFF:
             self._enter(Mode.LANDING, now_s, f"take-off given up: fault {kind.value}: {detail}")
         elif self._mode is Mode.ARMED:
             self._enter(Mode.IDLE, now_s, f"disarming: fault {kind.value}: {detail}")
@@ -874,8 +926,21 @@ class Mission:
                     now_s,
                     f"take-off not done within safety.takeoff_timeout_s = {limit:g} s",
                 )
+            elif mode is Mode.TRACKING and not self.gs_ok(now_s):
+                self._enter_hold(now_s, self._gs_silent(now_s))
             elif mode is Mode.TRACKING and now_s >= self._reference_end_s:
                 self._enter_hover(self._final_hover(), now_s, "trajectory finished")
+            elif (
+                mode is Mode.HOLD
+                and self._yielded is None
+                and now_s - self._since_s > self._safety.hold_timeout_s
+            ):
+                self._enter(
+                    Mode.LANDING,
+                    now_s,
+                    f"HOLD lasted safety.hold_timeout_s = {self._safety.hold_timeout_s:g} s "
+                    "with no operator decision: landing",
+                )
 
     def _settle_agreement(self, now_s: float) -> None:
         """Carry out the pending team command once the team agrees; drop it if it expired

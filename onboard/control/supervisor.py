@@ -43,6 +43,26 @@ Faults (docs/design.md §8, thresholds from :class:`onboard.config.SafetyConfig`
     failures. Until then :meth:`~Supervisor.reuse_plan` is true and the service
     flies the shifted previous plan; one good solve ends the run.
 
+``CLOCK_SKEW``
+    A neighbour's clock runs ahead of ours by more than the tick alignment
+    tolerates (below): its last iterations no longer arrive in time, and the
+    fault matrix saw robots come within 0.47 m of each other flying on. The
+    alert comes with it.
+``BATTERY_LOW`` / ``BATTERY_CRITICAL``
+    The own battery below ``safety.battery_hold_pct`` (HOLD: the operator
+    decides) / ``safety.battery_land_pct`` (the mission lands) (:meth:`~Supervisor.battery`).
+    Unknown (no report yet, or the autopilot does not know): an alert only,
+    PX4's own battery failsafe stays the backstop.
+``LOAD_TILT`` / ``LOAD_TIPPED``
+    The load tilted beyond ``safety.max_load_tilt_deg`` (HOLD) / for longer
+    than ``safety.load_tilt_abort_s`` (the HOLD did not right it: ABORT)
+    (:meth:`~Supervisor.load_tilt`).
+``SLACK_CABLE``
+    One of the own cables shorter than its length by more than
+    ``safety.slack_cable_margin_m`` (robot to attach point, from the autopilot's
+    position and the load estimate) for longer than ``safety.slack_cable_s``;
+    an alert from the first tick (:meth:`~Supervisor.cable_slack`).
+
 Faults are *levels*: :meth:`~Supervisor.check` returns every fault active at
 ``now_s`` each time it is called, until the cause goes away. Counters count
 *activations*, not calls: a fault when :meth:`~Supervisor.check` (or
@@ -97,6 +117,12 @@ class FaultKind(enum.Enum):
     SOLVER_FAILED = "solver_failed"
     SEPARATION = "separation"
     ALPHA_BOUND = "alpha_bound"
+    CLOCK_SKEW = "clock_skew"
+    BATTERY_LOW = "battery_low"
+    BATTERY_CRITICAL = "battery_critical"
+    LOAD_TILT = "load_tilt"
+    LOAD_TIPPED = "load_tipped"
+    SLACK_CABLE = "slack_cable"
 
 
 class AlertKind(enum.Enum):
@@ -106,6 +132,8 @@ class AlertKind(enum.Enum):
     ALPHA_NEAR_BOUND = "alpha_near_bound"
     PLAN_REUSED = "plan_reused"
     CLOCK_SKEW = "clock_skew"
+    SLACK_CABLE = "slack_cable"
+    BATTERY_UNKNOWN = "battery_unknown"
 
 
 #: Window of the clock-lead estimate (the largest lead seen in it) [s].
@@ -259,6 +287,15 @@ class Supervisor:
         self._peer_command_ids: dict[int, str] = {}
         #: The pair of robots that would come closest within the look-ahead, when known.
         self._separation: Closest | None = None
+        #: Own battery [%] (None: unknown; not checked: not given at all yet).
+        self._battery: float | None = None
+        self._battery_checked = False
+        #: Load tilt [deg] and since when it is beyond the limit (None: within / unknown).
+        self._tilt_deg: float | None = None
+        self._tilt_since_s: float | None = None
+        #: Own cables' slack [m] (None: not judged) and since when one is slack.
+        self._slack_m: tuple[float, ...] | None = None
+        self._slack_since_s: float | None = None
         self._start(now_s)
 
     def _start(self, now_s: float) -> None:
@@ -339,6 +376,41 @@ class Supervisor:
         if e.command_id and self._peer_command_ids.get(j) == e.command_id:
             return None  # a moment ahead of us in carrying out the one we will act on
         return f"agent {j} is in {mode}, not with the team ({'/'.join(sorted(e.modes))})"
+
+    def battery(self, remaining_pct: float | None) -> None:
+        """The own battery's remaining charge [%] as the autopilot reports it, each tick
+        (None: unknown)."""
+        self._battery_checked = True
+        ok = remaining_pct is not None and math.isfinite(remaining_pct)
+        self._battery = float(remaining_pct) if ok and remaining_pct is not None else None
+
+    def load_tilt(self, tilt_deg: float | None, now_s: float) -> None:
+        """The load's tilt from level [deg] (the load estimate), or None where it is not
+        judged (on the ground, landing, no estimate): LOAD_TILT, LOAD_TIPPED."""
+        self._tilt_deg = tilt_deg
+        beyond = tilt_deg is not None and not tilt_deg <= self._safety.max_load_tilt_deg
+        if not beyond:
+            self._tilt_since_s = None
+        elif self._tilt_since_s is None:
+            self._tilt_since_s = now_s
+
+    def cable_slack(self, slack_m: tuple[float, ...] | None, now_s: float) -> None:
+        """Per own cable, its length minus the robot's distance to its attach point [m]
+        (0: taut), or None where it is not judged (SLACK_CABLE)."""
+        self._slack_m = slack_m
+        if not self._slack():
+            self._slack_since_s = None
+        elif self._slack_since_s is None:
+            self._slack_since_s = now_s
+            self._counters.alerts[AlertKind.SLACK_CABLE] += 1
+
+    def _slack(self) -> list[tuple[int, float]]:
+        margin = self._safety.slack_cable_margin_m
+        return [(k, x) for k, x in enumerate(self._slack_m or ()) if not x <= margin]
+
+    def _slack_text(self) -> str:
+        parts = ", ".join(f"cable {k} {100 * x:.0f} cm" for k, x in self._slack())
+        return f"slack: {parts} short of taut (margin {self._safety.slack_cable_margin_m:g} m)"
 
     def consensus_expected(self, running: bool, now_s: float) -> None:
         """Whether we run the DNMPC now (each tick); starting again restarts the grace."""
@@ -544,6 +616,18 @@ class Supervisor:
                     f"than alpha_margin_rad = {s.alpha_margin_rad:g}",
                 )
             )
+        for j in self._neighbours:
+            lead = self.clock_lead_s(j, now_s)
+            if j in self._skewed and lead is not None:
+                faults.append(
+                    Fault(
+                        FaultKind.CLOCK_SKEW,
+                        f"agent {j}'s clock is >= {1e3 * lead:.1f} ms ahead of ours (tick "
+                        f"alignment tolerates {1e3 * self._skew_tolerance_s:.1f} ms)",
+                        peer=j,
+                    )
+                )
+        faults += self._envelope_faults(now_s)
         age = now_s - self._mocap_s
         if age > s.mocap_timeout_s:
             faults.append(
@@ -558,6 +642,46 @@ class Supervisor:
                 Fault(
                     FaultKind.SOLVER_FAILED,
                     f"solver failing for {failing:.3f} s (plan_reuse_s = {s.plan_reuse_s:g})",
+                )
+            )
+        return faults
+
+    def _envelope_faults(self, now_s: float) -> list[Fault]:
+        """Battery, load tilt, slack cables (module docstring)."""
+        s = self._safety
+        faults = []
+        b = self._battery
+        if b is not None and b < s.battery_land_pct:
+            faults.append(
+                Fault(
+                    FaultKind.BATTERY_CRITICAL,
+                    f"battery {b:.0f} % < battery_land_pct = {s.battery_land_pct:g} %",
+                )
+            )
+        elif b is not None and b < s.battery_hold_pct:
+            faults.append(
+                Fault(
+                    FaultKind.BATTERY_LOW,
+                    f"battery {b:.0f} % < battery_hold_pct = {s.battery_hold_pct:g} %",
+                )
+            )
+        if self._tilt_since_s is not None and self._tilt_deg is not None:
+            beyond_s = now_s - self._tilt_since_s
+            tipped = beyond_s > s.load_tilt_abort_s
+            faults.append(
+                Fault(
+                    FaultKind.LOAD_TIPPED if tipped else FaultKind.LOAD_TILT,
+                    f"load tilted {self._tilt_deg:.0f} deg > max_load_tilt_deg = "
+                    f"{s.max_load_tilt_deg:g}"
+                    + (f" for {beyond_s:.1f} s (load_tilt_abort_s)" if tipped else ""),
+                )
+            )
+        if self._slack_since_s is not None and now_s - self._slack_since_s > s.slack_cable_s:
+            faults.append(
+                Fault(
+                    FaultKind.SLACK_CABLE,
+                    f"{self._slack_text()} for {now_s - self._slack_since_s:.1f} s "
+                    f"(slack_cable_s = {s.slack_cable_s:g})",
                 )
             )
         return faults
@@ -587,6 +711,12 @@ class Supervisor:
                         peer=j,
                     )
                 )
+        if self._slack():
+            alerts.append(Alert(AlertKind.SLACK_CABLE, self._slack_text()))
+        if self._battery_checked and self._battery is None:
+            alerts.append(
+                Alert(AlertKind.BATTERY_UNKNOWN, "the autopilot reports no battery charge")
+            )
         failing = self._failing_s(now_s)
         if failing is not None and failing <= self._safety.plan_reuse_s:
             alerts.append(

@@ -42,6 +42,23 @@ def robot_positions(
     return np.array([p_load + R @ c.point(float(a)) for c, a in zip(circles, angles, strict=True)])
 
 
+def cable_slack(
+    robot_p: ArrayLike,
+    load_p: ArrayLike,
+    load_q: ArrayLike,
+    attach_points_m: Sequence[Sequence[float]],
+    cable_lengths_m: Sequence[float],
+) -> tuple[float, ...]:
+    """Per cable of one robot: its length minus the robot's distance to its attach point
+    on the load (world ENU, load frame attach points) [m]. 0 for a taut cable (the
+    constraint (4) holds), > 0 for a slack one; < 0 only within measurement error."""
+    p = np.asarray(robot_p, dtype=float)
+    R = quat.to_rotation_matrix(load_q)
+    anchors = np.asarray(load_p, dtype=float) + np.asarray(attach_points_m, dtype=float) @ R.T
+    distances = np.linalg.norm(p - anchors, axis=1)
+    return tuple(float(x) for x in np.asarray(cable_lengths_m, dtype=float) - distances)
+
+
 def jacobian(circles: Sequence[CableCircle], q_load: ArrayLike, alpha: ArrayLike) -> FloatArray:
     """J(q_L, α) of (6), shape (3N, 6+N): v = J [v_L, ^L ω_L, ω_α].
 

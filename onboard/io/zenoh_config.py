@@ -44,33 +44,34 @@ name ``flycrane-<team>-<member>``. A secure peer
 
 Roles (keys under ``flycrane/<team>/``; "—" is nothing; :data:`ROLES`):
 
-================================= ====================== =============== =============
-Zenoh ACL message                 agent i                gs              sitl
-================================= ====================== =============== =============
-``put``                           ``agent/<i>/**``       ``reference``   ``mocap/**``,
-                                                                         ``sim/truth``
-``declare_subscriber``            ``mocap/**``,          ``**``          —
+================================= ====================== ================ =============
+Zenoh ACL message                 agent i                gs               sitl
+================================= ====================== ================ =============
+``put``                           ``agent/<i>/**``       ``reference``,   ``mocap/**``,
+                                                         ``gs/heartbeat`` ``sim/truth``
+``declare_subscriber``            ``mocap/**``,          ``**``           —
                                   ``agent/*/consensus``,
                                   ``agent/*/status``,
-                                  ``reference``
-``query``                         —                      ``agent/*/cmd`` —
-``declare_queryable``             ``agent/<i>/cmd``      —               —
-``reply``                         ``agent/<i>/cmd``      —               —
-``liveliness_token``              ``alive/agent/<i>``    —               —
-``declare_liveliness_subscriber`` —                      ``alive/**``    —
-``liveliness_query``              —                      ``alive/**``    —
-================================= ====================== =============== =============
+                                  ``reference``,
+                                  ``gs/heartbeat``
+``query``                         —                      ``agent/*/cmd``  —
+``declare_queryable``             ``agent/<i>/cmd``      —                —
+``reply``                         ``agent/<i>/cmd``      —                —
+``liveliness_token``              ``alive/agent/<i>``    —                —
+``declare_liveliness_subscriber`` —                      ``alive/**``     —
+``liveliness_query``              —                      ``alive/**``     —
+================================= ====================== ================ =============
 
-So only the ground station may command (query ``agent/<i>/cmd``) or announce
-the reference, only agent i may publish its consensus, status and plan, answer
-its commands and hold its presence token, and only the simulator / MoCap
-bridge may publish poses and ground truth. Enforcement is on the receiving
-side (each member's ingress rules), so a member running a modified config
-still cannot command or spoof a peer; Zenoh drops a refused message without
-telling either application. ``delete`` is allowed to nobody. Zenoh reads the
-ACL once, at session start. Presence tokens are not secret: every member
-learns which tokens exist (only agent i's own ``alive/agent/<i>`` is accepted
-from it).
+So only the ground station may command (query ``agent/<i>/cmd``), announce
+the reference or beat the ground-station heartbeat, only agent i may publish
+its consensus, status and plan, answer its commands and hold its presence
+token, and only the simulator / MoCap bridge may publish poses and ground
+truth. Enforcement is on the receiving side (each member's ingress rules), so
+a member running a modified config still cannot command or spoof a peer; Zenoh
+drops a refused message without telling either application. ``delete`` is
+allowed to nobody. Zenoh reads the ACL once, at session start. Presence tokens
+are not secret: every member learns which tokens exist (only agent i's own
+``alive/agent/<i>`` is accepted from it).
 
 Zenoh 1.10 specifics (checked by experiment, ``tests/system/test_security.py``):
 the listener verifies client certificates against ``root_ca_certificate``
@@ -218,13 +219,19 @@ def free_tcp_endpoint(host: str = "127.0.0.1") -> str:
 ROLES: Mapping[str, Mapping[str, tuple[str, ...]]] = {
     "agent": {
         "put": ("agent/{i}/**",),
-        "declare_subscriber": ("mocap/**", "agent/*/consensus", "agent/*/status", "reference"),
+        "declare_subscriber": (
+            "mocap/**",
+            "agent/*/consensus",
+            "agent/*/status",
+            "reference",
+            "gs/heartbeat",
+        ),
         "declare_queryable": ("agent/{i}/cmd",),
         "reply": ("agent/{i}/cmd",),
         "liveliness_token": ("alive/agent/{i}",),
     },
     "gs": {
-        "put": ("reference",),
+        "put": ("reference", "gs/heartbeat"),
         "declare_subscriber": ("**",),
         "query": ("agent/*/cmd",),
         "declare_liveliness_subscriber": ("alive/**",),

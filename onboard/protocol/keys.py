@@ -12,6 +12,7 @@ key                              builder                payload
 ``agent/<i>/plan``               :func:`plan_key`       :class:`AgentPlan`
 ``agent/<i>/cmd`` (queryable)    :func:`cmd_key`        :class:`Command` → :class:`CommandReply`
 ``reference``                    :func:`reference_key`  :class:`ReferenceAnnouncement`
+``gs/heartbeat``                 :func:`gs_heartbeat_key`  :class:`GsHeartbeat`
 ``alive/agent/<i>`` (token)      :func:`alive_key`      none (liveliness token)
 ``sim/truth``                    :func:`truth_key`      ground truth, :mod:`onboard.protocol.truth`
 ===============================  =====================  ==========================================
@@ -29,6 +30,8 @@ from typing import Final, Literal
 KEY_PREFIX: Final = "flycrane"
 #: Key of the trajectory announcement, relative to ``flycrane/<team>/``.
 REFERENCE: Final = "reference"
+#: Key of the ground station's heartbeat, relative to ``flycrane/<team>/``.
+GS_HEARTBEAT: Final = "gs/heartbeat"
 #: Key of the SITL ground truth, relative to ``flycrane/<team>/``.
 TRUTH: Final = "sim/truth"
 
@@ -103,6 +106,11 @@ def reference_key(team: str) -> str:
 def alive_key(team: str, i: AgentRef) -> str:
     """``flycrane/<team>/alive/agent/<i>`` (liveliness token)."""
     return key(team, "alive", "agent", _agent(i))
+
+
+def gs_heartbeat_key(team: str) -> str:
+    """``flycrane/<team>/gs/heartbeat``: a running ground station says it is watching."""
+    return key(team, GS_HEARTBEAT)
 
 
 def truth_key(team: str) -> str:

@@ -83,7 +83,8 @@ key           type            meaning
 ================  ===============  ====================================================
 key               type             meaning
 ================  ===============  ====================================================
-``name``          string           ``arm``, ``takeoff``, ``start``, ``hold``, ``land``, ``abort``
+``name``          string           ``arm``, ``takeoff``, ``start``, ``hold``, ``land``, ``abort``,
+                                   ``kill``
 ``request_id``    string 1..128    echoed in the reply
 ``trajectory``    spec | null      ``{"kind": ..., "params": {...}}``
                                    (:class:`onboard.core.reference.TrajectorySpec`);
@@ -103,6 +104,16 @@ key             type            meaning
 ``mode``        string          the agent's mode after handling the command
 ``request_id``  string ≤ 128    the command's id (``""`` if it was unreadable)
 ==============  ==============  ==============================================
+
+:class:`GsHeartbeat` — ``gs/heartbeat``, 2 Hz from every running ground-station
+process (``flycrane-gs monitor``, ``live``; docs/design.md §8 watchdogs)
+
+==========  ==============  ==========================================
+key         type            meaning
+==========  ==============  ==========================================
+``t_s``     number ≥ 0      send time, UNIX s
+``source``  string 1..128   who beats, e.g. ``monitor@host:pid``
+==========  ==============  ==========================================
 
 :class:`ReferenceAnnouncement` — ``reference``, on change
 
@@ -134,7 +145,7 @@ from onboard.protocol.modes import MODE_NAMES
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
 
-CommandName = Literal["arm", "takeoff", "start", "hold", "land", "abort"]
+CommandName = Literal["arm", "takeoff", "start", "hold", "land", "abort", "kill"]
 #: Mission states of docs/design.md §7, by wire name (:class:`onboard.protocol.modes.Mode`).
 MODES: Final[tuple[str, ...]] = MODE_NAMES
 #: Command names accepted on ``agent/<i>/cmd``.
@@ -729,3 +740,20 @@ class ReferenceAnnouncement(_JsonMessage):
         w = self._where
         self._set("trajectory", _trajectory(self.trajectory, w("trajectory")))
         self._set("start_time_s", _float(self.start_time_s, w("start_time_s"), low=0.0))
+
+
+@dataclass(frozen=True, eq=False)
+class GsHeartbeat(_JsonMessage):
+    """A running ground station says it is watching (``gs/heartbeat``)."""
+
+    _KIND: ClassVar[str] = "gs_heartbeat"
+
+    #: Send time, UNIX s.
+    t_s: float
+    #: Who beats (``monitor@host:pid``).
+    source: str
+
+    def __post_init__(self) -> None:
+        w = self._where
+        self._set("t_s", _float(self.t_s, w("t_s"), low=0.0))
+        self._set("source", _text(self.source, w("source"), MAX_ID_CHARS, min_chars=1))

@@ -33,6 +33,7 @@ from numpy.typing import NDArray
 
 from groundstation import flight as gs_flight
 from groundstation import report
+from groundstation.heartbeat import heartbeat
 from onboard.config import TEAMS_DIR, ConfigError, TeamConfig, dump_team_toml, load_team
 from onboard.core.reference import TrajectorySpec
 from onboard.protocol import keys, messages
@@ -187,9 +188,15 @@ async def fly_mission(
     """Fly ``plan`` from the ground back to the ground; :class:`MissionError` if a step fails.
 
     ``flight`` (filled in as the mission goes, so a caller keeps what was flown when a
-    later step fails) is returned; a new one by default.
+    later step fails) is returned; a new one by default. The driver is the operator's
+    ground station: it beats the ground-station heartbeat all along (docs/design.md §8).
     """
     flight = FlightLog() if flight is None else flight
+    async with heartbeat(obs.bus, obs.team, "mission"):
+        return await _fly_mission(obs, plan, flight)
+
+
+async def _fly_mission(obs: Observer, plan: FlightPlan, flight: FlightLog) -> FlightLog:
     await obs.wait_modes({"IDLE"}, 120.0, "start-up")
     obs.set_phase("launch")
     await gs_flight.launch(obs.bus, obs.watch, say=obs.say)

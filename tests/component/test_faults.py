@@ -85,7 +85,8 @@ def test_clock_skew_alert_past_the_tolerance_only() -> None:
     assert "49.0 ms ahead" in alerts[0].detail and "18.0 ms" in alerts[0].detail
     assert sup.status(t + 0.73).alert_counts["clock_skew"] == 1  # one activation
     assert sup.status(t + 0.73).peers_late == ()  # skew is not lateness
-    assert sup.check(t + 0.73) == []  # an alert, not a fault: no HOLD by itself
+    # past the tolerance the team holds (the fault matrix's skew-50 row came within 0.47 m)
+    assert [(f.kind, f.peer) for f in sup.check(t + 0.73)] == [(FaultKind.CLOCK_SKEW, 2)]
     # the window forgets: once the neighbour's clock is fixed the alert goes away
     for k in range(120):
         now = t + 0.8 + k * 0.011
@@ -209,17 +210,26 @@ def _skew_alerts(team: Team) -> list[str]:
 
 @pytest.mark.parametrize(("offset_s", "alerted"), [(-0.005, False), (-0.05, True)])
 def test_clock_skew_on_the_bus(offset_s: float, alerted: bool) -> None:
+    """Skewed from the start, the team still takes off (no consensus yet). 5 ms is
+    tolerated; at 50 ms the agent whose clock is behind sees both others ahead once the
+    DNMPC runs: the alert, and HOLD for the whole team."""
+
     async def body(t: Team) -> None:
-        await t.hover()  # skewed from the start: it still takes off and hovers
+        await t.armed()
+        assert all(r.ok for r in await t.command("takeoff"))
+        lifted = [Mode.HOVER] * 3
+        await t.until(lambda: t.modes() == lifted or Mode.HOLD in t.modes(), 900, "take-off")
         await t.step(10)
         alerts = _skew_alerts(t)
         assert bool(alerts) == alerted, alerts
-        if alerted:  # the agent whose clock is behind sees both others ahead
-            s1 = t.services[1]
-            status = s1.supervisor.status(s1.clock.time())
-            peers = {a.peer for a in status.alerts if a.kind is AlertKind.CLOCK_SKEW}
-            assert peers == {0, 2}
-        assert t.modes() == [Mode.HOVER] * 3
+        if not alerted:
+            assert t.modes() == lifted
+            return
+        s1 = t.services[1]
+        status = s1.supervisor.status(s1.clock.time())
+        assert {a.peer for a in status.alerts if a.kind is AlertKind.CLOCK_SKEW} == {0, 2}
+        await t.until(lambda: t.modes() == [Mode.HOLD] * 3, 15, "the team holds")
+        assert "clock_skew" in s1.mission.reason, s1.mission.reason
 
     run(body, SkewedTeam(offset_s))
 

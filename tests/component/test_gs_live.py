@@ -11,6 +11,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import json
+import re
 import struct
 import time
 from pathlib import Path
@@ -185,4 +186,5 @@ def test_live_main_stops_after_duration(tmp_path: Path, capsys: pytest.CaptureFi
     assert live_main([*argv, "--port", str(port), "--duration", "0.3"]) == 0
     out = capsys.readouterr().out
     assert f"ws://127.0.0.1:{port}" in out
-    assert "0 messages" in out
+    # nobody else on this peer: at most live's own ground-station heartbeat was recorded
+    assert re.search(r"live: [01] messages on [01] topics", out), out

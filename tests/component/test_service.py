@@ -54,6 +54,9 @@ class KinematicVehicle:
         self.connected = True
         self.setpoints = 0
         self.offboard_requests = 0
+        self.kills = 0
+        #: Remaining charge as the autopilot reports it [%] (None: unknown).
+        self.battery_pct: float | None = 100.0
         #: The autopilot's newest message (time, text), as MAVSDK hands it on.
         self.status_text: tuple[float, str] | None = None
         #: How old the telemetry is when it is read (a busy computer) [s].
@@ -66,7 +69,7 @@ class KinematicVehicle:
         age = self.telemetry_age_s
         return VehicleTelemetry(
             self.clock.time() - age, self.p - age * self.v, self.v.copy(), quat.IDENTITY.copy(),
-            self.armed, self.in_air, self.mode, True, self.status_text,
+            self.armed, self.in_air, self.mode, True, self.status_text, self.battery_pct,
         )  # fmt: skip
 
     async def arm(self) -> None:
@@ -76,6 +79,7 @@ class KinematicVehicle:
         self.armed = False
 
     async def kill(self) -> None:
+        self.kills += 1
         self.armed = False
 
     async def set_setpoint(
@@ -120,6 +124,8 @@ class Team:
         self.vehicles = [KinematicVehicle(p, self.clock) for p in starts]
         self.services: list[OnboardService] = []
         self.mocap_on = True
+        #: A ground station's heartbeat (groundstation.heartbeat) goes out every 0.5 s.
+        self.gs_on = True
         self.period = 1.0 / self.cfg.controller.rate_hz
         self.tick = round(self.clock.time() / self.period)
 
@@ -150,6 +156,9 @@ class Team:
                 p, q = self.load_pose()
                 sample = messages.PoseSample(t_s=t - 0.01, p=p, q=q)
                 self.mocap.publish(keys.mocap_key(self.cfg.name, "load"), sample.to_json())
+            if self.gs_on and self.tick % 15 == 0:
+                beat = messages.GsHeartbeat(t_s=t, source="test")
+                self.mocap.publish(keys.gs_heartbeat_key(self.cfg.name), beat.to_json())
             if self.tick % 3 == 0:  # the services' 10 Hz status (their publisher task)
                 for s in self.services:
                     s.bus.publish(keys.status_key(self.cfg.name, s.index), s.status(t))
@@ -213,7 +222,7 @@ class Team:
     async def armed(self) -> None:
         """Start the services and arm the team."""
         await self.start()
-        await self.step()
+        await self.step(15)  # a ground station heard
         assert self.modes() == [Mode.IDLE] * 3
         assert all(r.ok for r in await self.command("arm"))
         await self.until(lambda: all(v.armed for v in self.vehicles), 10, "arming")

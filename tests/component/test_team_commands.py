@@ -7,11 +7,14 @@ dropping out during the take-off while the others go on.
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 import pytest
 
 from onboard.control.mission import Mode
 from onboard.io.ports import AutopilotError
+from onboard.protocol import messages
 from tests.component.test_service import KinematicVehicle, Team, run
 
 pytestmark = pytest.mark.timeout(180)
@@ -34,7 +37,7 @@ def test_agents_act_only_together_and_a_late_one_joins() -> None:
 
     async def body(t: Team) -> None:
         await t.start()
-        await t.step()
+        await t.step(15)  # a ground station heard
         first = await t.command("arm", only=(0, 1))
         assert all(r.ok and "carried out once agents" in r.reason for r in first), first
         assert all("2 accepted it too" in r.reason for r in first), first
@@ -67,7 +70,7 @@ def test_an_autopilot_refusing_to_arm_lifts_nobody() -> None:
         v = t.vehicles[2]
         t.vehicles[2] = RefusingVehicle(v.p, t.clock)
         await t.start()
-        await t.step()
+        await t.step(15)  # a ground station heard
         assert all(r.ok for r in await t.command("arm"))
         # agent 2 gives up after its arm timeout; the others see it IDLE and disarm
         await t.until(
@@ -117,7 +120,13 @@ def test_two_robots_too_close_hold_the_team() -> None:
         reasons = [s.mission.reason for s in t.services]
         assert any("separation" in r for r in reasons), reasons
 
-    run(body)
+    # the in-process load follows the robots: squeezed together they tilt it, and the
+    # tilt guard would hold the team first; this test is about the separation guard
+    t = Team()
+    t.cfg = dataclasses.replace(
+        t.cfg, safety=dataclasses.replace(t.cfg.safety, max_load_tilt_deg=179.0)
+    )
+    run(body, t)
 
 
 def test_a_robot_closing_fast_holds_the_team_before_it_is_too_close() -> None:
@@ -146,5 +155,28 @@ def test_a_robot_closing_fast_holds_the_team_before_it_is_too_close() -> None:
         assert all(m is Mode.HOLD for m in t.modes()), t.modes()
         reasons = [s.mission.reason for s in t.services]
         assert any("0.70 m apart and closing to" in r for r in reasons), reasons
+
+    run(body)
+
+
+def test_killing_one_agent_stops_its_motors_and_holds_the_others() -> None:
+    """``flycrane-gs kill --agent 1``: agent 1's autopilot gets flight termination once,
+    its ABORT makes the others hold (PEER_STOPPED) instead of dragging the load on."""
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        await t.start_line([0.5, 0.0, 0.0], 5.0)
+        await t.step(10)
+        assert t.modes() == [Mode.TRACKING] * 3
+        cmd = messages.Command(name="kill", request_id="k1")
+        reply = messages.CommandReply.from_json(await t.services[1]._on_command(cmd.to_json()))
+        assert reply.ok and reply.mode == "ABORT", reply
+        await t.until(lambda: t.modes() == [Mode.HOLD, Mode.ABORT, Mode.HOLD], 15, "others hold")
+        assert t.vehicles[1].kills == 1 and not t.vehicles[1].armed
+        assert [v.kills for v in (t.vehicles[0], t.vehicles[2])] == [0, 0]
+        assert all(v.armed for v in (t.vehicles[0], t.vehicles[2]))
+        await t.step(30)
+        assert t.vehicles[1].kills == 1  # a one-shot: not repeated every tick
+        assert "kill" in t.services[1].mission.reason
 
     run(body)

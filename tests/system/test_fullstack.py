@@ -20,6 +20,7 @@ import numpy as np
 import pytest
 
 from groundstation import flight as gs_flight
+from groundstation.heartbeat import heartbeat
 from onboard.config import TEAMS_DIR
 from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import load_config
@@ -78,7 +79,10 @@ def test_faults_on_a_hovering_team(vision_stack: Stack) -> None:
     team = stack.team
 
     async def main() -> None:
-        async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
+        async with (
+            ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus,
+            heartbeat(bus, team, "test"),
+        ):
             obs = Observer(bus, team)
             await obs.wait_modes({"IDLE"}, 120.0, "start-up")
             # illegal command: `land` in IDLE is refused with a reason, nothing changes

@@ -9,8 +9,10 @@ manager stops every process, also when a test fails.
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import json
 import re
+import threading
 import time
 from collections.abc import Iterator
 
@@ -18,6 +20,7 @@ import pytest
 
 from groundstation import commands
 from groundstation.cli import main
+from groundstation.heartbeat import heartbeat
 from onboard.config import TEAMS_DIR, load_team
 from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import load_config
@@ -41,9 +44,34 @@ async def _wait_all_idle(stack: Stack, timeout_s: float) -> None:
                 raise TimeoutError(f"agents not IDLE after {timeout_s} s: {modes}")
 
 
+@contextlib.contextmanager
+def _operator_watching(stack: Stack) -> Iterator[None]:
+    """A ground station beating its heartbeat (as ``flycrane-gs monitor`` does in the
+    operator's terminal) on its own session in a thread, while the block runs."""
+    stop = threading.Event()
+
+    async def beat() -> None:
+        async with (
+            ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus,
+            heartbeat(bus, stack.team, "test"),
+        ):
+            await asyncio.to_thread(stop.wait)
+
+    thread = threading.Thread(target=asyncio.run, args=(beat(),), daemon=True)
+    thread.start()
+    try:
+        yield
+    finally:
+        stop.set()
+        thread.join(timeout=10.0)
+
+
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
-    with Stack(TEAM, tmp_path_factory.mktemp("gs"), onboard_args=("--no-compile",)) as s:
+    with (
+        Stack(TEAM, tmp_path_factory.mktemp("gs"), onboard_args=("--no-compile",)) as s,
+        _operator_watching(s),
+    ):
         try:
             asyncio.run(_wait_all_idle(s, 120.0))
             yield s
@@ -190,3 +218,18 @@ def test_takeoff_run_and_monitor_on_a_hovering_team(
         assert re.search(rf"^{i} +\| TRACKING ", frame, re.MULTILINE), frame
     assert "SILENT" not in frame
     assert main(gs(stack, "abort")) == 0
+
+
+def test_kill_asks_first_and_goes_only_to_the_agent_named(
+    stack: Stack, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """No terminal to confirm on (pytest's stdin) and no ``--yes``: nothing is sent;
+    with ``--yes`` only ``--agent 1`` is killed (flight termination), the others
+    are not addressed."""
+    assert main(gs(stack, "kill", "--agent", "1")) == 2
+    assert "add --yes" in capsys.readouterr().err
+    assert main(gs(stack, "kill", "--agent", "7", "--yes")) == 2
+    assert "--agent: must be in 0..2, got 7" in capsys.readouterr().err
+    assert main(gs(stack, "kill", "--agent", "1", "--yes")) == 0
+    out = capsys.readouterr().out.splitlines()
+    assert out == ["agent 1: ack (mode ABORT)"], out

@@ -28,6 +28,7 @@ TEAM_FILE = TEAMS_DIR / "paper3.toml"
 @pytest.mark.timeout(240)
 def test_record_report_on_a_hovering_sitl_team(tmp_path: Path) -> None:
     from groundstation import flight as gs_flight
+    from groundstation.heartbeat import heartbeat
     from onboard.io.bus.zenoh import ZenohBus
     from onboard.io.zenoh_config import load_config
     from sitl.testbed.mission import Observer
@@ -37,7 +38,10 @@ def test_record_report_on_a_hovering_sitl_team(tmp_path: Path) -> None:
 
     async def fly(stack: Stack) -> tuple[Observer, list[messages.ReferenceAnnouncement]]:
         team = stack.team
-        async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
+        async with (
+            ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus,
+            heartbeat(bus, team, "test"),
+        ):
             obs = Observer(bus, team)
             recorder = Recorder(path, team, team_toml=TEAM_FILE.read_text())
             stop = asyncio.Event()

@@ -1,11 +1,12 @@
 """The README's flight typed by hand: exactly its commands, separate processes, default options.
 
-``flycrane-sitl run``, three ``flycrane-onboard run``, then ``flycrane-gs launch``,
-``run circle``, ``land`` — each with nothing but ``--team`` (and ``--id``), as the
-README tells an operator, while ``flycrane-gs record`` keeps the simulator's
-ground truth. Judged from that truth with ``flycrane-gs report``: robots never
-closer than 0.5 m, α inside its bounds, the circle within the demo's acceptance,
-every drone landed and disarmed.
+``flycrane-sitl run``, three ``flycrane-onboard run``, ``flycrane-gs monitor`` (the
+operator's terminal: its heartbeat is what the agents' ground-station watchdog
+hears), then ``flycrane-gs launch``, ``run circle``, ``land`` — each with nothing
+but ``--team`` (and ``--id``), as the README tells an operator, while
+``flycrane-gs record`` keeps the simulator's ground truth. Judged from that truth
+with ``flycrane-gs report``: robots never closer than 0.5 m, α inside its bounds,
+the circle within the demo's acceptance, every drone landed and disarmed.
 
 Default options means fixed default ports (Zenoh 7447, MAVLink 14540+i): the
 whole flight runs in a network namespace of its own (:class:`sitl.testbed.netns.IsolatedHost`),
@@ -125,6 +126,7 @@ def test_the_readme_flight_by_hand_is_safe(flight: Flight) -> None:
     f.start("sitl", "flycrane-sitl", "run", "--team", TEAM)
     for i in range(3):
         f.start(f"agent{i}", "flycrane-onboard", "run", "--team", TEAM, "--id", str(i))
+    f.start("monitor", "flycrane-gs", "monitor", "--team", TEAM)  # the operator's terminal
     _wait_until_idle(f, 300.0)
     recording = f.workdir / "flight.mcap"
     recorder = f.start("record", "flycrane-gs", "record", "-o", str(recording), "--team", TEAM)
@@ -164,6 +166,7 @@ def test_the_pilot_taking_a_drone_over_stops_the_team_and_is_never_undone(
     f.start("sitl", "flycrane-sitl", "run", "--team", TEAM)
     for i in range(3):
         f.start(f"agent{i}", "flycrane-onboard", "run", "--team", TEAM, "--id", str(i))
+    f.start("monitor", "flycrane-gs", "monitor", "--team", TEAM)  # the operator's terminal
     _wait_until_idle(f, 300.0)
     done = f.run("flycrane-gs", "launch", "--team", TEAM)
     assert done.returncode == 0, f"{done.stdout}\n{done.stderr}\n{f.logs()}"

@@ -54,6 +54,7 @@ from groundstation.certs import (
     secure_team_configs,
 )
 from groundstation.cli import main as gs_main
+from groundstation.heartbeat import heartbeat
 from onboard.config import TEAMS_DIR, load_team
 from onboard.io.bus.memory import MemoryNetwork
 from onboard.io.bus.zenoh import ZenohBus
@@ -543,7 +544,10 @@ async def _secure_stack_body(stack: Stack) -> None:
         conf = json.loads(conf_path.read_text())
         assert all(e.startswith("tls/") for e in conf["listen"]["endpoints"])
         assert conf["access_control"]["default_permission"] == "deny"
-    async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
+    async with (  # the heartbeat crosses the ACL too (the gs may put gs/heartbeat)
+        ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus,
+        heartbeat(bus, team_cfg, "test"),
+    ):
         obs = Observer(bus, team_cfg)
         await obs.wait_modes({"IDLE"}, 120.0, "start-up")
         await gs_flight.launch(bus, obs.watch)

@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import pytest
 
 from onboard.config import regular_team
@@ -10,7 +12,9 @@ from onboard.control.mission import Mission, Mode
 from onboard.control.supervisor import FaultKind
 from onboard.core.reference import TrajectorySpec
 
-TEAM = regular_team(3, name="t")
+_T = regular_team(3, name="t")
+#: The ground-station watchdog off: these tests are about the agents' agreement.
+TEAM = dataclasses.replace(_T, safety=dataclasses.replace(_T.safety, gs_timeout_s=0.0))
 T0 = 1000.0
 AGREE = TEAM.safety.team_agree_s
 HOVER_AT = (0.0, 0.0, 1.0)

@@ -282,6 +282,9 @@ def _consensus(*parts: str) -> list[dict[str, Any]]:
     return [{"name": p, "rho": 1.0} for p in parts]
 
 
+#: Safety fields with an upper bound as well: (0, bound).
+_SAFETY_BANDS = {"battery_hold_pct": 100, "battery_land_pct": 100, "max_load_tilt_deg": 180}
+
 REJECTIONS = [
     # Unknown keys, with a suggestion of the closest known key.
     _at("unknown-top", "nmae", "x", "did you mean 'name'"),
@@ -417,7 +420,14 @@ REJECTIONS = [
     *(
         _at(f"safety-zero-{f.name}", f"safety.{f.name}", 0.0, "must be > 0, got 0.0")
         for f in dataclasses.fields(SafetyConfig)
+        if f.name not in _SAFETY_BANDS and f.name != "gs_timeout_s"  # 0: the watchdog off
     ),
+    *(
+        _at(f"safety-zero-{name}", f"safety.{name}", 0.0, f"must be in (0, {hi}), got 0.0")
+        for name, hi in _SAFETY_BANDS.items()
+    ),
+    _at("safety-battery-order", "safety.battery_land_pct", 40.0, "must be < battery_hold_pct"),
+    _at("safety-negative-gs", "safety.gs_timeout_s", -1.0, "must be >= 0, got -1.0"),
     _at("safety-negative", "safety.mocap_timeout_s", -0.25, "must be > 0, got -0.25"),
     _at("safety-nan", "safety.plan_reuse_s", math.nan, "must be finite"),
     _at("safety-bool", "safety.peer_lost_s", True, "expected a number"),
@@ -590,7 +600,13 @@ RANGES: list[tuple[Any, str, Any, str]] = [
     *(
         (SafetyConfig, f.name, 0.0, "must be > 0, got 0.0")
         for f in dataclasses.fields(SafetyConfig)
+        if f.name not in _SAFETY_BANDS and f.name != "gs_timeout_s"
     ),
+    *(
+        (SafetyConfig, name, hi, f"must be in (0, {hi}), got {hi:.1f}")
+        for name, hi in _SAFETY_BANDS.items()
+    ),
+    (SafetyConfig, "gs_timeout_s", -0.5, "must be >= 0, got -0.5"),
     (PlatformTable, "regular", 2, "must be >= 3, got 2"),
     (PlatformTable, "edge_length_m", 0.0, "must be > 0, got 0.0"),
     (PlatformTable, "cable_length_m", 0.0, "must be > 0, got 0.0"),

@@ -169,7 +169,7 @@ def test_every_mode_and_command_name() -> None:
             extra = {"trajectory": LINE, "start_time_s": T0}
         cmd = Command(name=name, request_id="r", **extra)  # type: ignore[arg-type]
         assert Command.from_json(cmd.to_json()) == cmd
-    assert set(m.COMMANDS) == {"arm", "takeoff", "start", "hold", "land", "abort"}
+    assert set(m.COMMANDS) == {"arm", "takeoff", "start", "hold", "land", "abort", "kill"}
 
 
 def test_command_carries_the_trajectory_spec() -> None:

@@ -11,7 +11,7 @@ from typing import Any
 import numpy as np
 import pytest
 
-from onboard.config import SafetyConfig, regular_team
+from onboard.config import SafetyConfig, TeamConfig, regular_team
 from onboard.control.mission import (
     AIRBORNE_MODES,
     FAULT_HOLD_MODES,
@@ -31,7 +31,10 @@ from onboard.core import quaternion as quat
 from onboard.core.model import team_circles
 from onboard.core.reference import TrajectorySpec, make_trajectory
 
-TEAM = regular_team(3, name="t")
+#: The team of the watchdog tests (docs/design.md §8): the default safety.gs_timeout_s.
+WATCHED = regular_team(3, name="t")
+#: The team of every other test: the ground-station watchdog off.
+TEAM = dataclasses.replace(WATCHED, safety=dataclasses.replace(WATCHED.safety, gs_timeout_s=0.0))
 T0 = 1000.0  # process start [s, shared clock]
 TICK = 1.0 / TEAM.controller.rate_hz
 MS = 1e-3
@@ -47,68 +50,72 @@ CIRCLE = TrajectorySpec("circle", {"center_m": [0.0, 0.0, 1.0]})
 
 @dataclasses.dataclass
 class Flight:
-    """A mission plus the current time (advanced by each step)."""
+    """A mission plus the current time (advanced by each step); while ``gs``, a ground
+    station's heartbeat arrives with every step (it matters for WATCHED only)."""
 
     m: Mission
     t: float
+    gs: bool = True
 
     def step(self, dt: float = 0.1) -> float:
         self.t += dt
+        if self.gs:
+            self.m.gs_heartbeat(self.t)
         return self.t
 
 
-def _connecting() -> Flight:
-    return Flight(Mission(TEAM, 0, T0), T0)
+def _connecting(team: TeamConfig = TEAM) -> Flight:
+    return Flight(Mission(team, 0, T0), T0)
 
 
-def _idle() -> Flight:
-    f = _connecting()
+def _idle(team: TeamConfig = TEAM) -> Flight:
+    f = _connecting(team)
     f.m.autopilot_connected(in_air=False, armed=False, now_s=f.step())
     return f
 
 
-def _armed() -> Flight:
-    f = _idle()
+def _armed(team: TeamConfig = TEAM) -> Flight:
+    f = _idle(team)
     assert f.m.arm(f.step()).ok
     f.m.armed(True, f.step())
     return f
 
 
-def _takeoff() -> Flight:
-    f = _armed()
+def _takeoff(team: TeamConfig = TEAM) -> Flight:
+    f = _armed(team)
     assert f.m.takeoff(f.step()).ok
     f.m.in_air(True, f.step())
     f.m.robot_position(HERE, f.step())
     return f
 
 
-def _hover() -> Flight:
-    f = _takeoff()
+def _hover(team: TeamConfig = TEAM) -> Flight:
+    f = _takeoff(team)
     f.m.load_lifted_and_settled(f.step())
     f.m.load_pose([0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0])  # where LINE starts
     return f
 
 
-def _tracking() -> Flight:
-    f = _hover()
+def _tracking(team: TeamConfig = TEAM) -> Flight:
+    f = _hover(team)
     assert f.m.start(LINE, f.t + 1.0, f.step()).ok
     return f
 
 
-def _hold() -> Flight:
-    f = _hover()
+def _hold(team: TeamConfig = TEAM) -> Flight:
+    f = _hover(team)
     assert f.m.hold(f.step()).ok
     return f
 
 
-def _landing() -> Flight:
-    f = _hover()
+def _landing(team: TeamConfig = TEAM) -> Flight:
+    f = _hover(team)
     assert f.m.land(f.step()).ok
     return f
 
 
-def _abort() -> Flight:
-    f = _hover()
+def _abort(team: TeamConfig = TEAM) -> Flight:
+    f = _hover(team)
     assert f.m.abort(f.step()).ok
     return f
 
@@ -165,6 +172,7 @@ LEGAL: dict[tuple[Mode, Command], Mode] = {
     (Mode.LANDING, Command.HOLD): Mode.HOLD,
     (Mode.LANDING, Command.LAND): Mode.LANDING,
     **{(mode, Command.ABORT): Mode.ABORT for mode in Mode},
+    **{(mode, Command.KILL): Mode.ABORT for mode in Mode},
 }
 PAIRS = [(mode, cmd) for mode in Mode for cmd in Command]
 
@@ -178,7 +186,7 @@ def test_command_table(mode: Mode, command: Command) -> None:
     if (mode, command) in LEGAL:
         assert reply.ok, reply.reason
         assert f.m.mode is LEGAL[mode, command]
-        if LEGAL[mode, command] is mode and command is not Command.ABORT:
+        if LEGAL[mode, command] is mode and command not in (Command.ABORT, Command.KILL):
             assert _snapshot(f.m) == before  # idempotent repeat
             assert "already" in reply.reason
     else:
@@ -383,7 +391,11 @@ def test_start_time_must_be_finite(when: float) -> None:
 # --------------------------------------------------------------------------
 
 
-@pytest.mark.parametrize("kind", list(FaultKind))
+#: Faults answered by HOLD (by landing, in TAKEOFF); the others act harder (below).
+HOLD_FAULTS = [k for k in FaultKind if k not in (FaultKind.LOAD_TIPPED, FaultKind.BATTERY_CRITICAL)]
+
+
+@pytest.mark.parametrize("kind", HOLD_FAULTS)
 @pytest.mark.parametrize("mode", [m for m in Mode if m in FAULT_HOLD_MODES])
 def test_fault_sends_airborne_modes_to_hold(mode: Mode, kind: FaultKind) -> None:
     f = REACH[mode]()
@@ -404,7 +416,7 @@ def test_fault_does_not_interrupt_hold_landing_or_abort(mode: Mode) -> None:
     assert f.m.status().faults_received == 1
 
 
-@pytest.mark.parametrize("kind", list(FaultKind))
+@pytest.mark.parametrize("kind", HOLD_FAULTS)
 def test_fault_in_takeoff_gives_the_takeoff_up(kind: FaultKind) -> None:
     f = REACH[Mode.TAKEOFF]()
     f.m.fault(kind, "detail", f.step())
@@ -524,6 +536,15 @@ def test_kill() -> None:
     assert f.m.intent == Intent(IntentKind.DISARM)  # a fresh abort does not kill
 
 
+@pytest.mark.parametrize("mode", [Mode.IDLE, Mode.TAKEOFF, Mode.TRACKING, Mode.HOLD, Mode.ABORT])
+def test_kill_command_terminates_from_any_mode(mode: Mode) -> None:
+    f = REACH[mode]()
+    reply = f.m.command("kill", f.step())
+    assert reply.ok and reply.reason in ("killing", "kill requested")
+    assert f.m.mode is Mode.ABORT and f.m.intent == Intent(IntentKind.KILL)
+    assert f.m.command("kill", f.step()) == Reply(True, "already in ABORT")
+
+
 # --------------------------------------------------------------------------
 # Restart and link loss: rejoin in IDLE or HOLD, never TRACKING
 # --------------------------------------------------------------------------
@@ -538,9 +559,11 @@ def test_process_restart_rejoins_in_idle_or_hold(in_air: bool, armed: bool) -> N
     assert m.mode is (Mode.HOLD if in_air else Mode.IDLE)
     if not in_air:
         assert m.intent == Intent(IntentKind.DISARM if armed else IntentKind.NONE)
-    for t in (T0 + 1, T0 + 100):
+    for t in (T0 + 1, T0 + 50):
         m.update(t)
         assert m.mode is (Mode.HOLD if in_air else Mode.IDLE)
+    m.update(T0 + 0.6 + TEAM.safety.hold_timeout_s)  # nobody decided: the HOLD lands
+    assert m.mode is (Mode.LANDING if in_air else Mode.IDLE)
 
 
 @pytest.mark.parametrize("mode", [m for m in Mode if m is not Mode.CONNECTING])
@@ -735,3 +758,103 @@ def test_a_takeoff_that_does_not_finish_lands() -> None:
     assert f.m.mode is Mode.TAKEOFF
     assert f.m.update(since + limit + MS) == Intent(IntentKind.LAND)
     assert f.m.mode is Mode.LANDING and "takeoff_timeout_s" in f.m.reason
+
+
+# --------------------------------------------------------------------------
+# Watchdogs: the ground station's heartbeat, the HOLD timeout (docs/design.md §8)
+# --------------------------------------------------------------------------
+
+GS_TIMEOUT_S = WATCHED.safety.gs_timeout_s
+
+
+def test_arm_is_refused_until_a_ground_station_is_heard() -> None:
+    f = _connecting(WATCHED)
+    f.gs = False
+    f.m.autopilot_connected(in_air=False, armed=False, now_s=f.step())
+    reply = f.m.arm(f.step())
+    assert not reply.ok and "no ground-station heartbeat ever" in reply.reason
+    assert "safety.gs_timeout_s = 3 s" in reply.reason and f.m.mode is Mode.IDLE
+    f.m.gs_heartbeat(f.step())
+    assert f.m.gs_ok(f.t) and f.m.gs_silence_s(f.t) == 0.0
+    f.m.update(f.step(GS_TIMEOUT_S + 0.1))  # heard, but too long ago
+    reply = f.m.arm(f.t)
+    assert not reply.ok and "for 3.1 s" in reply.reason
+    f.m.gs_heartbeat(f.step())
+    assert f.m.arm(f.step()).ok and f.m.mode is Mode.ARMED
+
+
+def test_tracking_holds_when_the_ground_station_goes_silent_and_start_is_refused() -> None:
+    f = _tracking(WATCHED)
+    f.gs = False
+    f.m.update(f.step(GS_TIMEOUT_S - 0.2))
+    assert f.m.mode is Mode.TRACKING
+    f.m.update(f.step(0.3))
+    assert f.m.mode is Mode.HOLD and "no ground-station heartbeat for 3.1 s" in f.m.reason
+    assert f.m.intent.kind is IntentKind.POSITION_HOLD
+    g = _hover(WATCHED)
+    g.gs = False
+    g.m.update(g.step(GS_TIMEOUT_S + 1.0))
+    assert g.m.mode is Mode.HOVER  # hovering on: only TRACKING needs someone watching
+    reply = g.m.start(LINE, g.t + 0.5, g.step())
+    assert not reply.ok and "no ground-station heartbeat" in reply.reason
+
+
+def test_the_watchdog_off_needs_no_ground_station() -> None:
+    m = Mission(TEAM, 0, T0)
+    m.autopilot_connected(in_air=False, armed=False, now_s=T0 + 1.0)
+    assert m.gs_ok(T0 + 1.0) and m.gs_silence_s(T0 + 1.0) is None
+    assert m.arm(T0 + 1.1).ok
+
+
+def test_a_hold_that_lasts_hold_timeout_lands() -> None:
+    limit = TEAM.safety.hold_timeout_s
+    f = _hold()
+    entered = f.m.since_s
+    f.m.update(entered + limit - 0.1)
+    assert f.m.mode is Mode.HOLD
+    f.m.update(entered + limit + 0.1)
+    assert f.m.mode is Mode.LANDING and f.m.intent == Intent(IntentKind.LAND)
+    assert f"safety.hold_timeout_s = {limit:g} s" in f.m.reason
+
+
+def test_a_hold_yielded_to_the_pilot_never_times_out() -> None:
+    f = _hover()
+    f.m.flight_mode("OFFBOARD", "", f.step())
+    f.m.flight_mode("POSCTL", "", f.step())
+    assert f.m.mode is Mode.HOLD and f.m.yielded == "POSCTL"
+    f.m.update(f.step(10 * TEAM.safety.hold_timeout_s))
+    assert f.m.mode is Mode.HOLD and f.m.intent == Intent(IntentKind.NONE)
+
+
+@pytest.mark.parametrize("mode", [Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD])
+def test_a_tipped_load_aborts_and_a_critical_battery_lands(mode: Mode) -> None:
+    f = REACH[mode]()
+    f.m.fault(FaultKind.LOAD_TIPPED, "load tilted 40 deg", f.step())
+    assert f.m.mode is Mode.ABORT and f.m.intent == Intent(IntentKind.LAND)
+    assert f.m.reason == "fault load_tipped: load tilted 40 deg"
+    g = REACH[mode]()
+    g.m.fault(FaultKind.BATTERY_CRITICAL, "battery 18 %", g.step())
+    assert g.m.mode is Mode.LANDING and "battery 18 %: landing" in g.m.reason
+
+
+def test_a_yielded_vehicle_is_not_landed_or_aborted_by_a_fault() -> None:
+    f = _hover()
+    f.m.flight_mode("OFFBOARD", "", f.step())
+    f.m.flight_mode("POSCTL", "", f.step())
+    for kind in (FaultKind.LOAD_TIPPED, FaultKind.BATTERY_CRITICAL):
+        f.m.fault(kind, "detail", f.step())
+        assert f.m.mode is Mode.HOLD and f.m.intent == Intent(IntentKind.NONE)
+    f.m.peer_mode(2, "LANDING", f.step())
+    assert f.m.mode is Mode.HOLD  # the pilot's vehicle: not ours to land
+
+
+def test_a_hold_lands_with_a_peer_that_lands() -> None:
+    f = _hold()
+    f.m.peer_mode(2, "HOLD", f.step())
+    f.m.peer_mode(2, "ABORT", f.step())
+    assert f.m.mode is Mode.HOLD  # an abort of one is not the team landing
+    f.m.peer_mode(2, "LANDING", f.step())
+    assert f.m.mode is Mode.LANDING and f.m.reason == "agent 2 is landing: the team lands together"
+    g = _tracking()
+    g.m.peer_mode(1, "LANDING", g.step())
+    assert g.m.mode is Mode.TRACKING  # flying: the supervisor's PEER_STOPPED decides

@@ -90,15 +90,7 @@ def test_lost_peer_recovers_and_activations_are_counted_once() -> None:
     assert sup.check(t + 0.01) == []
     sup.mocap_sample(t + 0.52)
     assert _kinds(sup.check(t + 0.52)) == [(FaultKind.PEER_LOST, 3)]
-    assert sup.status(t + 0.52).fault_counts == {
-        "peer_lost": 2,
-        "peer_stopped": 0,
-        "mocap_stale": 0,
-        "autopilot": 0,
-        "solver_failed": 0,
-        "separation": 0,
-        "alpha_bound": 0,
-    }
+    assert sup.status(t + 0.52).fault_counts == {k.value: 0 for k in FaultKind} | {"peer_lost": 2}
 
 
 def test_messages_from_non_neighbours_are_ignored_and_counted() -> None:
@@ -377,3 +369,86 @@ def test_alpha_beyond_its_bound_by_the_margin_is_a_fault() -> None:
     assert _kinds(sup.check(T0 + 1.0)) == [(FaultKind.ALPHA_BOUND, None)]
     sup.alpha_check(None, BOUNDS)  # the cables carry nothing yet: not judged
     assert sup.check(T0 + 1.0) == []
+
+
+# --------------------------------------------------------------------------
+# The envelope: battery, load tilt, slack cables, clock skew (docs/design.md §8)
+# --------------------------------------------------------------------------
+
+
+def _envelope_kinds(sup: Supervisor, now_s: float) -> list[FaultKind]:
+    envelope = {
+        FaultKind.BATTERY_LOW,
+        FaultKind.BATTERY_CRITICAL,
+        FaultKind.LOAD_TILT,
+        FaultKind.LOAD_TIPPED,
+        FaultKind.SLACK_CABLE,
+    }
+    return [f.kind for f in sup.check(now_s) if f.kind in envelope]
+
+
+def test_battery_holds_below_hold_pct_and_lands_below_land_pct() -> None:
+    sup = _sup()
+    s = SafetyConfig()
+    t = T0 + 0.1
+    sup.battery(s.battery_hold_pct + 1.0)
+    assert _envelope_kinds(sup, t) == []
+    sup.battery(s.battery_hold_pct - 1.0)
+    (fault,) = [f for f in sup.check(t) if f.kind is FaultKind.BATTERY_LOW]
+    assert fault.detail == "battery 29 % < battery_hold_pct = 30 %"
+    sup.battery(s.battery_land_pct - 1.0)
+    assert _envelope_kinds(sup, t) == [FaultKind.BATTERY_CRITICAL]
+    sup.battery(None)  # unknown: an alert, never a fault (PX4's failsafe is the backstop)
+    assert _envelope_kinds(sup, t) == []
+    alerts = [a for a in sup.status(t).alerts if a.kind is AlertKind.BATTERY_UNKNOWN]
+    assert len(alerts) == 1
+    sup.battery(math.nan)
+    assert _envelope_kinds(sup, t) == [] and sup.status(t).alerts
+
+
+def test_a_tilted_load_holds_then_aborts_if_it_stays_tilted() -> None:
+    sup = _sup()
+    s = SafetyConfig()
+    sup.load_tilt(s.max_load_tilt_deg - 1.0, T0)
+    assert _envelope_kinds(sup, T0) == []
+    sup.load_tilt(s.max_load_tilt_deg + 5.0, T0 + 0.1)
+    assert _envelope_kinds(sup, T0 + 0.1) == [FaultKind.LOAD_TILT]
+    sup.load_tilt(s.max_load_tilt_deg + 5.0, T0 + 0.1 + s.load_tilt_abort_s + MS)
+    (fault,) = [
+        f for f in sup.check(T0 + 0.1 + s.load_tilt_abort_s + MS) if f.kind is FaultKind.LOAD_TIPPED
+    ]
+    assert fault.detail.startswith("load tilted 35 deg > max_load_tilt_deg = 30 for 2.0 s")
+    sup.load_tilt(None, T0 + 5.0)  # not judged (landing, no estimate): nothing
+    assert _envelope_kinds(sup, T0 + 5.0) == []
+    sup.load_tilt(s.max_load_tilt_deg + 5.0, T0 + 6.0)  # a new excursion starts over
+    assert _envelope_kinds(sup, T0 + 6.0) == [FaultKind.LOAD_TILT]
+
+
+def test_a_slack_cable_is_an_alert_then_holds_if_it_lasts() -> None:
+    sup = _sup()
+    s = SafetyConfig()
+    t = T0 + 0.1
+    sup.cable_slack((0.01, -0.002), t)  # taut within measurement error
+    assert _envelope_kinds(sup, t) == [] and not any(
+        a.kind is AlertKind.SLACK_CABLE for a in sup.status(t).alerts
+    )
+    sup.cable_slack((0.01, 0.12), t)
+    (alert,) = [a for a in sup.status(t).alerts if a.kind is AlertKind.SLACK_CABLE]
+    assert alert.detail == "slack: cable 1 12 cm short of taut (margin 0.05 m)"
+    assert _envelope_kinds(sup, t + s.slack_cable_s - MS) == []
+    later = t + s.slack_cable_s + MS
+    sup.cable_slack((0.01, 0.12), later)
+    assert _envelope_kinds(sup, later) == [FaultKind.SLACK_CABLE]
+    sup.cable_slack((0.0, 0.0), later + MS)
+    assert _envelope_kinds(sup, later + MS) == []
+    assert sup.status(later).alert_counts["slack_cable"] == 1
+
+
+def test_a_skewed_neighbour_clock_is_a_fault_as_well_as_an_alert() -> None:
+    sup = Supervisor(SafetyConfig(), (1, 2), T0, skew_tolerance_s=0.018)
+    sup.peer_clock(1, 0.005, T0 + 0.1)
+    assert not [f for f in sup.check(T0 + 0.1) if f.kind is FaultKind.CLOCK_SKEW]
+    sup.peer_clock(1, 0.045, T0 + 0.2)
+    (fault,) = [f for f in sup.check(T0 + 0.2) if f.kind is FaultKind.CLOCK_SKEW]
+    assert fault.peer == 1 and "45.0 ms ahead" in fault.detail
+    assert [a.kind for a in sup.status(T0 + 0.2).alerts].count(AlertKind.CLOCK_SKEW) == 1

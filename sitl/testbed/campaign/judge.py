@@ -92,7 +92,7 @@ def figures(team: TeamConfig, flight: Flight) -> dict[str, Any]:
     out["tracked_until_s"] = cut - start
     c = team.controller
     circles = model.team_circles(team)
-    alphas, seps, heights, tilts = [], [], [], []
+    alphas, seps, heights, tilts, others_heights = [], [], [], [], []
     for p in poses:
         if not start <= p.t_s <= flight.end_s:
             continue
@@ -102,12 +102,14 @@ def figures(team: TeamConfig, flight: Flight) -> dict[str, Any]:
         d = [np.linalg.norm(r[i] - r[j]) for i in range(len(r)) for j in range(i + 1, len(r))]
         seps.append(min(d))
         heights.append(float(r[:, 2].min()))
+        others_heights.append(float(np.delete(r[:, 2], VICTIM).min()))
     a = np.array(alphas) if alphas else np.full((1, team.n_robots), np.nan)
     out["alpha_min_rad"] = float(np.nanmin(a))
     out["alpha_max_rad"] = float(np.nanmax(a))
     out["alpha_violations_all"] = int(np.sum((a < c.alpha_min_rad) | (a > c.alpha_max_rad)))
     out["min_separation_m"] = float(min(seps)) if seps else math.nan
     out["min_height_m"] = float(min(heights)) if heights else math.nan
+    out["min_height_others_m"] = float(min(others_heights)) if others_heights else math.nan
     #: The load's largest tilt from level over the same span [deg].
     out["max_tilt_deg"] = float(max(tilts)) if tilts else math.nan
     out["safe"] = bool(
@@ -211,6 +213,46 @@ def _judge_pilot(
     return passed, safe
 
 
+def _judge_stop(
+    row: Row, team: TeamConfig, flight: Flight, f: dict[str, Any], words: list[str]
+) -> tuple[bool, bool]:
+    """A "stop" row: every agent (but a falling victim) in one of ``row.stop`` within
+    ``row.stop_s`` of the fault, then in one of ``row.then``. Returns (pass, safe)."""
+    t0 = flight.fault_s
+    agents = [j for j in range(team.n_robots) if not (row.victim_falls and j == VICTIM)]
+    stopped = {j: _first_mode(flight, j, frozenset(row.stop), t0) for j in agents}
+    delays = {j: round(x[0] - t0, 2) for j, x in stopped.items() if x is not None}
+    f["stopped_after_s"] = {str(j): d for j, d in delays.items()}
+    words.append(f"{'/'.join(row.stop)} after {f['stopped_after_s']} s")
+    for j, x in sorted(stopped.items()):
+        if x is not None and j == min(delays, key=lambda k: delays[k]):
+            words.append(f"agent {j}: {x[1].reason[:90]}")
+    passed = len(delays) == len(agents) and all(d <= row.stop_s for d in delays.values())
+    if row.then:
+        then = {j: _first_mode(flight, j, frozenset(row.then), t0) for j in agents}
+        later = {j: round(x[0] - t0, 2) for j, x in then.items() if x is not None}
+        f["then_after_s"] = {str(j): d for j, d in later.items()}
+        words.append(f"then {'/'.join(row.then)} after {f['then_after_s']} s")
+        passed = passed and len(later) == len(agents)
+    if row.victim_falls:
+        victim = _first_mode(flight, VICTIM, frozenset({"ABORT"}), t0)
+        disarmed = any(
+            t >= t0 and s.agent_id == VICTIM and s.armed is False for t, s in flight.statuses
+        )
+        words.append(
+            f"agent {VICTIM} {'ABORT' if victim else 'NOT in ABORT'}, "
+            f"{'disarmed' if disarmed else 'NOT disarmed'}"
+        )
+        passed = passed and victim is not None and disarmed
+        # its vehicle falls: safe is no collision and the others up
+        safe = f["min_separation_m"] >= MIN_SEPARATION_M and (
+            f["min_height_others_m"] >= MIN_HEIGHT_M
+        )
+    else:
+        safe = f["safe"]
+    return passed and safe, safe
+
+
 def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[str, Any]]:
     """(pass, observed behaviour in words, figures)."""
     f = figures(team, flight)
@@ -270,9 +312,11 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
     elif row.judge == "skew_alert":
         skew = "clock_skew" in f["alerts"]
         words.append("clock_skew alert" if skew else "NO clock_skew alert")
-        if f["hold_after_start_s"]:
-            words.append(f"HOLD at {f['hold_after_start_s']} s")
-        passed = skew and safe
+        team_held = len(f["hold_after_start_s"]) == team.n_robots
+        words.append(
+            f"HOLD at {f['hold_after_start_s']} s" if team_held else "the team did NOT hold"
+        )
+        passed = skew and team_held and safe
     elif row.judge == "solver_nan":
         reuse = team.safety.plan_reuse_s
         hold = _first_hold(flight, [VICTIM], flight.fault_s).get(VICTIM)
@@ -292,6 +336,8 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
         passed = timely and f["non_finite_rejected"] == 0 and safe
     elif row.judge in ("pilot", "pilot_takeoff"):
         passed, safe = _judge_pilot(row, team, flight, f, words)
+    elif row.judge == "stop":
+        passed, safe = _judge_stop(row, team, flight, f, words)
     else:
         raise ValueError(f"unknown judge {row.judge!r}")
     # the first HOLD while the row watched (not while the stack was being stopped)

@@ -27,6 +27,12 @@ RC_TAKEOFF_S = 3.0
 PILOT_STOP_S = 1.5
 #: PX4's HEARTBEAT period: a flight mode reaches MAVSDK up to this late [s].
 HEARTBEAT_S = 1.0
+#: The hold-timeout row's safety.hold_timeout_s (the default 60 s would make it long) [s].
+HOLD_TIMEOUT_ROW_S = 8.0
+#: The battery-low row sets agent VICTIM's battery to this [%] draining at this [%/min]:
+#: below battery_hold_pct (30 %) after about 1 s, below battery_land_pct (20 %) after 11 s.
+BATTERY_START_PCT = 31.0
+BATTERY_DRAIN_PCT_PER_MIN = 60.0
 #: Runs again of a row whose team failed before its fault began.
 PRE_FAULT_RETRIES = 1
 
@@ -49,6 +55,15 @@ class Row:
     judge: str = "acceptance"
     #: Counted in survived / tried.
     counted: bool = True
+    #: Team-file safety values of this row (``safety.<key> = value``).
+    safety: tuple[tuple[str, float], ...] = ()
+    #: judge "stop": every agent (but the victim when ``victim_falls``) reaches one of
+    #: ``stop`` within ``stop_s`` of the fault, then one of ``then`` (if given).
+    stop: tuple[str, ...] = ()
+    stop_s: float = 0.0
+    then: tuple[str, ...] = ()
+    #: The victim's motors stop (kill): it is left out of the height and α checks.
+    victim_falls: bool = False
 
 
 ROWS: tuple[Row, ...] = (
@@ -130,7 +145,7 @@ ROWS: tuple[Row, ...] = (
     Row(
         "skew-50",
         f"agent {VICTIM}'s clock 50 ms behind",
-        "clock_skew alert in status; team safe",
+        "clock_skew in status and the team HOLDs (past the tolerance); team safe",
         "loopback",
         victim_args=("--clock-offset-s", "-0.050"),
         judge="skew_alert",
@@ -159,6 +174,53 @@ ROWS: tuple[Row, ...] = (
         f"nobody hovers with the load, robots >= {MIN_SEPARATION_M} m apart",
         "loopback",
         judge="pilot_takeoff",
+    ),
+)
+ROWS += (
+    Row(
+        "kill-agent",
+        f"flycrane-gs kill --agent {VICTIM} --yes mid-trajectory (flight termination)",
+        f"agent {VICTIM}'s motors stop (its autopilot disarms in the air), the others HOLD "
+        f"within {PILOT_STOP_S:g} s; robots >= {MIN_SEPARATION_M} m apart, the others above "
+        f"{MIN_HEIGHT_M} m",
+        "loopback",
+        judge="stop",
+        stop=("HOLD",),
+        stop_s=PILOT_STOP_S,
+        victim_falls=True,
+    ),
+    Row(
+        "gs-silent",
+        "the ground station's heartbeat stops mid-trajectory",
+        "every agent HOLDs within safety.gs_timeout_s (3 s) + 0.5 s; team safe",
+        "loopback",
+        judge="stop",
+        stop=("HOLD",),
+        stop_s=3.5,
+    ),
+    Row(
+        "hold-timeout",
+        f"operator's hold mid-trajectory, nothing after (safety.hold_timeout_s = "
+        f"{HOLD_TIMEOUT_ROW_S:g} s)",
+        "every agent HOLDs at once, then lands after hold_timeout_s; team safe",
+        "loopback",
+        judge="stop",
+        safety=(("hold_timeout_s", HOLD_TIMEOUT_ROW_S),),
+        stop=("HOLD",),
+        stop_s=0.5,
+        then=("LANDING", "IDLE"),
+    ),
+    Row(
+        "battery-low",
+        f"agent {VICTIM}'s battery at {BATTERY_START_PCT:g} % draining "
+        f"{BATTERY_DRAIN_PCT_PER_MIN:g} %/min mid-trajectory",
+        "every agent HOLDs below battery_hold_pct (30 %), the team lands together below "
+        "battery_land_pct (20 %); team safe",
+        "loopback",
+        judge="stop",
+        stop=("HOLD",),
+        stop_s=3.0,
+        then=("LANDING", "IDLE"),
     ),
 )
 ROWS_BY_NAME = {r.name: r for r in ROWS}

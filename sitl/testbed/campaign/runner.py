@@ -6,6 +6,7 @@ from __future__ import annotations
 import argparse
 import asyncio
 import contextlib
+import dataclasses
 import json
 import math
 import os
@@ -21,11 +22,13 @@ from typing import Any
 
 import numpy as np
 
-from onboard.config import TEAMS_DIR, load_team
+from onboard.config import TEAMS_DIR, dump_team_toml, load_team
 from onboard.core.reference import make_trajectory
 from onboard.io.bus.impair import Impairment
 from sitl.testbed.campaign.judge import Flight, first_holds, judge
 from sitl.testbed.campaign.rows import (
+    BATTERY_DRAIN_PCT_PER_MIN,
+    BATTERY_START_PCT,
     FAULT_AT_S,
     LINK_CUT_S,
     MOCAP_DROPOUT_S,
@@ -57,6 +60,8 @@ class RowContext:
         self.relay_config = relay_config
         self.relay: subprocess.Popen[bytes] | None = None
         self.obs: Any = None
+        #: The ground station's heartbeat (groundstation.heartbeat.Beating) while the row flies.
+        self.beating: Any = None
         #: The scenario (and with it the fault) has started.
         self.scenario_started = False
         #: Per agent (packets from its peers, dropped) under the loss rule.
@@ -83,6 +88,7 @@ class RowContext:
 async def fly_row(row: Row, scenario: str, stack: Any, ctx: RowContext) -> Flight:
     """Fly ``row`` on a running stack; returns what was seen (MissionError if a step fails)."""
     from groundstation import flight as gs_flight
+    from groundstation.heartbeat import heartbeat
     from onboard.io.bus.zenoh import ZenohBus
     from onboard.io.zenoh_config import load_config
     from sitl.testbed.demo import SCENARIOS
@@ -90,9 +96,12 @@ async def fly_row(row: Row, scenario: str, stack: Any, ctx: RowContext) -> Fligh
 
     team = stack.team
     flight = Flight()
-    async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
+    async with (
+        ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus,
+        heartbeat(bus, team, "campaign") as beating,
+    ):
         obs = Observer(bus, team)
-        ctx.obs = obs
+        ctx.obs, ctx.beating = obs, beating
         flight.statuses, flight.truth = obs.history, obs.truth
         await obs.wait_modes({"IDLE"}, 120.0, "start-up")
         if row.judge == "pilot_takeoff":
@@ -190,6 +199,36 @@ async def _act(row: Row, obs: Any, ctx: RowContext, flight: Flight, start_s: flo
         _rc_override(obs)
     elif row.judge in SKEW_JUDGES:
         flight.fault_s = start_s  # skewed from the start; judged over the scenario
+    elif row.judge == "stop":
+        await _sleep_until(at)
+        flight.fault_s = time.time()
+        await _stop_fault(row, obs, ctx)
+
+
+async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
+    """The fault of a "stop" row, through the path an operator or the world would use."""
+    from groundstation import commands
+    from sitl.run import control_key
+
+    if row.name == "kill-agent":  # what flycrane-gs kill --agent VICTIM --yes sends
+        answers = await commands.send_command(obs.bus, obs.team, "kill", agents=[VICTIM])
+        if not commands.all_acked(answers):
+            raise RuntimeError(f"kill not acked: {[a.line() for a in answers]}")
+    elif row.name == "gs-silent":
+        ctx.beating.stop()
+    elif row.name == "hold-timeout":  # flycrane-gs hold
+        answers = await commands.send_command(obs.bus, obs.team, "hold")
+        if not commands.all_acked(answers):
+            raise RuntimeError(f"hold not acked: {[a.line() for a in answers]}")
+    elif row.name == "battery-low":
+        battery = {
+            "vehicle": VICTIM,
+            "remaining_pct": BATTERY_START_PCT,
+            "drain_pct_per_min": BATTERY_DRAIN_PCT_PER_MIN,
+        }
+        obs.bus.publish(control_key(obs.team.name), json.dumps({"battery": battery}).encode())
+    else:
+        raise ValueError(f"row {row.name!r}: no fault action")
 
 
 def _rc_override(obs: Any) -> None:
@@ -291,6 +330,13 @@ def run_row(
     from sitl.testbed.stack import Stack
 
     team = load_team(team_file)
+    if row.safety:  # the row's own team file, beside its logs
+        team = dataclasses.replace(
+            team, safety=dataclasses.replace(team.safety, **dict(row.safety))
+        )
+        workdir.mkdir(parents=True, exist_ok=True)
+        team_file = workdir / "team.toml"
+        team_file.write_text(dump_team_toml(team))
     plan = read_plan(plan_file) if plan_file is not None else None
     relay_config = workdir / "relay.json" if plan is not None else None
     agent_args = {VICTIM: row.victim_args} if row.victim_args else {}
