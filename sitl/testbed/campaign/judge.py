@@ -3,6 +3,7 @@ expectation (:mod:`sitl.testbed.campaign`)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -234,6 +235,18 @@ def _judge_stop(
         f["then_after_s"] = {str(j): d for j, d in later.items()}
         words.append(f"then {'/'.join(row.then)} after {f['then_after_s']} s")
         passed = passed and len(later) == len(agents)
+        if later:  # PX4's Land of each drone puts the load down anyhow (α, heights):
+            # judged up to the landing, separation over the whole row
+            landing_s = t0 + min(later.values())
+            before = figures(team, dataclasses.replace(flight, end_s=landing_s))
+            f["safe_until_landing"] = before["safe"]
+            f["alpha_until_landing_rad"] = [before["alpha_min_rad"], before["alpha_max_rad"]]
+            words.append(
+                f"until the landing: alpha {before['alpha_min_rad']:.2f}-"
+                f"{before['alpha_max_rad']:.2f} rad, min z {before['min_height_m']:.2f} m"
+            )
+            safe = before["safe"] and f["min_separation_m"] >= MIN_SEPARATION_M
+            return passed and safe, safe
     if row.victim_falls:
         victim = _first_mode(flight, VICTIM, frozenset({"ABORT"}), t0)
         disarmed = any(
@@ -310,13 +323,22 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
             words.append(f"HOLD at {f['hold_after_start_s']} s")
         passed = ok and err < 0.1 and safe
     elif row.judge == "skew_alert":
-        skew = "clock_skew" in f["alerts"]
+        t0 = flight.fault_s
+        after = [s for t, s in flight.statuses if t >= t0]
+        skew = any(a.startswith("clock_skew") for s in after for a in s.alerts)
         words.append("clock_skew alert" if skew else "NO clock_skew alert")
-        team_held = len(f["hold_after_start_s"]) == team.n_robots
+        stop = frozenset({"HOLD", "LANDING"})
+        stopped = {j: _first_mode(flight, j, stop, t0) for j in range(team.n_robots)}
+        f["stopped_after_s"] = {
+            str(j): round(x[0] - t0, 2) for j, x in stopped.items() if x is not None
+        }
+        team_stopped = len(f["stopped_after_s"]) == team.n_robots
         words.append(
-            f"HOLD at {f['hold_after_start_s']} s" if team_held else "the team did NOT hold"
+            f"HOLD/LANDING after {f['stopped_after_s']} s" if team_stopped else "team NOT stopped"
         )
-        passed = skew and team_held and safe
+        if f.get("takeoff_given_up"):  # stopped in the take-off: no collision is safe
+            safe = f["min_separation_m"] >= MIN_SEPARATION_M
+        passed = skew and team_stopped and safe
     elif row.judge == "solver_nan":
         reuse = team.safety.plan_reuse_s
         hold = _first_hold(flight, [VICTIM], flight.fault_s).get(VICTIM)

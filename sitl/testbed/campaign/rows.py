@@ -145,7 +145,8 @@ ROWS: tuple[Row, ...] = (
     Row(
         "skew-50",
         f"agent {VICTIM}'s clock 50 ms behind",
-        "clock_skew in status and the team HOLDs (past the tolerance); team safe",
+        "clock_skew in status and the team stops (past the tolerance): HOLD, or the "
+        "take-off given up if it shows during the lift; team safe",
         "loopback",
         victim_args=("--clock-offset-s", "-0.050"),
         judge="skew_alert",

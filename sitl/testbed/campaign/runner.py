@@ -108,7 +108,20 @@ async def fly_row(row: Row, scenario: str, stack: Any, ctx: RowContext) -> Fligh
             await _pilot_in_takeoff(obs, ctx, flight)
             _pilot_after(ctx, flight)
             return flight
-        await gs_flight.launch(bus, obs.watch)
+        launch_s = time.time()
+        try:
+            await gs_flight.launch(bus, obs.watch)
+        except gs_flight.FlightError as exc:
+            if row.judge not in SKEW_JUDGES:
+                raise
+            # skewed from the start: the team may rightly give the take-off up (it sees
+            # the skew once the first agents run the DNMPC); watch it come down
+            flight.notes["stopped"] = f"take-off: {exc}"
+            flight.notes["takeoff_given_up"] = True
+            flight.fault_s = flight.hover_s = launch_s
+            await asyncio.sleep(10.0)
+            flight.end_s = time.time()
+            return flight
         flight.hover_s = time.time()
         try:
             await _scenario(row, scenario, obs, ctx, flight, SCENARIOS[scenario].spec)
