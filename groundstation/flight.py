@@ -39,6 +39,7 @@ from numpy.typing import NDArray
 
 from groundstation import commands
 from onboard.config import TeamConfig
+from onboard.core import arena
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.io.ports import Bus
@@ -364,6 +365,9 @@ async def run_trajectory(
     fails) is returned; a new one by default.
     """
     log = RunLog() if log is None else log
+    outside = arena.reference_problem(make_trajectory(spec), watch.team)
+    if outside is not None:  # before anything moves (docs/design.md §8, the arena)
+        raise FlightError(f"run refused: {spec.kind}: {outside}")
     await watch.heard_all(commands.DEFAULT_TIMEOUT_S)
     problems = commands.readiness_problems(watch.team, watch.statuses)
     if problems and not force:

@@ -43,7 +43,7 @@ from onboard.control.mission import Intent as MissionIntent
 from onboard.control.mission import IntentKind, LiftDetector, Mission, Mode
 from onboard.control.supervisor import Supervisor
 from onboard.control.tick import DnmpcTick
-from onboard.core import admm, formation, model
+from onboard.core import admm, arena, formation, model
 from onboard.core import quaternion as quat
 from onboard.core.brake import Brake
 from onboard.core.estimator import LoadEstimate, LoadEstimator, agent_measurement
@@ -107,6 +107,8 @@ class TickStats:
     block_max_s: float = 0.0
     #: DNMPC ticks flown on the plan's prediction of the load (MoCap gap).
     bridged_ticks: int = 0
+    #: Setpoints clamped to the arena.
+    clamped_setpoints: int = 0
 
     def push(self, latency_s: float, lag_s: float) -> None:
         self.latency_s.append(latency_s)
@@ -162,6 +164,7 @@ class OnboardService:
             now,
             skew_tolerance_s=max(1e-3, skew_tolerance),
             team=self._team,
+            arena_margin_m=team.arena.margin_m,
         )
         self.circles = model.team_circles(team)
         #: Where every robot is: own autopilot, the others' statuses (10 Hz).
@@ -485,6 +488,12 @@ class OnboardService:
         mode = self.mission.mode
         if telemetry is not None:
             self.supervisor.battery(telemetry.battery_pct)
+        flying = telemetry is not None and mode in GUARDED_MODES
+        self.supervisor.arena(
+            arena.outside_by_m(telemetry.position_m, self.team.arena)
+            if flying and telemetry is not None
+            else None
+        )
         carrying = load is not None and mode in TILT_MODES
         tilt = math.degrees(quat.tilt_rad(load.q)) if carrying and load is not None else None
         self.supervisor.load_tilt(tilt, now)
@@ -557,6 +566,16 @@ class OnboardService:
             return
         self._executed = intent
 
+    async def _send_setpoint(self, p: FloatArray, v: FloatArray, a: FloatArray) -> None:
+        """Every setpoint goes out clamped to the arena (docs/design.md §8): on an axis
+        where the position was clamped, velocity and acceleration are zeroed."""
+        inside = arena.clamp(p, self.team.arena)
+        moved = inside != np.asarray(p, dtype=float)
+        if np.any(moved):
+            self.stats.clamped_setpoints += 1
+            v, a = np.where(moved, 0.0, v), np.where(moved, 0.0, a)
+        await self.autopilot.set_setpoint(inside, v, a, self._yaw_rad)
+
     async def _hold_step(
         self, intent: MissionIntent, telemetry: VehicleTelemetry | None, now: float
     ) -> None:
@@ -568,7 +587,7 @@ class OnboardService:
             self._brake = (intent, now, brake)
         _, t0, brake = self._brake
         p, v, a = brake.sample(now - t0)
-        await self.autopilot.set_setpoint(p, v, a, self._yaw_rad)
+        await self._send_setpoint(p, v, a)
 
     async def _takeoff_step(
         self, intent: MissionIntent, telemetry: VehicleTelemetry, now: float, changed: bool
@@ -587,7 +606,7 @@ class OnboardService:
             self._offboard_requested = False
         t0, ramp = self._ramp
         s = ramp.sample(now - t0)
-        await self.autopilot.set_setpoint(s.p, s.v, s.a, self._yaw_rad)
+        await self._send_setpoint(s.p, s.v, s.a)
         if not self._offboard_requested:  # once: a mode someone else picks later stands
             await self.autopilot.start_offboard()  # (a refusal raises: retried next tick)
             self._offboard_requested = True
@@ -663,7 +682,7 @@ class OnboardService:
         lead = self.clock.time() - t_tick + c.setpoint_lead_s
         setpoint = dnmpc.finish(self.supervisor.reuse_plan(self.clock.time()), lead)
         if setpoint is not None:
-            await self.autopilot.set_setpoint(*setpoint, self._yaw_rad)
+            await self._send_setpoint(*setpoint)
         latency = self.clock.time() - t_tick
         self._timeline = timeline
         self.stats.dnmpc_ticks += 1

@@ -20,7 +20,8 @@ companion computer (:mod:`sitl.testbed.netns`).
 
 **Simulator control** (for fault and formation tests): a JSON object published
 on ``flycrane/<team>/sim/control`` acts on the simulation (:class:`MocapDropout`,
-:class:`Push`, :class:`SensorFault`, :class:`RcOverride`, :class:`Battery`).
+:class:`Push`, :class:`SensorFault`, :class:`RcOverride`, :class:`Battery`,
+:class:`LoadSpin`, :class:`CableSlip`).
 ``{"mocap_dropout_s": D}`` stops every MoCap publication (load and drones; ground
 truth goes on) for D seconds of simulation time from its arrival, like a
 motion-capture system that loses its cameras;
@@ -32,7 +33,10 @@ autopilot switches to Position mode (:meth:`sitl.px4.autopilot.AutopilotCore.rc_
 ``{"battery": {"vehicle": I, "remaining_pct": X, "drain_pct_per_min": R}}`` sets
 autopilot I's battery charge to X % (0..100) and/or its drain while armed to R %/min
 (0: none; at least one of the two), and its low-battery warnings follow as PX4's do
-(:meth:`sitl.px4.autopilot.AutopilotCore.set_battery`).
+(:meth:`sitl.px4.autopilot.AutopilotCore.set_battery`);
+``{"load_spin": {"dw_radps": [x, y, z]}}`` bumps the load (its body rates change by dw);
+``{"cable_slip": {"vehicle": I, "cable": K, "dl_m": D}}`` makes robot I's cable K
+(0 or 1) D m longer, as a knot that slips.
 A malformed or unknown control is logged, counted and ignored.
 
 Timestamps: the UNIX time of a sample is the wall-clock time at start plus
@@ -229,10 +233,35 @@ class Battery:
     drain_pct_per_min: float | None = None
 
 
-SimControl = MocapDropout | Push | SensorFault | RcOverride | Battery
+@dataclass(frozen=True)
+class LoadSpin:
+    """``{"load_spin": {"dw_radps": [x, y, z]}}``: an angular impulse on the load (its body
+    rates change by dw, load frame): a bump that tips it."""
+
+    dw_radps: tuple[float, float, float]
+
+
+@dataclass(frozen=True)
+class CableSlip:
+    """``{"cable_slip": {"vehicle": I, "cable": K, "dl_m": D}}``: robot I's cable K (0 or 1)
+    slips at its knot and is D m longer from then on."""
+
+    vehicle: int
+    cable: int
+    dl_m: float
+
+
+SimControl = MocapDropout | Push | SensorFault | RcOverride | Battery | LoadSpin | CableSlip
 #: The controls that act on one vehicle (an object with "vehicle").
-_VEHICLE_CONTROLS = ("push", "sensor_fault", "rc_override", "battery")
-_KINDS = "'mocap_dropout_s', 'push', 'sensor_fault', 'rc_override' or 'battery'"
+_VEHICLE_CONTROLS = ("push", "sensor_fault", "rc_override", "battery", "cable_slip")
+_KINDS = (
+    "'mocap_dropout_s', 'load_spin', 'push', 'sensor_fault', 'rc_override', 'battery' "
+    "or 'cable_slip'"
+)
+#: Largest angular impulse a ``load_spin`` may give [rad/s].
+MAX_SPIN_RADPS = 10.0
+#: Longest slip of a ``cable_slip`` [m].
+MAX_SLIP_M = 0.5
 _BATTERY_KEYS = ("vehicle", "remaining_pct", "drain_pct_per_min")
 
 
@@ -258,6 +287,9 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
         if isinstance(d, bool) or not isinstance(d, int | float) or not 0.0 < d <= MAX_DROPOUT_S:
             raise ValueError(f"{where}: must be in (0, {MAX_DROPOUT_S:g}], got {d!r}")
         return MocapDropout(float(d))
+    if kind == "load_spin" and isinstance(value, dict):
+        dw = _triple(value.get("dw_radps"), f"{where}.dw_radps", MAX_SPIN_RADPS, "rad/s")
+        return LoadSpin(dw)
     if kind not in _VEHICLE_CONTROLS or not isinstance(value, dict):
         raise ValueError(
             f"sim control: unknown control {kind!r} (or not an object); expected {_KINDS}"
@@ -268,23 +300,34 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
     if kind == "battery":
         return _parse_battery(value, where, vehicle)
     if kind == "push":
-        dv = value.get("dv_mps")
-        if not (
-            isinstance(dv, list)
-            and len(dv) == 3
-            and all(not isinstance(x, bool) and isinstance(x, int | float) for x in dv)
-            and all(math.isfinite(x) for x in dv)
-        ):
-            raise ValueError(f"{where}.dv_mps: must be 3 finite numbers, got {dv!r}")
-        if math.dist(dv, (0.0, 0.0, 0.0)) > MAX_PUSH_MPS:
-            raise ValueError(f"{where}.dv_mps: at most {MAX_PUSH_MPS:g} m/s, got {dv!r}")
-        return Push(vehicle, (float(dv[0]), float(dv[1]), float(dv[2])))
+        return Push(vehicle, _triple(value.get("dv_mps"), f"{where}.dv_mps", MAX_PUSH_MPS, "m/s"))
+    if kind == "cable_slip":
+        cable, dl = value.get("cable"), value.get("dl_m")
+        if cable not in (0, 1) or isinstance(cable, bool):
+            raise ValueError(f"{where}.cable: must be 0 or 1, got {cable!r}")
+        if isinstance(dl, bool) or not isinstance(dl, int | float) or not 0.0 < dl <= MAX_SLIP_M:
+            raise ValueError(f"{where}.dl_m: must be in (0, {MAX_SLIP_M:g}], got {dl!r}")
+        return CableSlip(vehicle, int(cable), float(dl))
     sensor, faulty = value.get("sensor"), value.get("faulty")
     if sensor not in SENSORS:
         raise ValueError(f"{where}.sensor: must be one of {list(SENSORS)}, got {sensor!r}")
     if not isinstance(faulty, bool):
         raise ValueError(f"{where}.faulty: must be true or false, got {faulty!r}")
     return SensorFault(vehicle, sensor, faulty)
+
+
+def _triple(value: Any, where: str, most: float, unit: str) -> tuple[float, float, float]:
+    """Three finite numbers of norm at most ``most``; ValueError naming ``where``."""
+    if not (
+        isinstance(value, list)
+        and len(value) == 3
+        and all(not isinstance(x, bool) and isinstance(x, int | float) for x in value)
+        and all(math.isfinite(x) for x in value)
+    ):
+        raise ValueError(f"{where}: must be 3 finite numbers, got {value!r}")
+    if math.dist(value, (0.0, 0.0, 0.0)) > most:
+        raise ValueError(f"{where}: at most {most:g} {unit}, got {value!r}")
+    return (float(value[0]), float(value[1]), float(value[2]))
 
 
 def _number_in(obj: dict[str, Any], key: str, where: str, hi: float) -> float | None:
@@ -394,6 +437,12 @@ class _Outputs:
         elif isinstance(ctl, Push):
             self._world.push(ctl.vehicle, ctl.dv_mps)
             logger.info("vehicle %d pushed by %s m/s", ctl.vehicle, list(ctl.dv_mps))
+        elif isinstance(ctl, LoadSpin):
+            self._world.spin_load(ctl.dw_radps)
+            logger.info("load spun by %s rad/s", list(ctl.dw_radps))
+        elif isinstance(ctl, CableSlip):
+            self._world.slip_cable(ctl.vehicle, ctl.cable, ctl.dl_m)
+            logger.info("vehicle %d: cable %d slipped %.3f m", ctl.vehicle, ctl.cable, ctl.dl_m)
         elif isinstance(ctl, RcOverride):
             decision = self._cores[ctl.vehicle].rc_override(self._sim_now_s)
             logger.info("vehicle %d: pilot's sticks moved: %s", ctl.vehicle, decision)

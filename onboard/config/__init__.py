@@ -28,6 +28,7 @@ TOML layout (every missing key takes the dataclass default)::
     [[controller.obstacles]]        # center_m, radius_m, safe_distance_m
     [graph]                         # kind, edges
     [safety]                        # SafetyConfig: fault thresholds (docs/design.md §7, §8)
+    [arena]                         # ArenaConfig: the box flown in, speed and accel limits
 
 Instead of ``[[robots]]`` a ``[platform]`` table (``regular = N``,
 ``edge_length_m``, ``cable_length_m``, ``robot_mass_kg``) expands through
@@ -57,6 +58,7 @@ from onboard.config.load import TEAMS_DIR, load_team, team_from_dict, validate_t
 from onboard.config.platform import regular_team
 from onboard.config.schema import (
     CONSENSUS_PART_SIZE,
+    ArenaConfig,
     ConsensusPart,
     ConsensusPartName,
     ControllerConfig,
@@ -80,6 +82,7 @@ __all__ = [
     "CONSENSUS_PART_SIZE",
     "ROOT_KEY",
     "TEAMS_DIR",
+    "ArenaConfig",
     "CableCircle",
     "ConfigError",
     "ConsensusPart",

@@ -22,6 +22,7 @@ from onboard.config.geometry import cable_circle
 
 if TYPE_CHECKING:
     from onboard.config.schema import (
+        ArenaConfig,
         ConsensusPart,
         ControllerConfig,
         GraphConfig,
@@ -132,9 +133,26 @@ def check_graph_kind(g: GraphConfig) -> None:
 
 
 def check_team(team: TeamConfig) -> None:
-    """What spans tables: the graph over the N robots, and the safety timings."""
+    """What spans tables: the graph over the N robots, the safety timings, the load
+    resting inside the arena."""
     check_graph(team.graph, team.n_robots)
     check_safety(team.safety, team.controller)
+    a = team.arena
+    p = team.load.initial_position_m
+    if not all(lo <= x <= hi for lo, x, hi in zip(a.min_m, p, a.max_m, strict=True)):
+        raise ConfigError(
+            "load.initial_position_m",
+            f"must be inside the arena [{list(a.min_m)}, {list(a.max_m)}], got {list(p)}",
+        )
+
+
+def check_arena(a: ArenaConfig) -> None:
+    """Each of the box's axes is a non-empty interval."""
+    if not all(lo < hi for lo, hi in zip(a.min_m, a.max_m, strict=True)):
+        raise ConfigError(
+            "arena.max_m",
+            f"must be above arena.min_m = {list(a.min_m)} on every axis, got {list(a.max_m)}",
+        )
 
 
 def check_graph(g: GraphConfig, n: int) -> None:

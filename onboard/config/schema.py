@@ -386,6 +386,36 @@ class SafetyConfig:
 
 
 @config_class
+class ArenaConfig:
+    """The box the team flies in (docs/design.md §8), world ENU [m].
+
+    ``flycrane-gs run`` and every agent refuse a reference that would take the load
+    or a robot (in the nominal formation) out of it or that is faster than
+    ``max_speed_mps`` / ``max_accel_mps2``; setpoints are clamped to it, and a robot
+    outside it by more than ``margin_m`` holds the team. The default is the SITL
+    world's lab (8 m x 12 m x 4 m, room for the paper's line): a real team sets
+    its own.
+    """
+
+    #: The box's lowest corner [m] ...
+    min_m: Triple[Real] = (-4.0, -4.0, 0.0)
+    #: ... and its highest [m].
+    max_m: Triple[Real] = (4.0, 8.0, 4.0)
+    #: A robot outside the box by more than this → HOLD [m].
+    margin_m: Positive = 0.3
+    #: Fastest and hardest reference ``run`` accepts: the paper's spiral peaks at
+    #: 1.5 m/s and 1.5 m/s² [m/s] ...
+    max_speed_mps: Positive = 2.0
+    #: ... [m/s²].
+    max_accel_mps2: Positive = 3.0
+
+    @model_validator(mode="after")
+    def _ordered(self) -> ArenaConfig:
+        checks.check_arena(self)
+        return self
+
+
+@config_class
 class TeamConfig:
     """A whole team: what every agent, the simulator and the ground station read."""
 
@@ -397,6 +427,7 @@ class TeamConfig:
     controller: ControllerConfig = field(default_factory=ControllerConfig)
     graph: GraphConfig = field(default_factory=GraphConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
+    arena: ArenaConfig = field(default_factory=ArenaConfig)
 
     @field_validator("name")
     @classmethod

@@ -93,7 +93,9 @@ arm        IDLE → ARMED (not while the autopilot reports in air); ABORT → AR
            once on the ground and disarmed.
 takeoff    ARMED → TAKEOFF, once the autopilot reports armed.
 start      HOVER → TRACKING, if the trajectory spec is valid
-           (:func:`onboard.core.reference.make_trajectory`) and its start time is
+           (:func:`onboard.core.reference.make_trajectory`), stays in the arena
+           within its speed and acceleration limits
+           (:func:`onboard.core.arena.reference_problem`), and its start time is
            neither more than one control tick in the past nor more than
            ``safety.max_start_delay_s`` in the future.
 hold       TAKEOFF, HOVER, TRACKING, LANDING → HOLD.
@@ -132,6 +134,7 @@ from numpy.typing import ArrayLike
 from onboard.config import SafetyConfig, TeamConfig, Vec3
 from onboard.control.agreement import Proposal, TeamAgreement, TeamExpectation, Verdict
 from onboard.control.supervisor import FaultKind
+from onboard.core import arena
 from onboard.core import quaternion as quat
 from onboard.core.model import robot_positions, team_circles
 from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
@@ -361,6 +364,7 @@ class Mission:
         if not arm_timeout_s > 0:
             raise ValueError(f"arm_timeout_s: must be > 0, got {arm_timeout_s!r}")
         self._safety = team.safety
+        self._team_config = team
         self._tick_s = 1.0 / team.controller.rate_hz
         self._arm_timeout_s = arm_timeout_s
         self._takeoff_target = takeoff_targets(team)[index]
@@ -639,6 +643,9 @@ class Mission:
             trajectory = make_trajectory(spec)
         except ValueError as exc:
             return self._refuse(f"bad trajectory: {exc}")
+        outside = arena.reference_problem(trajectory, self._team_config)
+        if outside is not None:
+            return self._refuse(f"{spec.kind}: {outside}")
         return self._check_start_pose(trajectory)
 
     def _check_start_pose(self, trajectory: Trajectory) -> Reply | None:

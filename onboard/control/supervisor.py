@@ -57,6 +57,10 @@ Faults (docs/design.md §8, thresholds from :class:`onboard.config.SafetyConfig`
     The load tilted beyond ``safety.max_load_tilt_deg`` (HOLD) / for longer
     than ``safety.load_tilt_abort_s`` (the HOLD did not right it: ABORT)
     (:meth:`~Supervisor.load_tilt`).
+``ARENA``
+    The own robot outside the arena by more than ``arena.margin_m``
+    (:meth:`~Supervisor.arena`; its setpoints are clamped to the box, so a gust or a
+    bad estimate put it there).
 ``SLACK_CABLE``
     One of the own cables shorter than its length by more than
     ``safety.slack_cable_margin_m`` (robot to attach point, from the autopilot's
@@ -123,6 +127,7 @@ class FaultKind(enum.Enum):
     LOAD_TILT = "load_tilt"
     LOAD_TIPPED = "load_tipped"
     SLACK_CABLE = "slack_cable"
+    ARENA = "arena"
 
 
 class AlertKind(enum.Enum):
@@ -252,6 +257,7 @@ class Supervisor:
         *,
         skew_tolerance_s: float = math.inf,
         team: tuple[int, ...] | None = None,
+        arena_margin_m: float = 0.3,
     ) -> None:
         if len(set(neighbours)) != len(neighbours):
             raise ValueError(f"neighbours must be distinct, got {neighbours}")
@@ -260,6 +266,7 @@ class Supervisor:
         if not skew_tolerance_s > 0.0:
             raise ValueError(f"skew_tolerance_s must be > 0, got {skew_tolerance_s}")
         self._safety = safety
+        self._arena_margin_m = arena_margin_m
         self._skew_tolerance_s = skew_tolerance_s
         #: Per neighbour: (time, lead) with decreasing leads — a sliding-window maximum.
         self._leads: dict[int, deque[tuple[float, float]]] = {j: deque() for j in neighbours}
@@ -293,6 +300,8 @@ class Supervisor:
         #: Load tilt [deg] and since when it is beyond the limit (None: within / unknown).
         self._tilt_deg: float | None = None
         self._tilt_since_s: float | None = None
+        #: How far the own robot is outside the arena [m] (None: not judged).
+        self._outside_m: float | None = None
         #: Own cables' slack [m] (None: not judged) and since when one is slack.
         self._slack_m: tuple[float, ...] | None = None
         self._slack_since_s: float | None = None
@@ -393,6 +402,11 @@ class Supervisor:
             self._tilt_since_s = None
         elif self._tilt_since_s is None:
             self._tilt_since_s = now_s
+
+    def arena(self, outside_m: float | None) -> None:
+        """How far the own robot is outside the arena [m] (0 inside), or None where it is
+        not judged (on the ground): ARENA past ``arena.margin_m``."""
+        self._outside_m = outside_m
 
     def cable_slack(self, slack_m: tuple[float, ...] | None, now_s: float) -> None:
         """Per own cable, its length minus the robot's distance to its attach point [m]
@@ -674,6 +688,14 @@ class Supervisor:
                     f"load tilted {self._tilt_deg:.0f} deg > max_load_tilt_deg = "
                     f"{s.max_load_tilt_deg:g}"
                     + (f" for {beyond_s:.1f} s (load_tilt_abort_s)" if tipped else ""),
+                )
+            )
+        if self._outside_m is not None and not self._outside_m <= self._arena_margin_m:
+            faults.append(
+                Fault(
+                    FaultKind.ARENA,
+                    f"robot {self._outside_m:.2f} m outside the arena "
+                    f"(arena.margin_m = {self._arena_margin_m:g})",
                 )
             )
         if self._slack_since_s is not None and now_s - self._slack_since_s > s.slack_cable_s:

@@ -635,6 +635,26 @@ class World(DronePlant):
         a = self._load_qvel
         return self.data.qvel[a : a + 3].copy(), self.data.qvel[a + 3 : a + 6].copy()
 
+    def spin_load(self, dw_radps: ArrayLike) -> None:
+        """An angular impulse on the load: its body rates (load frame) change by
+        ``dw_radps`` at once (a bump that tips it; the load-tip fault row)."""
+        dw = np.asarray(dw_radps, dtype=float).reshape(3)
+        if not np.all(np.isfinite(dw)):
+            raise ValueError(f"spin_load: dw_radps must be finite, got {dw_radps!r}")
+        a = self._load_qvel
+        self.data.qvel[a + 3 : a + 6] += dw
+        mujoco.mj_forward(self.model, self.data)
+
+    def slip_cable(self, i: int, k: int, dl_m: float) -> None:
+        """Robot ``i``'s cable ``k`` slips at its knot: ``dl_m`` longer from now on (the
+        robot, flying where the team file says, leaves it slack; the slack-cable row)."""
+        if not (math.isfinite(dl_m) and dl_m > 0.0):
+            raise ValueError(f"slip_cable: dl_m must be finite and > 0, got {dl_m!r}")
+        tendon = int(self._cable_ids[i, k])
+        self.model.tendon_range[tendon, 1] += dl_m
+        self.cable_rest_lengths_m[i, k] += dl_m
+        mujoco.mj_forward(self.model, self.data)
+
     def cable_lengths(self) -> FloatArray:
         """Current cable lengths (N, 2) [m]."""
         return np.asarray(self.data.ten_length[self._cable_ids], dtype=float)

@@ -15,6 +15,7 @@ import re
 import threading
 import time
 from collections.abc import Iterator
+from pathlib import Path
 
 import pytest
 
@@ -38,23 +39,29 @@ async def _wait_all_idle(stack: Stack, timeout_s: float) -> None:
         while True:
             statuses = await commands.collect_statuses(bus, team, 0.3)
             modes = {i: s.mode for i, s in statuses.items()}
-            if len(modes) == team.n_robots and set(modes.values()) == {"IDLE"}:
+            watched = all(s.health.get("ground_station") for s in statuses.values())
+            if len(modes) == team.n_robots and set(modes.values()) == {"IDLE"} and watched:
                 return
             if time.monotonic() > deadline:
-                raise TimeoutError(f"agents not IDLE after {timeout_s} s: {modes}")
+                raise TimeoutError(
+                    f"agents not IDLE hearing a ground station after {timeout_s} s: {modes}"
+                )
 
 
 @contextlib.contextmanager
-def _operator_watching(stack: Stack) -> Iterator[None]:
+def _operator_watching(stack: Stack, workdir: Path) -> Iterator[None]:
     """A ground station beating its heartbeat (as ``flycrane-gs monitor`` does in the
-    operator's terminal) on its own session in a thread, while the block runs."""
+    operator's terminal) on its own session in a thread, while the block runs. The
+    session connects to every member but listens nowhere: the commands' sessions
+    listen on the ground station's endpoint."""
+    conf = json.loads(stack.zenoh_configs["gs"].read_text())
+    conf["listen"] = {"endpoints": []}
+    path = workdir / "zenoh-heartbeat.json5"
+    path.write_text(json.dumps(conf))
     stop = threading.Event()
 
     async def beat() -> None:
-        async with (
-            ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus,
-            heartbeat(bus, stack.team, "test"),
-        ):
+        async with ZenohBus.open(load_config(path)) as bus, heartbeat(bus, stack.team, "test"):
             await asyncio.to_thread(stop.wait)
 
     thread = threading.Thread(target=asyncio.run, args=(beat(),), daemon=True)
@@ -68,9 +75,10 @@ def _operator_watching(stack: Stack) -> Iterator[None]:
 
 @pytest.fixture(scope="module")
 def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
+    workdir = tmp_path_factory.mktemp("gs")
     with (
-        Stack(TEAM, tmp_path_factory.mktemp("gs"), onboard_args=("--no-compile",)) as s,
-        _operator_watching(s),
+        Stack(TEAM, workdir, onboard_args=("--no-compile",)) as s,
+        _operator_watching(s, workdir),
     ):
         try:
             asyncio.run(_wait_all_idle(s, 120.0))

@@ -18,6 +18,7 @@ import tomli_w
 
 from onboard.config import (
     TEAMS_DIR,
+    ArenaConfig,
     ConfigError,
     ConsensusPart,
     ControllerConfig,
@@ -607,6 +608,9 @@ RANGES: list[tuple[Any, str, Any, str]] = [
         for name, hi in _SAFETY_BANDS.items()
     ),
     (SafetyConfig, "gs_timeout_s", -0.5, "must be >= 0, got -0.5"),
+    (ArenaConfig, "margin_m", 0.0, "must be > 0, got 0.0"),
+    (ArenaConfig, "max_speed_mps", -1.0, "must be > 0, got -1.0"),
+    (ArenaConfig, "max_accel_mps2", 0.0, "must be > 0, got 0.0"),
     (PlatformTable, "regular", 2, "must be >= 3, got 2"),
     (PlatformTable, "edge_length_m", 0.0, "must be > 0, got 0.0"),
     (PlatformTable, "cable_length_m", 0.0, "must be > 0, got 0.0"),
@@ -621,6 +625,7 @@ _VALID: dict[Any, Any] = {
     Obstacle: Obstacle((0.0, 0.0, 0.0), 0.5, 1.0),
     ControllerConfig: ControllerConfig(),
     SafetyConfig: SafetyConfig(),
+    ArenaConfig: ArenaConfig(),
     PlatformTable: PlatformTable(3),
 }
 
@@ -684,6 +689,7 @@ def test_configs_stay_frozen_hashable_dataclasses() -> None:
         "controller",
         "graph",
         "safety",
+        "arena",
     ]
     with pytest.raises(dataclasses.FrozenInstanceError):
         team.name = "x"  # type: ignore[misc]

@@ -8,7 +8,16 @@ import numpy as np
 import pytest
 
 from sitl.px4.autopilot import AutopilotCore
-from sitl.run import Battery, MocapDropout, Push, RcOverride, SensorFault, parse_control
+from sitl.run import (
+    Battery,
+    CableSlip,
+    LoadSpin,
+    MocapDropout,
+    Push,
+    RcOverride,
+    SensorFault,
+    parse_control,
+)
 from tests.conftest import PointMassVehicle
 
 
@@ -26,6 +35,9 @@ def test_every_control_kind_is_parsed() -> None:
     assert _parse(battery) == Battery(1, 12.5, 30.0)
     assert _parse({"battery": {"vehicle": 0, "remaining_pct": 0}}) == Battery(0, 0.0, None)
     assert _parse({"battery": {"vehicle": 2, "drain_pct_per_min": 0}}) == Battery(2, None, 0.0)
+    assert _parse({"load_spin": {"dw_radps": [3, 0, 0]}}) == LoadSpin((3.0, 0.0, 0.0))
+    slip = {"cable_slip": {"vehicle": 1, "cable": 0, "dl_m": 0.15}}
+    assert _parse(slip) == CableSlip(1, 0, 0.15)
 
 
 @pytest.mark.parametrize(
@@ -56,6 +68,14 @@ def test_every_control_kind_is_parsed() -> None:
         ({"battery": {"vehicle": 0, "drain_pct_per_min": -2}}, r"battery\.drain_pct_per_min"),
         ({"battery": {"vehicle": 0, "drain_pct_per_min": 1e5}}, r"battery\.drain_pct_per_min"),
         ({"battery": {"vehicle": 0, "remaining": 5}}, r"battery: unknown key 'remaining'"),
+        ({"load_spin": {"dw_radps": [0, 0]}}, r"load_spin\.dw_radps: must be 3 finite"),
+        ({"load_spin": {"dw_radps": [11, 0, 0]}}, r"load_spin\.dw_radps: at most 10 rad/s"),
+        ({"load_spin": [1, 0, 0]}, "unknown control 'load_spin'"),
+        ({"cable_slip": {"vehicle": 0, "cable": 2, "dl_m": 0.1}}, r"cable_slip\.cable: must"),
+        ({"cable_slip": {"vehicle": 0, "cable": True, "dl_m": 0.1}}, r"cable_slip\.cable"),
+        ({"cable_slip": {"vehicle": 0, "cable": 0, "dl_m": 0}}, r"cable_slip\.dl_m: must"),
+        ({"cable_slip": {"vehicle": 0, "cable": 0, "dl_m": 0.9}}, r"cable_slip\.dl_m: must"),
+        ({"cable_slip": {"vehicle": 4, "cable": 0, "dl_m": 0.1}}, r"cable_slip\.vehicle"),
     ],
 )
 def test_bad_controls_are_refused_with_the_key(obj: object, match: str) -> None:
@@ -76,6 +96,30 @@ def test_a_push_changes_the_drones_velocity_at_once() -> None:
     np.testing.assert_allclose(world.vehicle_state(0).velocity_mps, 0.0, atol=1e-12)
     with pytest.raises(ValueError, match="finite"):
         world.push(0, [float("nan"), 0.0, 0.0])
+
+
+def test_a_load_spin_and_a_cable_slip_act_on_the_world() -> None:
+    from onboard.config import TEAMS_DIR, load_team
+    from sitl.plants.world import World
+
+    world = World(load_team(TEAMS_DIR / "paper3.toml"))
+    _, w0 = world.load_twist()
+    world.spin_load([2.0, 0.0, -1.0])
+    np.testing.assert_allclose(world.load_twist()[1] - w0, [2.0, 0.0, -1.0])
+    rest = world.truth().cable_rest_lengths_m.copy()
+    tendon = world.model.tendon(  # what MuJoCo enforces
+        "cable_1_0"
+    ).id
+    limit = float(world.model.tendon_range[tendon, 1])
+    world.slip_cable(1, 0, 0.15)
+    assert float(world.model.tendon_range[tendon, 1]) == pytest.approx(limit + 0.15)
+    expected = rest.copy()
+    expected[1, 0] += 0.15
+    np.testing.assert_allclose(world.truth().cable_rest_lengths_m, expected)
+    with pytest.raises(ValueError, match="dl_m"):
+        world.slip_cable(0, 1, float("nan"))
+    with pytest.raises(ValueError, match="finite"):
+        world.spin_load([float("inf"), 0.0, 0.0])
 
 
 def test_a_battery_control_reaches_that_vehicles_autopilot() -> None:

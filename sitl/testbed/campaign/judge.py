@@ -360,6 +360,18 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
         passed, safe = _judge_pilot(row, team, flight, f, words)
     elif row.judge == "stop":
         passed, safe = _judge_stop(row, team, flight, f, words)
+    elif row.judge == "refused":
+        refusal = str(f.get("gs_refusal", ""))
+        words.append(f"ground station: {refusal[:120] or 'NOT refused'}")
+        words.append(f"{f.get('agents_refused', 0)} of {team.n_robots} agents nacked it (arena)")
+        left = {s.mode for t, s in flight.statuses if t >= flight.fault_s} - {"HOVER"}
+        words.append("the team hovered on" if not left else f"modes seen: {sorted(left)}")
+        passed = (
+            "leave the arena" in refusal
+            and f.get("agents_refused") == team.n_robots
+            and not left
+            and safe
+        )
     else:
         raise ValueError(f"unknown judge {row.judge!r}")
     # the first HOLD while the row watched (not while the stack was being stopped)

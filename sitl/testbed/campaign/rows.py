@@ -33,6 +33,12 @@ HOLD_TIMEOUT_ROW_S = 8.0
 #: below battery_hold_pct (30 %) after about 1 s, below battery_land_pct (20 %) after 11 s.
 BATTERY_START_PCT = 31.0
 BATTERY_DRAIN_PCT_PER_MIN = 60.0
+#: The load-tip row's bump: the load's body rates change by this [rad/s] (a roll).
+LOAD_SPIN_RADPS = (6.0, 0.0, 0.0)
+#: The slack-cable row: agent VICTIM's cable 0 slips this much [m].
+CABLE_SLIP_M = 0.15
+#: The arena-ref row's circle: robots would leave the default arena (x up to 4 m) [m].
+ARENA_REF_RADIUS_M = 4.0
 #: Runs again of a row whose team failed before its fault began.
 PRE_FAULT_RETRIES = 1
 
@@ -222,6 +228,40 @@ ROWS += (
         stop=("HOLD",),
         stop_s=3.0,
         then=("LANDING", "IDLE"),
+    ),
+)
+ROWS += (
+    Row(
+        "load-tip",
+        f"the load bumped mid-trajectory (body rates + {LOAD_SPIN_RADPS} rad/s)",
+        "every agent HOLDs within 1 s, naming load_tilt (ABORT if the tilt outlasts "
+        "load_tilt_abort_s); robots >= 0.5 m apart",
+        "loopback",
+        judge="stop",
+        stop=("HOLD", "ABORT"),
+        stop_s=1.0,
+        victim_falls=False,
+    ),
+    Row(
+        "slack-cable",
+        f"agent {VICTIM}'s cable 0 slips {CABLE_SLIP_M:g} m mid-trajectory",
+        "slack_cable alert naming the cable at once, every agent HOLDs within "
+        "slack_cable_s (1 s) + 0.5 s; team safe",
+        "loopback",
+        judge="stop",
+        stop=("HOLD",),
+        stop_s=1.5,
+    ),
+)
+ROWS += (
+    Row(
+        "arena-ref",
+        f"run a circle of radius {ARENA_REF_RADIUS_M:g} m (out of the 8 m x 12 m arena), "
+        "then the same start sent to the agents directly",
+        "flycrane-gs run refuses it before anything moves; every agent nacks the start "
+        "naming the arena; the team hovers on",
+        "loopback",
+        judge="refused",
     ),
 )
 ROWS_BY_NAME = {r.name: r for r in ROWS}

@@ -27,10 +27,13 @@ from onboard.core.reference import make_trajectory
 from onboard.io.bus.impair import Impairment
 from sitl.testbed.campaign.judge import Flight, first_holds, judge
 from sitl.testbed.campaign.rows import (
+    ARENA_REF_RADIUS_M,
     BATTERY_DRAIN_PCT_PER_MIN,
     BATTERY_START_PCT,
+    CABLE_SLIP_M,
     FAULT_AT_S,
     LINK_CUT_S,
+    LOAD_SPIN_RADPS,
     MOCAP_DROPOUT_S,
     PRE_FAULT_RETRIES,
     RC_TAKEOFF_S,
@@ -123,6 +126,9 @@ async def fly_row(row: Row, scenario: str, stack: Any, ctx: RowContext) -> Fligh
             flight.end_s = time.time()
             return flight
         flight.hover_s = time.time()
+        if row.judge == "refused":
+            await _refused_reference(obs, flight)
+            return flight
         try:
             await _scenario(row, scenario, obs, ctx, flight, SCENARIOS[scenario].spec)
         except MissionError as exc:
@@ -218,6 +224,31 @@ async def _act(row: Row, obs: Any, ctx: RowContext, flight: Flight, start_s: flo
         await _stop_fault(row, obs, ctx)
 
 
+async def _refused_reference(obs: Any, flight: Flight) -> None:
+    """The arena-ref row: ``run`` a circle out of the arena (the ground station must refuse
+    it), then send its ``start`` to the agents directly (each must nack); watch 3 s."""
+    from groundstation import commands
+    from groundstation import flight as gs_flight
+    from onboard.core.reference import TrajectorySpec
+
+    spec = TrajectorySpec("circle", {"radius_m": ARENA_REF_RADIUS_M})
+    flight.fault_s = time.time()
+    try:
+        await gs_flight.run_trajectory(obs.bus, obs.watch, spec)
+        flight.notes["gs_refusal"] = ""
+    except gs_flight.FlightError as exc:
+        flight.notes["gs_refusal"] = str(exc)[:300]
+    answers = await commands.send_command(
+        obs.bus, obs.team, "start", trajectory=spec, start_time_s=time.time() + 1.0
+    )
+    flight.notes["agent_answers"] = [a.line()[:200] for a in answers]
+    flight.notes["agents_refused"] = sum(
+        a.reply is not None and not a.reply.ok and "arena" in a.reply.reason for a in answers
+    )
+    await asyncio.sleep(3.0)
+    flight.end_s = time.time()
+
+
 async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
     """The fault of a "stop" row, through the path an operator or the world would use."""
     from groundstation import commands
@@ -240,6 +271,12 @@ async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
             "drain_pct_per_min": BATTERY_DRAIN_PCT_PER_MIN,
         }
         obs.bus.publish(control_key(obs.team.name), json.dumps({"battery": battery}).encode())
+    elif row.name == "load-tip":
+        spin = {"load_spin": {"dw_radps": list(LOAD_SPIN_RADPS)}}
+        obs.bus.publish(control_key(obs.team.name), json.dumps(spin).encode())
+    elif row.name == "slack-cable":
+        slip = {"cable_slip": {"vehicle": VICTIM, "cable": 0, "dl_m": CABLE_SLIP_M}}
+        obs.bus.publish(control_key(obs.team.name), json.dumps(slip).encode())
     else:
         raise ValueError(f"row {row.name!r}: no fault action")
 
