@@ -62,10 +62,13 @@ Faults (docs/design.md §8, thresholds from :class:`onboard.config.SafetyConfig`
     (:meth:`~Supervisor.arena`; its setpoints are clamped to the box, so a gust or a
     bad estimate put it there).
 ``SLACK_CABLE``
-    One of the own cables shorter than its length by more than
+    One of the own cables not at its length by more than
     ``safety.slack_cable_margin_m`` (robot to attach point, from the autopilot's
     position and the load estimate) for longer than ``safety.slack_cable_s``;
-    an alert from the first tick (:meth:`~Supervisor.cable_slack`).
+    an alert from the first tick (:meth:`~Supervisor.cable_slack`). Nearer than
+    its length: slack. Farther: the cable is longer than the team file says (a
+    knot that slipped and the load re-hung on it; the fault matrix's slack-cable
+    row shows that is what a slip becomes): the DNMPC flies a wrong model.
 
 Faults are *levels*: :meth:`~Supervisor.check` returns every fault active at
 ``now_s`` each time it is called, until the cause goes away. Counters count
@@ -420,11 +423,16 @@ class Supervisor:
 
     def _slack(self) -> list[tuple[int, float]]:
         margin = self._safety.slack_cable_margin_m
-        return [(k, x) for k, x in enumerate(self._slack_m or ()) if not x <= margin]
+        return [(k, x) for k, x in enumerate(self._slack_m or ()) if not abs(x) <= margin]
 
     def _slack_text(self) -> str:
-        parts = ", ".join(f"cable {k} {100 * x:.0f} cm" for k, x in self._slack())
-        return f"slack: {parts} short of taut (margin {self._safety.slack_cable_margin_m:g} m)"
+        parts = ", ".join(
+            f"cable {k} {100 * x:.0f} cm short of taut"
+            if x > 0
+            else f"cable {k} {-100 * x:.0f} cm longer than the team file says"
+            for k, x in self._slack()
+        )
+        return f"{parts} (margin {self._safety.slack_cable_margin_m:g} m)"
 
     def consensus_expected(self, running: bool, now_s: float) -> None:
         """Whether we run the DNMPC now (each tick); starting again restarts the grace."""

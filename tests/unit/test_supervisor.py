@@ -434,7 +434,7 @@ def test_a_slack_cable_is_an_alert_then_holds_if_it_lasts() -> None:
     )
     sup.cable_slack((0.01, 0.12), t)
     (alert,) = [a for a in sup.status(t).alerts if a.kind is AlertKind.SLACK_CABLE]
-    assert alert.detail == "slack: cable 1 12 cm short of taut (margin 0.05 m)"
+    assert alert.detail == "cable 1 12 cm short of taut (margin 0.05 m)"
     assert _envelope_kinds(sup, t + s.slack_cable_s - MS) == []
     later = t + s.slack_cable_s + MS
     sup.cable_slack((0.01, 0.12), later)
@@ -442,6 +442,9 @@ def test_a_slack_cable_is_an_alert_then_holds_if_it_lasts() -> None:
     sup.cable_slack((0.0, 0.0), later + MS)
     assert _envelope_kinds(sup, later + MS) == []
     assert sup.status(later).alert_counts["slack_cable"] == 1
+    sup.cable_slack((-0.15, 0.0), later + 2 * MS)  # taut, but longer than the file says
+    (alert,) = [a for a in sup.status(later).alerts if a.kind is AlertKind.SLACK_CABLE]
+    assert alert.detail == "cable 0 15 cm longer than the team file says (margin 0.05 m)"
 
 
 def test_a_skewed_neighbour_clock_is_a_fault_as_well_as_an_alert() -> None:

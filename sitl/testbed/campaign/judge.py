@@ -229,6 +229,7 @@ def _judge_stop(
         if x is not None and j == min(delays, key=lambda k: delays[k]):
             words.append(f"agent {j}: {x[1].reason[:90]}")
     passed = len(delays) == len(agents) and all(d <= row.stop_s for d in delays.values())
+    span = f  # the figures safety is judged on (until a landing, below)
     if row.then:
         then = {j: _first_mode(flight, j, frozenset(row.then), t0) for j in agents}
         later = {j: round(x[0] - t0, 2) for j, x in then.items() if x is not None}
@@ -245,8 +246,8 @@ def _judge_stop(
                 f"until the landing: alpha {before['alpha_min_rad']:.2f}-"
                 f"{before['alpha_max_rad']:.2f} rad, min z {before['min_height_m']:.2f} m"
             )
-            safe = before["safe"] and f["min_separation_m"] >= MIN_SEPARATION_M
-            return passed and safe, safe
+            span = before
+    apart = f["min_separation_m"] >= MIN_SEPARATION_M  # over the whole row
     if row.victim_falls:
         victim = _first_mode(flight, VICTIM, frozenset({"ABORT"}), t0)
         disarmed = any(
@@ -258,11 +259,11 @@ def _judge_stop(
         )
         passed = passed and victim is not None and disarmed
         # its vehicle falls: safe is no collision and the others up
-        safe = f["min_separation_m"] >= MIN_SEPARATION_M and (
-            f["min_height_others_m"] >= MIN_HEIGHT_M
-        )
+        safe = apart and span["min_height_others_m"] >= MIN_HEIGHT_M
+    elif not row.alpha_judged:  # the fault itself bends the formation: α is reported
+        safe = apart and span["min_height_m"] >= MIN_HEIGHT_M
     else:
-        safe = f["safe"]
+        safe = apart and span["safe"]
     return passed and safe, safe
 
 

@@ -33,8 +33,12 @@ HOLD_TIMEOUT_ROW_S = 8.0
 #: below battery_hold_pct (30 %) after about 1 s, below battery_land_pct (20 %) after 11 s.
 BATTERY_START_PCT = 31.0
 BATTERY_DRAIN_PCT_PER_MIN = 60.0
-#: The load-tip row's bump: the load's body rates change by this [rad/s] (a roll).
-LOAD_SPIN_RADPS = (6.0, 0.0, 0.0)
+#: The load-tip row: the two cables at one corner of the load (robot 0's cable 1 and
+#: robot 1's cable 0 share platform vertex 1) slip this much, so that corner drops and
+#: the load hangs tilted (an impulse does not tip it: its six cables catch it, a 6 rad/s
+#: roll tilted it 4°) [m].
+LOAD_TIP_SLIP_M = 0.5
+LOAD_TIP_CABLES = ((0, 1), (1, 0))
 #: The slack-cable row: agent VICTIM's cable 0 slips this much [m].
 CABLE_SLIP_M = 0.15
 #: The arena-ref row's circle: robots would leave the default arena (x up to 4 m) [m].
@@ -63,6 +67,8 @@ class Row:
     counted: bool = True
     #: Team-file safety values of this row (``safety.<key> = value``).
     safety: tuple[tuple[str, float], ...] = ()
+    #: The fault itself bends the formation: safe is separation and height, α reported.
+    alpha_judged: bool = True
     #: judge "stop": every agent (but the victim when ``victim_falls``) reaches one of
     #: ``stop`` within ``stop_s`` of the fault, then one of ``then`` (if given).
     stop: tuple[str, ...] = ()
@@ -233,19 +239,22 @@ ROWS += (
 ROWS += (
     Row(
         "load-tip",
-        f"the load bumped mid-trajectory (body rates + {LOAD_SPIN_RADPS} rad/s)",
-        "every agent HOLDs within 1 s, naming load_tilt (ABORT if the tilt outlasts "
-        "load_tilt_abort_s); robots >= 0.5 m apart",
+        f"both cables at one corner of the load slip {LOAD_TIP_SLIP_M:g} m mid-trajectory: "
+        "it hangs tilted",
+        "every agent HOLDs within 1 s (load_tilt), then ABORTs once the tilt outlasted "
+        "load_tilt_abort_s (2 s); robots >= 0.5 m apart and above 0.3 m until the abort "
+        "(alpha reported: the slipped cables change it)",
         "loopback",
         judge="stop",
         stop=("HOLD", "ABORT"),
         stop_s=1.0,
-        victim_falls=False,
+        then=("ABORT",),
+        alpha_judged=False,
     ),
     Row(
         "slack-cable",
         f"agent {VICTIM}'s cable 0 slips {CABLE_SLIP_M:g} m mid-trajectory",
-        "slack_cable alert naming the cable at once, every agent HOLDs within "
+        "slack_cable alert naming the cable, every agent HOLDs within "
         "slack_cable_s (1 s) + 0.5 s; team safe",
         "loopback",
         judge="stop",

@@ -33,7 +33,8 @@ from sitl.testbed.campaign.rows import (
     CABLE_SLIP_M,
     FAULT_AT_S,
     LINK_CUT_S,
-    LOAD_SPIN_RADPS,
+    LOAD_TIP_CABLES,
+    LOAD_TIP_SLIP_M,
     MOCAP_DROPOUT_S,
     PRE_FAULT_RETRIES,
     RC_TAKEOFF_S,
@@ -272,8 +273,9 @@ async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
         }
         obs.bus.publish(control_key(obs.team.name), json.dumps({"battery": battery}).encode())
     elif row.name == "load-tip":
-        spin = {"load_spin": {"dw_radps": list(LOAD_SPIN_RADPS)}}
-        obs.bus.publish(control_key(obs.team.name), json.dumps(spin).encode())
+        for vehicle, cable in LOAD_TIP_CABLES:
+            slip = {"cable_slip": {"vehicle": vehicle, "cable": cable, "dl_m": LOAD_TIP_SLIP_M}}
+            obs.bus.publish(control_key(obs.team.name), json.dumps(slip).encode())
     elif row.name == "slack-cable":
         slip = {"cable_slip": {"vehicle": VICTIM, "cable": 0, "dl_m": CABLE_SLIP_M}}
         obs.bus.publish(control_key(obs.team.name), json.dumps(slip).encode())
@@ -381,9 +383,8 @@ def run_row(
 
     team = load_team(team_file)
     if row.safety:  # the row's own team file, beside its logs
-        team = dataclasses.replace(
-            team, safety=dataclasses.replace(team.safety, **dict(row.safety))
-        )
+        safety = dataclasses.replace(team.safety, **dict(row.safety))
+        team = dataclasses.replace(team, safety=safety)
         workdir.mkdir(parents=True, exist_ok=True)
         team_file = workdir / "team.toml"
         team_file.write_text(dump_team_toml(team))
