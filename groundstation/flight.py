@@ -35,7 +35,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from groundstation import commands
 from onboard.config import TeamConfig
@@ -64,6 +64,11 @@ LAUNCH_READY_S = 10.0
 TAKEOFF_TIMEOUT_S = 90.0
 #: How long the landing may take until every agent is IDLE [s].
 LANDING_TIMEOUT_S = 60.0
+#: The coordinated landing's descent: peak speed [m/s], shortest duration [s], and how
+#: far from now it starts [s] (a team command: every agent must have accepted it).
+LAND_PEAK_MPS = 0.25
+LAND_MIN_S = 3.0
+LAND_START_IN_S = 1.0
 #: Modes in which the team is carrying out a command already past (never "done").
 GIVEN_UP = frozenset({"HOLD", "ABORT", "CONNECTING", "LANDING", "IDLE"})
 
@@ -398,10 +403,42 @@ async def run_trajectory(
     return log
 
 
+def descent_spec(team: TeamConfig, load_p: ArrayLike, load_q: ArrayLike) -> TrajectorySpec:
+    """The coordinated landing's descent (docs/design.md §7): straight down from the
+    load's pose to its resting height, yaw kept, minimum-jerk at LAND_PEAK_MPS peak."""
+    p = np.asarray(load_p, dtype=float)
+    end = p.copy()
+    end[2] = team.load.initial_position_m[2]
+    drop = max(0.0, float(p[2] - end[2]))
+    yaw = float(quat.to_euler(np.asarray(load_q, dtype=float))[2])
+    duration = max(LAND_MIN_S, 1.875 * drop / LAND_PEAK_MPS)  # min-jerk peak = 1.875 L / T
+    return TrajectorySpec(
+        "line",
+        {"start_m": p.tolist(), "end_m": end.tolist(), "duration_s": duration, "yaw_rad": yaw},
+    )
+
+
 async def land(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
-    """``land`` on every agent and wait until each is on the ground and disarmed (IDLE)."""
+    """``land`` on every agent and wait until each is on the ground and disarmed (IDLE).
+
+    A team that hovers lands together: ``land`` carries the descent
+    (:func:`descent_spec`) from LAND_START_IN_S from now, the DNMPC lowers the load
+    until it rests, then each drone lands beside it. Otherwise (HOLD, a take-off
+    given up) every drone lands on its own (PX4's Land)."""
     await watch.heard_all(commands.DEFAULT_TIMEOUT_S)
-    await team_command(bus, watch, "land", lambda s: s.mode in ("LANDING", "IDLE"), say=say)
+    statuses = watch.statuses
+    flying = len(statuses) == watch.team.n_robots and all(
+        s.mode == "HOVER" for s in statuses.values()
+    )
+    kw: dict[str, Any] = {}
+    if flying and any(s.load_p is not None for s in statuses.values()):
+        load_p, load_q = watch.load_pose()
+        kw = {
+            "trajectory": descent_spec(watch.team, load_p, load_q),
+            "start_time_s": time.time() + LAND_START_IN_S,
+        }
+        say(f"land: lowering the load {load_p[2] - watch.team.load.initial_position_m[2]:.2f} m")
+    await team_command(bus, watch, "land", lambda s: s.mode in ("LANDING", "IDLE"), say=say, **kw)
     await watch.until(
         _all_in(frozenset({"IDLE"}), failing=frozenset({"HOLD", "ABORT"})),
         LANDING_TIMEOUT_S,

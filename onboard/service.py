@@ -397,7 +397,7 @@ class OnboardService:
         self._started_s = lag
         telemetry = self._feed_autopilot(now)
         if telemetry is not None:  # our setpoints must still move the vehicle
-            flying = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
+            flying = self._flying_dnmpc()
             self.supervisor.vehicle(flying, telemetry.flight_mode, telemetry.t_s, now)
         load = self.estimator.estimate(now)
         if load is not None:
@@ -452,12 +452,12 @@ class OnboardService:
             self.positions.update(
                 self.index, telemetry.position_m, telemetry.t_s, telemetry.velocity_mps
             )
-        guarded = self.mission.mode in GUARDED_MODES
+        guarded = self.mission.mode in GUARDED_MODES or self.mission.lowering
         s = self.team.safety
         closest = self.positions.closest_ahead(now, s.separation_lookahead_s)
         self.supervisor.separation(closest if guarded else None)
         alpha = None
-        flying_dnmpc = self.mission.mode in (Mode.HOVER, Mode.TRACKING)
+        flying_dnmpc = self._flying_dnmpc()
         if load is not None and telemetry is not None and flying_dnmpc:
             alpha = agent_measurement(
                 self.circle, load, _robot_at(telemetry, load.t_s), telemetry.velocity_mps
@@ -488,7 +488,7 @@ class OnboardService:
         mode = self.mission.mode
         if telemetry is not None:
             self.supervisor.battery(telemetry.battery_pct)
-        flying = telemetry is not None and mode in GUARDED_MODES
+        flying = telemetry is not None and (mode in GUARDED_MODES or self.mission.lowering)
         self.supervisor.arena(
             arena.outside_by_m(telemetry.position_m, self.team.arena)
             if flying and telemetry is not None
@@ -498,7 +498,7 @@ class OnboardService:
         tilt = math.degrees(quat.tilt_rad(load.q)) if carrying and load is not None else None
         self.supervisor.load_tilt(tilt, now)
         slack = None
-        if load is not None and telemetry is not None and mode in (Mode.HOVER, Mode.TRACKING):
+        if load is not None and telemetry is not None and self._flying_dnmpc():
             robot = self.team.robots[self.index]
             slack = model.cable_slack(
                 _robot_at(telemetry, load.t_s),
@@ -508,6 +508,10 @@ class OnboardService:
                 robot.cable_lengths_m,
             )
         self.supervisor.cable_slack(slack, now)
+
+    def _flying_dnmpc(self) -> bool:
+        """HOVER, TRACKING, or the coordinated landing lowering the load: the DNMPC flies."""
+        return self.mission.mode in (Mode.HOVER, Mode.TRACKING) or self.mission.lowering
 
     def _nearest_robot_m(self, now: float) -> float | None:
         fresh = self.positions.fresh(now)

@@ -59,7 +59,16 @@ HOLD          ``POSITION_HOLD(target)``: from where the robot was when HOLD
               *yielded* (below): the vehicle is someone else's. → LANDING once
               it has lasted ``safety.hold_timeout_s``, or when another agent
               lands (the team goes down together); not when yielded.
-LANDING       ``LAND`` (the autopilot's land mode); → IDLE on touch-down.
+LANDING       The coordinated landing (a ``land`` team command from HOVER with
+              a descent; from TRACKING the load is moving, the descent would
+              start elsewhere: it is ignored there): ``RUN_DNMPC(descent)`` lowers the formation
+              together, cables taut, until the load rests on the ground (measured
+              within 3 cm of its resting height once the descent has ended, or
+              3 s after), then ``LAND`` (the autopilot's land mode): each drone
+              comes down where it is, beside the load. Without a descent (``land``
+              from TAKEOFF or HOLD, a HOLD timeout, a peer landing, a critical
+              battery) and after any fault while lowering: ``LAND`` at once.
+              → IDLE on touch-down.
 ABORT         ``LAND`` while in the air (or not known to be on the ground), then
               ``DISARM``; ``KILL`` (flight termination) instead if requested.
               ABORT latches: only ``arm``, once on the ground and disarmed,
@@ -175,6 +184,12 @@ TEAM_COMMANDS = frozenset({Command.ARM, Command.TAKEOFF, Command.START, Command.
 #: Modes from which ``land`` acts at once, without waiting for the team: the take-off
 #: is being given up, or the formation has already stopped.
 LAND_AT_ONCE_MODES = frozenset({Mode.TAKEOFF, Mode.HOLD})
+#: The coordinated landing's descent must end this close to the load's resting height [m].
+DESCENT_END_TOLERANCE_M = 0.05
+#: The load rests once measured this close to its resting height [m] ...
+LOAD_DOWN_TOLERANCE_M = 0.03
+#: ... and the robots land beside it then, or this long after the descent ended [s].
+LOAD_DOWN_WAIT_S = 3.0
 
 
 class IntentKind(enum.Enum):
@@ -395,6 +410,10 @@ class Mission:
         self._arm_refusal = ""
         #: When a ground station's heartbeat was last heard (None: never).
         self._gs_heard_s: float | None = None
+        #: LANDING: the coordinated landing's descent (spec, start, end) while the
+        #: DNMPC lowers the load; None: the autopilot's Land.
+        self._descent: tuple[TrajectorySpec, float, float] | None = None
+        self._rest_z_m = team.load.initial_position_m[2]
 
         self._last_fault: tuple[FaultKind, str, float] | None = None
         self._faults_received = 0
@@ -470,7 +489,26 @@ class Mission:
             return TeamExpectation(
                 frozenset({"HOVER", "TRACKING"}), frozenset({"TAKEOFF"}), self._since_s, grace, cid
             )
+        if self.lowering:  # the DNMPC never lowers the load with a robot missing
+            return TeamExpectation(
+                frozenset({"LANDING", "IDLE"}),
+                frozenset({"HOVER", "TRACKING"}),
+                self._since_s,
+                grace,
+                self._agreement.accepted[1],
+            )
         return None
+
+    @property
+    def lowering(self) -> bool:
+        """LANDING, and the DNMPC lowers the load (the coordinated landing's descent)."""
+        return self._mode is Mode.LANDING and self._descent is not None
+
+    def _load_rests(self) -> bool:
+        """The measured load is at its resting height."""
+        return self._load is not None and (
+            float(self._load[0][2]) <= self._rest_z_m + LOAD_DOWN_TOLERANCE_M
+        )
 
     @property
     def takeoff_target_m(self) -> Vec3:
@@ -498,6 +536,9 @@ class Mission:
                 return Intent(IntentKind.NONE)
             return Intent(IntentKind.POSITION_HOLD, target_m=self._hold_target)
         if mode is Mode.LANDING:
+            if self._descent is not None:
+                spec, start, _ = self._descent
+                return Intent(IntentKind.RUN_DNMPC, reference=spec, start_time_s=start)
             return Intent(IntentKind.LAND)
         if mode is Mode.ABORT:
             return self._abort_intent()
@@ -621,7 +662,35 @@ class Mission:
             return self._refuse("abort in progress: it already lands the vehicle")
         if mode not in AIRBORNE_MODES:
             return self._refuse_in("land", "an airborne mode")
+        if spec is not None and start_time_s is not None and mode is Mode.HOVER:
+            return self._check_descent(spec, start_time_s, now_s)
         return None
+
+    def _check_descent(
+        self, spec: TrajectorySpec, start_time_s: float, now_s: float
+    ) -> Reply | None:
+        """The coordinated landing's descent: a start time like ``start``'s, a finite
+        trajectory from where the load is, in the arena, ending at the load's resting
+        height (docs/design.md §7)."""
+        lead = start_time_s - now_s
+        if not (-self._tick_s <= lead <= self._safety.max_start_delay_s):
+            return self._refuse(f"descent start time {lead:+.3f} s from now is out of range")
+        try:
+            trajectory = make_trajectory(spec)
+        except ValueError as exc:
+            return self._refuse(f"bad descent: {exc}")
+        if not math.isfinite(trajectory.duration_s):
+            return self._refuse("the descent must end")
+        end_z = float(trajectory.sample(trajectory.duration_s).p[2])
+        if abs(end_z - self._rest_z_m) > DESCENT_END_TOLERANCE_M:
+            return self._refuse(
+                f"the descent ends at z = {end_z:.2f} m, not at the load's resting height "
+                f"{self._rest_z_m:.2f} m"
+            )
+        outside = arena.reference_problem(trajectory, self._team_config)
+        if outside is not None:
+            return self._refuse(f"descent: {outside}")
+        return self._check_start_pose(trajectory)
 
     def _check_start(self, spec: TrajectorySpec, start_time_s: float, now_s: float) -> Reply | None:
         if self._mode is not Mode.HOVER:
@@ -691,6 +760,11 @@ class Mission:
             self._reference_end_s = start_time_s + trajectory.duration_s
             self._enter(Mode.TRACKING, now_s, f"start command: {spec.kind} at {start_time_s:.3f}")
             return Reply(True, f"tracking {spec.kind} from {start_time_s:.3f}")
+        if spec is not None and start_time_s is not None and self._mode is Mode.HOVER:
+            trajectory = make_trajectory(spec)
+            self._enter(Mode.LANDING, now_s, "land command: lowering the load together")
+            self._descent = (trajectory.spec, start_time_s, start_time_s + trajectory.duration_s)
+            return Reply(True, "landing: lowering the load together")
         self._enter(Mode.LANDING, now_s, "land command")
         return Reply(True, "landing")
 
@@ -886,7 +960,11 @@ class Mission:
         self._last_fault = (kind, detail, now_s)
         self._faults_received += 1
         own = self._mode in OFFBOARD_MODES and self._yielded is None
-        if kind is FaultKind.LOAD_TIPPED and own:
+        if self._mode is Mode.LANDING and self._descent is not None:
+            self._enter(
+                Mode.LANDING, now_s, f"fault {kind.value}: {detail}: the autopilot's Land instead"
+            )
+        elif kind is FaultKind.LOAD_TIPPED and own:
             self._enter(Mode.ABORT, now_s, f"fault {kind.value}: {detail}")
         elif kind is FaultKind.BATTERY_CRITICAL and own:
             self._enter(Mode.LANDING, now_s, f"fault {kind.value}: {detail}: landing")
@@ -923,6 +1001,10 @@ class Mission:
                 )
         elif mode is Mode.LANDING and on_ground:
             self._enter(Mode.IDLE, now_s, "landed")
+        elif mode is Mode.LANDING and self._descent is not None and now_s >= self._descent[2]:
+            if self._load_rests() or now_s >= self._descent[2] + LOAD_DOWN_WAIT_S:
+                seen = "rests on the ground" if self._load_rests() else "was lowered"
+                self._enter(Mode.LANDING, now_s, f"the load {seen}: each drone lands beside it")
         elif mode in OFFBOARD_MODES:
             limit = self._safety.takeoff_timeout_s
             if on_ground and self._armed is False:
@@ -1007,3 +1089,4 @@ class Mission:
             self._yielded = None
         if mode is Mode.ARMED:
             self._arm_refusal = ""
+        self._descent = None  # set again by the coordinated landing's own entry

@@ -88,10 +88,12 @@ key               type             meaning
 ``request_id``    string 1..128    echoed in the reply
 ``trajectory``    spec | null      ``{"kind": ..., "params": {...}}``
                                    (:class:`onboard.core.reference.TrajectorySpec`);
-                                   required for ``start``, ``null`` otherwise; must
-                                   pass :func:`onboard.core.reference.make_trajectory`
-``start_time_s``  number ≥ 0|null  when the trajectory's t = 0 is, UNIX s; required
-                                   for ``start``, ``null`` otherwise
+                                   required for ``start``, optional for ``land`` (the
+                                   coordinated landing's descent, with its start
+                                   time), ``null`` otherwise; must pass
+                                   :func:`onboard.core.reference.make_trajectory`
+``start_time_s``  number ≥ 0|null  when the trajectory's t = 0 is, UNIX s; with
+                                   ``trajectory`` (``start``, ``land``), else ``null``
 ================  ===============  ====================================================
 
 :class:`CommandReply` — reply to a :class:`Command`
@@ -682,7 +684,9 @@ class Command(_JsonMessage):
 
     ``start`` needs ``trajectory`` and ``start_time_s`` (every agent must start
     the same trajectory at the same instant, so neither is ever guessed);
-    every other command must leave both ``None``.
+    ``land`` may carry both: the descent of the coordinated landing (docs/design.md
+    §7), else it is PX4's Land on each drone; every other command must leave both
+    ``None``.
     """
 
     _KIND: ClassVar[str] = "command"
@@ -699,11 +703,14 @@ class Command(_JsonMessage):
         self._set("trajectory", _optional(_trajectory, self.trajectory, w("trajectory")))
         if self.start_time_s is not None:
             self._set("start_time_s", _float(self.start_time_s, w("start_time_s"), low=0.0))
-        for name in ("trajectory", "start_time_s"):
-            given = getattr(self, name) is not None
-            if given != (self.name == "start"):
-                need = "required for" if self.name == "start" else "only allowed with"
-                raise MessageError(f"{w(name)}: {need} the 'start' command")
+        given = {n: getattr(self, n) is not None for n in ("trajectory", "start_time_s")}
+        for name, there in given.items():
+            if self.name == "start" and not there:
+                raise MessageError(f"{w(name)}: required for the 'start' command")
+            if self.name not in ("start", "land") and there:
+                raise MessageError(f"{w(name)}: only allowed with the 'start' and 'land' commands")
+        if self.name == "land" and given["trajectory"] != given["start_time_s"]:
+            raise MessageError(f"{w('start_time_s')}: 'land' takes a trajectory with a start time")
 
 
 @dataclass(frozen=True, eq=False)

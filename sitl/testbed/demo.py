@@ -441,6 +441,7 @@ def score_run(run: Run) -> dict[str, Any]:
         if flight is None or flight.trajectory is None
         else json.loads(flight.trajectory.to_json()),
         "land_s": None if flight is None else _finite_or_none(flight.land_s),
+        "landing": None if flight is None else flight.landing,
         "gs_samples_dropped": run.gs_samples_dropped,
         "error": run.error
         or (None if completed or flight is None else "not landed and disarmed at the end"),

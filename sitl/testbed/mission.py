@@ -94,6 +94,47 @@ class FlightLog:
     land_s: float = math.nan
     landed_disarmed: bool = False
     commands: list[str] = field(default_factory=list)
+    #: The landing from ground truth (:func:`landing_figures`).
+    landing: dict[str, Any] = field(default_factory=dict)
+
+
+#: The load has touched down once its lowest point is this close to its resting height [m].
+TOUCHDOWN_TOLERANCE_M = 0.01
+#: A robot is down below this height [m].
+ROBOT_DOWN_M = 0.3
+
+
+def landing_figures(
+    team: TeamConfig,
+    truth: Sequence[tuple[float, dict[str, Any]]],
+    tensions: Sequence[tuple[float, NDArray[np.float64]]],
+    land_s: float,
+) -> dict[str, Any]:
+    """From the simulator's ground truth after ``land`` at ``land_s``: when and how fast the
+    load touched down, whether it did before every robot, the lowest cable tension until
+    then (the coordinated landing keeps the cables taut), and when the last robot was down."""
+    rest_z = team.load.initial_position_m[2] + TOUCHDOWN_TOLERANCE_M
+    after = [(t, b) for t, b in truth if t >= land_s and "load" in b]
+    touch = next(((t, b) for t, b in after if float(b["load"].p[2]) <= rest_z), None)
+    out: dict[str, Any] = {"touchdown_s": None, "touchdown_speed_mps": None}
+    if touch is not None:
+        t_touch, bodies = touch
+        v = bodies["load"].v
+        out["touchdown_s"] = t_touch - land_s
+        out["touchdown_speed_mps"] = None if v is None else float(np.linalg.norm(v))
+        robots = [bodies.get(f"uav{i}") for i in range(team.n_robots)]
+        out["load_first"] = all(r is not None and float(r.p[2]) > ROBOT_DOWN_M for r in robots)
+        lowering = [x for t, x in tensions if land_s <= t <= t_touch]
+        out["min_tension_n"] = float(np.min(lowering)) if lowering else None
+    down = [
+        t
+        for t, b in after
+        if all(
+            f"uav{i}" in b and float(b[f"uav{i}"].p[2]) < ROBOT_DOWN_M for i in range(team.n_robots)
+        )
+    ]
+    out["robots_down_s"] = (down[0] - land_s) if down else None
+    return out
 
 
 @dataclass
@@ -138,6 +179,8 @@ class Observer:
         self.team = team
         self.watch = gs_flight.TeamWatch(bus, team, keep_history=True)
         self.truth: list[tuple[float, dict[str, Any]]] = []
+        #: Cable tensions (N, 2) [N] from the ground truth's extras, with its time.
+        self.tensions: list[tuple[float, FloatArray]] = []
         #: Announcements of the trajectories started so far, in order.
         self.references: list[messages.ReferenceAnnouncement] = []
         self.phase = "start-up"
@@ -158,6 +201,12 @@ class Observer:
         except (ValueError, KeyError):
             return
         self.truth.append((t, bodies))
+        try:  # the extras decode_truth leaves out: what the landing is judged on
+            tension = np.asarray(json.loads(payload)["extra"]["cable_tensions_n"], dtype=float)
+        except (ValueError, KeyError, TypeError):
+            return
+        if tension.ndim == 2 and np.all(np.isfinite(tension)):
+            self.tensions.append((t, tension))
 
     def set_phase(self, phase: str) -> None:
         self.phase, self.phase_since_s = phase, time.time()
@@ -231,6 +280,7 @@ async def _fly_mission(obs: Observer, plan: FlightPlan, flight: FlightLog) -> Fl
     flight.commands.append("land")
     await asyncio.sleep(1.0)
     truth_end = obs.truth[-1][1] if obs.truth else {}
+    flight.landing = landing_figures(obs.team, obs.truth, obs.tensions, flight.land_s)
     flight.landed_disarmed = all(m == "IDLE" for m in obs.modes().values()) and all(
         f"uav{i}" in truth_end and float(truth_end[f"uav{i}"].p[2]) < 0.3
         for i in range(obs.team.n_robots)

@@ -13,6 +13,7 @@ import numpy as np
 import pytest
 
 from onboard.control.mission import Mode
+from onboard.core.reference import make_trajectory
 from onboard.io.ports import AutopilotError
 from onboard.protocol import messages
 from tests.component.test_service import KinematicVehicle, Team, run
@@ -178,5 +179,32 @@ def test_killing_one_agent_stops_its_motors_and_holds_the_others() -> None:
         await t.step(30)
         assert t.vehicles[1].kills == 1  # a one-shot: not repeated every tick
         assert "kill" in t.services[1].mission.reason
+
+    run(body)
+
+
+def test_the_coordinated_landing_lowers_the_load_together_then_lands_beside_it() -> None:
+    """``land`` with the ground station's descent: every agent lowers the load with the
+    DNMPC (the cables stay on their circles: α near α^d), and once it rests each drone
+    lands beside it (PX4's Land)."""
+    from groundstation.flight import descent_spec
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        p, q = t.load_pose()
+        spec = descent_spec(t.cfg, p, q)
+        start = t.clock.time() + 0.5
+        replies = await t.command("land", trajectory=spec, start_time_s=start)
+        assert all(r.ok for r in replies), replies
+        await t.until(lambda: all(s.mission.lowering for s in t.services), 10, "lowering")
+        alpha0 = t.alpha.copy()
+        lowest = [float(v.p[2]) for v in t.vehicles]
+        duration = make_trajectory(spec).duration_s
+        await t.until(lambda: not any(s.mission.lowering for s in t.services), 30 * 12, "down")
+        assert all(v.mode == "LAND" for v in t.vehicles)  # the autopilot's Land, each
+        assert all(float(v.p[2]) < z - 0.5 for v, z in zip(t.vehicles, lowest, strict=True))
+        np.testing.assert_allclose(t.alpha, alpha0, atol=0.1)  # the formation kept its shape
+        assert t.p_load[2] == pytest.approx(t.cfg.load.initial_position_m[2], abs=0.05)
+        assert duration >= 3.0
 
     run(body)

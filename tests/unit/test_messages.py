@@ -169,6 +169,8 @@ def test_every_mode_and_command_name() -> None:
             extra = {"trajectory": LINE, "start_time_s": T0}
         cmd = Command(name=name, request_id="r", **extra)  # type: ignore[arg-type]
         assert Command.from_json(cmd.to_json()) == cmd
+    descent = Command(name="land", request_id="r", trajectory=LINE, start_time_s=T0)
+    assert Command.from_json(descent.to_json()) == descent  # the coordinated landing
     assert set(m.COMMANDS) == {"arm", "takeoff", "start", "hold", "land", "abort", "kill"}
 
 
@@ -364,6 +366,8 @@ def test_payload_type_and_size_limits() -> None:
         (Command, {"start_time_s": None}, r"command\.start_time_s: required"),
         (Command, {"name": "hold"}, r"command\.trajectory: only allowed"),
         (Command, {"name": "arm", "trajectory": None}, r"command\.start_time_s: only allowed"),
+        (Command, {"name": "land", "start_time_s": None}, r"land' takes a trajectory with a st"),
+        (Command, {"name": "land", "trajectory": None}, r"land' takes a trajectory with a st"),
         (Command, {"trajectory": {"kind": "warp"}}, r"command\.trajectory: kind"),
         (Command, {"trajectory": {"kind": "hover"}}, r"hover\.position_m: missing"),
         (Command, {"trajectory": {"kind": "line", "x": 1}}, r"command\.trajectory: x"),

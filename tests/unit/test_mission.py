@@ -858,3 +858,83 @@ def test_a_hold_lands_with_a_peer_that_lands() -> None:
     g = _tracking()
     g.m.peer_mode(1, "LANDING", g.step())
     assert g.m.mode is Mode.TRACKING  # flying: the supervisor's PEER_STOPPED decides
+
+
+# --------------------------------------------------------------------------
+# The coordinated landing (docs/design.md §7)
+# --------------------------------------------------------------------------
+
+REST_Z = TEAM.load.initial_position_m[2]
+
+
+def _descent(start: list[float], duration_s: float = 4.0) -> TrajectorySpec:
+    end = [start[0], start[1], REST_Z]
+    return TrajectorySpec("line", {"start_m": start, "end_m": end, "duration_s": duration_s})
+
+
+def test_land_with_a_descent_lowers_the_load_with_the_dnmpc_then_lands_beside_it() -> None:
+    f = _hover()  # the load measured at [0, 0, 1]
+    spec = _descent([0.0, 0.0, 1.0])
+    start = f.t + 0.5
+    reply = f.m.command("land", f.step(), spec=spec, start_time_s=start)
+    assert reply == Reply(True, "landing: lowering the load together")
+    assert f.m.mode is Mode.LANDING and f.m.lowering
+    flown = make_trajectory(spec).spec  # with its defaults filled in
+    assert f.m.intent == Intent(IntentKind.RUN_DNMPC, reference=flown, start_time_s=start)
+    expectation = f.m.team_expectation()  # the DNMPC never lowers it with a robot missing
+    assert expectation is not None and "LANDING" in expectation.modes
+    end = start + 4.0
+    f.m.load_pose([0.0, 0.0, REST_Z + 0.2], [1.0, 0.0, 0.0, 0.0])
+    f.m.update(end - MS)
+    assert f.m.lowering
+    f.m.update(end + MS)  # the descent ended, but the load does not rest yet
+    assert f.m.lowering
+    f.m.load_pose([0.0, 0.0, REST_Z + 0.01], [1.0, 0.0, 0.0, 0.0])
+    f.m.update(end + 0.2)
+    assert not f.m.lowering and f.m.intent == Intent(IntentKind.LAND)
+    assert f.m.reason == "the load rests on the ground: each drone lands beside it"
+    f.m.landed(f.step())
+    assert f.m.mode is Mode.IDLE
+
+
+def test_a_load_that_never_rests_still_lands_after_the_wait() -> None:
+    f = _hover()
+    start = f.t + 0.5
+    assert f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=start).ok
+    f.m.update(start + 4.0 + 2.9)
+    assert f.m.lowering
+    f.m.update(start + 4.0 + 3.1)
+    assert not f.m.lowering and "was lowered" in f.m.reason
+
+
+def test_a_fault_while_lowering_lands_each_drone_at_once() -> None:
+    f = _hover()
+    assert f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t).ok
+    f.m.fault(FaultKind.PEER_STOPPED, "agent 2 is in HOLD", f.step())
+    assert f.m.mode is Mode.LANDING and f.m.intent == Intent(IntentKind.LAND)
+    assert "the autopilot's Land instead" in f.m.reason
+
+
+@pytest.mark.parametrize(
+    ("spec", "why"),
+    [
+        (TrajectorySpec("hover", {"position_m": [0, 0, 1]}), "the descent must end"),
+        (
+            TrajectorySpec("line", {"start_m": [0, 0, 1], "end_m": [0, 0, 0.5]}),
+            "not at the load's resting height",
+        ),
+        (_descent([0.5, 0.0, 1.0]), "from the load"),
+    ],
+)
+def test_a_descent_is_checked_like_a_start(spec: TrajectorySpec, why: str) -> None:
+    f = _hover()
+    reply = f.m.command("land", f.step(), spec=spec, start_time_s=f.t + 0.5)
+    assert not reply.ok and why in reply.reason, reply.reason
+    assert f.m.mode is Mode.HOVER
+
+
+def test_a_descent_from_hold_or_tracking_is_the_autopilots_land() -> None:
+    for reach in (_hold, _tracking):
+        f = reach()
+        reply = f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t)
+        assert reply == Reply(True, "landing") and f.m.intent == Intent(IntentKind.LAND)
