@@ -124,7 +124,7 @@ def landing_figures(
         out["touchdown_speed_mps"] = None if v is None else float(np.linalg.norm(v))
         robots = [bodies.get(f"uav{i}") for i in range(team.n_robots)]
         out["load_first"] = all(r is not None and float(r.p[2]) > ROBOT_DOWN_M for r in robots)
-        lowering = [x for t, x in tensions if land_s <= t <= t_touch]
+        lowering = [x for t, x in tensions if land_s <= t < t_touch]  # the ground takes it then
         out["min_tension_n"] = float(np.min(lowering)) if lowering else None
     down = [
         t

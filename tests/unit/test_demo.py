@@ -222,3 +222,27 @@ def test_progress_load_error_follows_the_started_trajectories() -> None:
     assert demo.load_error_now(obs) == pytest.approx(0.0, abs=1e-12)
     line = demo.progress_line(obs, T0, "line distributed")
     assert "load error" in line and "no status yet" in line
+
+
+def test_landing_figures_from_ground_truth() -> None:
+    """Touchdown time and speed, load first, the lowest tension until touchdown (the
+    ground takes the load then: its zero tensions do not count), robots down."""
+    from sitl.testbed.mission import landing_figures
+
+    team = load_team(TEAMS_DIR / "paper3.toml")
+    level = quat.from_euler(0.0, 0.0, 0.0)
+    truth, tensions = [], []
+    for k in range(60):  # the load comes down 1 cm per 0.1 s from 0.305 m, robots above
+        t = T0 + 0.1 * k
+        z = max(0.0, 0.305 - 0.01 * k)
+        bodies = {"load": BodyState(np.array([0.0, 0.0, z]), level, np.array([0, 0, -0.1]))}
+        robot_z = 1.3 if k < 40 else 0.1
+        for i in range(3):
+            bodies[f"uav{i}"] = BodyState(np.array([float(i), 0.0, robot_z]), level)
+        truth.append((t, bodies))
+        tensions.append((t, np.full((3, 2), 0.6 if z > 0.01 else 0.0)))
+    f = landing_figures(team, truth, tensions, T0)
+    assert f["touchdown_s"] == pytest.approx(3.0) and f["touchdown_speed_mps"] == pytest.approx(0.1)
+    assert f["load_first"] is True and f["min_tension_n"] == pytest.approx(0.6)
+    assert f["robots_down_s"] == pytest.approx(4.0)
+    assert landing_figures(team, truth[:5], tensions[:5], T0)["touchdown_s"] is None
