@@ -638,17 +638,7 @@ class Supervisor:
                     f"than alpha_margin_rad = {s.alpha_margin_rad:g}",
                 )
             )
-        for j in self._neighbours:
-            lead = self.clock_lead_s(j, now_s)
-            if j in self._skewed and lead is not None:
-                faults.append(
-                    Fault(
-                        FaultKind.CLOCK_SKEW,
-                        f"agent {j}'s clock is >= {1e3 * lead:.1f} ms ahead of ours (tick "
-                        f"alignment tolerates {1e3 * self._skew_tolerance_s:.1f} ms)",
-                        peer=j,
-                    )
-                )
+        faults += [Fault(FaultKind.CLOCK_SKEW, why, peer=j) for j, why in self._skews(now_s)]
         faults += self._envelope_faults(now_s)
         age = now_s - self._mocap_s
         if age > s.mocap_timeout_s:
@@ -667,6 +657,21 @@ class Supervisor:
                 )
             )
         return faults
+
+    def _skews(self, now_s: float) -> list[tuple[int, str]]:
+        """Neighbours whose clock runs ahead of ours past the tolerance, and by how much."""
+        out = []
+        for j in self._neighbours:
+            lead = self.clock_lead_s(j, now_s)
+            if j in self._skewed and lead is not None:
+                out.append(
+                    (
+                        j,
+                        f"agent {j}'s clock is >= {1e3 * lead:.1f} ms ahead of ours (tick "
+                        f"alignment tolerates {1e3 * self._skew_tolerance_s:.1f} ms)",
+                    )
+                )
+        return out
 
     def _envelope_faults(self, now_s: float) -> list[Fault]:
         """Battery, load tilt, slack cables (module docstring)."""
@@ -730,17 +735,7 @@ class Supervisor:
                     f"of its bounds [{lo:.4f}, {hi:.4f}]",
                 )
             )
-        for j in self._neighbours:
-            lead = self.clock_lead_s(j, now_s)
-            if j in self._skewed and lead is not None:
-                alerts.append(
-                    Alert(
-                        AlertKind.CLOCK_SKEW,
-                        f"agent {j}'s clock is >= {1e3 * lead:.1f} ms ahead of ours (tick "
-                        f"alignment tolerates {1e3 * self._skew_tolerance_s:.1f} ms)",
-                        peer=j,
-                    )
-                )
+        alerts += [Alert(AlertKind.CLOCK_SKEW, why, peer=j) for j, why in self._skews(now_s)]
         if self._slack():
             alerts.append(Alert(AlertKind.SLACK_CABLE, self._slack_text()))
         if self._battery_checked and self._battery is None:
