@@ -231,8 +231,18 @@ def launch_problems(team: TeamConfig, statuses: Mapping[int, messages.AgentStatu
     return commands.agent_problems(team, statuses, "IDLE", _unhealthy)
 
 
+#: What an operator does about a health flag that is false.
+HEALTH_HINTS = {
+    "ground_station": "no ground-station heartbeat: keep flycrane-gs monitor (or live) running",
+}
+
+
 def _unhealthy(s: messages.AgentStatus) -> list[str]:
-    return [f"health {k} false" for k, ok in sorted(s.health.items()) if not ok]
+    return [
+        f"health {k} false" + (f" ({HEALTH_HINTS[k]})" if k in HEALTH_HINTS else "")
+        for k, ok in sorted(s.health.items())
+        if not ok
+    ]
 
 
 async def arm(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:

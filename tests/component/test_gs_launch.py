@@ -70,3 +70,19 @@ def test_launch_waits_until_every_agent_hears_the_others(
 def test_launch_refuses_a_team_that_does_not_find_itself(monkeypatch: pytest.MonkeyPatch) -> None:
     out = asyncio.run(_launch_while([False] * 15, 1.0, monkeypatch))
     assert out == "[] launch refused: agent 2: health peers false"
+
+
+def test_a_team_nobody_watches_is_refused_with_what_to_do() -> None:
+    health = {"autopilot": True, "mocap_fresh": True, "peers": True, "ground_station": False}
+    statuses = {
+        i: messages.AgentStatus.from_json(
+            messages.AgentStatus(i, "IDLE", 1.8e9, 1, "reuse_last", health=health).to_json()
+        )
+        for i in range(3)
+    }
+    problems = flight.launch_problems(TEAM, statuses)
+    assert problems[0] == (
+        "agent 0: health ground_station false (no ground-station heartbeat: keep flycrane-gs "
+        "monitor (or live) running)"
+    ), problems
+    assert len(problems) == 3
