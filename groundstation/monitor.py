@@ -235,7 +235,12 @@ class TeamView:
                 continue
             if state.hold_since_s is not None:
                 why = f": {s.reason}" if s.reason else ""
-                out.append(f"agent {i}: HOLD entered {now_s - state.hold_since_s:.1f} s ago{why}")
+                # the agent's own account when it gives one (on its clock: age at its status,
+                # plus how long ago that status came), else since this monitor saw it
+                since = state.hold_since_s
+                if s.mode_since_s is not None and state.heard_s is not None:
+                    since = state.heard_s - (s.t_s - s.mode_since_s)
+                out.append(f"agent {i}: HOLD entered {now_s - since:.1f} s ago{why}")
             if s.alpha_rad is not None and self.alpha_near_bound(s.alpha_rad):
                 out.append(
                     f"agent {i}: alpha {s.alpha_rad:.3f} rad near a bound "

@@ -936,6 +936,7 @@ class OnboardService:
             command=self.mission.team_command[0],
             command_id=self.mission.team_command[1],
             nearest_robot_m=self._nearest_robot_m(now),
+            mode_since_s=self.mission.since_s,
         ).to_json()
 
     def _team_notices(self, now: float) -> tuple[str, ...]:

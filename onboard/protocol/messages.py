@@ -62,6 +62,8 @@ key                       type              meaning
                                             through it (:mod:`onboard.control.agreement`)
 ``command_id``            string            its request id ('' when withdrawn)
 ``nearest_robot_m``       number ≥ 0 | null distance to the closest other robot [m]
+``mode_since_s``          number ≥ 0 | null when the current mode began, UNIX s (the
+                                            agent's clock; the monitor's "HOLD entered …")
 ========================  ================  ============================================
 
 :class:`AgentPlan` — ``agent/<i>/plan``, ≈5 Hz; n = H + 1 ≥ 2 rows in every array
@@ -591,10 +593,14 @@ class AgentStatus(_JsonMessage):
     command_id: str = ""
     #: Distance to the closest other robot of the team [m] (None: not known).
     nearest_robot_m: float | None = None
+    #: When the current mode began, UNIX s on the agent's clock (None: not known).
+    mode_since_s: float | None = None
 
     def __post_init__(self) -> None:
         w = self._where
         self._set("agent_id", _int(self.agent_id, w("agent_id"), _U16_MAX))
+        if self.mode_since_s is not None:
+            self._set("mode_since_s", _float(self.mode_since_s, w("mode_since_s"), low=0.0))
         self._set("mode", _choice(self.mode, w("mode"), MODES))
         if self.armed is not None:
             self._set("armed", _bool(self.armed, w("armed")))

@@ -150,6 +150,15 @@ def test_hold_and_mocap_stale_alerts(team: TeamConfig) -> None:
     assert "agent 1: MoCap stale" in text
 
 
+def test_hold_age_is_the_agents_own_when_it_says(team: TeamConfig) -> None:
+    """A monitor started while the team already held: the agent's ``mode_since_s`` (on
+    its clock, 40 s before its status; the monitor's clock 5 s off) gives the age."""
+    view = TeamView(team)
+    feed(view, status(0, mode="HOLD", t_s=NOW + 5.0, mode_since_s=NOW - 35.0), NOW - 0.5)
+    text = render(view, NOW, width=200)
+    assert "agent 0: HOLD entered 40.5 s ago" in text
+
+
 @pytest.mark.parametrize(
     "payload",
     [

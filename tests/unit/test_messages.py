@@ -66,6 +66,7 @@ VALID: dict[type, dict[str, Any]] = {
         "command": "start",
         "command_id": "gs-42",
         "nearest_robot_m": 0.87,
+        "mode_since_s": T0 - 3.0,
     },
     AgentPlan: {"agent_id": 0, "tick": 10, "t0_s": T0, "dt_s": 0.05, **_plan_rows()},
     Command: {
@@ -198,7 +199,16 @@ NON_FINITE = [float("nan"), float("inf"), float("-inf")]
 #: Keys whose value may be ``null``.
 NULLABLE = {
     (AgentStatus, k)
-    for k in ("robot_p", "robot_v", "alpha_rad", "load_p", "load_q", "armed", "nearest_robot_m")
+    for k in (
+        "robot_p",
+        "robot_v",
+        "alpha_rad",
+        "load_p",
+        "load_q",
+        "armed",
+        "nearest_robot_m",
+        "mode_since_s",
+    )
 }
 
 

@@ -164,6 +164,8 @@ STATUS_SCHEMA: Final = _object(
         "alpha_rad": {"type": ["number", "null"]},
         "load_p": _NULLABLE_VEC3,
         "load_q": _NULLABLE_QUAT,
+        "reason": {"type": "string", "description": "why the current mode began"},
+        "mode_since_s": {"type": ["number", "null"], "description": "UNIX s, agent's clock"},
     },
 )
 
