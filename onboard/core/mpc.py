@@ -47,10 +47,14 @@ def shared_solver(layout: OcpLayout, bounds: Bounds, options: SolverOptions) -> 
 
 
 def team_bounds(team: TeamConfig) -> Bounds:
-    """Bounds of (5) and the saturations, α tightened by ``alpha_tightening_rad``."""
+    """Bounds of (5) and the saturations, α tightened by ``alpha_tightening_rad``; the
+    planned load and robots inside the arena."""
     c = team.controller
     m = c.alpha_tightening_rad
-    return Bounds(c.alpha_min_rad + m, c.alpha_max_rad - m, c.a_max_mps2, c.v_max_mps)
+    a = team.arena
+    return Bounds(
+        c.alpha_min_rad + m, c.alpha_max_rad - m, c.a_max_mps2, c.v_max_mps, a.min_m, a.max_m
+    )
 
 
 @dataclass(frozen=True)

@@ -17,6 +17,7 @@ solver benchmark).
 from __future__ import annotations
 
 import logging
+import math
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -54,6 +55,10 @@ class Bounds:
     alpha_max_rad: float
     a_max_mps2: float
     v_max_mps: float
+    #: The arena (docs/design.md §8): the load's and every robot's planned positions
+    #: stay in this box at nodes 1..H [m].
+    box_min_m: tuple[float, float, float] = (-math.inf, -math.inf, -math.inf)
+    box_max_m: tuple[float, float, float] = (math.inf, math.inf, math.inf)
 
 
 @dataclass(frozen=True)
@@ -96,9 +101,13 @@ class OcpSolver:
         self.lbw = np.full(L.n_w, -np.inf)
         self.ubw = np.full(L.n_w, np.inf)
         for h in range(1, L.horizon + 1):
+            x = L.x_index(h)
             for k in range(L.n_robots):
                 i = self.alpha_index(h, k)
                 self.lbw[i], self.ubw[i] = bounds.alpha_min_rad, bounds.alpha_max_rad
+            for at in (x, *(x + L.robot_x(k) for k in range(L.n_robots))):  # load, robots
+                self.lbw[at : at + 3] = bounds.box_min_m
+                self.ubw[at : at + 3] = bounds.box_max_m
         self._x0_idx = L.states[0]
         # node 0 is pinned: rti_step sets it to x0, and its step is zero
         self.lbw[self._x0_idx] = 0.0

@@ -97,3 +97,25 @@ def test_obstacle_distance_holds_and_is_active(centralized: bool) -> None:
     dist = np.linalg.norm(p0 - np.array(centre), axis=1)
     assert dist.min() >= 0.4 - 1e-6
     assert dist.min() < 0.4 + 1e-3  # the constraint actually shaped the plan
+
+
+def test_the_plan_stays_in_the_arena() -> None:
+    """The load's reference 2 m away in +x, the arena's wall 0.4 m past the robot that
+    leads: every planned robot and load position stays inside, at the wall."""
+    import dataclasses
+
+    from onboard.config import ArenaConfig
+    from tests.helpers import hover_state
+
+    t0 = team(3)
+    _, meas = hover_state(t0)
+    wall = float(max(m.p[0] for m in meas)) + 0.4
+    t = dataclasses.replace(t0, arena=ArenaConfig(max_m=(wall, 8.0, 4.0)))
+    mpc = centralized_mpc(t)
+    setup(mpc, t, (0, 1, 2), target=(2.0, 0.0, 1.0))
+    assert mpc.converge().ok
+    L = mpc.layout
+    x = mpc.states()[1:]
+    reach = max(float(x[:, L.robot_x(k)].max()) for k in range(3))
+    assert reach <= wall + 1e-6 and reach > wall - 1e-3  # inside, and the box shaped it
+    assert float(x[:, 0].max()) <= wall + 1e-6
