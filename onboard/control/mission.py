@@ -880,11 +880,12 @@ class Mission:
         """The autopilot's flight mode as it reports it, MAVSDK's name (each telemetry
         snapshot); ``cause`` is its newest message (STATUSTEXT) or "".
 
-        In :data:`OFFBOARD_MODES`, once OFFBOARD has been reported, another flight
-        mode makes the service yield (module docstring).
+        In :data:`OFFBOARD_MODES` and while the coordinated landing lowers the load,
+        once OFFBOARD has been reported, another flight mode makes the service yield
+        (module docstring).
         """
-        if self._mode not in OFFBOARD_MODES or self._yielded is not None:
-            return
+        if (self._mode not in OFFBOARD_MODES and not self.lowering) or self._yielded is not None:
+            return  # (the coordinated landing lowers the load in OFFBOARD too)
         if flight_mode == "OFFBOARD":
             self._offboard_seen = True
         elif self._offboard_seen:

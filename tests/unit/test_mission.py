@@ -938,3 +938,15 @@ def test_a_descent_from_hold_or_tracking_is_the_autopilots_land() -> None:
         f = reach()
         reply = f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t)
         assert reply == Reply(True, "landing") and f.m.intent == Intent(IntentKind.LAND)
+
+
+def test_a_pilot_taking_over_while_the_load_is_lowered_is_yielded_to() -> None:
+    """Not landed by the service (that would take the vehicle back): HOLD sending nothing."""
+    f = _hover()
+    assert f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t).ok
+    f.m.flight_mode("OFFBOARD", "", f.step())
+    f.m.flight_mode("POSCTL", "autopilot: INFO Pilot took over using sticks", f.step())
+    assert f.m.mode is Mode.HOLD and f.m.yielded == "POSCTL"
+    assert f.m.intent == Intent(IntentKind.NONE)
+    f.m.fault(FaultKind.AUTOPILOT, "autopilot left OFFBOARD", f.step())
+    assert f.m.intent == Intent(IntentKind.NONE)  # a fault does not take it back either
