@@ -17,7 +17,8 @@ commands*: every agent gets the same request id and acts only once every agent
 has accepted it (``onboard.control.agreement``), so the team never splits; they go to
 nobody while an agent is absent, and they wait until the team has done them
 (:mod:`groundstation.flight`). ``hold`` and ``abort`` go to every agent that
-is there and act at once.
+is there and act at once; ``abort`` carries the coordinated landing's descent
+when the team can lower the load together (docs/design.md §7).
 
 ``kill`` is flight termination: the addressed agents (``--agent``, repeatable;
 default every agent) cut their motors at once, in the air too, and their
@@ -233,6 +234,8 @@ async def _run(args: argparse.Namespace, team: TeamConfig, config: Any) -> int:
             with contextlib.suppress(asyncio.CancelledError):
                 await run_monitor(bus, team, once=args.once)
             return EXIT_OK
+        if args.command == "abort":
+            return await _abort(bus, team, args.timeout)
         if args.command in SIMPLE_COMMANDS:
             answers = await commands.send_command(bus, team, args.command, timeout_s=args.timeout)
             return _report(answers)
@@ -242,6 +245,16 @@ async def _run(args: argparse.Namespace, team: TeamConfig, config: Any) -> int:
             )
             return _report(answers)
         return await _fly(bus, team, args)
+
+
+async def _abort(bus: Any, team: TeamConfig, timeout_s: float) -> int:
+    from groundstation import flight
+
+    watch = flight.TeamWatch(bus, team)
+    try:
+        return _report(await flight.abort(bus, watch, timeout_s=timeout_s, say=print))
+    finally:
+        watch.close()
 
 
 async def _fly(bus: Any, team: TeamConfig, args: argparse.Namespace) -> int:

@@ -35,13 +35,18 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import NDArray
 
 from groundstation import commands
 from onboard.config import TeamConfig
 from onboard.core import arena
 from onboard.core import quaternion as quat
-from onboard.core.reference import TrajectorySpec, make_trajectory
+from onboard.core.reference import (
+    DESCENT_START_IN_S,
+    TrajectorySpec,
+    descent_spec,
+    make_trajectory,
+)
 from onboard.io.ports import Bus
 from onboard.protocol import keys, messages
 
@@ -64,11 +69,6 @@ LAUNCH_READY_S = 10.0
 TAKEOFF_TIMEOUT_S = 90.0
 #: How long the landing may take until every agent is IDLE [s].
 LANDING_TIMEOUT_S = 60.0
-#: The coordinated landing's descent: peak speed [m/s], shortest duration [s], and how
-#: far from now it starts [s] (a team command: every agent must have accepted it).
-LAND_PEAK_MPS = 0.25
-LAND_MIN_S = 3.0
-LAND_START_IN_S = 1.0
 #: Modes in which the team is carrying out a command already past (never "done").
 GIVEN_UP = frozenset({"HOLD", "ABORT", "CONNECTING", "LANDING", "IDLE"})
 
@@ -413,41 +413,57 @@ async def run_trajectory(
     return log
 
 
-def descent_spec(team: TeamConfig, load_p: ArrayLike, load_q: ArrayLike) -> TrajectorySpec:
-    """The coordinated landing's descent (docs/design.md §7): straight down from the
-    load's pose to its resting height, yaw kept, minimum-jerk at LAND_PEAK_MPS peak."""
-    p = np.asarray(load_p, dtype=float)
-    end = p.copy()
-    end[2] = team.load.initial_position_m[2]
-    drop = max(0.0, float(p[2] - end[2]))
-    yaw = float(quat.to_euler(np.asarray(load_q, dtype=float))[2])
-    duration = max(LAND_MIN_S, 1.875 * drop / LAND_PEAK_MPS)  # min-jerk peak = 1.875 L / T
-    return TrajectorySpec(
-        "line",
-        {"start_m": p.tolist(), "end_m": end.tolist(), "duration_s": duration, "yaw_rad": yaw},
+#: Modes from which the team can lower the load together (docs/design.md §7).
+DESCENT_FROM = frozenset({"HOVER", "TRACKING", "HOLD"})
+#: How long ``abort`` waits for every agent's status before it sends a plain abort [s].
+ABORT_LOOK_S = 0.5
+
+
+def descent_args(watch: TeamWatch, command: str, say: Say = _quiet) -> dict[str, Any]:
+    """The coordinated landing's descent for ``command`` (``land`` or ``abort``) as its
+    arguments, when every agent reports a mode of :data:`DESCENT_FROM` and a load pose
+    is known: straight down from the load (:func:`onboard.core.reference.descent_spec`),
+    starting DESCENT_START_IN_S from now; else {} (every drone lands on its own, PX4's Land)."""
+    statuses = watch.statuses
+    together = len(statuses) == watch.team.n_robots and all(
+        s.mode in DESCENT_FROM for s in statuses.values()
     )
+    if not (together and any(s.load_p is not None for s in statuses.values())):
+        return {}
+    load_p, load_q = watch.load_pose()
+    rest_z = watch.team.load.initial_position_m[2]
+    say(f"{command}: lowering the load {load_p[2] - rest_z:.2f} m together")
+    return {
+        "trajectory": descent_spec(load_p, load_q, rest_z),
+        "start_time_s": time.time() + DESCENT_START_IN_S,
+    }
+
+
+async def abort(
+    bus: Bus,
+    watch: TeamWatch,
+    *,
+    timeout_s: float = commands.DEFAULT_TIMEOUT_S,
+    say: Say = _quiet,
+) -> list[commands.AgentAnswer]:
+    """``abort`` on every agent there, at once: with the coordinated landing's descent
+    when the team can lower the load together (:func:`descent_args`; statuses waited
+    for at most ABORT_LOOK_S), else each drone lands on its own (PX4's Land)."""
+    with contextlib.suppress(FlightError):
+        await watch.heard_all(ABORT_LOOK_S)
+    kw = descent_args(watch, "abort", say)
+    return await commands.send_command(bus, watch.team, "abort", timeout_s=timeout_s, **kw)
 
 
 async def land(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
     """``land`` on every agent and wait until each is on the ground and disarmed (IDLE).
 
-    A team that hovers lands together: ``land`` carries the descent
-    (:func:`descent_spec`) from LAND_START_IN_S from now, the DNMPC lowers the load
-    until it rests, then each drone lands beside it. Otherwise (HOLD, a take-off
+    A team that hovers, tracks or holds lands together: ``land`` carries the descent
+    (:func:`descent_args`), every agent holds until it starts, then the DNMPC lowers
+    the load until it rests, and each drone lands beside it. Otherwise (a take-off
     given up) every drone lands on its own (PX4's Land)."""
     await watch.heard_all(commands.DEFAULT_TIMEOUT_S)
-    statuses = watch.statuses
-    flying = len(statuses) == watch.team.n_robots and all(
-        s.mode == "HOVER" for s in statuses.values()
-    )
-    kw: dict[str, Any] = {}
-    if flying and any(s.load_p is not None for s in statuses.values()):
-        load_p, load_q = watch.load_pose()
-        kw = {
-            "trajectory": descent_spec(watch.team, load_p, load_q),
-            "start_time_s": time.time() + LAND_START_IN_S,
-        }
-        say(f"land: lowering the load {load_p[2] - watch.team.load.initial_position_m[2]:.2f} m")
+    kw = descent_args(watch, "land", say)
     await team_command(bus, watch, "land", lambda s: s.mode in ("LANDING", "IDLE"), say=say, **kw)
     await watch.until(
         _all_in(frozenset({"IDLE"}), failing=frozenset({"HOLD", "ABORT"})),

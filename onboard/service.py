@@ -189,7 +189,7 @@ class OnboardService:
         self._retry_after_s: dict[IntentKind, float] = {}
         #: HOLD: the intent it serves, when it began, the stop (:meth:`_hold_step`).
         self._brake: tuple[MissionIntent, float, Brake] | None = None
-        self._announced: tuple[Mode, tuple[str, str]] | None = None
+        self._announced: tuple[Mode, tuple[str, str], object] | None = None
         self._yaw_rad = 0.0
         self._tick = 0
         self._connected = False
@@ -312,7 +312,10 @@ class OnboardService:
             self.supervisor.peer_heard(j, now)
             self.supervisor.peer_mode(j, status.mode, now, status.command_id)
             self.mission.peer_command(j, status.command_id, now)
-            self.mission.peer_mode(j, status.mode, now)
+            descent = None
+            if status.descent is not None and status.descent_start_s is not None:
+                descent = (status.descent, status.descent_start_s)
+            self.mission.peer_mode(j, status.mode, now, descent)
             if status.robot_p is not None:
                 self.positions.update(j, status.robot_p, status.t_s, status.robot_v)
 
@@ -432,7 +435,7 @@ class OnboardService:
     def _announce(self, now: float) -> None:
         """Publish the status at once when the mode or the accepted team command changed:
         the peers hear of a HOLD, or of a command to agree on, now, not at the next status."""
-        state = (self.mission.mode, self.mission.team_command)
+        state = (self.mission.mode, self.mission.team_command, self.mission.descent)
         if state != self._announced:
             self._announced = state
             self._publish_status(now)
@@ -887,6 +890,7 @@ class OnboardService:
         sup = self.supervisor.status(now)
         tel = self._last_telemetry
         load = self.estimator.estimate(now)
+        descent = self.mission.descent
         # the robot where it is at ``now`` (the status's time), not where the newest
         # telemetry found it: on a busy computer that is tenths of a second older, and
         # a peer judging separation from it sees a moving robot where it was
@@ -937,6 +941,8 @@ class OnboardService:
             command_id=self.mission.team_command[1],
             nearest_robot_m=self._nearest_robot_m(now),
             mode_since_s=self.mission.since_s,
+            descent=None if descent is None else descent[0],
+            descent_start_s=None if descent is None else descent[1],
         ).to_json()
 
     def _team_notices(self, now: float) -> tuple[str, ...]:

@@ -59,21 +59,31 @@ HOLD          ``POSITION_HOLD(target)``: from where the robot was when HOLD
               *yielded* (below): the vehicle is someone else's. → LANDING once
               it has lasted ``safety.hold_timeout_s``, or when another agent
               lands (the team goes down together); not when yielded.
-LANDING       The coordinated landing (a ``land`` team command from HOVER with
-              a descent; from TRACKING the load is moving, the descent would
-              start elsewhere: it is ignored there): ``RUN_DNMPC(descent)`` lowers the formation
-              together, cables taut, until the load rests on the ground (measured
-              within 3 cm of its resting height once the descent has ended, or
-              3 s after), then ``LAND`` (the autopilot's land mode): each drone
-              comes down where it is, beside the load. Without a descent (``land``
-              from TAKEOFF or HOLD, a HOLD timeout, a peer landing, a critical
-              battery) and after any fault while lowering: ``LAND`` at once.
-              → IDLE on touch-down.
-ABORT         ``LAND`` while in the air (or not known to be on the ground), then
-              ``DISARM``; ``KILL`` (flight termination) instead if requested.
+LANDING       The coordinated landing (below) when there is a descent: until its
+              start ``POSITION_HOLD`` (where the robot stops), then
+              ``RUN_DNMPC(descent)`` lowers the formation together, cables taut,
+              until the load rests on the ground (measured within 3 cm of its
+              resting height once the descent has ended, or 3 s after), then
+              ``LAND`` (the autopilot's land mode): each drone comes down where it
+              is, beside the load. Without one (``land`` from TAKEOFF, a peer
+              landing on its own, no load pose) and after any fault while in it
+              (the battery's excepted): ``LAND`` at once. → IDLE on touch-down.
+ABORT         The coordinated landing too when ``abort`` carries a descent;
+              else ``LAND`` while in the air (or not known to be on the ground);
+              then ``DISARM``; ``KILL`` (flight termination) instead if requested.
               ABORT latches: only ``arm``, once on the ground and disarmed,
               leaves it, so every status keeps showing the abort until then.
 ============  ====================================================================
+
+The coordinated landing (docs/design.md §7): a descent straight down from the
+measured load (:func:`onboard.core.reference.descent_spec`), from a start time
+on. The ground station decides it (``land``, ``abort`` with a trajectory) or
+the agent does (a HOLD timeout, a critical battery: :meth:`Mission._land_together`);
+the agent takes part from HOVER, TRACKING or HOLD, not yielded (:meth:`Mission._can_lower`),
+and shows it in its status (:attr:`~Mission.descent`). The others follow it
+(:meth:`~Mission.peer_mode`): a HOLD follows a peer's descent; a descent gives
+way to a peer's earlier one (start time, then index), so the team flies one;
+a peer landing on its own takes the team's descent with it (PX4's Land).
 
 The ground-station watchdog (docs/design.md §8): every running ground station
 (``flycrane-gs monitor``, ``live``) sends a heartbeat (:meth:`~Mission.gs_heartbeat`).
@@ -123,10 +133,10 @@ may retry a command whose reply was lost. ``start`` is never repeated that
 way: in TRACKING it is refused.
 
 Faults (docs/design.md §8) send TAKEOFF, HOVER and TRACKING to HOLD. In HOLD they
-change nothing; LANDING and ABORT carry on (landing uses the autopilot's own
-land mode, which needs neither the DNMPC, nor MoCap, nor the neighbours, and
-stopping it would keep a degraded team in the air); on the ground they are only
-recorded (the supervisor's status reports them).
+change nothing; LANDING and ABORT carry on, a coordinated landing with PX4's Land
+(the autopilot's own land mode needs neither the DNMPC, nor MoCap, nor the
+neighbours, and stopping it would keep a degraded team in the air); on the ground
+they are only recorded (the supervisor's status reports them).
 """
 
 from __future__ import annotations
@@ -146,7 +156,13 @@ from onboard.control.supervisor import FaultKind
 from onboard.core import arena
 from onboard.core import quaternion as quat
 from onboard.core.model import robot_positions, team_circles
-from onboard.core.reference import Trajectory, TrajectorySpec, make_trajectory
+from onboard.core.reference import (
+    DESCENT_START_IN_S,
+    Trajectory,
+    TrajectorySpec,
+    descent_spec,
+    make_trajectory,
+)
 from onboard.protocol.modes import Mode
 
 #: Modes in which the service flies the vehicle in the autopilot's OFFBOARD mode.
@@ -190,6 +206,11 @@ DESCENT_END_TOLERANCE_M = 0.05
 LOAD_DOWN_TOLERANCE_M = 0.03
 #: ... and the robots land beside it then, or this long after the descent ended [s].
 LOAD_DOWN_WAIT_S = 3.0
+#: A descent from the ground station must start this close to the measured load [m]
+#: (horizontally; a held load swings, and the DNMPC brings it onto the line anyway) ...
+DESCENT_START_TOLERANCE_M = 0.5
+#: Faults the coordinated landing itself answers: they do not end it.
+LANDING_FAULTS = frozenset({FaultKind.BATTERY_LOW, FaultKind.BATTERY_CRITICAL})
 
 
 class IntentKind(enum.Enum):
@@ -413,7 +434,13 @@ class Mission:
         #: LANDING: the coordinated landing's descent (spec, start, end) while the
         #: DNMPC lowers the load; None: the autopilot's Land.
         self._descent: tuple[TrajectorySpec, float, float] | None = None
+        #: ... and whether it still holds where it is until the descent starts.
+        self._descent_hold = False
         self._rest_z_m = team.load.initial_position_m[2]
+        self._index = index
+        #: The other agents' modes and the descents they take part in, from their status.
+        self._peer_modes: dict[int, str] = {}
+        self._peer_descents: dict[int, tuple[TrajectorySpec, float]] = {}
 
         self._last_fault: tuple[FaultKind, str, float] | None = None
         self._faults_received = 0
@@ -489,10 +516,10 @@ class Mission:
             return TeamExpectation(
                 frozenset({"HOVER", "TRACKING"}), frozenset({"TAKEOFF"}), self._since_s, grace, cid
             )
-        if self.lowering:  # the DNMPC never lowers the load with a robot missing
+        if self._descent is not None:  # the DNMPC never lowers the load with a robot missing
             return TeamExpectation(
-                frozenset({"LANDING", "IDLE"}),
-                frozenset({"HOVER", "TRACKING"}),
+                frozenset({"LANDING", "ABORT", "IDLE"}),
+                frozenset({"HOVER", "TRACKING", "HOLD"}),
                 self._since_s,
                 grace,
                 self._agreement.accepted[1],
@@ -500,9 +527,15 @@ class Mission:
         return None
 
     @property
+    def descent(self) -> tuple[TrajectorySpec, float] | None:
+        """The coordinated landing's descent this agent takes part in (LANDING, ABORT):
+        spec and start time; None when it is not in one."""
+        return None if self._descent is None else (self._descent[0], self._descent[1])
+
+    @property
     def lowering(self) -> bool:
-        """LANDING, and the DNMPC lowers the load (the coordinated landing's descent)."""
-        return self._mode is Mode.LANDING and self._descent is not None
+        """The DNMPC lowers the load (the coordinated landing, past its hold)."""
+        return self._descent is not None and not self._descent_hold
 
     def _load_rests(self) -> bool:
         """The measured load is at its resting height."""
@@ -535,19 +568,18 @@ class Mission:
             if self._yielded is not None:
                 return Intent(IntentKind.NONE)
             return Intent(IntentKind.POSITION_HOLD, target_m=self._hold_target)
+        if mode is Mode.ABORT and self._kill:
+            return Intent(IntentKind.KILL)
+        if self._descent is not None:  # LANDING, ABORT: the coordinated landing
+            if self._descent_hold:
+                return Intent(IntentKind.POSITION_HOLD, target_m=self._hold_target)
+            spec, start, _ = self._descent
+            return Intent(IntentKind.RUN_DNMPC, reference=spec, start_time_s=start)
         if mode is Mode.LANDING:
-            if self._descent is not None:
-                spec, start, _ = self._descent
-                return Intent(IntentKind.RUN_DNMPC, reference=spec, start_time_s=start)
             return Intent(IntentKind.LAND)
         if mode is Mode.ABORT:
-            return self._abort_intent()
+            return Intent(IntentKind.LAND if self._in_air is not False else IntentKind.DISARM)
         return Intent(IntentKind.NONE)
-
-    def _abort_intent(self) -> Intent:
-        if self._kill:
-            return Intent(IntentKind.KILL)
-        return Intent(IntentKind.LAND if self._in_air is not False else IntentKind.DISARM)
 
     def status(self) -> MissionStatus:
         """Snapshot for the status publication."""
@@ -591,7 +623,8 @@ class Mission:
         if cmd is Command.START and (spec is None or start_time_s is None):
             return self._refuse("start needs a trajectory spec and a start time")
         if cmd in (Command.ABORT, Command.KILL):
-            return self.abort(now_s, kill=kill or cmd is Command.KILL)
+            descent = None if spec is None or start_time_s is None else (spec, start_time_s)
+            return self.abort(now_s, kill=kill or cmd is Command.KILL, descent=descent)
         if cmd is Command.HOLD:
             return self.hold(now_s)
         check = self._check(cmd, now_s, spec, start_time_s)
@@ -662,35 +695,49 @@ class Mission:
             return self._refuse("abort in progress: it already lands the vehicle")
         if mode not in AIRBORNE_MODES:
             return self._refuse_in("land", "an airborne mode")
-        if spec is not None and start_time_s is not None and mode is Mode.HOVER:
-            return self._check_descent(spec, start_time_s, now_s)
+        if spec is not None and start_time_s is not None and mode in FAULT_HOLD_MODES:
+            problem = self._descent_problem(spec, start_time_s, now_s)
+            return None if problem is None else self._refuse(problem)
         return None
 
-    def _check_descent(
-        self, spec: TrajectorySpec, start_time_s: float, now_s: float
-    ) -> Reply | None:
-        """The coordinated landing's descent: a start time like ``start``'s, a finite
-        trajectory from where the load is, in the arena, ending at the load's resting
-        height (docs/design.md §7)."""
+    def _descent_problem(
+        self, spec: TrajectorySpec, start_time_s: float, now_s: float, *, ours: bool = False
+    ) -> str | None:
+        """What is wrong with a coordinated landing's descent (docs/design.md §7), or None:
+        a finite trajectory, in the arena, ending at the load's resting height; from the
+        ground station also a start time like ``start``'s and a start within
+        :data:`DESCENT_START_TOLERANCE_M` of the measured load. ``ours``: computed by
+        this agent or a peer (from the measured load, when it was decided)."""
         lead = start_time_s - now_s
-        if not (-self._tick_s <= lead <= self._safety.max_start_delay_s):
-            return self._refuse(f"descent start time {lead:+.3f} s from now is out of range")
+        if not ours and not (-self._tick_s <= lead <= self._safety.max_start_delay_s):
+            return f"descent start time {lead:+.3f} s from now is out of range"
         try:
             trajectory = make_trajectory(spec)
         except ValueError as exc:
-            return self._refuse(f"bad descent: {exc}")
+            return f"bad descent: {exc}"
         if not math.isfinite(trajectory.duration_s):
-            return self._refuse("the descent must end")
+            return "the descent must end"
         end_z = float(trajectory.sample(trajectory.duration_s).p[2])
         if abs(end_z - self._rest_z_m) > DESCENT_END_TOLERANCE_M:
-            return self._refuse(
+            return (
                 f"the descent ends at z = {end_z:.2f} m, not at the load's resting height "
                 f"{self._rest_z_m:.2f} m"
             )
         outside = arena.reference_problem(trajectory, self._team_config)
         if outside is not None:
-            return self._refuse(f"descent: {outside}")
-        return self._check_start_pose(trajectory)
+            return f"descent: {outside}"
+        if ours:
+            return None
+        if self._load is None:
+            return "no load pose measured: cannot check where the descent starts"
+        off = trajectory.sample(0.0).p - self._load[0]
+        offset = float(np.hypot(off[0], off[1]))
+        if offset > DESCENT_START_TOLERANCE_M:
+            return (
+                f"the descent starts {offset:.2f} m from the load "
+                f"(at most {DESCENT_START_TOLERANCE_M:g} m)"
+            )
+        return None
 
     def _check_start(self, spec: TrajectorySpec, start_time_s: float, now_s: float) -> Reply | None:
         if self._mode is not Mode.HOVER:
@@ -760,11 +807,19 @@ class Mission:
             self._reference_end_s = start_time_s + trajectory.duration_s
             self._enter(Mode.TRACKING, now_s, f"start command: {spec.kind} at {start_time_s:.3f}")
             return Reply(True, f"tracking {spec.kind} from {start_time_s:.3f}")
-        if spec is not None and start_time_s is not None and self._mode is Mode.HOVER:
-            trajectory = make_trajectory(spec)
-            self._enter(Mode.LANDING, now_s, "land command: lowering the load together")
-            self._descent = (trajectory.spec, start_time_s, start_time_s + trajectory.duration_s)
-            return Reply(True, "landing: lowering the load together")
+        if spec is not None and start_time_s is not None and self._can_lower():
+            problem = self._descent_problem(spec, start_time_s, now_s)
+            if problem is None:
+                self._begin_descent(
+                    spec,
+                    start_time_s,
+                    now_s,
+                    Mode.LANDING,
+                    "land command: lowering the load together",
+                )
+                return Reply(True, "landing: lowering the load together")
+            self._enter(Mode.LANDING, now_s, f"land command; the autopilot's Land: {problem}")
+            return Reply(True, f"landing with the autopilot's Land: {problem}")
         self._enter(Mode.LANDING, now_s, "land command")
         return Reply(True, "landing")
 
@@ -795,17 +850,90 @@ class Mission:
         """TAKEOFF, HOVER, TRACKING, HOLD → LANDING."""
         return self.command(Command.LAND, now_s)
 
-    def abort(self, now_s: float, *, kill: bool = False) -> Reply:
+    def abort(
+        self,
+        now_s: float,
+        *,
+        kill: bool = False,
+        descent: tuple[TrajectorySpec, float] | None = None,
+    ) -> Reply:
         """Any mode → ABORT: land at once if airborne, disarm on the ground.
 
+        With a ``descent`` (spec, start time) the team lands together from where it
+        is: from HOVER, TRACKING or HOLD (not yielded), once the descent passes the
+        checks, each agent holds until it starts and the DNMPC lowers the load (an
+        agent lowering it already goes on with its own descent); else PX4's Land.
         ``kill`` asks for flight termination (motors off) instead: last resort.
         """
         upgrade = kill and not self._kill
         self._kill = self._kill or kill
         if self._mode is Mode.ABORT:
             return Reply(True, "kill requested" if upgrade else "already in ABORT")
-        self._enter(Mode.ABORT, now_s, "abort command (kill)" if kill else "abort command")
-        return Reply(True, "killing" if kill else "aborting")
+        if kill:
+            self._enter(Mode.ABORT, now_s, "abort command (kill)")
+            return Reply(True, "killing")
+        if self._descent is not None:  # lowering already: on with the team's descent
+            spec, start, _ = self._descent
+            self._begin_descent(
+                spec, start, now_s, Mode.ABORT, "abort command: lowering the load together"
+            )
+            return Reply(True, "aborting: lowering the load together")
+        if descent is not None and self._can_lower():
+            problem = self._descent_problem(descent[0], descent[1], now_s)
+            if problem is None:
+                self._begin_descent(
+                    descent[0],
+                    descent[1],
+                    now_s,
+                    Mode.ABORT,
+                    "abort command: lowering the load together",
+                )
+                return Reply(True, "aborting: lowering the load together")
+            self._enter(Mode.ABORT, now_s, f"abort command; the autopilot's Land: {problem}")
+            return Reply(True, f"aborting with the autopilot's Land: {problem}")
+        self._enter(Mode.ABORT, now_s, "abort command")
+        return Reply(True, "aborting")
+
+    def _can_lower(self) -> bool:
+        """This agent can take part in a coordinated landing: in the air, flying the
+        formation or holding it, the vehicle its own (not yielded)."""
+        return (
+            self._mode in (Mode.HOVER, Mode.TRACKING, Mode.HOLD)
+            and self._yielded is None
+            and self._in_air is not False
+        )
+
+    def _begin_descent(
+        self, spec: TrajectorySpec, start_s: float, now_s: float, mode: Mode, reason: str
+    ) -> None:
+        """Enter ``mode`` (LANDING, ABORT) in the coordinated landing on ``spec`` from
+        ``start_s``: hold where the robot is (a HOLD's own stopping point) until then,
+        unless the DNMPC lowers the load already."""
+        trajectory = make_trajectory(spec)
+        was_lowering = self.lowering
+        keep = self._mode is Mode.HOLD or self._descent is not None
+        target = self._hold_target if keep else self._position
+        self._enter(mode, now_s, reason)
+        self._hold_target = target
+        self._descent = (trajectory.spec, start_s, start_s + trajectory.duration_s)
+        self._descent_hold = not was_lowering and now_s < start_s
+
+    def _land_together(self, now_s: float, why: str) -> None:
+        """The agent itself decides the team lands (a HOLD timeout, a critical battery):
+        the coordinated landing's descent from the measured load, DESCENT_START_IN_S
+        from now (the others follow it from our status); PX4's Land when the load is not
+        known or the descent would not pass its checks."""
+        if self._load is not None and self._can_lower():
+            spec = descent_spec(self._load[0], self._load[1], self._rest_z_m)
+            start = now_s + DESCENT_START_IN_S
+            problem = self._descent_problem(spec, start, now_s, ours=True)
+            if problem is None:
+                self._begin_descent(
+                    spec, start, now_s, Mode.LANDING, f"{why}: lowering the load together"
+                )
+                return
+            why = f"{why} ({problem})"
+        self._enter(Mode.LANDING, now_s, f"{why}: landing")
 
     def _refuse(self, reason: str) -> Reply:
         self._commands_refused += 1
@@ -884,7 +1012,9 @@ class Mission:
         once OFFBOARD has been reported, another flight mode makes the service yield
         (module docstring).
         """
-        if (self._mode not in OFFBOARD_MODES and not self.lowering) or self._yielded is not None:
+        if (
+            self._mode not in OFFBOARD_MODES and self._descent is None
+        ) or self._yielded is not None:
             return  # (the coordinated landing lowers the load in OFFBOARD too)
         if flight_mode == "OFFBOARD":
             self._offboard_seen = True
@@ -924,11 +1054,82 @@ class Mission:
             f"{self._safety.gs_timeout_s:g} s): keep flycrane-gs monitor (or live) running"
         )
 
-    def peer_mode(self, j: int, mode: str, now_s: float) -> None:
-        """Agent ``j``'s status shows ``mode``: a HOLD lands with a peer that lands (the team
-        carries one load: it goes down together, e.g. on a critical battery)."""
-        if mode == Mode.LANDING.value and self._mode is Mode.HOLD and self._yielded is None:
-            self._enter(Mode.LANDING, now_s, f"agent {j} is landing: the team lands together")
+    def peer_mode(
+        self,
+        j: int,
+        mode: str,
+        now_s: float,
+        descent: tuple[TrajectorySpec, float] | None = None,
+    ) -> None:
+        """Agent ``j``'s status shows ``mode`` and the coordinated landing's ``descent``
+        it takes part in (the team carries one load: it goes down together)."""
+        if j == self._index or not 0 <= j < self._team_config.n_robots:
+            return
+        self._peer_modes[j] = mode
+        if descent is not None and mode in ("LANDING", "ABORT"):
+            try:
+                spec = make_trajectory(descent[0]).spec
+            except ValueError:
+                spec = None
+            if spec is not None:
+                self._peer_descents[j] = (spec, descent[1])
+            else:
+                self._peer_descents.pop(j, None)
+        else:
+            self._peer_descents.pop(j, None)
+        self._follow_peers(now_s)
+
+    def _follow_peers(self, now_s: float) -> None:
+        """The team goes down together. In HOLD: follow a peer's coordinated landing (the
+        earliest: lowest start time, then index), or land with a peer that lands on its
+        own (PX4's Land). In a coordinated landing: switch to a peer's earlier descent,
+        so that the whole team flies one; and when a peer lands on its own (it cannot
+        take part), land on our own too. Never for a vehicle the service yielded."""
+        if self._yielded is not None or self._in_air is False:
+            return
+        descents = self._peer_descents
+        first = min(descents, key=lambda k: (descents[k][1], k)) if descents else None
+        if self._mode is Mode.HOLD:
+            if first is not None:
+                self._follow(first, now_s, Mode.LANDING)
+                return
+            landing = sorted(k for k, m in self._peer_modes.items() if m == "LANDING")
+            if landing:
+                self._enter(
+                    Mode.LANDING, now_s, f"agent {landing[0]} is landing: the team lands together"
+                )
+            return
+        if self._descent is None:
+            return
+        alone = sorted(
+            k
+            for k, m in self._peer_modes.items()
+            if m in ("LANDING", "ABORT") and k not in descents
+        )
+        if alone:
+            self._enter(
+                self._mode,
+                now_s,
+                f"agent {alone[0]} lands on its own (the autopilot's Land): so does this one",
+            )
+            return
+        own = (self._descent[1], self._index)
+        if (
+            first is not None
+            and (descents[first][1], first) < own
+            and descents[first] != self.descent
+        ):
+            self._follow(first, now_s, self._mode)
+
+    def _follow(self, j: int, now_s: float, mode: Mode) -> None:
+        spec, start = self._peer_descents[j]
+        problem = self._descent_problem(spec, start, now_s, ours=True)
+        if problem is None:
+            self._begin_descent(
+                spec, start, now_s, mode, f"agent {j} lowers the load: the team lands together"
+            )
+        else:
+            self._enter(mode, now_s, f"agent {j} lands; its {problem}: the autopilot's Land")
 
     def peer_command(self, j: int, command_id: str, now_s: float) -> None:
         """Agent ``j``'s status shows ``command_id`` as its last accepted team command."""
@@ -961,14 +1162,15 @@ class Mission:
         self._last_fault = (kind, detail, now_s)
         self._faults_received += 1
         own = self._mode in OFFBOARD_MODES and self._yielded is None
-        if self._mode is Mode.LANDING and self._descent is not None:
-            self._enter(
-                Mode.LANDING, now_s, f"fault {kind.value}: {detail}: the autopilot's Land instead"
-            )
+        if self._descent is not None:
+            if kind not in LANDING_FAULTS:
+                self._enter(
+                    self._mode, now_s, f"fault {kind.value}: {detail}: the autopilot's Land instead"
+                )
         elif kind is FaultKind.LOAD_TIPPED and own:
             self._enter(Mode.ABORT, now_s, f"fault {kind.value}: {detail}")
-        elif kind is FaultKind.BATTERY_CRITICAL and own:
-            self._enter(Mode.LANDING, now_s, f"fault {kind.value}: {detail}: landing")
+        elif kind is FaultKind.BATTERY_CRITICAL and own and self._mode is not Mode.TAKEOFF:
+            self._land_together(now_s, f"fault {kind.value}: {detail}")
         elif self._mode is Mode.TAKEOFF:
             self._enter(Mode.LANDING, now_s, f"take-off given up: fault {kind.value}: {detail}")
         elif self._mode is Mode.ARMED:
@@ -1002,10 +1204,8 @@ class Mission:
                 )
         elif mode is Mode.LANDING and on_ground:
             self._enter(Mode.IDLE, now_s, "landed")
-        elif mode is Mode.LANDING and self._descent is not None and now_s >= self._descent[2]:
-            if self._load_rests() or now_s >= self._descent[2] + LOAD_DOWN_WAIT_S:
-                seen = "rests on the ground" if self._load_rests() else "was lowered"
-                self._enter(Mode.LANDING, now_s, f"the load {seen}: each drone lands beside it")
+        elif self._descent is not None:
+            self._descend(now_s)
         elif mode in OFFBOARD_MODES:
             limit = self._safety.takeoff_timeout_s
             if on_ground and self._armed is False:
@@ -1020,17 +1220,31 @@ class Mission:
                 self._enter_hold(now_s, self._gs_silent(now_s))
             elif mode is Mode.TRACKING and now_s >= self._reference_end_s:
                 self._enter_hover(self._final_hover(), now_s, "trajectory finished")
-            elif (
-                mode is Mode.HOLD
-                and self._yielded is None
-                and now_s - self._since_s > self._safety.hold_timeout_s
-            ):
-                self._enter(
-                    Mode.LANDING,
-                    now_s,
-                    f"HOLD lasted safety.hold_timeout_s = {self._safety.hold_timeout_s:g} s "
-                    "with no operator decision: landing",
-                )
+            elif mode is Mode.HOLD and self._yielded is None:
+                self._follow_peers(now_s)
+                if self._mode is Mode.HOLD and now_s - self._since_s > self._safety.hold_timeout_s:
+                    self._land_together(
+                        now_s,
+                        f"HOLD lasted safety.hold_timeout_s = {self._safety.hold_timeout_s:g} s "
+                        "with no operator decision",
+                    )
+
+    def _descend(self, now_s: float) -> None:
+        """The coordinated landing (LANDING, ABORT): the hold ends at the descent's start;
+        once the load rests after its end (or LOAD_DOWN_WAIT_S after it), each drone lands
+        beside it (PX4's Land); a peer's descent or lone landing is followed."""
+        assert self._descent is not None
+        _, start, end = self._descent
+        if self._in_air is False:
+            self._enter(self._mode, now_s, "on the ground during the descent")
+            return
+        if self._descent_hold and now_s >= start:
+            self._descent_hold = False
+        if now_s >= end and (self._load_rests() or now_s >= end + LOAD_DOWN_WAIT_S):
+            seen = "rests on the ground" if self._load_rests() else "was lowered"
+            self._enter(self._mode, now_s, f"the load {seen}: each drone lands beside it")
+            return
+        self._follow_peers(now_s)
 
     def _settle_agreement(self, now_s: float) -> None:
         """Carry out the pending team command once the team agrees; drop it if it expired
@@ -1091,3 +1305,4 @@ class Mission:
         if mode is Mode.ARMED:
             self._arm_refusal = ""
         self._descent = None  # set again by the coordinated landing's own entry
+        self._descent_hold = False

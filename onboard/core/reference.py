@@ -437,3 +437,27 @@ def sample_horizon(traj: Trajectory, t0: float, dt: float, n: int) -> ReferenceS
     if n < 0 or not (math.isfinite(t0) and math.isfinite(dt)):
         raise ValueError(f"sample_horizon: need finite t0, dt and n >= 0, got {t0}, {dt}, {n}")
     return traj.sample(t0 + dt * np.arange(n, dtype=float))
+
+
+#: The coordinated landing's descent (docs/design.md §7): peak speed [m/s], shortest
+#: duration [s], and how far from when it is decided it starts [s] (every agent hears
+#: of it first, and holds where it is until then).
+DESCENT_PEAK_MPS = 0.25
+DESCENT_MIN_S = 3.0
+DESCENT_START_IN_S = 1.0
+
+
+def descent_spec(load_p: ArrayLike, load_q: ArrayLike, rest_z_m: float) -> TrajectorySpec:
+    """The coordinated landing's descent: a ``line`` straight down from the load's pose
+    to its resting height ``rest_z_m``, yaw kept, minimum-jerk at :data:`DESCENT_PEAK_MPS`
+    peak (1.875·L/T)."""
+    p = np.asarray(load_p, dtype=float)
+    end = p.copy()
+    end[2] = rest_z_m
+    drop = max(0.0, float(p[2] - rest_z_m))
+    yaw = float(quat.to_euler(np.asarray(load_q, dtype=float))[2])
+    duration = max(DESCENT_MIN_S, 1.875 * drop / DESCENT_PEAK_MPS)
+    return TrajectorySpec(
+        "line",
+        {"start_m": p.tolist(), "end_m": end.tolist(), "duration_s": duration, "yaw_rad": yaw},
+    )

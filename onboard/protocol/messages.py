@@ -64,6 +64,10 @@ key                       type              meaning
 ``nearest_robot_m``       number ≥ 0 | null distance to the closest other robot [m]
 ``mode_since_s``          number ≥ 0 | null when the current mode began, UNIX s (the
                                             agent's clock; the monitor's "HOLD entered …")
+``descent``               spec | null       the coordinated landing's descent the agent
+                                            takes part in (LANDING, ABORT), validated
+                                            like Command's trajectory; the others follow it
+``descent_start_s``       number ≥ 0 | null its start, UNIX s; with ``descent`` only
 ========================  ================  ============================================
 
 :class:`AgentPlan` — ``agent/<i>/plan``, ≈5 Hz; n = H + 1 ≥ 2 rows in every array
@@ -90,12 +94,13 @@ key               type             meaning
 ``request_id``    string 1..128    echoed in the reply
 ``trajectory``    spec | null      ``{"kind": ..., "params": {...}}``
                                    (:class:`onboard.core.reference.TrajectorySpec`);
-                                   required for ``start``, optional for ``land`` (the
-                                   coordinated landing's descent, with its start
-                                   time), ``null`` otherwise; must pass
+                                   required for ``start``, optional for ``land`` and
+                                   ``abort`` (the coordinated landing's descent, with
+                                   its start time), ``null`` otherwise; must pass
                                    :func:`onboard.core.reference.make_trajectory`
 ``start_time_s``  number ≥ 0|null  when the trajectory's t = 0 is, UNIX s; with
-                                   ``trajectory`` (``start``, ``land``), else ``null``
+                                   ``trajectory`` (``start``, ``land``, ``abort``), else
+                                   ``null``
 ================  ===============  ====================================================
 
 :class:`CommandReply` — reply to a :class:`Command`
@@ -595,10 +600,21 @@ class AgentStatus(_JsonMessage):
     nearest_robot_m: float | None = None
     #: When the current mode began, UNIX s on the agent's clock (None: not known).
     mode_since_s: float | None = None
+    #: The coordinated landing's descent this agent takes part in (LANDING, ABORT) and
+    #: its start time, UNIX s; both None otherwise. The other agents follow it.
+    descent: TrajectorySpec | None = None
+    descent_start_s: float | None = None
 
     def __post_init__(self) -> None:
         w = self._where
         self._set("agent_id", _int(self.agent_id, w("agent_id"), _U16_MAX))
+        self._set("descent", _optional(_trajectory, self.descent, w("descent")))
+        if self.descent_start_s is not None:
+            self._set(
+                "descent_start_s", _float(self.descent_start_s, w("descent_start_s"), low=0.0)
+            )
+        if (self.descent is None) != (self.descent_start_s is None):
+            raise MessageError(f"{w('descent_start_s')}: given with 'descent', and only then")
         if self.mode_since_s is not None:
             self._set("mode_since_s", _float(self.mode_since_s, w("mode_since_s"), low=0.0))
         self._set("mode", _choice(self.mode, w("mode"), MODES))
@@ -713,10 +729,14 @@ class Command(_JsonMessage):
         for name, there in given.items():
             if self.name == "start" and not there:
                 raise MessageError(f"{w(name)}: required for the 'start' command")
-            if self.name not in ("start", "land") and there:
-                raise MessageError(f"{w(name)}: only allowed with the 'start' and 'land' commands")
-        if self.name == "land" and given["trajectory"] != given["start_time_s"]:
-            raise MessageError(f"{w('start_time_s')}: 'land' takes a trajectory with a start time")
+            if self.name not in ("start", "land", "abort") and there:
+                raise MessageError(
+                    f"{w(name)}: only allowed with the 'start', 'land' and 'abort' commands"
+                )
+        if self.name in ("land", "abort") and given["trajectory"] != given["start_time_s"]:
+            raise MessageError(
+                f"{w('start_time_s')}: '{self.name}' takes a trajectory with a start time"
+            )
 
 
 @dataclass(frozen=True, eq=False)

@@ -13,7 +13,7 @@ import numpy as np
 import pytest
 
 from onboard.control.mission import Mode
-from onboard.core.reference import make_trajectory
+from onboard.core.reference import descent_spec, make_trajectory
 from onboard.io.ports import AutopilotError
 from onboard.protocol import messages
 from tests.component.test_service import KinematicVehicle, Team, run
@@ -187,16 +187,15 @@ def test_the_coordinated_landing_lowers_the_load_together_then_lands_beside_it()
     """``land`` with the ground station's descent: every agent lowers the load with the
     DNMPC (the cables stay on their circles: α near α^d), and once it rests each drone
     lands beside it (PX4's Land)."""
-    from groundstation.flight import descent_spec
 
     async def body(t: Team) -> None:
         await t.hover()
         p, q = t.load_pose()
-        spec = descent_spec(t.cfg, p, q)
+        spec = descent_spec(p, q, t.cfg.load.initial_position_m[2])
         start = t.clock.time() + 0.5
         replies = await t.command("land", trajectory=spec, start_time_s=start)
         assert all(r.ok for r in replies), replies
-        await t.until(lambda: all(s.mission.lowering for s in t.services), 10, "lowering")
+        await t.until(lambda: all(s.mission.lowering for s in t.services), 30, "lowering")
         alpha0 = t.alpha.copy()
         lowest = [float(v.p[2]) for v in t.vehicles]
         duration = make_trajectory(spec).duration_s
@@ -206,5 +205,55 @@ def test_the_coordinated_landing_lowers_the_load_together_then_lands_beside_it()
         np.testing.assert_allclose(t.alpha, alpha0, atol=0.1)  # the formation kept its shape
         assert t.p_load[2] == pytest.approx(t.cfg.load.initial_position_m[2], abs=0.05)
         assert duration >= 3.0
+
+    run(body)
+
+
+async def _lowered_together(t: Team, mode: Mode) -> None:
+    """Every agent in ``mode`` on one descent, the DNMPC lowering the load, then each drone
+    in PX4's Land beside the rested load."""
+    await t.until(lambda: all(s.mission.lowering for s in t.services), 30 * 5, "lowering")
+    assert t.modes() == [mode] * 3
+    descents = [s.mission.descent for s in t.services]
+    assert descents[0] is not None and descents.count(descents[0]) == 3  # one descent
+    await t.until(lambda: not any(s.mission.lowering for s in t.services), 30 * 15, "down")
+    assert t.modes() == [mode] * 3 and all(v.mode == "LAND" for v in t.vehicles)
+    assert t.p_load[2] == pytest.approx(t.cfg.load.initial_position_m[2], abs=0.05)
+
+
+def test_a_hold_that_times_out_lowers_the_load_together() -> None:
+    """No ground station decides: the first agent whose HOLD times out computes the
+    descent from the load it measures, the others follow it from its status."""
+    t = Team()
+    t.cfg = dataclasses.replace(t.cfg, safety=dataclasses.replace(t.cfg.safety, hold_timeout_s=2.0))
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        replies = await t.command("hold")
+        assert all(r.ok for r in replies), replies
+        await t.step(30)
+        assert t.modes() == [Mode.HOLD] * 3
+        await _lowered_together(t, Mode.LANDING)
+        assert "safety.hold_timeout_s" in " ".join(s.mission.reason for s in t.services) or any(
+            "hold_timeout_s" in tr.reason for s in t.services for tr in s.mission.transitions
+        )
+
+    run(body, t)
+
+
+def test_abort_while_tracking_stops_and_lowers_the_load_together() -> None:
+    """``flycrane-gs abort`` on a tracking team: every agent holds where it stops, then
+    the DNMPC lowers the load from where the abort found it; ABORT stays latched."""
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        await t.start_line([0.5, 0.0, 0.0], 5.0)
+        await t.step(30)
+        assert t.modes() == [Mode.TRACKING] * 3
+        p, q = t.load_pose()
+        spec = descent_spec(p, q, t.cfg.load.initial_position_m[2])
+        replies = await t.command("abort", trajectory=spec, start_time_s=t.clock.time() + 1.0)
+        assert all(r.ok for r in replies), replies
+        await _lowered_together(t, Mode.ABORT)
 
     run(body)

@@ -246,3 +246,44 @@ def test_landing_figures_from_ground_truth() -> None:
     assert f["load_first"] is True and f["min_tension_n"] == pytest.approx(0.6)
     assert f["robots_down_s"] == pytest.approx(4.0)
     assert landing_figures(team, truth[:5], tensions[:5], T0)["touchdown_s"] is None
+
+
+def test_a_together_row_needs_one_descent_shown_by_every_agent() -> None:
+    """The campaign's "together" rows (hold-timeout, battery-low, abort-track): the team
+    lowered the load together only if every agent's status showed the same descent, and
+    it is judged until the last status showing it (the load rested)."""
+    from sitl.testbed.campaign.judge import Flight, _lowered_together
+
+    team = load_team(TEAMS_DIR / "paper3.toml")
+    level = quat.from_euler(0.0, 0.0, 0.0)
+    rest = team.load.initial_position_m[2]
+    spec = TrajectorySpec("line", {"start_m": [0, 0, 1.0], "end_m": [0, 0, rest]})
+    truth = []
+    for k in range(60):
+        z = max(rest, 1.0 - 0.02 * k)
+        bodies = {"load": BodyState(np.array([0.0, 0.0, z]), level, np.array([0, 0, -0.2]))}
+        bodies.update(
+            {f"uav{i}": BodyState(np.array([float(i), 0, z + 0.9]), level) for i in range(3)}
+        )
+        truth.append((T0 + 0.1 * k, bodies))
+
+    def shown(starts: list[float]) -> Flight:
+        statuses = [
+            (T0 + 0.1 * k, _landing_status(i, descent=spec, descent_start_s=starts[i]))
+            for k in range(50)
+            for i in range(3)
+        ]
+        return Flight(statuses=statuses, truth=truth)
+
+    f: dict[str, Any] = {}
+    words: list[str] = []
+    assert _lowered_together(team, shown([T0, T0, T0]), T0, f, words) == pytest.approx(T0 + 4.9)
+    assert f["lowered_from_s"] == 0.0 and f["touchdown_speed_mps"] == pytest.approx(0.2)
+    assert _lowered_together(team, shown([T0, T0, T0 + 0.5]), T0, {}, words) is None
+    assert "NOT lowered together" in words[-1]
+
+
+def _landing_status(i: int, **kw: Any) -> messages.AgentStatus:
+    return messages.AgentStatus(
+        agent_id=i, mode="LANDING", t_s=T0, tick=1, deadline_policy="reuse_last", **kw
+    )

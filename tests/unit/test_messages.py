@@ -67,6 +67,8 @@ VALID: dict[type, dict[str, Any]] = {
         "command_id": "gs-42",
         "nearest_robot_m": 0.87,
         "mode_since_s": T0 - 3.0,
+        "descent": LINE.to_dict(),
+        "descent_start_s": T0 + 1.0,
     },
     AgentPlan: {"agent_id": 0, "tick": 10, "t0_s": T0, "dt_s": 0.05, **_plan_rows()},
     Command: {

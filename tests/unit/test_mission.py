@@ -29,7 +29,7 @@ from onboard.control.mission import (
 from onboard.control.supervisor import FaultKind
 from onboard.core import quaternion as quat
 from onboard.core.model import team_circles
-from onboard.core.reference import TrajectorySpec, make_trajectory
+from onboard.core.reference import DESCENT_START_IN_S, TrajectorySpec, descent_spec, make_trajectory
 
 #: The team of the watchdog tests (docs/design.md §8): the default safety.gs_timeout_s.
 WATCHED = regular_team(3, name="t")
@@ -806,15 +806,31 @@ def test_the_watchdog_off_needs_no_ground_station() -> None:
     assert m.arm(T0 + 1.1).ok
 
 
-def test_a_hold_that_lasts_hold_timeout_lands() -> None:
+def test_a_hold_that_lasts_hold_timeout_lands_the_team_together() -> None:
+    """The agent decides the descent itself: straight down from the measured load, from
+    DESCENT_START_IN_S on, holding its stopping point until then."""
     limit = TEAM.safety.hold_timeout_s
     f = _hold()
     entered = f.m.since_s
     f.m.update(entered + limit - 0.1)
     assert f.m.mode is Mode.HOLD
-    f.m.update(entered + limit + 0.1)
+    now = entered + limit + 0.1
+    f.m.update(now)
+    assert f.m.mode is Mode.LANDING and f"safety.hold_timeout_s = {limit:g} s" in f.m.reason
+    assert "lowering the load together" in f.m.reason
+    expected = make_trajectory(descent_spec([0.0, 0.0, 1.0], [1.0, 0.0, 0.0, 0.0], REST_Z)).spec
+    assert f.m.descent == (expected, now + DESCENT_START_IN_S)
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=HERE) and not f.m.lowering
+    f.m.update(now + DESCENT_START_IN_S)
+    assert f.m.lowering and f.m.intent.kind is IntentKind.RUN_DNMPC
+
+
+def test_a_hold_timeout_without_a_load_pose_is_the_autopilots_land() -> None:
+    f = _takeoff()
+    f.m.load_lifted_and_settled(f.step())  # hovering, but no load pose ever measured
+    assert f.m.hold(f.step()).ok
+    f.m.update(f.m.since_s + TEAM.safety.hold_timeout_s + 0.1)
     assert f.m.mode is Mode.LANDING and f.m.intent == Intent(IntentKind.LAND)
-    assert f"safety.hold_timeout_s = {limit:g} s" in f.m.reason
 
 
 def test_a_hold_yielded_to_the_pilot_never_times_out() -> None:
@@ -834,7 +850,11 @@ def test_a_tipped_load_aborts_and_a_critical_battery_lands(mode: Mode) -> None:
     assert f.m.reason == "fault load_tipped: load tilted 40 deg"
     g = REACH[mode]()
     g.m.fault(FaultKind.BATTERY_CRITICAL, "battery 18 %", g.step())
-    assert g.m.mode is Mode.LANDING and "battery 18 %: landing" in g.m.reason
+    assert g.m.mode is Mode.LANDING and "battery 18 %" in g.m.reason
+    if mode is Mode.TAKEOFF:  # the take-off is given up: nothing to lower yet
+        assert g.m.intent == Intent(IntentKind.LAND)
+    else:  # the team lowers the load together
+        assert g.m.descent is not None and "lowering the load together" in g.m.reason
 
 
 def test_a_yielded_vehicle_is_not_landed_or_aborted_by_a_fault() -> None:
@@ -848,7 +868,7 @@ def test_a_yielded_vehicle_is_not_landed_or_aborted_by_a_fault() -> None:
     assert f.m.mode is Mode.HOLD  # the pilot's vehicle: not ours to land
 
 
-def test_a_hold_lands_with_a_peer_that_lands() -> None:
+def test_a_hold_lands_with_a_peer_that_lands_on_its_own() -> None:
     f = _hold()
     f.m.peer_mode(2, "HOLD", f.step())
     f.m.peer_mode(2, "ABORT", f.step())
@@ -878,8 +898,12 @@ def test_land_with_a_descent_lowers_the_load_with_the_dnmpc_then_lands_beside_it
     start = f.t + 0.5
     reply = f.m.command("land", f.step(), spec=spec, start_time_s=start)
     assert reply == Reply(True, "landing: lowering the load together")
-    assert f.m.mode is Mode.LANDING and f.m.lowering
+    assert f.m.mode is Mode.LANDING and not f.m.lowering  # it holds until the start
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=HERE)
     flown = make_trajectory(spec).spec  # with its defaults filled in
+    assert f.m.descent == (flown, start)
+    f.m.update(start)
+    assert f.m.lowering
     assert f.m.intent == Intent(IntentKind.RUN_DNMPC, reference=flown, start_time_s=start)
     expectation = f.m.team_expectation()  # the DNMPC never lowers it with a robot missing
     assert expectation is not None and "LANDING" in expectation.modes
@@ -923,7 +947,7 @@ def test_a_fault_while_lowering_lands_each_drone_at_once() -> None:
             TrajectorySpec("line", {"start_m": [0, 0, 1], "end_m": [0, 0, 0.5]}),
             "not at the load's resting height",
         ),
-        (_descent([0.5, 0.0, 1.0]), "from the load"),
+        (_descent([0.8, 0.0, 1.0]), "from the load"),
     ],
 )
 def test_a_descent_is_checked_like_a_start(spec: TrajectorySpec, why: str) -> None:
@@ -933,11 +957,125 @@ def test_a_descent_is_checked_like_a_start(spec: TrajectorySpec, why: str) -> No
     assert f.m.mode is Mode.HOVER
 
 
-def test_a_descent_from_hold_or_tracking_is_the_autopilots_land() -> None:
-    for reach in (_hold, _tracking):
-        f = reach()
-        reply = f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t)
-        assert reply == Reply(True, "landing") and f.m.intent == Intent(IntentKind.LAND)
+def test_land_from_tracking_stops_then_lowers_the_load() -> None:
+    f = _tracking()
+    start = f.t + 1.0
+    reply = f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=start)
+    assert reply == Reply(True, "landing: lowering the load together")
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=HERE)
+    g = _tracking()  # a team command: a descent that does not pass is refused
+    reply = g.m.command("land", g.step(), spec=_descent([0.8, 0.0, 1.0]), start_time_s=start)
+    assert not reply.ok and "from the load" in reply.reason and g.m.mode is Mode.TRACKING
+
+
+def test_land_from_hold_lowers_the_load_from_where_it_is_held() -> None:
+    f = _hold()
+    start = f.t + 1.0
+    reply = f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=start)
+    assert reply == Reply(True, "landing: lowering the load together")
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=HERE)
+    g = _hold()  # a descent that does not pass: the autopilot's Land, never a refusal
+    reply = g.m.command("land", g.step(), spec=_descent([0.8, 0.0, 1.0]), start_time_s=start)
+    assert reply.ok and "the autopilot's Land" in reply.reason
+    assert g.m.intent == Intent(IntentKind.LAND)
+
+
+@pytest.mark.parametrize("mode", [Mode.HOVER, Mode.TRACKING, Mode.HOLD])
+def test_abort_with_a_descent_lowers_the_load_together(mode: Mode) -> None:
+    f = REACH[mode]()
+    start = f.t + 1.0
+    reply = f.m.command("abort", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=start)
+    assert reply == Reply(True, "aborting: lowering the load together")
+    assert f.m.mode is Mode.ABORT and f.m.descent is not None
+    assert f.m.intent.kind is IntentKind.POSITION_HOLD  # every agent stops first ...
+    f.m.update(start)
+    assert f.m.intent.kind is IntentKind.RUN_DNMPC  # ... then the DNMPC lowers the load
+    expectation = f.m.team_expectation()
+    assert expectation is not None and {"ABORT", "LANDING"} <= expectation.modes
+    f.m.update(start + 4.0 + 3.1)  # lowered: PX4's Land beside it, ABORT latched
+    assert f.m.mode is Mode.ABORT and f.m.intent == Intent(IntentKind.LAND)
+    f.m.landed(f.step())
+    assert f.m.intent == Intent(IntentKind.DISARM)
+
+
+def test_abort_takes_part_only_when_it_can() -> None:
+    f = _takeoff()  # nothing to lower yet
+    reply = f.m.command("abort", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t)
+    assert reply == Reply(True, "aborting") and f.m.intent == Intent(IntentKind.LAND)
+    g = _hover()  # a descent that does not pass: the autopilot's Land, never a refusal
+    reply = g.m.command("abort", g.step(), spec=_descent([0.8, 0.0, 1.0]), start_time_s=g.t)
+    assert reply.ok and "from the load" in reply.reason
+    assert g.m.mode is Mode.ABORT and g.m.intent == Intent(IntentKind.LAND)
+    h = _hover()  # yielded to the pilot: PX4's Land takes the vehicle back
+    h.m.flight_mode("OFFBOARD", "", h.step())
+    h.m.flight_mode("POSCTL", "", h.step())
+    assert h.m.command("abort", h.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=h.t).ok
+    assert h.m.descent is None and h.m.intent == Intent(IntentKind.LAND)
+
+
+def test_abort_while_lowering_goes_on_lowering_and_kill_still_kills() -> None:
+    f = _hover()
+    start = f.t + 0.5
+    assert f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=start).ok
+    f.m.update(start)
+    descent = f.m.descent
+    assert f.m.abort(f.step()).ok  # no descent of its own: the team's goes on
+    assert f.m.mode is Mode.ABORT and f.m.descent == descent and f.m.lowering
+    assert f.m.abort(f.step(), kill=True) == Reply(True, "kill requested")
+    assert f.m.intent == Intent(IntentKind.KILL)
+
+
+def test_the_battery_does_not_end_a_coordinated_landing() -> None:
+    f = _hold()
+    assert f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t).ok
+    for kind in (FaultKind.BATTERY_LOW, FaultKind.BATTERY_CRITICAL):
+        f.m.fault(kind, "battery 18 %", f.step())
+        assert f.m.descent is not None  # the landing is the answer to it
+    f.m.fault(FaultKind.MOCAP_STALE, "no load pose for 0.6 s", f.step())
+    assert f.m.descent is None and f.m.intent == Intent(IntentKind.LAND)
+
+
+def _peer_descent(start: float) -> tuple[TrajectorySpec, float]:
+    return make_trajectory(_descent([0.0, 0.05, 1.0])).spec, start
+
+
+def test_a_hold_follows_a_peers_coordinated_landing() -> None:
+    f = _hold()
+    descent = _peer_descent(f.t + 1.0)
+    f.m.peer_mode(2, "LANDING", f.step(), descent)
+    assert f.m.mode is Mode.LANDING and f.m.descent == descent
+    assert f.m.reason == "agent 2 lowers the load: the team lands together"
+    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=HERE)
+    g = _hold()  # a descent that cannot be flown (it does not end): the autopilot's Land
+    bad = (TrajectorySpec("hover", {"position_m": [0.0, 0.0, 1.0]}), g.t + 1.0)
+    g.m.peer_mode(1, "ABORT", g.step(), bad)
+    assert g.m.mode is Mode.LANDING and g.m.intent == Intent(IntentKind.LAND)
+    assert "the descent must end: the autopilot's Land" in g.m.reason
+
+
+def test_the_team_flies_the_earliest_descent() -> None:
+    """Two agents that decide at once (their HOLDs time out together) end up on one
+    descent: the earliest start, then the lowest index."""
+    f = _hold()  # agent 0
+    f.m.update(f.m.since_s + TEAM.safety.hold_timeout_s + 0.1)
+    ours = f.m.descent
+    assert ours is not None
+    later = _peer_descent(ours[1] + 0.05)
+    f.m.peer_mode(1, "LANDING", f.step(), later)
+    assert f.m.descent == ours  # ours is earlier: agent 1 follows us
+    earlier = _peer_descent(ours[1] - 0.05)
+    f.m.peer_mode(2, "LANDING", f.step(), earlier)
+    assert f.m.descent == earlier and f.m.mode is Mode.LANDING
+
+
+def test_a_peer_landing_on_its_own_takes_the_descent_with_it() -> None:
+    f = _hover()
+    assert f.m.command("abort", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=f.t).ok
+    f.m.peer_mode(1, "ABORT", f.step(), _peer_descent(f.t))
+    assert f.m.descent is not None
+    f.m.peer_mode(2, "ABORT", f.step())  # agent 2 could not take part
+    assert f.m.mode is Mode.ABORT and f.m.intent == Intent(IntentKind.LAND)
+    assert f.m.reason == "agent 2 lands on its own (the autopilot's Land): so does this one"
 
 
 def test_a_pilot_taking_over_while_the_load_is_lowered_is_yielded_to() -> None:

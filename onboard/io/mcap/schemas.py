@@ -166,6 +166,8 @@ STATUS_SCHEMA: Final = _object(
         "load_q": _NULLABLE_QUAT,
         "reason": {"type": "string", "description": "why the current mode began"},
         "mode_since_s": {"type": ["number", "null"], "description": "UNIX s, agent's clock"},
+        "descent": {"anyOf": [_SPEC, {"type": "null"}], "description": "coordinated landing"},
+        "descent_start_s": {"type": ["number", "null"], "description": "UNIX s"},
     },
 )
 

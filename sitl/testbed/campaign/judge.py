@@ -4,6 +4,7 @@ expectation (:mod:`sitl.testbed.campaign`)."""
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -27,6 +28,7 @@ from sitl.testbed.campaign.rows import (
     VICTIM,
     Row,
 )
+from sitl.testbed.mission import landing_figures
 
 # --- what one row's flight saw -----------------------------------------------------------
 
@@ -214,6 +216,39 @@ def _judge_pilot(
     return passed, safe
 
 
+def _lowered_together(
+    team: TeamConfig, flight: Flight, t0: float, f: dict[str, Any], words: list[str]
+) -> float | None:
+    """A "together" row: did every agent's status show one and the same descent after
+    ``t0``, and when was it last shown (the load rested, PX4's Land began)? Adds the
+    touchdown figures. None when the team did not lower the load together."""
+    shown: dict[int, set[tuple[str, float]]] = {}
+    last_s = -math.inf
+    for t, s in flight.statuses:
+        if t >= t0 and s.descent is not None and s.descent_start_s is not None:
+            key = (json.dumps(s.descent.to_dict(), sort_keys=True), s.descent_start_s)
+            shown.setdefault(s.agent_id, set()).add(key)
+            last_s = max(last_s, t)
+    common = set.intersection(*shown.values()) if len(shown) == team.n_robots else set()
+    f["descents_shown"] = {str(j): len(v) for j, v in sorted(shown.items())}
+    if not common:
+        words.append(f"NOT lowered together (descents shown per agent: {f['descents_shown']})")
+        return None
+    _, start = min(common, key=lambda k: k[1])
+    land = landing_figures(team, flight.truth, [], start)
+    f["lowered_from_s"] = round(start - t0, 2)
+    f["touchdown_after_start_s"] = land["touchdown_s"]
+    f["touchdown_speed_mps"] = land["touchdown_speed_mps"]
+    f["load_first"] = land.get("load_first")
+    f["robots_down_after_start_s"] = land["robots_down_s"]
+    speed = land["touchdown_speed_mps"]
+    words.append(
+        f"lowered together from {start - t0:.1f} s; load down "
+        + ("never" if speed is None else f"at {speed:.3f} m/s, first: {land.get('load_first')}")
+    )
+    return last_s if land["touchdown_s"] is not None else None
+
+
 def _judge_stop(
     row: Row, team: TeamConfig, flight: Flight, f: dict[str, Any], words: list[str]
 ) -> tuple[bool, bool]:
@@ -230,6 +265,7 @@ def _judge_stop(
             words.append(f"agent {j}: {x[1].reason[:90]}")
     passed = len(delays) == len(agents) and all(d <= row.stop_s for d in delays.values())
     span = f  # the figures safety is judged on (until a landing, below)
+    landing_s: float | None = None
     if row.then:
         then = {j: _first_mode(flight, j, frozenset(row.then), t0) for j in agents}
         later = {j: round(x[0] - t0, 2) for j, x in then.items() if x is not None}
@@ -237,16 +273,20 @@ def _judge_stop(
         words.append(f"then {'/'.join(row.then)} after {f['then_after_s']} s")
         passed = passed and len(later) == len(agents)
         if later:  # PX4's Land of each drone puts the load down anyhow (α, heights):
-            # judged up to the landing, separation over the whole row
-            landing_s = t0 + min(later.values())
-            before = figures(team, dataclasses.replace(flight, end_s=landing_s))
-            f["safe_until_landing"] = before["safe"]
-            f["alpha_until_landing_rad"] = [before["alpha_min_rad"], before["alpha_max_rad"]]
-            words.append(
-                f"until the landing: alpha {before['alpha_min_rad']:.2f}-"
-                f"{before['alpha_max_rad']:.2f} rad, min z {before['min_height_m']:.2f} m"
-            )
-            span = before
+            landing_s = t0 + min(later.values())  # judged up to it, separation over the row
+    if row.together:
+        rested_s = _lowered_together(team, flight, t0, f, words)
+        passed = passed and rested_s is not None
+        landing_s = rested_s  # the DNMPC keeps the formation until the load rests
+    if landing_s is not None:
+        before = figures(team, dataclasses.replace(flight, end_s=landing_s))
+        f["safe_until_landing"] = before["safe"]
+        f["alpha_until_landing_rad"] = [before["alpha_min_rad"], before["alpha_max_rad"]]
+        words.append(
+            f"until the landing: alpha {before['alpha_min_rad']:.2f}-"
+            f"{before['alpha_max_rad']:.2f} rad, min z {before['min_height_m']:.2f} m"
+        )
+        span = before
     apart = f["min_separation_m"] >= MIN_SEPARATION_M  # over the whole row
     if row.victim_falls:
         victim = _first_mode(flight, VICTIM, frozenset({"ABORT"}), t0)

@@ -76,6 +76,9 @@ class Row:
     then: tuple[str, ...] = ()
     #: The victim's motors stop (kill): it is left out of the height and α checks.
     victim_falls: bool = False
+    #: judge "stop": the team lowers the load together (every agent's status shows one
+    #: descent), judged safe until the load rests; the row is watched until all are down.
+    together: bool = False
 
 
 ROWS: tuple[Row, ...] = (
@@ -215,25 +218,39 @@ ROWS += (
         "hold-timeout",
         f"operator's hold mid-trajectory, nothing after (safety.hold_timeout_s = "
         f"{HOLD_TIMEOUT_ROW_S:g} s)",
-        "every agent HOLDs at once, then lands after hold_timeout_s; team safe",
+        "every agent HOLDs at once; after hold_timeout_s the team lowers the load together "
+        "(one descent), then lands beside it; team safe",
         "loopback",
         judge="stop",
         safety=(("hold_timeout_s", HOLD_TIMEOUT_ROW_S),),
         stop=("HOLD",),
         stop_s=0.5,
         then=("LANDING", "IDLE"),
+        together=True,
     ),
     Row(
         "battery-low",
         f"agent {VICTIM}'s battery at {BATTERY_START_PCT:g} % draining "
         f"{BATTERY_DRAIN_PCT_PER_MIN:g} %/min mid-trajectory",
-        "every agent HOLDs below battery_hold_pct (30 %), the team lands together below "
-        "battery_land_pct (20 %); team safe",
+        "every agent HOLDs below battery_hold_pct (30 %); below battery_land_pct (20 %) the "
+        "team lowers the load together (one descent), then lands beside it; team safe",
         "loopback",
         judge="stop",
         stop=("HOLD",),
         stop_s=3.0,
         then=("LANDING", "IDLE"),
+        together=True,
+    ),
+    Row(
+        "abort-track",
+        "flycrane-gs abort mid-trajectory",
+        "every agent ABORTs at once, stops, and the team lowers the load together (one "
+        "descent), then lands beside it; team safe",
+        "loopback",
+        judge="stop",
+        stop=("ABORT",),
+        stop_s=0.5,
+        together=True,
     ),
 )
 ROWS += (

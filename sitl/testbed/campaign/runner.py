@@ -185,6 +185,20 @@ async def _scenario(
     end = ref.start_time_s + make_trajectory(spec).duration_s
     await _act(row, obs, ctx, flight, ref.start_time_s)
     await _sleep_until(end + TAIL_S)
+    if row.together:  # watched until every drone is down (the judge says whether in time)
+        with contextlib.suppress(gs_flight.FlightError):
+            await obs.watch.until(_all_down, DOWN_WAIT_S, "the landing")
+        await asyncio.sleep(TAIL_S)
+
+
+#: How long a "together" row waits after the scenario for every drone to be down [s].
+DOWN_WAIT_S = 40.0
+
+
+def _all_down(statuses: Any) -> bool:
+    return bool(statuses) and all(
+        s.mode == "IDLE" or (s.mode == "ABORT" and s.armed is False) for s in statuses.values()
+    )
 
 
 async def _act(row: Row, obs: Any, ctx: RowContext, flight: Flight, start_s: float) -> None:
@@ -253,6 +267,7 @@ async def _refused_reference(obs: Any, flight: Flight) -> None:
 async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
     """The fault of a "stop" row, through the path an operator or the world would use."""
     from groundstation import commands
+    from groundstation import flight as gs_flight
     from sitl.run import control_key
 
     if row.name == "kill-agent":  # what flycrane-gs kill --agent VICTIM --yes sends
@@ -261,6 +276,10 @@ async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
             raise RuntimeError(f"kill not acked: {[a.line() for a in answers]}")
     elif row.name == "gs-silent":
         ctx.beating.stop()
+    elif row.name == "abort-track":  # flycrane-gs abort
+        answers = await gs_flight.abort(obs.bus, obs.watch)
+        if not commands.all_acked(answers):
+            raise RuntimeError(f"abort not acked: {[a.line() for a in answers]}")
     elif row.name == "hold-timeout":  # flycrane-gs hold
         answers = await commands.send_command(obs.bus, obs.team, "hold")
         if not commands.all_acked(answers):
