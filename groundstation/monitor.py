@@ -241,6 +241,9 @@ class TeamView:
                 if s.mode_since_s is not None and state.heard_s is not None:
                     since = state.heard_s - (s.t_s - s.mode_since_s)
                 out.append(f"agent {i}: HOLD entered {now_s - since:.1f} s ago{why}")
+            if s.mode in ("LANDING", "ABORT"):  # together, or each drone on its own?
+                how = "in the team's descent" if s.descent is not None else "the autopilot's Land"
+                out.append(f"agent {i}: {s.mode}, {how}: {s.reason}")
             if s.alpha_rad is not None and self.alpha_near_bound(s.alpha_rad):
                 out.append(
                     f"agent {i}: alpha {s.alpha_rad:.3f} rad near a bound "

@@ -159,6 +159,19 @@ def test_hold_age_is_the_agents_own_when_it_says(team: TeamConfig) -> None:
     assert "agent 0: HOLD entered 40.5 s ago" in text
 
 
+def test_a_landing_says_whether_the_team_lowers_the_load_together(team: TeamConfig) -> None:
+    from onboard.core.reference import TrajectorySpec
+
+    view = TeamView(team)
+    down = TrajectorySpec("line", {"start_m": [0.0, 0.0, 1.2], "end_m": [0.0, 0.0, 0.6]})
+    why = "abort command: lowering the load together"
+    feed(view, status(0, mode="ABORT", reason=why, descent=down, descent_start_s=NOW), NOW)
+    feed(view, status(1, mode="LANDING", reason="land command"), NOW)
+    text = render(view, NOW, width=200)
+    assert f"agent 0: ABORT, in the team's descent: {why}" in text
+    assert "agent 1: LANDING, the autopilot's Land: land command" in text
+
+
 @pytest.mark.parametrize(
     "payload",
     [
