@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import dataclasses
 import math
 import time
 from collections.abc import Callable, Mapping
@@ -227,8 +228,13 @@ def _all_in(
 
 
 def launch_problems(team: TeamConfig, statuses: Mapping[int, messages.AgentStatus]) -> list[str]:
-    """Why the team may not launch (empty when it may): every agent heard, IDLE, healthy."""
-    return commands.agent_problems(team, statuses, "IDLE", _unhealthy)
+    """Why the team may not launch (empty when it may): every agent heard, IDLE (or an
+    ABORT that is over: down and disarmed; the ``arm`` clears its latch), healthy."""
+    ready = {
+        i: dataclasses.replace(s, mode="IDLE") if s.mode == "ABORT" and s.armed is False else s
+        for i, s in statuses.items()
+    }
+    return commands.agent_problems(team, ready, "IDLE", _unhealthy)
 
 
 #: What an operator does about a health flag that is false.

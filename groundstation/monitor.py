@@ -55,6 +55,8 @@ LOAD_POSE_FRESH_S: Final = 1.0
 REFRESH_HZ: Final = 10.0
 #: Marker after α when it is within ``safety.alpha_margin_rad`` of a bound.
 ALPHA_MARK: Final = "!"
+#: Modes in which the team carries the load on taut cables (α is judged).
+CARRYING: Final = frozenset({"HOVER", "TRACKING", "HOLD"})
 #: Most alert lines rendered (the rest are summarised in one line).
 MAX_ALERT_LINES: Final = 20
 
@@ -181,6 +183,12 @@ class TeamView:
         heard = self.agents[i].heard_s
         return heard is None or now_s - heard > self.silent_after_s
 
+    def alpha_alarm(self, s: messages.AgentStatus) -> bool:
+        """α near a bound while the team carries the load (on the ground, taking off or
+        in PX4's Land the cables hang slack and α means nothing)."""
+        carried = s.mode in CARRYING or s.descent is not None
+        return carried and s.alpha_rad is not None and self.alpha_near_bound(s.alpha_rad)
+
     def alpha_near_bound(self, alpha_rad: float) -> bool:
         """α within ``safety.alpha_margin_rad`` of (or beyond) a bound."""
         c, margin = self.team.controller, self.team.safety.alpha_margin_rad
@@ -244,7 +252,7 @@ class TeamView:
             if s.mode in ("LANDING", "ABORT"):  # together, or each drone on its own?
                 how = "in the team's descent" if s.descent is not None else "the autopilot's Land"
                 out.append(f"agent {i}: {s.mode}, {how}: {s.reason}")
-            if s.alpha_rad is not None and self.alpha_near_bound(s.alpha_rad):
+            if s.alpha_rad is not None and self.alpha_alarm(s):
                 out.append(
                     f"agent {i}: alpha {s.alpha_rad:.3f} rad near a bound "
                     f"[{c.alpha_min_rad:.3f}, {c.alpha_max_rad:.3f}]"
@@ -288,7 +296,7 @@ def agent_cells(view: TeamView, i: int, now_s: float) -> list[str]:
     alpha = "-"
     if s.alpha_rad is not None:
         alpha = f"{s.alpha_rad:.3f}"
-        if view.alpha_near_bound(s.alpha_rad):
+        if view.alpha_alarm(s):
             alpha += f" {ALPHA_MARK}"
     return [
         str(i),

@@ -86,3 +86,16 @@ def test_a_team_nobody_watches_is_refused_with_what_to_do() -> None:
         "monitor (or live) running)"
     ), problems
     assert len(problems) == 3
+
+
+def test_an_abort_that_is_over_may_launch_again_one_in_the_air_may_not() -> None:
+    """ABORT latches until the next ``arm``; down and disarmed, ``launch`` is that arm."""
+    health = {"autopilot": True, "mocap_fresh": True, "peers": True, "ground_station": True}
+
+    def status(i: int, mode: str, armed: bool | None) -> messages.AgentStatus:
+        return messages.AgentStatus(i, mode, 1.8e9, 1, "reuse_last", health=health, armed=armed)
+
+    over = {0: status(0, "ABORT", False), 1: status(1, "IDLE", False), 2: status(2, "IDLE", False)}
+    assert flight.launch_problems(TEAM, over) == []
+    landing = {**over, 0: status(0, "ABORT", True)}
+    assert flight.launch_problems(TEAM, landing) == ["agent 0: in ABORT, not IDLE"]

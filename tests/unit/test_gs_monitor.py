@@ -133,6 +133,18 @@ def test_alpha_near_a_bound_is_marked(team: TeamConfig) -> None:
     assert "agent 2: alpha" not in text
 
 
+def test_alpha_is_not_judged_where_the_cables_hang_slack(team: TeamConfig) -> None:
+    """On the ground, in TAKEOFF, in PX4's Land: α near a bound is no alarm."""
+    view = TeamView(team)
+    low = team.controller.alpha_min_rad - 0.5
+    for i, mode in enumerate(("IDLE", "TAKEOFF", "LANDING")):
+        feed(view, status(i, mode=mode, alpha_rad=low), NOW)
+    text = render(view, NOW, width=200)
+    r = rows(text)
+    assert not any(r[str(i)][9].endswith(ALPHA_MARK) for i in range(3)), text
+    assert "near a bound" not in text
+
+
 def test_hold_and_mocap_stale_alerts(team: TeamConfig) -> None:
     view = TeamView(team)
     why = "the autopilot switched to POSCTL (autopilot: INFO Pilot took over using sticks)"
