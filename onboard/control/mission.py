@@ -494,7 +494,7 @@ class Mission:
     def team_expectation(self) -> TeamExpectation | None:
         """Where the other agents must be while we are in this mode (see TeamExpectation).
 
-        ARMED: armed with us (IDLE while joining); TAKEOFF: taking off or
+        ARMED: armed with us (IDLE or ABORT while joining); TAKEOFF: taking off or
         hovering (ARMED while joining); HOVER, TRACKING: in the formation
         (TAKEOFF while joining). None in the other modes: nothing flies together.
         A peer already acting on the team command we accepted and have not
@@ -505,8 +505,12 @@ class Mission:
         pending = self._agreement.pending
         cid = "" if pending is None else pending.request_id
         if mode is Mode.ARMED:
-            return TeamExpectation(
-                frozenset({"ARMED", "TAKEOFF"}), frozenset({"IDLE"}), self._since_s, grace, cid
+            return TeamExpectation(  # (an arm also ends an ABORT that is over)
+                frozenset({"ARMED", "TAKEOFF"}),
+                frozenset({"IDLE", "ABORT"}),
+                self._since_s,
+                grace,
+                cid,
             )
         if mode is Mode.TAKEOFF:
             return TeamExpectation(

@@ -255,5 +255,13 @@ def test_abort_while_tracking_stops_and_lowers_the_load_together() -> None:
         replies = await t.command("abort", trajectory=spec, start_time_s=t.clock.time() + 1.0)
         assert all(r.ok for r in replies), replies
         await _lowered_together(t, Mode.ABORT)
+        for v in t.vehicles:  # PX4's Land touches down and disarms (the kinematic one does not)
+            v.p[2], v.in_air, v.armed = 0.0, False, False
+        await t.step(10)
+        assert t.modes() == [Mode.ABORT] * 3  # latched until the next arm ...
+        replies = await t.command("arm")  # ... which every agent carries out together
+        assert all(r.ok for r in replies), replies
+        await t.step(30)
+        assert t.modes() == [Mode.ARMED] * 3
 
     run(body)
