@@ -99,3 +99,30 @@ def test_an_abort_that_is_over_may_launch_again_one_in_the_air_may_not() -> None
     assert flight.launch_problems(TEAM, over) == []
     landing = {**over, 0: status(0, "ABORT", True)}
     assert flight.launch_problems(TEAM, landing) == ["agent 0: in ABORT, not IDLE"]
+
+
+def test_abort_carries_the_descent_when_the_team_can_lower_the_load_together() -> None:
+    """``flycrane-gs abort``: a descent straight down from the load the agents report when
+    every agent hovers, tracks or holds; none (each drone PX4's Land) otherwise."""
+
+    def status(i: int, mode: str) -> bytes:
+        return messages.AgentStatus(
+            i, mode, 1.8e9, 1, "reuse_last", load_p=[0.1, 0.2, 1.2], load_q=[1.0, 0, 0, 0]
+        ).to_json()
+
+    async def args(modes: list[str]) -> dict[str, object]:
+        net = MemoryNetwork()
+        async with net.bus("gs") as gs, net.bus("agents") as agents:
+            watch = flight.TeamWatch(gs, TEAM)
+            for i, mode in enumerate(modes):
+                agents.publish(keys.status_key(TEAM.name, i), status(i, mode))
+            await watch.heard_all(5.0)
+            watch.close()
+            return flight.descent_args(watch, "abort")
+
+    kw = asyncio.run(args(["TRACKING", "HOLD", "HOVER"]))
+    spec = kw["trajectory"]
+    assert isinstance(spec, flight.TrajectorySpec) and spec.kind == "line"
+    assert spec.params["start_m"] == pytest.approx([0.1, 0.2, 1.2])
+    assert spec.params["end_m"] == pytest.approx([0.1, 0.2, TEAM.load.initial_position_m[2]])
+    assert asyncio.run(args(["TRACKING", "TAKEOFF", "HOVER"])) == {}
