@@ -36,7 +36,11 @@ autopilot I's battery charge to X % (0..100) and/or its drain while armed to R %
 (:meth:`sitl.px4.autopilot.AutopilotCore.set_battery`);
 ``{"load_spin": {"dw_radps": [x, y, z]}}`` bumps the load (its body rates change by dw);
 ``{"cable_slip": {"vehicle": I, "cable": K, "dl_m": D}}`` makes robot I's cable K
-(0 or 1) D m longer, as a knot that slips.
+(0 or 1) D m longer, as a knot that slips;
+``{"wind": {"mean_mps": [x, y, z], "gust_std_mps": G}}`` blows that wind on every
+drone from now on (quadratic drag, :class:`sitl.plants.world.Wind`; G, the
+Gauss-Markov gusts' standard deviation, 0 by default); ``[0, 0, 0]`` with no gusts
+is calm again.
 A malformed or unknown control is logged, counted and ignored.
 
 Timestamps: the UNIX time of a sample is the wall-clock time at start plus
@@ -185,6 +189,8 @@ def control_key(team_name: str) -> str:
 MAX_DROPOUT_S = 600.0
 #: Largest velocity change a ``push`` may give a drone [m/s].
 MAX_PUSH_MPS = 5.0
+#: Strongest mean wind, and gusts' largest standard deviation, a ``wind`` may ask for [m/s].
+MAX_WIND_MPS = 20.0
 #: Fastest battery drain a ``battery`` control may ask for [%/min] (full to empty in
 #: 1 s, the shortest SIM_BAT_DRAIN PX4 allows).
 MAX_DRAIN_PCT_PER_MIN = 6000.0
@@ -251,12 +257,22 @@ class CableSlip:
     dl_m: float
 
 
-SimControl = MocapDropout | Push | SensorFault | RcOverride | Battery | LoadSpin | CableSlip
+@dataclass(frozen=True)
+class WindControl:
+    """``{"wind": {"mean_mps": [x, y, z], "gust_std_mps": G}}``: the wind from now on."""
+
+    mean_mps: tuple[float, float, float]
+    gust_std_mps: float = 0.0
+
+
+SimControl = (
+    MocapDropout | Push | SensorFault | RcOverride | Battery | LoadSpin | CableSlip | WindControl
+)
 #: The controls that act on one vehicle (an object with "vehicle").
 _VEHICLE_CONTROLS = ("push", "sensor_fault", "rc_override", "battery", "cable_slip")
 _KINDS = (
-    "'mocap_dropout_s', 'load_spin', 'push', 'sensor_fault', 'rc_override', 'battery' "
-    "or 'cable_slip'"
+    "'mocap_dropout_s', 'load_spin', 'wind', 'push', 'sensor_fault', 'rc_override', "
+    "'battery' or 'cable_slip'"
 )
 #: Largest angular impulse a ``load_spin`` may give [rad/s].
 MAX_SPIN_RADPS = 10.0
@@ -290,6 +306,8 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
     if kind == "load_spin" and isinstance(value, dict):
         dw = _triple(value.get("dw_radps"), f"{where}.dw_radps", MAX_SPIN_RADPS, "rad/s")
         return LoadSpin(dw)
+    if kind == "wind" and isinstance(value, dict):
+        return _parse_wind(value, where)
     if kind not in _VEHICLE_CONTROLS or not isinstance(value, dict):
         raise ValueError(
             f"sim control: unknown control {kind!r} (or not an object); expected {_KINDS}"
@@ -314,6 +332,17 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
     if not isinstance(faulty, bool):
         raise ValueError(f"{where}.faulty: must be true or false, got {faulty!r}")
     return SensorFault(vehicle, sensor, faulty)
+
+
+def _parse_wind(value: dict[str, Any], where: str) -> WindControl:
+    unknown = sorted(set(value) - {"mean_mps", "gust_std_mps"})
+    if unknown:
+        raise ValueError(f"{where}.{unknown[0]}: unknown key (mean_mps, gust_std_mps)")
+    mean = _triple(value.get("mean_mps"), f"{where}.mean_mps", MAX_WIND_MPS, "m/s")
+    gust = value.get("gust_std_mps", 0.0)
+    if isinstance(gust, bool) or not isinstance(gust, int | float) or not 0 <= gust <= MAX_WIND_MPS:
+        raise ValueError(f"{where}.gust_std_mps: must be in [0, {MAX_WIND_MPS:g}], got {gust!r}")
+    return WindControl(mean, float(gust))
 
 
 def _triple(value: Any, where: str, most: float, unit: str) -> tuple[float, float, float]:
@@ -437,6 +466,12 @@ class _Outputs:
         elif isinstance(ctl, Push):
             self._world.push(ctl.vehicle, ctl.dv_mps)
             logger.info("vehicle %d pushed by %s m/s", ctl.vehicle, list(ctl.dv_mps))
+        elif isinstance(ctl, WindControl):
+            from sitl.plants.world import Wind
+
+            calm = ctl.mean_mps == (0.0, 0.0, 0.0) and ctl.gust_std_mps == 0.0
+            self._world.set_wind(None if calm else Wind(ctl.mean_mps, ctl.gust_std_mps))
+            logger.info("wind %s m/s, gusts %g m/s", list(ctl.mean_mps), ctl.gust_std_mps)
         elif isinstance(ctl, LoadSpin):
             self._world.spin_load(ctl.dw_radps)
             logger.info("load spun by %s rad/s", list(ctl.dw_radps))

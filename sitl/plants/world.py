@@ -441,11 +441,26 @@ class DronePlant:
         self._ctrl_adr = [int(m.actuator(f"uav{i}_rotor0").id) for i in range(n)]
         #: (body id, dof address, drag coefficient) of every body the wind pushes.
         self._wind_bodies: list[tuple[int, int, float]] = []
+        self.set_wind(wind)
+
+    #: (body id, dof address) of a body the wind pushes besides the drones (the load).
+    _load_body: tuple[int, int] | None = None
+
+    def set_wind(self, wind: Wind | None) -> None:
+        """From now on blow ``wind`` on the drones and the load (None: calm; the forces it
+        applied are removed)."""
+        for body, _, _ in self._wind_bodies:
+            self.data.xfrc_applied[body, 0:3] = 0.0
+        self._wind = wind
+        self._wind_bodies = []
         if wind is not None:
+            m = self.model
             self._wind_bodies = [
                 (m.body(f"uav{i}").id, self._drone_qvel[i], wind.drone_drag_coeff_kgpm)
-                for i in range(n)
+                for i in range(len(self.airframes))
             ]
+            if self._load_body is not None:
+                self._wind_bodies.append((*self._load_body, wind.load_drag_coeff_kgpm))
         mujoco.mj_forward(self.model, self.data)
 
     # -- time ---------------------------------------------------------------------
@@ -614,10 +629,8 @@ class World(DronePlant):
         joint = m.joint("load").id
         self._load_qpos = int(m.jnt_qposadr[joint])
         self._load_qvel = int(m.jnt_dofadr[joint])
-        if wind is not None:
-            self._wind_bodies.append(
-                (m.body("load").id, self._load_qvel, wind.load_drag_coeff_kgpm)
-            )
+        self._load_body = (m.body("load").id, self._load_qvel)
+        self.set_wind(wind)  # the load too
         self._cable_ids = np.array(
             [[m.tendon(f"cable_{i}_{k}").id for k in range(2)] for i in range(n)]
         )

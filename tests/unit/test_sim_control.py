@@ -16,6 +16,7 @@ from sitl.run import (
     Push,
     RcOverride,
     SensorFault,
+    WindControl,
     parse_control,
 )
 from tests.conftest import PointMassVehicle
@@ -38,6 +39,9 @@ def test_every_control_kind_is_parsed() -> None:
     assert _parse({"load_spin": {"dw_radps": [3, 0, 0]}}) == LoadSpin((3.0, 0.0, 0.0))
     slip = {"cable_slip": {"vehicle": 1, "cable": 0, "dl_m": 0.15}}
     assert _parse(slip) == CableSlip(1, 0, 0.15)
+    assert _parse({"wind": {"mean_mps": [8, 0, 0]}}) == WindControl((8.0, 0.0, 0.0), 0.0)
+    gusty = {"wind": {"mean_mps": [0, 2, 0], "gust_std_mps": 1.5}}
+    assert _parse(gusty) == WindControl((0.0, 2.0, 0.0), 1.5)
 
 
 @pytest.mark.parametrize(
@@ -76,6 +80,10 @@ def test_every_control_kind_is_parsed() -> None:
         ({"cable_slip": {"vehicle": 0, "cable": 0, "dl_m": 0}}, r"cable_slip\.dl_m: must"),
         ({"cable_slip": {"vehicle": 0, "cable": 0, "dl_m": 0.9}}, r"cable_slip\.dl_m: must"),
         ({"cable_slip": {"vehicle": 4, "cable": 0, "dl_m": 0.1}}, r"cable_slip\.vehicle"),
+        ({"wind": {"mean_mps": [30, 0, 0]}}, r"wind\.mean_mps: at most 20 m/s"),
+        ({"wind": {"mean_mps": [1, 0, 0], "gust_std_mps": -1}}, r"wind\.gust_std_mps: must"),
+        ({"wind": {"mean_mps": [1, 0, 0], "gusts": 1}}, r"wind\.gusts: unknown key"),
+        ({"wind": [1, 0, 0]}, "unknown control 'wind'"),
     ],
 )
 def test_bad_controls_are_refused_with_the_key(obj: object, match: str) -> None:
@@ -120,6 +128,20 @@ def test_a_load_spin_and_a_cable_slip_act_on_the_world() -> None:
         world.slip_cable(0, 1, float("nan"))
     with pytest.raises(ValueError, match="finite"):
         world.spin_load([float("inf"), 0.0, 0.0])
+
+
+def test_a_wind_blows_on_drones_and_load_until_it_is_calm_again() -> None:
+    from onboard.config import TEAMS_DIR, load_team
+    from sitl.plants.world import Wind, World
+
+    world = World(load_team(TEAMS_DIR / "paper3.toml"))
+    bodies = [world.model.body(name).id for name in ("uav0", "uav2", "load")]
+    world.set_wind(Wind((8.0, 0.0, 0.0)))
+    world.step(4)
+    assert all(world.data.xfrc_applied[b, 0] > 0.5 for b in bodies)  # c |u| u, c = 0.02..0.05
+    world.set_wind(None)
+    world.step(4)
+    assert all(np.all(world.data.xfrc_applied[b] == 0.0) for b in bodies)
 
 
 def test_a_battery_control_reaches_that_vehicles_autopilot() -> None:
