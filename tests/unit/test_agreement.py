@@ -199,7 +199,8 @@ def test_team_expectation_follows_the_mode() -> None:
     assert m.command("arm", T0 + 1.0, request_id="a1").ok
     _others_accept(m, "a1", T0 + 1.1)
     e = m.team_expectation()
-    assert e is not None and e.modes == {"ARMED", "TAKEOFF"} and e.joining == {"IDLE"}
+    assert e is not None and e.modes == {"ARMED", "TAKEOFF"}
+    assert e.joining == {"IDLE", "ABORT"}  # an arm also ends an abort that is over
     assert e.command_id == "" and e.grace_s == AGREE  # nothing pending: no one ahead of us
     m.armed(True, T0 + 1.2)
     assert m.command("takeoff", T0 + 1.3, request_id="t1").ok
