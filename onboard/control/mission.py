@@ -812,18 +812,7 @@ class Mission:
             self._enter(Mode.TRACKING, now_s, f"start command: {spec.kind} at {start_time_s:.3f}")
             return Reply(True, f"tracking {spec.kind} from {start_time_s:.3f}")
         if spec is not None and start_time_s is not None and self._can_lower():
-            problem = self._descent_problem(spec, start_time_s, now_s)
-            if problem is None:
-                self._begin_descent(
-                    spec,
-                    start_time_s,
-                    now_s,
-                    Mode.LANDING,
-                    "land command: lowering the load together",
-                )
-                return Reply(True, "landing: lowering the load together")
-            self._enter(Mode.LANDING, now_s, f"land command; the autopilot's Land: {problem}")
-            return Reply(True, f"landing with the autopilot's Land: {problem}")
+            return self._command_descent(Mode.LANDING, spec, start_time_s, now_s)
         self._enter(Mode.LANDING, now_s, "land command")
         return Reply(True, "landing")
 
@@ -883,20 +872,23 @@ class Mission:
             )
             return Reply(True, "aborting: lowering the load together")
         if descent is not None and self._can_lower():
-            problem = self._descent_problem(descent[0], descent[1], now_s)
-            if problem is None:
-                self._begin_descent(
-                    descent[0],
-                    descent[1],
-                    now_s,
-                    Mode.ABORT,
-                    "abort command: lowering the load together",
-                )
-                return Reply(True, "aborting: lowering the load together")
-            self._enter(Mode.ABORT, now_s, f"abort command; the autopilot's Land: {problem}")
-            return Reply(True, f"aborting with the autopilot's Land: {problem}")
+            return self._command_descent(Mode.ABORT, descent[0], descent[1], now_s)
         self._enter(Mode.ABORT, now_s, "abort command")
         return Reply(True, "aborting")
+
+    def _command_descent(
+        self, mode: Mode, spec: TrajectorySpec, start_s: float, now_s: float
+    ) -> Reply:
+        """``land`` (LANDING) or ``abort`` (ABORT) with a descent, from a mode that can take
+        part: lower the load together, or PX4's Land saying why the descent does not pass."""
+        name, verb = ("land", "landing") if mode is Mode.LANDING else ("abort", "aborting")
+        problem = self._descent_problem(spec, start_s, now_s)
+        if problem is None:
+            reason = f"{name} command: lowering the load together"
+            self._begin_descent(spec, start_s, now_s, mode, reason)
+            return Reply(True, f"{verb}: lowering the load together")
+        self._enter(mode, now_s, f"{name} command; the autopilot's Land: {problem}")
+        return Reply(True, f"{verb} with the autopilot's Land: {problem}")
 
     def _can_lower(self) -> bool:
         """This agent can take part in a coordinated landing: in the air, flying the

@@ -957,27 +957,22 @@ def test_a_descent_is_checked_like_a_start(spec: TrajectorySpec, why: str) -> No
     assert f.m.mode is Mode.HOVER
 
 
-def test_land_from_tracking_stops_then_lowers_the_load() -> None:
-    f = _tracking()
+@pytest.mark.parametrize("mode", [Mode.TRACKING, Mode.HOLD])
+def test_land_from_tracking_or_hold_stops_then_lowers_the_load(mode: Mode) -> None:
+    """A descent that does not pass: from TRACKING (a team command) ``land`` is refused,
+    all or nothing; from HOLD (it acts at once) it is the autopilot's Land, never refused."""
+    f = REACH[mode]()
     start = f.t + 1.0
     reply = f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=start)
     assert reply == Reply(True, "landing: lowering the load together")
     assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=HERE)
-    g = _tracking()  # a team command: a descent that does not pass is refused
+    g = REACH[mode]()
     reply = g.m.command("land", g.step(), spec=_descent([0.8, 0.0, 1.0]), start_time_s=start)
-    assert not reply.ok and "from the load" in reply.reason and g.m.mode is Mode.TRACKING
-
-
-def test_land_from_hold_lowers_the_load_from_where_it_is_held() -> None:
-    f = _hold()
-    start = f.t + 1.0
-    reply = f.m.command("land", f.step(), spec=_descent([0.0, 0.0, 1.0]), start_time_s=start)
-    assert reply == Reply(True, "landing: lowering the load together")
-    assert f.m.intent == Intent(IntentKind.POSITION_HOLD, target_m=HERE)
-    g = _hold()  # a descent that does not pass: the autopilot's Land, never a refusal
-    reply = g.m.command("land", g.step(), spec=_descent([0.8, 0.0, 1.0]), start_time_s=start)
-    assert reply.ok and "the autopilot's Land" in reply.reason
-    assert g.m.intent == Intent(IntentKind.LAND)
+    if mode is Mode.TRACKING:
+        assert not reply.ok and "from the load" in reply.reason and g.m.mode is Mode.TRACKING
+    else:
+        assert reply.ok and "the autopilot's Land" in reply.reason
+        assert g.m.intent == Intent(IntentKind.LAND)
 
 
 @pytest.mark.parametrize("mode", [Mode.HOVER, Mode.TRACKING, Mode.HOLD])
