@@ -50,6 +50,7 @@ from onboard.core.reference import (
 )
 from onboard.io.ports import Bus
 from onboard.protocol import keys, messages
+from onboard.protocol.modes import LOWER_FROM
 
 FloatArray = NDArray[np.float64]
 
@@ -419,20 +420,21 @@ async def run_trajectory(
     return log
 
 
-#: Modes from which the team can lower the load together (docs/design.md §7).
-DESCENT_FROM = frozenset({"HOVER", "TRACKING", "HOLD"})
+#: The modes from which the team lowers the load together, by their wire names.
+LOWER_FROM_NAMES = frozenset(m.value for m in LOWER_FROM)
 #: How long ``abort`` waits for every agent's status before it sends a plain abort [s].
 ABORT_LOOK_S = 0.5
 
 
 def descent_args(watch: TeamWatch, command: str, say: Say = _quiet) -> dict[str, Any]:
     """The coordinated landing's descent for ``command`` (``land`` or ``abort``) as its
-    arguments, when every agent reports a mode of :data:`DESCENT_FROM` and a load pose
+    arguments, when every agent reports a mode of :data:`~onboard.protocol.modes.LOWER_FROM`
+    and a load pose
     is known: straight down from the load (:func:`onboard.core.reference.descent_spec`),
     starting DESCENT_START_IN_S from now; else {} (every drone lands on its own, PX4's Land)."""
     statuses = watch.statuses
     together = len(statuses) == watch.team.n_robots and all(
-        s.mode in DESCENT_FROM for s in statuses.values()
+        s.mode in LOWER_FROM_NAMES for s in statuses.values()
     )
     if not (together and any(s.load_p is not None for s in statuses.values())):
         return {}

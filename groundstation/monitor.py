@@ -252,7 +252,7 @@ class TeamView:
             if s.mode in ("LANDING", "ABORT"):  # together, or each drone on its own?
                 how = "in the team's descent" if s.descent is not None else "the autopilot's Land"
                 out.append(f"agent {i}: {s.mode}, {how}: {s.reason}")
-            if s.alpha_rad is not None and self.alpha_alarm(s):
+            if self.alpha_alarm(s):
                 out.append(
                     f"agent {i}: alpha {s.alpha_rad:.3f} rad near a bound "
                     f"[{c.alpha_min_rad:.3f}, {c.alpha_max_rad:.3f}]"

@@ -163,7 +163,7 @@ from onboard.core.reference import (
     descent_spec,
     make_trajectory,
 )
-from onboard.protocol.modes import Mode
+from onboard.protocol.modes import LOWER_FROM, Mode
 
 #: Modes in which the service flies the vehicle in the autopilot's OFFBOARD mode.
 OFFBOARD_MODES = frozenset({Mode.TAKEOFF, Mode.HOVER, Mode.TRACKING, Mode.HOLD})
@@ -893,11 +893,7 @@ class Mission:
     def _can_lower(self) -> bool:
         """This agent can take part in a coordinated landing: in the air, flying the
         formation or holding it, the vehicle its own (not yielded)."""
-        return (
-            self._mode in (Mode.HOVER, Mode.TRACKING, Mode.HOLD)
-            and self._yielded is None
-            and self._in_air is not False
-        )
+        return self._mode in LOWER_FROM and self._yielded is None and self._in_air is not False
 
     def _begin_descent(
         self, spec: TrajectorySpec, start_s: float, now_s: float, mode: Mode, reason: str
@@ -1063,14 +1059,7 @@ class Mission:
             return
         self._peer_modes[j] = mode
         if descent is not None and mode in ("LANDING", "ABORT"):
-            try:
-                spec = make_trajectory(descent[0]).spec
-            except ValueError:
-                spec = None
-            if spec is not None:
-                self._peer_descents[j] = (spec, descent[1])
-            else:
-                self._peer_descents.pop(j, None)
+            self._peer_descents[j] = descent  # (the status decoder checked the spec)
         else:
             self._peer_descents.pop(j, None)
         self._follow_peers(now_s)

@@ -19,5 +19,9 @@ class Mode(enum.Enum):
     ABORT = "ABORT"
 
 
+#: The modes from which an agent takes part in the coordinated landing (docs/design.md §7):
+#: it flies the formation or holds it. The ground station sends a descent only then.
+LOWER_FROM: frozenset[Mode] = frozenset({Mode.HOVER, Mode.TRACKING, Mode.HOLD})
+
 #: The modes by their wire names, in state-machine order.
 MODE_NAMES: tuple[str, ...] = tuple(m.value for m in Mode)
