@@ -29,7 +29,6 @@ from typing import Any
 import numpy as np
 from numpy.typing import NDArray
 
-from onboard.core import quaternion as quat
 from onboard.protocol.keys import mocap_key, truth_key
 from onboard.protocol.messages import PoseSample
 from onboard.protocol.truth import BodyState
@@ -128,21 +127,36 @@ class MocapEmulator:
             if cfg.dropout_probability > 0 and self._rng.random() < cfg.dropout_probability:
                 self.stats.dropped += 1
                 continue
-            p = np.asarray(body.p, dtype=float) + cfg.position_noise_m * self._rng.standard_normal(
-                3
-            )
-            q = np.asarray(body.q, dtype=float)
+            noise = self._rng.standard_normal(3).tolist()
+            p = [float(x) + cfg.position_noise_m * n for x, n in zip(body.p, noise, strict=True)]
+            q = [float(x) for x in body.q]
             if cfg.orientation_noise_rad > 0:
-                dq = quat.exp_map(cfg.orientation_noise_rad * self._rng.standard_normal(3))
-                q = quat.multiply(q, dq)
-            q = quat.normalize(q)
-            if q[0] < 0:
-                q = -q
+                phi = (cfg.orientation_noise_rad * self._rng.standard_normal(3)).tolist()
+                q = _perturbed(q, phi)
+            norm = math.hypot(*q)
+            sign = -1.0 if q[0] < 0 else 1.0
+            q = [sign * x / norm for x in q]
             delay = cfg.latency_s
             if cfg.latency_jitter_s > 0:
                 delay += cfg.latency_jitter_s * float(self._rng.random())
-            sample = PoseSample(t_s=unix_s, p=p, q=q)
+            sample = PoseSample(t_s=unix_s, p=np.array(p), q=np.array(q))
             heapq.heappush(self._queue, (now_s + delay, next(self._order), name, sample))
+
+
+def _perturbed(q: list[float], phi: list[float]) -> list[float]:
+    """q ⊗ exp(φ), body-frame rotation vector φ (:func:`onboard.core.quaternion.exp_map`
+    and ``multiply``, in plain floats: four bodies at 120 Hz in the simulator's loop)."""
+    hx, hy, hz = 0.5 * phi[0], 0.5 * phi[1], 0.5 * phi[2]
+    th = math.sqrt(hx * hx + hy * hy + hz * hz)
+    c, k = (math.cos(th), math.sin(th) / th) if th > 1e-6 else (1.0 - th * th / 2.0, 1.0)
+    bw, bx, by, bz = c, k * hx, k * hy, k * hz
+    aw, ax, ay, az = q
+    return [
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ]
 
 
 class RateGate:

@@ -56,6 +56,8 @@ PLATE_HALF_THICKNESS_M = 0.01
 ON_GROUND_TOLERANCE_M = 0.02
 #: A cable carrying more than this is reported taut [N].
 TAUT_TENSION_N = 1e-3
+#: MuJoCo's constraint type of a tendon limit (the cables), as a plain int.
+_LIMIT_TENDON = int(mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON)
 #: Initial cable length used at most, as a fraction of the cable length.
 INITIAL_SLACK_FRACTION = 0.85
 
@@ -678,8 +680,10 @@ class World(DronePlant):
         nefc = int(d.nefc)
         out = np.zeros(self.model.ntendon)
         if nefc:
-            rows = np.flatnonzero(d.efc_type[:nefc] == mujoco.mjtConstraint.mjCNSTR_LIMIT_TENDON)
-            np.add.at(out, d.efc_id[rows], d.efc_force[rows])
+            # an int, not the enum: numpy compares an array with a pybind11 enum element by
+            # element in Python (0.15 ms a call, at the MoCap and truth rates)
+            rows = np.flatnonzero(d.efc_type[:nefc] == _LIMIT_TENDON)
+            out += np.bincount(d.efc_id[rows], weights=d.efc_force[rows], minlength=out.size)
         return out[self._cable_ids]
 
     def truth(self) -> Truth:
