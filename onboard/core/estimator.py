@@ -319,14 +319,13 @@ class LoadEstimator:
         deg = min(self.degree, n - 1)
         A = np.vander(s, deg + 1, increasing=True)
         Y = np.empty((n, 6))
-        for k, x in enumerate(self._samples):
-            Y[k, 0:3] = x.p
-            Y[k, 3:6] = quat.log_map(quat.multiply(q_ref_c, x.q))
+        Y[:, 0:3] = [x.p for x in self._samples]
+        Y[:, 3:6] = quat.log_map(quat.multiply(q_ref_c, np.array([x.q for x in self._samples])))
         coef: FloatArray = np.asarray(np.linalg.lstsq(A, Y, rcond=None)[0], dtype=float)
         p0, v = coef[0, 0:3], coef[1, 0:3] / self.window_s
         phi0, w = coef[0, 3:6], coef[1, 3:6] / self.window_s
         q = quat.normalize(quat.multiply(newest.q, quat.exp_map(phi0)))
-        omega = w - 0.5 * np.cross(phi0, w)
+        omega = w - 0.5 * quat.cross(phi0, w)
         return _Fit(t=newest.t, p=p0, q=q, v=v, omega_body=omega, n=n)
 
 
@@ -348,7 +347,7 @@ def cable_state(
     alpha = circle.angle(p_rel)
     p_on_circle = circle.point(alpha)
     tangent = circle.tangent(alpha)
-    u = R.T @ (np.asarray(v_robot, dtype=float) - load.v) - np.cross(load.omega_body, p_on_circle)
+    u = R.T @ (np.asarray(v_robot, dtype=float) - load.v) - quat.cross(load.omega_body, p_on_circle)
     omega_alpha = float(tangent @ u) / float(tangent @ tangent)
     return alpha, omega_alpha
 

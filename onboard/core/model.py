@@ -146,7 +146,7 @@ def load_wrench(
     J = np.diag(team.load.inertia_kgm2)
     w, dw = np.asarray(omega_body, dtype=float), np.asarray(omega_dot_body, dtype=float)
     a = np.asarray(a_load, dtype=float) + np.array([0.0, 0.0, GRAVITY_MPS2])
-    return np.concatenate([team.load.mass_kg * (R.T @ a), J @ dw + np.cross(w, J @ w)])
+    return np.concatenate([team.load.mass_kg * (R.T @ a), J @ dw + quat.cross(w, J @ w)])
 
 
 def cable_forces(

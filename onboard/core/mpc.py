@@ -223,10 +223,10 @@ class Mpc:
         if self._ubw is not None:
             return self._ubw
         ubw = self.solver.ubw.copy()
+        nodes = range(self._lead_node, self.layout.horizon + 1)
         for k, ceiling in enumerate(self.alpha_ceilings()):
-            for h in range(self._lead_node, self.layout.horizon + 1):
-                i = self.solver.alpha_index(h, k)
-                ubw[i] = min(ubw[i], ceiling)
+            i = [self.solver.alpha_index(h, k) for h in nodes]
+            ubw[i] = np.minimum(ubw[i], ceiling)
         self._ubw = ubw
         return ubw
 
@@ -398,7 +398,7 @@ class Mpc:
 
 def quat_step(q: FloatArray, phi: FloatArray) -> FloatArray:
     """Row-wise q ⊗ exp(φ/2) for rotation vectors φ (the exact step of (2)), unit rows."""
-    out = np.array([quat.multiply(qi, quat.exp_map(pi)) for qi, pi in zip(q, phi, strict=True)])
+    out = quat.multiply(q, quat.exp_map(phi))
     return out / np.linalg.norm(out, axis=1, keepdims=True)
 
 

@@ -17,17 +17,31 @@ IDENTITY: FloatArray = np.array([1.0, 0.0, 0.0, 0.0])
 
 
 def multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:
-    """Hamilton product a ⊗ b = Q(a) b (paper §II-A)."""
-    aw, ax, ay, az = np.asarray(a, dtype=float)
-    bw, bx, by, bz = np.asarray(b, dtype=float)
-    return np.array(
-        [
-            aw * bw - ax * bx - ay * by - az * bz,
-            aw * bx + ax * bw + ay * bz - az * by,
-            aw * by - ax * bz + ay * bw + az * bx,
-            aw * bz + ax * by - ay * bx + az * bw,
-        ]
-    )
+    """Hamilton product a ⊗ b = Q(a) b (paper §II-A).
+
+    ``a`` and ``b`` are quaternions (4,) or rows of them (n, 4), broadcast row by
+    row (one quaternion against n rows, or n against n).
+    """
+    a_arr, b_arr = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
+    aw, ax, ay, az = a_arr.T
+    bw, bx, by, bz = b_arr.T
+    parts = [
+        aw * bw - ax * bx - ay * by - az * bz,
+        aw * bx + ax * bw + ay * bz - az * by,
+        aw * by - ax * bz + ay * bw + az * bx,
+        aw * bz + ax * by - ay * bx + az * bw,
+    ]
+    if a_arr.ndim == 1 and b_arr.ndim == 1:
+        return np.array(parts)
+    return np.stack(np.broadcast_arrays(*parts), axis=-1)
+
+
+def cross(a: ArrayLike, b: ArrayLike) -> FloatArray:
+    """a × b of two 3-vectors (the vector part of [0, a] ⊗ [0, b]); ``np.cross`` costs
+    ten times as much on one pair, and the control tick takes several."""
+    ax, ay, az = np.asarray(a, dtype=float)
+    bx, by, bz = np.asarray(b, dtype=float)
+    return np.array([ay * bz - az * by, az * bx - ax * bz, ax * by - ay * bx])
 
 
 def conjugate(q: ArrayLike) -> FloatArray:
@@ -105,10 +119,17 @@ def exp_map(rotation_vector: ArrayLike) -> FloatArray:
     """exp([0, φ/2]) for a rotation vector φ: the quaternion of rotating by φ.
 
     Smooth at φ = 0 (series for sin(θ)/θ), so q ⊗ exp_map(ω Δt) is the exact
-    discretisation of (2) for constant body rate ω.
+    discretisation of (2) for constant body rate ω. φ (3,) or rows (n, 3).
     """
     phi = np.asarray(rotation_vector, dtype=float)
     half = 0.5 * phi
+    if phi.ndim > 1:
+        th2 = np.einsum("ij,ij->i", half, half)
+        small = th2 < 1e-12
+        th = np.sqrt(th2)
+        c = np.where(small, 1.0 - th2 / 2.0, np.cos(th))
+        sinc = np.where(small, 1.0 - th2 / 6.0, np.sin(th) / np.where(small, 1.0, th))
+        return np.column_stack([c, sinc[:, None] * half])
     th2 = float(half @ half)
     if th2 < 1e-12:
         c = 1.0 - th2 / 2.0
@@ -124,20 +145,32 @@ def log_map(q: ArrayLike) -> FloatArray:
     """Rotation vector φ with exp_map(φ) = ±q (inverse of :func:`exp_map`).
 
     The shortest rotation (|φ| ≤ π) is returned, so q and −q give the same φ;
-    smooth at the identity (series of θ / sin(θ/2)).
+    smooth at the identity (series of θ / sin(θ/2)). q (4,) or rows (n, 4).
     """
     q = np.asarray(q, dtype=float)
+    if q.ndim > 1:
+        q = np.where(q[:, :1] < 0.0, -q, q)
+        w, vec = q[:, 0], q[:, 1:]
+        s2 = np.einsum("ij,ij->i", vec, vec)
+        small = s2 < 1e-12
+        s_safe = np.sqrt(np.where(small, 1.0, s2))
+        k_rows = np.where(
+            small,
+            2.0 / w * (1.0 - s2 / (3.0 * w * w)),
+            2.0 * np.arctan2(s_safe, w) / s_safe,
+        )
+        return np.asarray(k_rows[:, None] * vec, dtype=float)
     if q[0] < 0.0:
         q = -q
-    w = float(q[0])
+    w_s = float(q[0])
     vec = q[1:]
-    s2 = float(vec @ vec)
-    if s2 < 1e-12:
+    s2_s = float(vec @ vec)
+    if s2_s < 1e-12:
         # 2 atan2(s, w) / s = (2 / w) (1 − s² / (3 w²) + O(s⁴)), w ≈ 1 here.
-        k = 2.0 / w * (1.0 - s2 / (3.0 * w * w))
+        k = 2.0 / w_s * (1.0 - s2_s / (3.0 * w_s * w_s))
     else:
-        s = math.sqrt(s2)
-        k = 2.0 * math.atan2(s, w) / s
+        s = math.sqrt(s2_s)
+        k = 2.0 * math.atan2(s, w_s) / s
     return k * vec
 
 

@@ -284,18 +284,20 @@ def _small_vector(
             return None
         items = value.tolist()
     elif isinstance(value, list | tuple) and len(value) == n:
-        if not all(_is_number(x) for x in value):
+        if not all(map(_is_number, value)):
             return None
-        items = list(value)
+        items = value
     else:
         return None
+    # map() over builtins, not generator expressions: every MoCap sample (120 Hz per
+    # body, decoded by each agent, the recorder and the monitor) comes through here
     try:
-        out = [float(x) for x in items]
+        out = list(map(float, items))
     except OverflowError:
         raise MessageError(f"{where}: must be finite") from None
-    if not all(math.isfinite(x) for x in out):
+    if not all(map(math.isfinite, out)):
         raise MessageError(f"{where}: must be finite")
-    if max_abs is not None and any(abs(x) > max_abs for x in out):
+    if max_abs is not None and max(map(abs, out)) > max_abs:
         raise MessageError(f"{where}: entries must be within ±{max_abs:g}")
     return out
 
@@ -350,7 +352,7 @@ def _positions(value: Any, where: str, shape: tuple[int | None, ...] = (3,)) -> 
 def _quaternions(value: Any, where: str, shape: tuple[int | None, ...] = (4,)) -> FloatArray:
     """Unit quaternions (last axis), normalised if within the tolerance of unit norm."""
     if shape == (4,) and (small := _small_vector(value, where, 4)) is not None:
-        norm1 = math.sqrt(sum(x * x for x in small))
+        norm1 = math.hypot(*small)
         if not abs(norm1 - 1.0) <= QUATERNION_NORM_TOLERANCE:
             raise MessageError(
                 f"{where}: not a unit quaternion (norm off by up to {abs(norm1 - 1.0):.3g})"
@@ -414,12 +416,18 @@ def _refuse_constant(name: str) -> Any:
 
 
 def _unique_keys(pairs: list[tuple[str, Any]]) -> dict[str, Any]:
-    out: dict[str, Any] = {}
-    for k, v in pairs:
-        if k in out:
-            raise _JsonRefusedError(f"duplicate key {k!r}")
-        out[k] = v
+    out = dict(pairs)
+    if len(out) != len(pairs):
+        seen: set[str] = set()
+        for k, _ in pairs:
+            if k in seen:
+                raise _JsonRefusedError(f"duplicate key {k!r}")
+            seen.add(k)
     return out
+
+
+#: One decoder for every message (``json.loads`` with hooks builds a new one per call).
+_DECODER = json.JSONDecoder(parse_constant=_refuse_constant, object_pairs_hook=_unique_keys)
 
 
 def _load_object(payload: Any, kind: str) -> dict[str, Any]:
@@ -444,7 +452,7 @@ def _load_object(payload: Any, kind: str) -> dict[str, Any]:
     except UnicodeDecodeError:
         raise MessageError(f"{kind}: payload is not UTF-8") from None
     try:
-        obj = json.loads(text, parse_constant=_refuse_constant, object_pairs_hook=_unique_keys)
+        obj = _DECODER.decode(text)
     except _JsonRefusedError as exc:
         raise MessageError(f"{kind}: {exc}") from None
     except (ValueError, RecursionError) as exc:
