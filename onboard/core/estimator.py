@@ -317,16 +317,33 @@ class LoadEstimator:
         # Time scaled by the window for conditioning: s = τ / window ∈ [−1, 0].
         s = np.array([(x.t - newest.t) / self.window_s for x in self._samples])
         deg = min(self.degree, n - 1)
-        A = np.vander(s, deg + 1, increasing=True)
         Y = np.empty((n, 6))
         Y[:, 0:3] = [x.p for x in self._samples]
         Y[:, 3:6] = quat.log_map(quat.multiply(q_ref_c, np.array([x.q for x in self._samples])))
-        coef: FloatArray = np.asarray(np.linalg.lstsq(A, Y, rcond=None)[0], dtype=float)
+        coef = _polyfit(s, Y, deg)
         p0, v = coef[0, 0:3], coef[1, 0:3] / self.window_s
         phi0, w = coef[0, 3:6], coef[1, 3:6] / self.window_s
         q = quat.normalize(quat.multiply(newest.q, quat.exp_map(phi0)))
         omega = w - 0.5 * quat.cross(phi0, w)
         return _Fit(t=newest.t, p=p0, q=q, v=v, omega_body=omega, n=n)
+
+
+def _polyfit(s: FloatArray, Y: FloatArray, degree: int) -> FloatArray:
+    """Least-squares coefficients (degree + 1, m) of Y(s) = Σ_d c_d s^d, column by column.
+
+    A straight line in closed form (the default fit, every tick: a fifth of
+    ``np.linalg.lstsq``'s time on ten samples); higher degrees by least squares.
+    """
+    if degree == 0:
+        return np.asarray(Y.mean(axis=0, keepdims=True), dtype=float)
+    if degree == 1:
+        s_mean = float(s.mean())
+        ds = s - s_mean
+        y_mean = Y.mean(axis=0)
+        slope = (ds @ (Y - y_mean)) / float(ds @ ds)
+        return np.vstack([y_mean - slope * s_mean, slope])
+    A = np.vander(s, degree + 1, increasing=True)
+    return np.asarray(np.linalg.lstsq(A, Y, rcond=None)[0], dtype=float)
 
 
 def cable_state(
