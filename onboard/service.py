@@ -816,6 +816,7 @@ class OnboardService:
                 "missing": list(self.exchange.stats.last_missing),
                 "missed_iterations": missed_iterations,
                 "iterations": self.stats.iterations,
+                "qp_iterations": self.agent.last_info.qp_iterations,
                 "controller": self.team.controller.kind,
                 "setpoint_sent": sent,
                 "latency_s": latency_s,

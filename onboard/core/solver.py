@@ -69,6 +69,8 @@ class StepInfo:
     iterations: int
     step_inf_norm: float
     message: str = ""
+    #: Interior-point iterations of the step's QP (0: not known, or not a QP step).
+    qp_iterations: int = 0
 
 
 class OcpSolver:
@@ -171,10 +173,11 @@ class OcpSolver:
         stats = self._qp.stats()
         dw = np.asarray(sol["x"]).ravel()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(dw)))
+        qp_iterations = int(stats.get("iter_count", 0))
         if not ok:
             msg = str(stats.get("return_status", "QP failed"))
-            return w, StepInfo(False, 1, float("nan"), msg)
-        return w + dw, StepInfo(True, 1, float(np.max(np.abs(dw))))
+            return w, StepInfo(False, 1, float("nan"), msg, qp_iterations)
+        return w + dw, StepInfo(True, 1, float(np.max(np.abs(dw))), "", qp_iterations)
 
     def _step_bound(self, bound: FloatArray, w: FloatArray) -> FloatArray:
         out = bound - w

@@ -253,6 +253,10 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
             "neighbours": {"type": "object", "description": "neighbours' vectors used"},
             "missing": {"type": "array", "description": "neighbours missed in the last slot"},
             "iterations": {"type": "integer"},
+            "qp_iterations": {
+                "type": "integer",
+                "description": "interior-point iterations of the last solve's QP",
+            },
             "missed_iterations": {"type": "integer"},
             "controller": {"type": "string"},
             "setpoint_sent": {"type": "boolean"},
