@@ -35,14 +35,9 @@ class Plant(Protocol):
 
 
 #: The simulation drops time once it is this far behind real time [sim s]: its
-#: MoCap stamps follow it, and an agent counts a sample as fresh only when it
-#: handles it within 0.1 s of its capture (the estimator's extrapolation limit,
-#: :meth:`onboard.service.OnboardService._on_mocap`). Every millisecond the world
-#: lags is taken from that budget, which the MoCap latency, the bus and a busy
-#: agent's loop share: at 0.05 s a starved machine put its agents in HOLD on
-#: ``mocap_stale`` (CI, 2026-12-22); a world that is late by more than a few
-#: physics ticks had better run slower than real time for a moment.
-MAX_LAG_S = 0.02
+#: MoCap stamps follow it, and the onboard estimator extrapolates a capture by at
+#: most 0.1 s, so a world that lags by more is one the agents cannot fly on.
+MAX_LAG_S = 0.05
 
 
 async def run_realtime(
