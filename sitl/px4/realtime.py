@@ -35,8 +35,11 @@ class Plant(Protocol):
 
 
 #: The simulation drops time once it is this far behind real time [sim s]: its
-#: MoCap stamps follow it, and the onboard estimator extrapolates a capture by at
-#: most 0.1 s, so a world that lags by more is one the agents cannot fly on.
+#: MoCap stamps follow it, and an agent counts a sample fresh only if it handles it
+#: within 0.1 s of its capture, so a world lagging by more is one the agents cannot
+#: fly on. Dropping sooner is worse: every drop makes the world run slower than the
+#: clock the agents plan in, and at 0.02 s a starved machine dropped 3-9 % of each
+#: flight and the circle broke up (docs/results.md, 2026-12-22).
 MAX_LAG_S = 0.05
 
 
