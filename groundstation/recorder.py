@@ -1,6 +1,7 @@
 """``flycrane-gs record``: every team topic into one MCAP file.
 
-Subscribes to ``flycrane/<team>/**`` and writes each sample as it arrives; the
+Subscribes to ``flycrane/<team>/**`` (or, with ``--topics``, to the listed key
+expressions under ``flycrane/<team>/`` only) and writes each sample as it arrives; the
 channel layout, schemas and metadata are in :mod:`onboard.io.mcap.schemas`. Load
 and drone poses use Foxglove's ``foxglove.PoseInFrame`` schema, so Foxglove's
 3D and plot panels open the file without configuration.
@@ -273,11 +274,47 @@ def _compression() -> CompressionType:
     return CompressionType.NONE
 
 
-def attach(bus: Bus, recorder: Recorder, team_name: str) -> Subscription:
-    """Subscribe ``recorder`` to ``flycrane/<team_name>/**`` on ``bus`` (close it to stop)."""
-    return bus.subscribe(
-        keys.key(team_name, "**"),
-        lambda key, payload: recorder.write(key, payload),
+#: What ``record`` subscribes to under ``flycrane/<team>/`` by default: everything.
+ALL_TOPICS: tuple[str, ...] = ("**",)
+
+
+class _Subscriptions:
+    """Several subscriptions closed as one."""
+
+    def __init__(self, subscriptions: Sequence[Subscription]) -> None:
+        self._subscriptions = list(subscriptions)
+
+    def close(self) -> None:
+        for subscription in self._subscriptions:
+            subscription.close()
+
+
+def topic_list(text: str) -> tuple[str, ...]:
+    """``--topics``: comma-separated key expressions under ``flycrane/<team>/``; ValueError
+    naming the bad one."""
+    from onboard.io.bus.common import validate_key_expr
+
+    topics = tuple(t.strip() for t in text.split(","))
+    for topic in topics:
+        try:
+            validate_key_expr(topic)
+        except ValueError as exc:
+            raise ValueError(f"--topics: {exc}") from None
+    return topics
+
+
+def attach(
+    bus: Bus, recorder: Recorder, team_name: str, topics: Sequence[str] = ALL_TOPICS
+) -> Subscription:
+    """Subscribe ``recorder`` to ``flycrane/<team_name>/<topic>`` for each of ``topics``
+    (key expressions, default every topic) on ``bus``; close the result to stop."""
+    return _Subscriptions(
+        [
+            bus.subscribe(
+                keys.key(team_name, topic), lambda key, payload: recorder.write(key, payload)
+            )
+            for topic in topics
+        ]
     )
 
 
@@ -286,10 +323,12 @@ async def record(
     recorder: Recorder,
     duration_s: float | None = None,
     stop: asyncio.Event | None = None,
+    topics: Sequence[str] = ALL_TOPICS,
 ) -> RecorderStats:
-    """Record from ``bus`` until ``duration_s`` has passed or ``stop`` is set; closes the file."""
+    """Record ``topics`` (default all) from ``bus`` until ``duration_s`` has passed or ``stop``
+    is set; closes the file."""
     stop = stop or asyncio.Event()
-    subscription = attach(bus, recorder, recorder.team.name)
+    subscription = attach(bus, recorder, recorder.team.name, topics)
     try:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         while not stop.is_set():
@@ -309,19 +348,30 @@ async def record(
 
 
 def record_main(argv: Sequence[str]) -> int:
-    """``flycrane-gs record -o FILE.mcap [--duration S] --team FILE [--zenoh-config FILE]``."""
+    """``flycrane-gs record -o FILE.mcap [--duration S] [--topics K,...] --team FILE
+    [--zenoh-config FILE]``."""
     ap = argparse.ArgumentParser(prog="flycrane-gs record", description=__doc__.split("\n")[0])
     ap.add_argument("-o", "--output", required=True, help="MCAP file to write")
     ap.add_argument("--duration", type=float, default=None, help="stop after S seconds")
+    ap.add_argument(
+        "--topics",
+        default=",".join(ALL_TOPICS),
+        help="comma-separated key expressions under flycrane/<team>/ to record, e.g. "
+        "'sim/truth,reference,agent/*/status' (default: every topic)",
+    )
     ap.add_argument("--team", required=True, help="team TOML file")
     ap.add_argument(
         "--zenoh-config",
         help="Zenoh JSON5 config (default: loopback, the simulator's tcp/127.0.0.1:7447)",
     )
     args = ap.parse_args(list(argv))
+    try:
+        topics = topic_list(args.topics)
+    except ValueError as exc:
+        ap.error(str(exc))
     team = load_team(args.team)
     toml_text = Path(args.team).read_text(encoding="utf-8")
-    stats = asyncio.run(_record_cli(args, team, toml_text))
+    stats = asyncio.run(_record_cli(args, team, toml_text, topics))
     print(
         f"{args.output}: {stats.written} messages on {len(stats.by_topic)} topics, "
         f"{stats.undecodable} undecodable (stored raw), {stats.foreign} foreign"
@@ -329,10 +379,12 @@ def record_main(argv: Sequence[str]) -> int:
     return 0
 
 
-async def _record_cli(args: argparse.Namespace, team: TeamConfig, toml_text: str) -> RecorderStats:
+async def _record_cli(
+    args: argparse.Namespace, team: TeamConfig, toml_text: str, topics: Sequence[str]
+) -> RecorderStats:
     async with team_bus(args.zenoh_config) as (bus, stop):
         recorder = Recorder(args.output, team, team_toml=toml_text, team_source=args.team)
-        return await record(bus, recorder, args.duration, stop)
+        return await record(bus, recorder, args.duration, stop, topics)
 
 
 @contextlib.asynccontextmanager

@@ -206,3 +206,44 @@ def test_foxglove_pose_round_trip() -> None:
     assert msg["frame_id"] == "world" and msg["timestamp"]["nsec"] == 250_000_000
     t, p, q2 = schemas.pose_from_foxglove(msg)
     assert t == pytest.approx(T0 + 0.25) and np.allclose(p, P0) and np.allclose(q2, q)
+
+
+def test_record_topics_keeps_only_the_listed_key_expressions(tmp_path: Path) -> None:
+    """``flycrane-gs record --topics sim/truth,agent/*/status``: the truth and every agent's
+    status are written, the 120 Hz MoCap and anything else under the team are not; a bad
+    key expression is refused with the option's name."""
+    import asyncio
+
+    from groundstation.recorder import record, topic_list
+    from onboard.io.bus.memory import MemoryNetwork
+
+    team = load_team(TEAM_FILE)
+    out = tmp_path / "some.mcap"
+    t, p, q, _ = _team_pose(team, 0)
+    pose = messages.PoseSample(t_s=t, p=p, q=q).to_json()
+    truth = encode_truth(t, 0.0, {"load": BodyState(p, q, np.zeros(3), np.zeros(3))})
+
+    async def main() -> None:
+        network = MemoryNetwork()
+        async with network.bus("gs") as gs, network.bus("sim") as sim:
+            stop = asyncio.Event()
+            recorder = Recorder(out, team)
+            task = asyncio.create_task(
+                record(gs, recorder, stop=stop, topics=topic_list("sim/truth,agent/*/status"))
+            )
+            await asyncio.sleep(0.05)
+            sim.publish(keys.mocap_key(team.name, "load"), pose)
+            sim.publish(keys.truth_key(team.name), truth)
+            sim.publish(keys.key(team.name, "agent/1/status"), b'{"not": "a status"}')
+            sim.publish(keys.reference_key(team.name), b"{}")
+            await asyncio.sleep(0.05)
+            stop.set()
+            stats = await task
+            assert set(stats.by_topic) == {
+                keys.truth_key(team.name),
+                keys.key(team.name, "agent/1/status") + schemas.RAW_SUFFIX,
+            }, stats
+
+    asyncio.run(main())
+    with pytest.raises(ValueError, match="--topics: invalid key expression"):
+        topic_list("sim/truth,,reference")
