@@ -4,9 +4,16 @@
 operator's terminal: its heartbeat is what the agents' ground-station watchdog
 hears), then ``flycrane-gs launch``, ``run circle``, ``land`` — each with nothing
 but ``--team`` (and ``--id``), as the README tells an operator, while
-``flycrane-gs record`` keeps the simulator's ground truth. Judged from that truth
-with ``flycrane-gs report``: robots never closer than 0.5 m, α inside its bounds,
-the circle within the demo's acceptance, every drone landed and disarmed.
+``flycrane-gs record --topics`` keeps what the judge reads: the simulator's ground
+truth, the reference and the statuses. Judged from that truth with ``flycrane-gs
+report``: robots never closer than 0.5 m, α inside its bounds, the circle within
+the demo's acceptance, every drone landed and disarmed.
+
+The recorder is the test's instrument, not part of the README's flight, and on a
+real team it runs on the ground station's computer. Here it shares two cores
+with the simulated companion computers: recording every topic (the 120 Hz MoCap
+of four bodies, the consensus vectors) costs a sixth of a core, and on a slow
+day about half of such flights failed (docs/results.md, 2026-12-22).
 
 Default options means fixed default ports (Zenoh 7447, MAVLink 14540+i): the
 whole flight runs in a network namespace of its own (:class:`sitl.testbed.netns.IsolatedHost`),
@@ -35,6 +42,8 @@ pytestmark = pytest.mark.timeout(900)
 ROOT = Path(__file__).resolve().parents[2]
 TEAM = "onboard/config/teams/paper3.toml"
 BIN = Path(sys.executable).parent
+#: What ``flycrane-gs report`` judges the flight from (module docstring).
+JUDGED = "sim/truth,reference,agent/*/status"
 #: The demo's acceptance for the circle (sitl.testbed.demo.TRACKING).
 ACCEPTANCE = {"rms_pos_m": 0.03, "max_pos_m": 0.06, "max_ori_deg": 5.0}
 
@@ -129,7 +138,9 @@ def test_the_readme_flight_by_hand_is_safe(flight: Flight) -> None:
     f.start("monitor", "flycrane-gs", "monitor", "--team", TEAM)  # the operator's terminal
     _wait_until_idle(f, 300.0)
     recording = f.workdir / "flight.mcap"
-    recorder = f.start("record", "flycrane-gs", "record", "-o", str(recording), "--team", TEAM)
+    recorder = f.start(
+        "record", "flycrane-gs", "record", "-o", str(recording), "--team", TEAM, "--topics", JUDGED
+    )
     time.sleep(2.0)
 
     for step in (("launch",), ("run", "circle"), ("land",)):
