@@ -334,8 +334,6 @@ def _polyfit(s: FloatArray, Y: FloatArray, degree: int) -> FloatArray:
     A straight line in closed form (the default fit, every tick: a fifth of
     ``np.linalg.lstsq``'s time on ten samples); higher degrees by least squares.
     """
-    if degree == 0:
-        return np.asarray(Y.mean(axis=0, keepdims=True), dtype=float)
     if degree == 1:
         s_mean = float(s.mean())
         ds = s - s_mean

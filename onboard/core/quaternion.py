@@ -23,37 +23,17 @@ def multiply(a: ArrayLike, b: ArrayLike) -> FloatArray:
     row (one quaternion against n rows, or n against n).
     """
     a_arr, b_arr = np.asarray(a, dtype=float), np.asarray(b, dtype=float)
-    if a_arr.ndim == 1 and b_arr.ndim == 1:
-        aw, ax, ay, az = a_arr
-        bw, bx, by, bz = b_arr
-        return np.array(
-            [
-                aw * bw - ax * bx - ay * by - az * bz,
-                aw * bx + ax * bw + ay * bz - az * by,
-                aw * by - ax * bz + ay * bw + az * bx,
-                aw * bz + ax * by - ay * bx + az * bw,
-            ]
-        )
-    if a_arr.ndim == 1:  # a ⊗ b_k = L(a) b_k for every row
-        aw, ax, ay, az = a_arr
-        left = np.array(
-            [[aw, -ax, -ay, -az], [ax, aw, -az, ay], [ay, az, aw, -ax], [az, -ay, ax, aw]]
-        )
-        return np.asarray(b_arr @ left.T, dtype=float)
-    if b_arr.ndim == 1:  # a_k ⊗ b = R(b) a_k
-        bw, bx, by, bz = b_arr
-        right = np.array(
-            [[bw, -bx, -by, -bz], [bx, bw, bz, -by], [by, -bz, bw, bx], [bz, by, -bx, bw]]
-        )
-        return np.asarray(a_arr @ right.T, dtype=float)
     aw, ax, ay, az = a_arr.T
     bw, bx, by, bz = b_arr.T
-    out = np.empty(a_arr.shape)
-    out[:, 0] = aw * bw - ax * bx - ay * by - az * bz
-    out[:, 1] = aw * bx + ax * bw + ay * bz - az * by
-    out[:, 2] = aw * by - ax * bz + ay * bw + az * bx
-    out[:, 3] = aw * bz + ax * by - ay * bx + az * bw
-    return out
+    out = np.array(
+        [
+            aw * bw - ax * bx - ay * by - az * bz,
+            aw * bx + ax * bw + ay * bz - az * by,
+            aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw,
+        ]
+    )
+    return out if out.ndim == 1 else out.T
 
 
 def cross(a: ArrayLike, b: ArrayLike) -> FloatArray:

@@ -683,7 +683,7 @@ class World(DronePlant):
             # an int, not the enum: numpy compares an array with a pybind11 enum element by
             # element in Python (0.15 ms a call, at the MoCap and truth rates)
             rows = np.flatnonzero(d.efc_type[:nefc] == _LIMIT_TENDON)
-            out += np.bincount(d.efc_id[rows], weights=d.efc_force[rows], minlength=out.size)
+            out = np.bincount(d.efc_id[rows], weights=d.efc_force[rows], minlength=out.size)
         return out[self._cable_ids]
 
     def truth(self) -> Truth:
