@@ -42,6 +42,7 @@ from typing import IO, Any
 from mcap.writer import CompressionType, Writer
 
 from onboard.config import TeamConfig, load_team
+from onboard.io.bus.common import validate_key_expr
 from onboard.io.mcap import flush_writer, schemas
 from onboard.io.ports import Bus, Subscription
 from onboard.protocol import keys, messages
@@ -278,22 +279,9 @@ def _compression() -> CompressionType:
 ALL_TOPICS: tuple[str, ...] = ("**",)
 
 
-class _Subscriptions:
-    """Several subscriptions closed as one."""
-
-    def __init__(self, subscriptions: Sequence[Subscription]) -> None:
-        self._subscriptions = list(subscriptions)
-
-    def close(self) -> None:
-        for subscription in self._subscriptions:
-            subscription.close()
-
-
 def topic_list(text: str) -> tuple[str, ...]:
     """``--topics``: comma-separated key expressions under ``flycrane/<team>/``; ValueError
     naming the bad one."""
-    from onboard.io.bus.common import validate_key_expr
-
     topics = tuple(t.strip() for t in text.split(","))
     for topic in topics:
         try:
@@ -305,17 +293,13 @@ def topic_list(text: str) -> tuple[str, ...]:
 
 def attach(
     bus: Bus, recorder: Recorder, team_name: str, topics: Sequence[str] = ALL_TOPICS
-) -> Subscription:
+) -> list[Subscription]:
     """Subscribe ``recorder`` to ``flycrane/<team_name>/<topic>`` for each of ``topics``
-    (key expressions, default every topic) on ``bus``; close the result to stop."""
-    return _Subscriptions(
-        [
-            bus.subscribe(
-                keys.key(team_name, topic), lambda key, payload: recorder.write(key, payload)
-            )
-            for topic in topics
-        ]
-    )
+    (key expressions, default every topic) on ``bus``; close them to stop."""
+    return [
+        bus.subscribe(keys.key(team_name, topic), lambda key, payload: recorder.write(key, payload))
+        for topic in topics
+    ]
 
 
 async def record(
@@ -328,7 +312,7 @@ async def record(
     """Record ``topics`` (default all) from ``bus`` until ``duration_s`` has passed or ``stop``
     is set; closes the file."""
     stop = stop or asyncio.Event()
-    subscription = attach(bus, recorder, recorder.team.name, topics)
+    subscriptions = attach(bus, recorder, recorder.team.name, topics)
     try:
         deadline = None if duration_s is None else time.monotonic() + duration_s
         while not stop.is_set():
@@ -341,8 +325,9 @@ async def record(
                 await asyncio.wait_for(stop.wait(), timeout)
             recorder.flush()
     finally:
-        with contextlib.suppress(Exception):
-            subscription.close()
+        for subscription in subscriptions:
+            with contextlib.suppress(Exception):
+                subscription.close()
         recorder.close()
     return recorder.stats
 
