@@ -15,6 +15,7 @@ key                              builder                payload
 ``gs/heartbeat``                 :func:`gs_heartbeat_key`  :class:`GsHeartbeat`
 ``alive/agent/<i>`` (token)      :func:`alive_key`      none (liveliness token)
 ``sim/truth``                    :func:`truth_key`      ground truth, :mod:`onboard.protocol.truth`
+``mocap_status``                 :func:`mocap_status_key`  :class:`MocapStatus` (the MoCap bridge)
 ===============================  =====================  ==========================================
 
 Payload classes are in :mod:`onboard.protocol.messages`. The agent builders accept
@@ -34,6 +35,9 @@ REFERENCE: Final = "reference"
 GS_HEARTBEAT: Final = "gs/heartbeat"
 #: Key of the SITL ground truth, relative to ``flycrane/<team>/``.
 TRUTH: Final = "sim/truth"
+#: Key of the MoCap bridge's status, relative to ``flycrane/<team>/`` (outside ``mocap/``,
+#: where every key is a body's pose).
+MOCAP_STATUS: Final = "mocap_status"
 
 _CHUNK_RE = re.compile(r"[A-Za-z0-9_.-]+")
 _TEAM_RE = re.compile(r"[A-Za-z0-9_-]+")
@@ -116,3 +120,8 @@ def gs_heartbeat_key(team: str) -> str:
 def truth_key(team: str) -> str:
     """``flycrane/<team>/sim/truth``."""
     return key(team, TRUTH)
+
+
+def mocap_status_key(team: str) -> str:
+    """``flycrane/<team>/mocap_status``."""
+    return key(team, MOCAP_STATUS)

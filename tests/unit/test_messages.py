@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -456,3 +457,28 @@ def test_fuzzed_payloads_only_raise_message_error(cls: type) -> None:
         accepted += 1
         assert cls.from_json(msg.to_json()) == msg  # type: ignore[attr-defined]
     assert accepted < 1500
+
+
+def test_pose_sample_encode_writes_what_to_json_writes() -> None:
+    """The MoCap bridge's fast encoder: the same bytes as the message class, and it
+    refuses what the constructor refuses."""
+    from onboard.core import quaternion as quat
+
+    rng = np.random.default_rng(3)
+    for _ in range(200):
+        t = float(1.8e9 + rng.uniform(0, 1e5))
+        p = tuple(float(v) for v in rng.uniform(-50, 50, 3))
+        q = tuple(float(v) for v in quat.normalize(rng.normal(size=4)))
+        payload = m.PoseSample.encode(t, p, q)
+        assert payload == m.PoseSample(t_s=t, p=np.array(p), q=np.array(q)).to_json()
+        back = m.PoseSample.from_json(payload)
+        assert back.t_s == t and tuple(back.p) == p and tuple(back.q) == q
+    for t, p, q in [
+        (1.0, (0.0, 0.0, math.nan), (1.0, 0.0, 0.0, 0.0)),
+        (-1.0, (0.0, 0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+        (1.0, (0.0, 0.0, 0.0), (0.9, 0.0, 0.0, 0.0)),
+        (1.0, (0.0, 0.0), (1.0, 0.0, 0.0, 0.0)),
+        (1.0, (0, 0, 0), (1.0, 0.0, 0.0, 0.0)),
+    ]:
+        with pytest.raises(m.MessageError):
+            m.PoseSample.encode(t, p, q)  # type: ignore[arg-type]
