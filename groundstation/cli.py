@@ -9,6 +9,7 @@
     flycrane-gs kill [--agent I ...] [--yes] --team FILE [--zenoh-config FILE] [--timeout S]
     flycrane-gs monitor --team FILE [--zenoh-config FILE] [--once]
     flycrane-gs certs --team FILE --out DIR [--days N] [--host [MEMBER=]HOST] [--force]
+    flycrane-gs mocap --system vicon|optitrack|qualisys|vrpn|mock|replay --team FILE ...
 
 Every command first waits (up to ``--timeout``) until it sees each agent — its
 liveliness token and its command queryable — and names an agent it never saw
@@ -167,6 +168,7 @@ OFFLINE_COMMANDS = {
     "plot": ("groundstation.plots:plot_main", "plots of a recording"),
     "live": ("groundstation.live:live_main", "the team on a Foxglove WebSocket server"),
     "certs": ("groundstation.certs:certs_main", "the team's TLS CA and member identities"),
+    "mocap": ("groundstation.mocap.cli:mocap_main", "the motion-capture bridge"),
 }
 
 

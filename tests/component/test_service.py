@@ -147,15 +147,18 @@ class Team:
         )
         return self.p_load, self.q_load
 
+    def publish_load(self, t_capture: float, p: np.ndarray, q: np.ndarray) -> None:
+        """The load's MoCap sample, captured at ``t_capture``, on the bus."""
+        sample = messages.PoseSample(t_s=t_capture, p=p, q=q)
+        self.mocap.publish(keys.mocap_key(self.cfg.name, "load"), sample.to_json())
+
     async def step(self, n: int = 1) -> None:
         for _ in range(n):
             self.tick += 1
             t = self.tick * self.period
             self.clock.t_s = t
             if self.mocap_on:
-                p, q = self.load_pose()
-                sample = messages.PoseSample(t_s=t - 0.01, p=p, q=q)
-                self.mocap.publish(keys.mocap_key(self.cfg.name, "load"), sample.to_json())
+                self.publish_load(t - 0.01, *self.load_pose())
             if self.gs_on and self.tick % 15 == 0:
                 beat = messages.GsHeartbeat(t_s=t, source="test")
                 self.mocap.publish(keys.gs_heartbeat_key(self.cfg.name), beat.to_json())
