@@ -9,8 +9,9 @@ package::
                       [--endpoint MEMBER=tls/HOST:PORT ... [--install-dir DIR]] [--force]
 
 Members of a team of N robots are ``agent0`` … ``agent<N-1>``, ``gs`` (the
-ground station and its tools: commands, monitor, record, live) and ``sitl``
-(the simulator, or the MoCap bridge on a real flight). The certificate of
+ground station and its tools: commands, monitor, record, live), ``mocap`` (the
+MoCap bridge, ``flycrane-gs mocap``, on the MoCap computer) and ``sitl`` (the
+simulator, which stands in for the MoCap system and its bridge). The certificate of
 member ``m`` of team ``T`` has the common name ``flycrane-T-m``
 (:func:`common_name`): Zenoh's access control matches remote sessions on it
 (``cert_common_names``, see :mod:`onboard.io.zenoh_config`).
@@ -108,7 +109,8 @@ class CertError(ValueError):
 
 
 def member_names(team: TeamConfig) -> list[str]:
-    """Every member of ``team`` that needs an identity: ``agent0`` …, ``gs``, ``sitl``."""
+    """Every member of ``team`` that needs an identity: ``agent0`` …, ``gs``, ``mocap``,
+    ``sitl``."""
     return team_members(team.n_robots)
 
 
@@ -376,7 +378,7 @@ def _parser() -> argparse.ArgumentParser:
         prog="flycrane-gs certs",
         description=(
             "Create a team's TLS certificate authority and one key + certificate per member "
-            "(agent0.., gs, sitl) for Zenoh mutual TLS and access control."
+            "(agent0.., gs, mocap, sitl) for Zenoh mutual TLS and access control."
         ),
     )
     ap.add_argument("--team", required=True, metavar="FILE", help="team TOML file")

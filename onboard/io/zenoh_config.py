@@ -26,8 +26,9 @@ moment ago (the usual bind-to-port-0 race applies; it is only for tests).
 Secure peers
 ------------
 Every member of a team — ``agent0`` … ``agent<N-1>``, ``gs`` (ground station
-and its tools), ``sitl`` (simulator or MoCap bridge) — has a key and a
-certificate from the team's CA (:mod:`groundstation.certs`) with the common
+and its tools), ``mocap`` (the MoCap bridge, ``flycrane-gs mocap``) and ``sitl``
+(the simulator, which stands in for the MoCap system and its bridge) — has a key
+and a certificate from the team's CA (:mod:`groundstation.certs`) with the common
 name ``flycrane-<team>-<member>``. A secure peer
 
 - speaks TLS only (``transport/link/protocols = ["tls"]``, ``tls/`` locators),
@@ -42,36 +43,39 @@ name ``flycrane-<team>-<member>``. A secure peer
   certificate names no member of the team (another team, say) matches no
   subject and may do nothing at all.
 
-Roles (keys under ``flycrane/<team>/``; "—" is nothing; :data:`ROLES`):
+Roles (keys under ``flycrane/<team>/``; "—" is nothing; :data:`ROLES`). The
+``mocap`` member (the MoCap bridge) may only ``put`` ``mocap/**`` and
+``mocap_status``; ``sitl`` (the simulator, in the bridge's place) may ``put``
+those and ``sim/truth``; neither may do anything else. The others:
 
-================================= ====================== ================ =============
-Zenoh ACL message                 agent i                gs               sitl
-================================= ====================== ================ =============
-``put``                           ``agent/<i>/**``       ``reference``,   ``mocap/**``,
-                                                         ``gs/heartbeat`` ``sim/truth``
-``declare_subscriber``            ``mocap/**``,          ``**``           —
+================================= ====================== ================
+Zenoh ACL message                 agent i                gs
+================================= ====================== ================
+``put``                           ``agent/<i>/**``       ``reference``,
+                                                         ``gs/heartbeat``
+``declare_subscriber``            ``mocap/**``,          ``**``
                                   ``agent/*/consensus``,
                                   ``agent/*/status``,
                                   ``reference``,
                                   ``gs/heartbeat``
-``query``                         —                      ``agent/*/cmd``  —
-``declare_queryable``             ``agent/<i>/cmd``      —                —
-``reply``                         ``agent/<i>/cmd``      —                —
-``liveliness_token``              ``alive/agent/<i>``    —                —
-``declare_liveliness_subscriber`` —                      ``alive/**``     —
-``liveliness_query``              —                      ``alive/**``     —
-================================= ====================== ================ =============
+``query``                         —                      ``agent/*/cmd``
+``declare_queryable``             ``agent/<i>/cmd``      —
+``reply``                         ``agent/<i>/cmd``      —
+``liveliness_token``              ``alive/agent/<i>``    —
+``declare_liveliness_subscriber`` —                      ``alive/**``
+``liveliness_query``              —                      ``alive/**``
+================================= ====================== ================
 
 So only the ground station may command (query ``agent/<i>/cmd``), announce
 the reference or beat the ground-station heartbeat, only agent i may publish
 its consensus, status and plan, answer its commands and hold its presence
-token, and only the simulator / MoCap bridge may publish poses and ground
-truth. Enforcement is on the receiving side (each member's ingress rules), so
-a member running a modified config still cannot command or spoof a peer; Zenoh
-drops a refused message without telling either application. ``delete`` is
-allowed to nobody. Zenoh reads the ACL once, at session start. Presence tokens
-are not secret: every member learns which tokens exist (only agent i's own
-``alive/agent/<i>`` is accepted from it).
+token, only the MoCap bridge (or the simulator in its place) may publish poses,
+and only the simulator ground truth. Enforcement is on the receiving side (each
+member's ingress rules), so a member running a modified config still cannot
+command or spoof a peer; Zenoh drops a refused message without telling either
+application. ``delete`` is allowed to nobody. Zenoh reads the ACL once, at
+session start. Presence tokens are not secret: every member learns which tokens
+exist (only agent i's own ``alive/agent/<i>`` is accepted from it).
 
 Zenoh 1.10 specifics (checked by experiment, ``tests/system/test_security.py``):
 the listener verifies client certificates against ``root_ca_certificate``
@@ -237,8 +241,11 @@ ROLES: Mapping[str, Mapping[str, tuple[str, ...]]] = {
         "declare_liveliness_subscriber": ("alive/**",),
         "liveliness_query": ("alive/**",),
     },
+    "mocap": {
+        "put": ("mocap/**", "mocap_status"),
+    },
     "sitl": {
-        "put": ("mocap/**", "sim/truth"),
+        "put": ("mocap/**", "mocap_status", "sim/truth"),
     },
 }
 
@@ -252,12 +259,12 @@ def member_common_name(team_name: str, member: str) -> str:
 
 
 def team_members(n_robots: int) -> list[str]:
-    """``agent0`` … ``agent<n-1>``, ``gs``, ``sitl``."""
-    return [*(f"agent{i}" for i in range(n_robots)), "gs", "sitl"]
+    """``agent0`` … ``agent<n-1>``, ``gs``, ``mocap``, ``sitl``."""
+    return [*(f"agent{i}" for i in range(n_robots)), "gs", "mocap", "sitl"]
 
 
 def _member_role(member: str, n_robots: int) -> tuple[str, dict[str, str]]:
-    if member in ("gs", "sitl"):
+    if member in ("gs", "mocap", "sitl"):
         return member, {}
     m = _AGENT_RE.fullmatch(member)
     if m is None or int(m.group(1)) >= n_robots:

@@ -94,7 +94,7 @@ def test_certs_command_writes_a_ca_and_one_identity_per_member(
     ca = _cert(out / "ca.pem")
     assert ca.extensions.get_extension_for_class(x509.BasicConstraints).value.ca
     assert _mode(out / "ca.key") == 0o600
-    assert member_names(TEAM) == ["agent0", "agent1", "agent2", "gs", "sitl"]
+    assert member_names(TEAM) == ["agent0", "agent1", "agent2", "gs", "mocap", "sitl"]
     for member in member_names(TEAM):
         assert _mode(out / f"{member}.key") == 0o600, member
         cert = _cert(out / f"{member}.pem")
@@ -393,6 +393,41 @@ def test_an_agent_identity_cannot_command_or_spoof_a_peer(
         time.sleep(0.1)
     assert not any(p.startswith(b"spoofed") for _, p in at_agent0.items + at_gs.items)
     assert sorted(alive) == expected
+    keep.clear()
+
+
+def test_the_mocap_identity_may_publish_poses_and_nothing_else(
+    team_certs: TeamCerts, sessions: Callable[[dict[str, Any]], zenoh.Session]
+) -> None:
+    """The MoCap bridge's identity, even with its own restrictions removed: its poses
+    and status reach an agent and the ground station; a reference, an agent's status
+    or ground truth in its name reach nobody."""
+    endpoints = {m: f"tls/127.0.0.1:{free_port()}" for m in ("agent0", "gs", "mocap")}
+    confs = secure_team_configs(TEAM, team_certs, endpoints)
+    agent0 = sessions(confs["agent0"])
+    gs = sessions(confs["gs"])
+    bridge = sessions(_no_acl(confs["mocap"]))
+    for s in (agent0, gs, bridge):
+        _wait_peers(s, 2)
+    keep: list[Any] = []
+    at_agent0, at_gs = Received(), Received()
+    for sub in ("mocap/**", "agent/*/status", "reference"):
+        keep.append(agent0.declare_subscriber(f"{T}/{sub}", at_agent0))
+    keep.append(gs.declare_subscriber(f"{T}/**", at_gs))
+    time.sleep(0.5)  # declarations propagate
+
+    bridge.put(f"{T}/reference", b"spoofed reference")
+    bridge.put(f"{T}/agent/0/status", b"spoofed status")
+    bridge.put(f"{T}/sim/truth", b"spoofed truth")
+    pose, status = (f"{T}/mocap/load", b"pose"), (f"{T}/mocap_status", b"status")
+    deadline = time.monotonic() + WAIT_S
+    while pose not in at_agent0.items or status not in at_gs.items:
+        assert time.monotonic() < deadline, (at_agent0.items, at_gs.items)
+        bridge.put(*pose)
+        bridge.put(*status)
+        time.sleep(0.1)
+    assert {k for k, _ in at_agent0.items} == {pose[0]}, at_agent0.items
+    assert {k for k, _ in at_gs.items} == {pose[0], status[0]}, at_gs.items
     keep.clear()
 
 
