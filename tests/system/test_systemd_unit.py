@@ -280,12 +280,19 @@ def _verify(path: Path) -> subprocess.CompletedProcess[str]:
     )
 
 
-@pytest.mark.parametrize("name", ["flycrane-onboard@.service", "flycrane-onboard@0.service"])
-def test_systemd_analyze_verify(tmp_path: Path, name: str) -> None:
+@pytest.mark.parametrize(
+    ("name", "source"),
+    [
+        ("flycrane-onboard@.service", UNIT),
+        ("flycrane-onboard@0.service", UNIT),
+        ("flycrane-mocap.service", SYSTEMD / "flycrane-mocap.service"),
+    ],
+)
+def test_systemd_analyze_verify(tmp_path: Path, name: str, source: Path) -> None:
     if shutil.which("systemd-analyze") is None:
         pytest.skip("systemd-analyze not installed (apt-get install systemd to run this check)")
     # verify checks that ExecStart's binary exists: point it at one that does.
-    text = UNIT.read_text()
+    text = source.read_text()
     binary = shlex.split(one(parse_unit(text), "Service", "ExecStart"))[0]
     copy = tmp_path / name
     copy.write_text(text.replace(binary, sys.executable))
@@ -311,3 +318,36 @@ def test_systemd_analyze_verify_catches_mistakes(tmp_path: Path) -> None:
     if result.returncode != 0 and "manager" in result.stderr.lower():
         pytest.skip(f"systemd-analyze cannot run here: {result.stderr.strip()[:200]}")
     assert "WatchdogSecs" in result.stderr
+
+
+# --- the MoCap bridge's unit ----------------------------------------------------------
+
+MOCAP_UNIT = SYSTEMD / "flycrane-mocap.service"
+MOCAP_ENV_EXAMPLE = SYSTEMD / "flycrane-mocap.env.example"
+
+
+def test_mocap_unit_runs_the_bridge_the_env_example_configures() -> None:
+    """The bridge's unit notifies, restarts after a missing body but not after a
+    configuration error, and the command line it builds (unit defaults overridden by
+    the env example) is the bridge's, with every setting of the example in it."""
+    from groundstation.mocap.cli import _parser
+
+    unit = parse_unit(MOCAP_UNIT.read_text())
+    assert one(unit, "Service", "Type") == "notify"
+    assert one(unit, "Service", "Restart") == "on-failure"
+    assert one(unit, "Service", "RestartPreventExitStatus") == "2"
+    assert one(unit, "Service", "EnvironmentFile") == "/etc/flycrane/mocap.env"
+    example = parse_env_file(MOCAP_ENV_EXAMPLE.read_text())
+    assert set(environment(unit)) >= set(example)
+    argv = expand_exec_start(unit, runtime_environment(unit, example, ""), "")
+    assert argv[0].startswith("/") and argv[0].endswith("/flycrane-gs") and argv[1] == "mocap"
+    args = _parser().parse_args(argv[2:])
+    assert (args.system, args.host) == (
+        example["FLYCRANE_MOCAP_SYSTEM"],
+        example["FLYCRANE_MOCAP_HOST"],
+    )
+    assert (args.team, args.zenoh_config) == (
+        example["FLYCRANE_TEAM"],
+        example["FLYCRANE_ZENOH_CONFIG"],
+    )
+    assert args.latency_ms == 5.0  # from FLYCRANE_MOCAP_ARGS, split at spaces
