@@ -27,6 +27,7 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
     ),
     (("bench", "physics"), "sitl.testbed.bench.physics:main", "lockstep physics real-time factor"),
     (("bench", "tracking"), "sitl.testbed.bench.tracking:main", "low-level controller tracking"),
+    (("bench", "mocap"), "sitl.testbed.bench.mocap:main", "MoCap bridge throughput and latency"),
     (
         ("bench", "mission"),
         "sitl.testbed.mission:main",
