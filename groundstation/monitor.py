@@ -19,6 +19,7 @@ Layout (cells separated by ``|``)::
     0     | HOVER | 0.1s | 1:ok 2:LOST | 12.3     | 10   | 1.2e-03 | 4    | +0.00 ...  | 1.050 !
     team | load +0.00 +0.00 +0.68 rpy +0.0 +0.0 +0.0 deg (mocap) | ref line t=3.2 s of 10.0 | err
     formation | separation min 0.87 m (0-1) | alpha 1.301..1.318 rad
+    mocap vicon, bridge p99 0.8 ms | load 120 Hz 0 drop 0 jump | uav0 120 Hz 3 drop 0 jump
     alerts:
       agent 0: peer_lost: agent 2 silent for 0.600 s (peer_lost_s = 0.5)
     malformed: status 3 (last: status.tick: must be an integer, got ...)
@@ -53,6 +54,10 @@ SILENT_AFTER_S: Final = 1.0
 LOAD_POSE_FRESH_S: Final = 1.0
 #: Default redraw rate of the live view [Hz].
 REFRESH_HZ: Final = 10.0
+#: A MoCap body whose newest pose the bridge published longer ago than this is an alert [s].
+MOCAP_BODY_STALE_S: Final = 0.5
+#: The bridge's status (1 Hz) unheard for this long is an alert [s].
+MOCAP_STATUS_SILENT_S: Final = 3.0
 #: Marker after α when it is within ``safety.alpha_margin_rad`` of a bound.
 ALPHA_MARK: Final = "!"
 #: Modes in which the team carries the load on taut cables (α is judged).
@@ -109,6 +114,9 @@ class TeamView:
     load_heard_s: float | None = None
     reference: messages.ReferenceAnnouncement | None = None
     trajectory: Trajectory | None = None
+    #: The MoCap bridge's newest ``mocap_status`` and when it came (none in SITL).
+    mocap_status: messages.MocapStatus | None = None
+    mocap_status_heard_s: float | None = None
     malformed: dict[str, Malformed] = field(default_factory=dict)
     received: Counter[str] = field(default_factory=Counter)
 
@@ -156,6 +164,16 @@ class TeamView:
             self._drop("mocap", str(exc))
             return
         self.load_heard_s = now_s
+
+    def on_mocap_status(self, payload: bytes, now_s: float) -> None:
+        """The MoCap bridge's ``mocap_status``."""
+        self.received["mocap_status"] += 1
+        try:
+            self.mocap_status = messages.MocapStatus.from_json(payload)
+        except (ValueError, TypeError) as exc:
+            self._drop("mocap_status", str(exc))
+            return
+        self.mocap_status_heard_s = now_s
 
     def on_reference(self, payload: bytes, now_s: float) -> None:
         """A ``reference`` announcement."""
@@ -269,6 +287,22 @@ class TeamView:
             ]
         if self.load_heard_s is not None and now_s - self.load_heard_s > LOAD_POSE_FRESH_S:
             out.append(f"ground station: mocap/load stale for {now_s - self.load_heard_s:.1f} s")
+        return out + self._mocap_alerts(now_s)
+
+    def _mocap_alerts(self, now_s: float) -> list[str]:
+        """The bridge silent, or a body it has not published lately (in its last status)."""
+        st, heard = self.mocap_status, self.mocap_status_heard_s
+        if st is None or heard is None:
+            return []
+        if now_s - heard > MOCAP_STATUS_SILENT_S:
+            return [f"mocap bridge: status silent for {now_s - heard:.1f} s"]
+        out = []
+        for body, figures in st.bodies.items():
+            age = figures.get("age_s")
+            if age is None:
+                out.append(f"mocap bridge: {body} never seen")
+            elif age > MOCAP_BODY_STALE_S:
+                out.append(f"mocap bridge: {body} not seen for {age:.1f} s")
         return out
 
 
@@ -366,6 +400,18 @@ def formation_cells(view: TeamView, now_s: float) -> list[str]:
     return ["formation", sep, alpha]
 
 
+def mocap_cells(view: TeamView) -> list[str]:
+    """The MoCap row: the bridge's system and, per body, its rate and what it dropped."""
+    st = view.mocap_status
+    if st is None:
+        return ["mocap", "no bridge status"]
+    cells = [f"mocap {st.system}, bridge p99 {st.bridge_ms_p99:.1f} ms"]
+    for body, f in st.bodies.items():
+        dropped = int(f["occluded"] + f["invalid"] + f["rejected"])
+        cells.append(f"{body} {f['rate_hz']:.0f} Hz {dropped} drop {int(f['rejected'])} jump")
+    return cells
+
+
 def render(view: TeamView, now_s: float, width: int = 120) -> str:
     """The whole view as plain text (no escapes), every line cut to ``width`` characters
     but the alerts, which wrap."""
@@ -378,6 +424,7 @@ def render(view: TeamView, now_s: float, width: int = 120) -> str:
     lines += [_row(agent_cells(view, i, now_s)) for i in sorted(view.agents)]
     lines.append(" | ".join(team_cells(view, now_s)))
     lines.append(" | ".join(formation_cells(view, now_s)))
+    lines.append(" | ".join(mocap_cells(view)))
     alerts = view.alerts(now_s)
     lines.append(f"alerts: {len(alerts) or 'none'}")
     width = max(20, width)
@@ -416,6 +463,7 @@ def subscribe_view(bus: Bus, view: TeamView) -> list[Subscription]:
         ),
         subscribe(keys.mocap_key(team, "load"), lambda k, p: view.on_load_pose(p, time.time())),
         subscribe(keys.reference_key(team), lambda k, p: view.on_reference(p, time.time())),
+        subscribe(keys.mocap_status_key(team), lambda k, p: view.on_mocap_status(p, time.time())),
     ]
     watch = getattr(bus, "watch_liveliness", None)
     if watch is not None:

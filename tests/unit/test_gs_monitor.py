@@ -279,3 +279,32 @@ def test_the_formation_row_shows_the_closest_robots_and_the_alpha_range(team: Te
         feed(far, status(i, robot_p=np.array([float(i), 0.0, 2.0])), NOW)
     assert rows(render(far, NOW))["formation"][1] == "separation min 1.00 m (0-1)"
     assert rows(render(TeamView(team), NOW))["formation"][1:] == ["separation -", "alpha -"]
+
+
+def test_the_mocap_row_and_its_alerts_come_from_the_bridges_status(team: TeamConfig) -> None:
+    view = TeamView(team)
+    assert rows(render(view, NOW, width=200))["mocap"] == ["mocap", "no bridge status"]
+    figures = {"rate_hz": 120.0, "published": 1200.0, "occluded": 0.0, "invalid": 0.0}
+    st = messages.MocapStatus(
+        t_s=NOW,
+        system="vicon",
+        latency_ms=5.0,
+        frames=1200,
+        dropped_frames=0,
+        bridge_ms_p99=0.8,
+        bodies={
+            "load": {**figures, "rejected": 2.0, "age_s": 0.008},
+            "uav0": {**figures, "rejected": 0.0, "age_s": 1.5},
+            "uav1": {**figures, "rejected": 0.0},
+        },
+    )
+    view.on_mocap_status(st.to_json(), NOW)
+    text = render(view, NOW, width=200)
+    assert rows(text)["mocap vicon, bridge p99 0.8 ms"][1] == "load 120 Hz 2 drop 2 jump"
+    assert "mocap bridge: uav0 not seen for 1.5 s" in text
+    assert "mocap bridge: uav1 never seen" in text
+    assert "load not seen" not in text
+    later = render(view, NOW + 4.0, width=200)
+    assert "mocap bridge: status silent for 4.0 s" in later
+    view.on_mocap_status(b'{"t": 1}', NOW)
+    assert view.malformed["mocap_status"].count == 1
