@@ -158,6 +158,7 @@ class OnboardService:
             team.safety.iteration_deadline_s
         )
         self._team = tuple(j for j in range(team.n_robots) if j != index)
+        self.estimator = LoadEstimator()
         self.supervisor = Supervisor(
             team.safety,
             self.agent.neighbours,
@@ -165,11 +166,15 @@ class OnboardService:
             skew_tolerance_s=max(1e-3, skew_tolerance),
             team=self._team,
             arena_margin_m=team.arena.margin_m,
+            # what the estimator refuses (future) or does not fly on (past)
+            mocap_clock_bounds_s=(
+                -self.estimator.max_future_s,
+                self.estimator.max_extrapolation_s,
+            ),
         )
         self.circles = model.team_circles(team)
         #: Where every robot is: own autopilot, the others' statuses (10 Hz).
         self.positions = formation.RobotPositions(team.n_robots, POSITION_MAX_AGE_S)
-        self.estimator = LoadEstimator()
         self.lift = LiftDetector(team.safety, team.load.initial_position_m[2])
         self.exchange = ConsensusExchange(
             codec.ConsensusDecoder.for_agent(team, index),
@@ -247,6 +252,7 @@ class OnboardService:
         if sample is None:
             return
         now = self.clock.time()
+        self.supervisor.mocap_age(now - sample.t_s, now)
         accepted = self.estimator.add(sample.t_s, sample.p, sample.q, now)
         # fresh for the MOCAP_STALE rule only if it can be flown on: captured no longer
         # ago than the estimator extrapolates (a MoCap clock or a simulator that lags

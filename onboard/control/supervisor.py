@@ -95,6 +95,16 @@ what the iteration deadlines leave: the last iteration of a neighbour δ late
 still arrives in time while δ < TICK_BUDGET·T − K·iteration_deadline_s)
 decides the alert.
 
+MoCap clock (docs/design.md §6; the MoCap bridge stamps capture times on the MoCap
+computer's clock): a load pose's *age* on arrival = our time − its capture time =
+(our offset − the MoCap host's) + latency. The smallest age over the last
+:data:`SKEW_WINDOW_S` estimates the offset (plus the shortest latency). Outside
+``mocap_clock_bounds_s`` — older than the estimator flies on, or further in the
+future than it accepts — the ``mocap_clock`` alert names it
+(:meth:`~Supervisor.mocap_age`). It is an alert: the poses it concerns are not
+flown on anyway, and MOCAP_STALE holds the team ``mocap_timeout_s`` after the
+last one that was.
+
 What counts as "heard from a neighbour" is the service's choice: any valid
 message of agent j (consensus or status) — malformed ones are dropped and
 counted by the decoder (docs/design.md §8, first row) and must not be fed here.
@@ -142,9 +152,11 @@ class AlertKind(enum.Enum):
     CLOCK_SKEW = "clock_skew"
     SLACK_CABLE = "slack_cable"
     BATTERY_UNKNOWN = "battery_unknown"
+    MOCAP_CLOCK = "mocap_clock"
 
 
-#: Window of the clock-lead estimate (the largest lead seen in it) [s].
+#: Window of the clock-lead estimate (the largest lead seen in it) [s], and of the
+#: MoCap clock's (the smallest age of a load pose on arrival seen in it).
 SKEW_WINDOW_S = 1.0
 #: Modes of a neighbour that stopped flying with the team (PEER_STOPPED).
 STOPPED_MODES = frozenset({"HOLD", "ABORT", "CONNECTING"})
@@ -261,6 +273,7 @@ class Supervisor:
         skew_tolerance_s: float = math.inf,
         team: tuple[int, ...] | None = None,
         arena_margin_m: float = 0.3,
+        mocap_clock_bounds_s: tuple[float, float] = (-math.inf, math.inf),
     ) -> None:
         if len(set(neighbours)) != len(neighbours):
             raise ValueError(f"neighbours must be distinct, got {neighbours}")
@@ -274,6 +287,10 @@ class Supervisor:
         #: Per neighbour: (time, lead) with decreasing leads — a sliding-window maximum.
         self._leads: dict[int, deque[tuple[float, float]]] = {j: deque() for j in neighbours}
         self._skewed: set[int] = set()
+        #: Load poses' ages on arrival: (time, age) with increasing ages — a sliding minimum.
+        self._mocap_ages: deque[tuple[float, float]] = deque()
+        self._mocap_clock_bounds_s = mocap_clock_bounds_s
+        self._mocap_clock_off = False
         #: Neighbours whose presence went away, and when.
         self._peer_left_s: dict[int, float] = {}
         #: Last mode each neighbour reported, and since when it runs the DNMPC.
@@ -492,6 +509,41 @@ class Supervisor:
         """How far ahead ``j``'s clock is at least (largest lead in the window), or None."""
         leads = [lead for t, lead in self._leads.get(j, ()) if t >= now_s - SKEW_WINDOW_S]
         return max(leads) if leads else None
+
+    def mocap_age(self, age_s: float, now_s: float) -> None:
+        """A load pose arrived at ``now_s``, ``age_s`` after its capture time (module
+        docstring, MoCap clock); every decoded pose, flown on or not."""
+        if not math.isfinite(age_s):
+            return
+        ages = self._mocap_ages
+        while ages and ages[-1][1] >= age_s:
+            ages.pop()
+        ages.append((now_s, age_s))
+        while ages[0][0] < now_s - SKEW_WINDOW_S:
+            ages.popleft()
+        off = self._mocap_clock_text(now_s) is not None
+        if off and not self._mocap_clock_off:
+            self._counters.alerts[AlertKind.MOCAP_CLOCK] += 1
+        self._mocap_clock_off = off
+
+    def _mocap_clock_text(self, now_s: float) -> str | None:
+        ages = [age for t, age in self._mocap_ages if t >= now_s - SKEW_WINDOW_S]
+        if not ages:
+            return None
+        age, (ahead, behind) = min(ages), self._mocap_clock_bounds_s
+        if age > behind:
+            return (
+                f"load poses arrive >= {1e3 * age:.0f} ms after their capture time: the MoCap "
+                f"clock is behind ours (or its latency set too high); poses older than "
+                f"{1e3 * behind:.0f} ms are not flown on"
+            )
+        if age < ahead:
+            return (
+                f"load poses arrive stamped >= {-1e3 * age:.0f} ms ahead of our clock: the "
+                f"MoCap clock is ahead of ours; poses more than {-1e3 * ahead:.0f} ms ahead "
+                f"are refused"
+            )
+        return None
 
     def mocap_sample(self, now_s: float) -> None:
         """A valid load-pose sample arrived."""
@@ -736,6 +788,9 @@ class Supervisor:
                 )
             )
         alerts += [Alert(AlertKind.CLOCK_SKEW, why, peer=j) for j, why in self._skews(now_s)]
+        mocap_clock = self._mocap_clock_text(now_s)
+        if mocap_clock is not None:
+            alerts.append(Alert(AlertKind.MOCAP_CLOCK, mocap_clock))
         if self._slack():
             alerts.append(Alert(AlertKind.SLACK_CABLE, self._slack_text()))
         if self._battery_checked and self._battery is None:

@@ -412,3 +412,26 @@ def test_non_finite_solver_output_reuses_the_plan_then_holds() -> None:
             assert s.exchange.decoder.counters["non_finite"] == 0
 
     run(body)
+
+
+def test_a_mocap_clock_behind_is_named_and_the_team_holds() -> None:
+    """The MoCap computer's clock 0.3 s behind the agents': every pose arrives 0.31 s
+    after its capture time. The agents hold within mocap_timeout_s instead of flying on
+    the plan's prediction of the load, and name the offset in their status once the
+    last poses of the clock in step have left the estimate's 1 s window."""
+
+    async def body(t: Team) -> None:
+        await t.hover()
+        real = t.publish_load
+        t.publish_load = lambda t_capture, p, q: real(t_capture - 0.3, p, q)  # type: ignore[method-assign]
+        timeout = t.cfg.safety.mocap_timeout_s
+        ticks = await t.until(lambda: t.modes() == [Mode.HOLD] * 3, 60, "mocap clock behind")
+        assert (ticks - 2) * t.period <= timeout + 0.1
+        assert all("mocap_stale" in s.mission.reason for s in t.services)
+        await t.step(round(1.0 / t.period))  # the in-step poses leave the 1 s window
+        for s in t.services:
+            status = messages.AgentStatus.from_json(s.status(t.clock.time()))
+            (alert,) = [a for a in status.alerts if a.startswith("mocap_clock")]
+            assert "arrive >= 310 ms after their capture time" in alert, alert
+
+    run(body)

@@ -455,3 +455,24 @@ def test_a_skewed_neighbour_clock_is_a_fault_as_well_as_an_alert() -> None:
     (fault,) = [f for f in sup.check(T0 + 0.2) if f.kind is FaultKind.CLOCK_SKEW]
     assert fault.peer == 1 and "45.0 ms ahead" in fault.detail
     assert [a.kind for a in sup.status(T0 + 0.2).alerts].count(AlertKind.CLOCK_SKEW) == 1
+
+
+def test_a_mocap_clock_off_is_an_alert_naming_the_offset() -> None:
+    sup = Supervisor(SafetyConfig(), (1, 2), T0, mocap_clock_bounds_s=(-0.05, 0.1))
+    for k in range(30):  # 120 Hz, 8-12 ms old: a clock in step
+        sup.mocap_age(0.008 + 0.004 * (k % 2), T0 + k / 120)
+    assert not [a for a in sup.status(T0 + 0.25).alerts if a.kind is AlertKind.MOCAP_CLOCK]
+    t = T0 + 1.5  # the MoCap computer's clock now 0.3 s behind: the window forgets the old
+    for k in range(130):
+        sup.mocap_age(0.31 + 0.004 * (k % 2), t + k / 120)
+    now = t + 129 / 120
+    (alert,) = [a for a in sup.status(now).alerts if a.kind is AlertKind.MOCAP_CLOCK]
+    assert "arrive >= 310 ms after their capture time" in alert.detail
+    assert "older than 100 ms are not flown on" in alert.detail
+    assert sup.status(now).alert_counts["mocap_clock"] == 1
+    t = now + 2.0  # then 0.2 s ahead
+    for k in range(130):
+        sup.mocap_age(-0.2, t + k / 120)
+    (alert,) = [a for a in sup.status(t + 1.1).alerts if a.kind is AlertKind.MOCAP_CLOCK]
+    assert "stamped >= 200 ms ahead of our clock" in alert.detail
+    sup.mocap_age(float("nan"), t + 1.2)  # ignored, never raised
