@@ -184,17 +184,24 @@ class ZenohMocapPublisher:
         self._session = session
         self._team = team
         self._publishers = {
-            name: session.declare_publisher(mocap_key(team, name)) for name in body_names
+            mocap_key(team, name): session.declare_publisher(mocap_key(team, name))
+            for name in body_names
         }
         self._truth = session.declare_publisher(truth_key(team))
 
     def publish_samples(self, samples: Iterable[tuple[str, PoseSample]]) -> None:
-        for body, sample in samples:
-            publisher = self._publishers.get(body)
+        """Each ``(body, sample)`` on ``mocap/<body>``."""
+        self.publish_encoded((mocap_key(self._team, body), s.to_json()) for body, s in samples)
+
+    def publish_encoded(self, payloads: Iterable[tuple[str, bytes]]) -> None:
+        """Each ``(key, payload)`` as it is (the MoCap bridge's output: its keys are
+        ``mocap/<body>`` and ``mocap_status``)."""
+        for key, payload in payloads:
+            publisher = self._publishers.get(key)
             if publisher is None:
-                publisher = self._session.declare_publisher(mocap_key(self._team, body))
-                self._publishers[body] = publisher
-            publisher.put(sample.to_json())
+                publisher = self._session.declare_publisher(key)
+                self._publishers[key] = publisher
+            publisher.put(payload)
 
     def publish_truth(self, payload: bytes) -> None:
         self._truth.put(payload)

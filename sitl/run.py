@@ -5,7 +5,10 @@ Everything runs in one process on one asyncio loop: the world is stepped in
 each batch of physics steps the autopilots tick, telemetry goes out over UDP
 (vehicle i → 127.0.0.1:base_port+i, MAVLink sysid i+1) and the MoCap samples
 and ground truth go out over Zenoh (``flycrane/<team>/mocap/*``,
-``flycrane/<team>/sim/truth``).
+``flycrane/<team>/sim/truth``). The MoCap samples take the MoCap bridge's code
+path (:mod:`groundstation.mocap.bridge`, as ``flycrane-gs mocap`` runs it on a
+real team): one frame per capture instant, gated, stamped and encoded by the
+bridge, whose ``mocap_status`` goes out every second too.
 
 Without ``--zenoh-config`` the Zenoh session is a loopback peer listening on
 ``tcp/127.0.0.1:7447`` with multicast scouting off; onboard services connect
@@ -68,8 +71,10 @@ from typing import Any
 
 import numpy as np
 
+from groundstation.mocap.bridge import STATUS_PERIOD_S, Bridge, BridgeConfig, Frame
 from onboard.io.zenoh_config import config_or_local
 from onboard.protocol import keys
+from onboard.protocol.messages import PoseSample
 from onboard.protocol.truth import BodyState, encode_truth
 from sitl.mocap import MocapConfig, MocapEmulator, RateGate, ZenohMocapPublisher
 from sitl.px4.autopilot import SENSORS, AutopilotConfig
@@ -380,6 +385,19 @@ def _parse_battery(value: dict[str, Any], where: str, vehicle: int) -> Battery:
     return Battery(vehicle, remaining, drain)
 
 
+def _bridged(bridge: Bridge, samples: Sequence[tuple[str, PoseSample]]) -> list[tuple[str, bytes]]:
+    """The emulator's samples as the MoCap system would send them to the bridge: one
+    frame per capture instant, received the system's latency after it (so the bridge
+    stamps the capture time back), then converted, gated and encoded by the bridge."""
+    frames: dict[float, dict[str, tuple[Any, Any]]] = {}
+    for body, sample in samples:
+        frames.setdefault(sample.t_s, {})[body] = (sample.p, sample.q)
+    latency_s = bridge.config.latency_s
+    return [
+        out for t, bodies in frames.items() for out in bridge.process(Frame(t + latency_s, bodies))
+    ]
+
+
 def _bodies(truth: Any) -> dict[str, BodyState]:
     """Pose and twist of the load and of every drone from :meth:`sitl.plants.world.World.truth`."""
     bodies = {
@@ -430,8 +448,13 @@ class _Outputs:
         viewer: Any,
         stop: asyncio.Event,
         cores: Sequence[Any] = (),
+        bridge: Bridge | None = None,
     ) -> None:
         self._world = world
+        #: The MoCap bridge's code path between the emulated system and the bus.
+        self._bridge = bridge
+        self._status_gate = RateGate(1.0 / STATUS_PERIOD_S)
+        self._status_key = keys.mocap_status_key(bridge.team_name) if bridge else ""
         #: The autopilots (sensor faults, the pilot's sticks, batteries).
         self._cores = list(cores)
         self._publisher = publisher
@@ -524,8 +547,14 @@ class _Outputs:
             return cache[0]
 
         samples = self._emulator.update(now_s, unix_s, lambda: _bodies(truth()))
-        if now_s >= self.mocap_paused_until_s:
-            self._publisher.publish_samples(samples)
+        if now_s >= self.mocap_paused_until_s and samples:
+            if self._bridge is None:
+                self._publisher.publish_samples(samples)
+            else:
+                self._publisher.publish_encoded(_bridged(self._bridge, samples))
+        if self._bridge is not None and self._status_gate.due(now_s):
+            status = self._bridge.status(unix_s)
+            self._publisher.publish_encoded([(self._status_key, status.to_json())])
         if self._truth_gate.due(now_s):
             t = truth()
             self._publisher.publish_truth(encode_truth(unix_s, now_s, _bodies(t), _truth_extra(t)))
@@ -566,6 +595,9 @@ async def _serve(
                         f"vehicle {info.index} ready: sysid {info.system_id} udp {host}:{port}",
                         flush=True,
                     )
+                bridge_config = BridgeConfig(
+                    bodies={n: n for n in names}, latency_s=mocap_config.latency_s
+                )
                 outputs = _Outputs(
                     world,
                     publisher,
@@ -574,6 +606,7 @@ async def _serve(
                     viewer,
                     stop,
                     cores=service.cores,
+                    bridge=Bridge(team_name, bridge_config, "sitl"),
                 )
 
                 def on_control(sample: Any) -> None:  # Zenoh's thread → the loop

@@ -39,6 +39,8 @@ from onboard.protocol import keys, messages
 
 #: A quaternion whose norm falls outside this is not a rotation (a zeroed body, say).
 QUATERNION_NORM_RANGE = (0.9, 1.1)
+#: Period of the bridge's status (``mocap_status``) [s].
+STATUS_PERIOD_S = 1.0
 #: Receive → publish times kept for :attr:`MocapStatus.bridge_ms_p99`.
 _LATENCY_WINDOW = 2048
 
@@ -130,6 +132,7 @@ class Bridge:
     def __init__(self, team_name: str, config: BridgeConfig, system: str) -> None:
         self.config = config
         self.system = system
+        self.team_name = team_name
         self.frames = 0
         self.stats = {body: BodyStats() for body in config.bodies}
         self._keys = {body: keys.mocap_key(team_name, body) for body in config.bodies}

@@ -38,6 +38,7 @@ import time
 from collections.abc import Callable, Sequence
 
 from groundstation.mocap.bridge import (
+    STATUS_PERIOD_S,
     Bridge,
     BridgeConfig,
     Frame,
@@ -60,7 +61,6 @@ from onboard.protocol import keys
 
 EXIT_OK, EXIT_FAILED, EXIT_USAGE = 0, 1, 2
 SYSTEMS = (*LIBMOTIONCAPTURE_SYSTEMS, "replay")
-STATUS_PERIOD_S = 1.0
 
 Source = LibMotionCaptureSource | ReplaySource
 

@@ -155,3 +155,39 @@ def test_samples_and_truth_over_zenoh(tcp_port: int) -> None:
         sample = PoseSample.from_json(received["flycrane/team_a/mocap/uav0"][-1])
         assert np.linalg.norm(sample.p - [1.0, 2.0, 3.0]) < 0.005  # 0.5 mm noise
         decode_truth(received["flycrane/team_a/sim/truth"][-1])
+
+
+def test_the_simulators_mocap_takes_the_bridges_code_path() -> None:
+    """``flycrane-sitl run`` sends the emulator's samples through the MoCap bridge: the
+    poses come out as the emulator captured them, stamped with their capture time;
+    one reordered by the jitter is dropped (and counted) as a real bridge's would be."""
+    from groundstation.mocap.bridge import Bridge, BridgeConfig
+    from sitl.run import _bridged
+
+    cfg = MocapConfig(latency_s=0.005, latency_jitter_s=0.02, dropout_probability=0.05)
+    emulator = MocapEmulator(cfg, np.random.default_rng(5))
+    bridge = Bridge(
+        "t", BridgeConfig(bodies={"load": "load", "uav0": "uav0"}, latency_s=0.005), "sitl"
+    )
+    sent: list[tuple[str, PoseSample]] = []
+    got: list[tuple[str, PoseSample]] = []
+    for k in range(round(2.0 / DT)):
+        t = k * DT
+        samples = emulator.update(t, 1000.0 + t, bodies_at(t))
+        sent += samples
+        got += [
+            (key.rsplit("/", 1)[1], PoseSample.from_json(payload))
+            for key, payload in _bridged(bridge, samples)
+        ]
+    by_stamp = {(body, s.t_s): s for body, s in sent}
+    assert len(got) > 0.8 * len(sent)
+    for body, s in got:
+        match = [o for (b, t), o in by_stamp.items() if b == body and abs(t - s.t_s) < 1e-6]
+        assert len(match) == 1, (body, s.t_s)
+        np.testing.assert_allclose(s.p, match[0].p, atol=1e-12)
+        assert quat.angle_between(s.q, match[0].q) < 1e-9
+    stats = bridge.stats
+    assert sum(st.published for st in stats.values()) == len(got)
+    # the jitter reorders: those come after a newer one and are refused, never flown on
+    assert sum(st.invalid for st in stats.values()) == len(sent) - len(got) > 0
+    assert sum(st.rejected for st in stats.values()) == 0
