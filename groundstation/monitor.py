@@ -405,7 +405,8 @@ def mocap_cells(view: TeamView) -> list[str]:
     st = view.mocap_status
     if st is None:
         return ["mocap", "no bridge status"]
-    cells = [f"mocap {st.system}, bridge p99 {st.bridge_ms_p99:.1f} ms"]
+    p99 = f"{st.bridge_ms_p99:.1f} ms" if st.bridge_ms_p99 > 0 else "-"  # 0: not measured
+    cells = [f"mocap {st.system}, bridge p99 {p99}"]
     for body, f in st.bodies.items():
         dropped = int(f["occluded"] + f["invalid"] + f["rejected"])
         cells.append(f"{body} {f['rate_hz']:.0f} Hz {dropped} drop {int(f['rejected'])} jump")

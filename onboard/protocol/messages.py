@@ -846,7 +846,8 @@ class MocapStatus(_JsonMessage):
     frames: int
     #: Frames the bridge fell too far behind to process (the oldest go first).
     dropped_frames: int
-    #: Receive → publish of the last period's frames, 99th percentile [ms].
+    #: Receive → publish of the last period's frames, 99th percentile [ms]; 0 when not
+    #: measured (the simulator's bridge receives its frames in simulated time).
     bridge_ms_p99: float
     bodies: Mapping[str, Mapping[str, float]] = field(default_factory=dict)
 
