@@ -16,7 +16,13 @@ SYSTEMD = Path(__file__).resolve().parents[2] / "systemd"
 UNIT = SYSTEMD / "flycrane-onboard@.service"
 ENV_EXAMPLE = SYSTEMD / "flycrane-onboard.env.example"
 README = SYSTEMD / "README.md"
-ENV_KEYS = {"FLYCRANE_TEAM", "FLYCRANE_MAVLINK", "FLYCRANE_ZENOH_CONFIG", "FLYCRANE_LOG_DIR"}
+ENV_KEYS = {
+    "FLYCRANE_TEAM",
+    "FLYCRANE_MAVLINK",
+    "FLYCRANE_ZENOH_CONFIG",
+    "FLYCRANE_LOG_DIR",
+    "FLYCRANE_FORWARD_VISION",
+}
 
 Unit = dict[str, dict[str, list[str]]]
 
@@ -153,8 +159,9 @@ def test_environment_file_and_exec_start(unit: Unit) -> None:
     assert argv[0].endswith("/flycrane-onboard")
     assert argv[1] == "run"
     assert "--id %i" in exec_start
-    for key in ENV_KEYS:
+    for key in ENV_KEYS - {"FLYCRANE_FORWARD_VISION"}:
         assert "${" + key + "}" in exec_start, key
+    assert exec_start.endswith(" $FLYCRANE_FORWARD_VISION")  # split: empty is no argument
     assert not exec_start.startswith(("/bin/sh", "/usr/bin/env")), "the main PID must notify"
 
 
@@ -255,6 +262,8 @@ def test_exec_start_is_accepted_by_the_cli(unit: Unit) -> None:
         assert args.mavlink == env["FLYCRANE_MAVLINK"]
         assert args.zenoh_config == env["FLYCRANE_ZENOH_CONFIG"]
         assert args.log_dir == env["FLYCRANE_LOG_DIR"] == "/var/log/flycrane/onboard-0"
+        # the unit alone forwards nothing; the example (a MoCap-only PX4) forwards vision
+        assert args.forward_vision is (env_file is example)
     # The warm-up before it compiles the same robot's OCP of the same team file.
     pre = shlex.split(specifiers(one(unit, "Service", "ExecStartPre"), "0"))
     assert pre[0] == expand_exec_start(unit, {}, "0")[0]
