@@ -161,7 +161,8 @@ async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
         loop.add_signal_handler(sig, stop.set)
     notifier = Notifier.from_env()
     tick_log = TickLog(args.log_dir, prefix=f"agent{args.id}") if args.log_dir else None
-    autopilot = MavsdkAutopilot(url)
+    vision = team.vision
+    autopilot = MavsdkAutopilot(url, vision_std=(vision.position_std_m, vision.angle_std_rad))
     bus = await ZenohBus.open(zenoh_config)
     try:
         service = OnboardService(

@@ -29,6 +29,7 @@ TOML layout (every missing key takes the dataclass default)::
     [graph]                         # kind, edges
     [safety]                        # SafetyConfig: fault thresholds (docs/design.md §7, §8)
     [arena]                         # ArenaConfig: the box flown in, speed and accel limits
+    [vision]                        # VisionConfig: the MoCap pose's noise sent to PX4
 
 Instead of ``[[robots]]`` a ``[platform]`` table (``regular = N``,
 ``edge_length_m``, ``cable_length_m``, ``robot_mass_kg``) expands through
@@ -74,6 +75,7 @@ from onboard.config.schema import (
     SolveMode,
     TeamConfig,
     Vec3,
+    VisionConfig,
     Weights,
 )
 from onboard.config.toml import dump_team_toml, team_to_dict
@@ -100,6 +102,7 @@ __all__ = [
     "SolveMode",
     "TeamConfig",
     "Vec3",
+    "VisionConfig",
     "Weights",
     "cable_circle",
     "circumradius",

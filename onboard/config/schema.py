@@ -416,6 +416,25 @@ class ArenaConfig:
 
 
 @config_class
+class VisionConfig:
+    """What each drone tells its autopilot about its own MoCap pose (``--forward-vision``):
+    the 1-σ noise of the VISION_POSITION_ESTIMATE it sends, as the message's diagonal
+    covariance (docs/operations.md, "Motion capture"). PX4's EKF2 with its default
+    EKF2_EV_NOISE_MD = 0 takes the message's variance with EKF2_EVP_NOISE /
+    EKF2_EVA_NOISE as lower bounds (PX4 defaults 0.1 m and 0.1 rad, smallest allowed
+    0.01 m and 0.05 rad; src/modules/ekf2/params_external_vision.yaml), so a MoCap
+    team lowers those to let these count. The defaults: a MoCap system's millimetre
+    precision plus what a 5 ms latency error makes of 1 m/s, and about a degree of
+    attitude.
+    """
+
+    #: Position noise, per axis [m].
+    position_std_m: Positive = 0.005
+    #: Attitude noise, per axis (roll, pitch, yaw) [rad].
+    angle_std_rad: Positive = 0.02
+
+
+@config_class
 class TeamConfig:
     """A whole team: what every agent, the simulator and the ground station read."""
 
@@ -428,6 +447,7 @@ class TeamConfig:
     graph: GraphConfig = field(default_factory=GraphConfig)
     safety: SafetyConfig = field(default_factory=SafetyConfig)
     arena: ArenaConfig = field(default_factory=ArenaConfig)
+    vision: VisionConfig = field(default_factory=VisionConfig)
 
     @field_validator("name")
     @classmethod

@@ -77,6 +77,12 @@ T = TypeVar("T")
 
 #: Pause before a subscription that ended or failed is started again [s].
 RESTART_DELAY_S = 0.5
+#: A vision pose this long after the previous one (or not after it) is a new estimate:
+#: the reset counter of VISION_POSITION_ESTIMATE goes up [s].
+VISION_RESET_GAP_S = 0.5
+#: Where the diagonal of a 6 × 6 pose covariance sits in MAVLink's 21-element upper
+#: triangle (row-major: x, y, z, roll, pitch, yaw).
+_DIAGONAL = (0, 6, 11, 15, 18, 20)
 #: How long :meth:`MavsdkAutopilot.close` waits for commands still in flight [s].
 CLOSE_COMMAND_WAIT_S = 5.0
 #: A failing telemetry conversion is logged on its 1st, then every Nth occurrence.
@@ -248,9 +254,22 @@ class MavsdkAutopilot:
         clock: wall clock (UNIX s) used to stamp telemetry snapshots.
     """
 
-    def __init__(self, url: str, *, clock: Callable[[], float] = time.time) -> None:
+    def __init__(
+        self,
+        url: str,
+        *,
+        clock: Callable[[], float] = time.time,
+        vision_std: tuple[float, float] | None = None,
+    ) -> None:
+        """``vision_std``: the 1-σ (position [m], attitude [rad]) noise of the external
+        vision sent by :meth:`forward_vision` (the team file's ``[vision]``); None:
+        unknown (MAVLink's NaN covariance)."""
         if not url:
             raise ValueError("url: must not be empty")
+        self._vision_covariance = _vision_covariance(vision_std)
+        #: VISION_POSITION_ESTIMATE.reset_counter, the newest pose's time (forward_vision).
+        self._vision_resets = 0
+        self._vision_t_s: float | None = None
         self.url = url
         self._clock = clock
         self.stats = AutopilotStats()
@@ -605,10 +624,14 @@ class MavsdkAutopilot:
 
         MAVSDK's Mocap plugin sends VISION_POSITION_ESTIMATE: NED position,
         roll/pitch/yaw of the FRD body in NED, the sample time in UNIX µs
-        (MAVSDK shifts it into autopilot time when timesync is on) and an
-        unknown covariance (NaN first element). Real indoor PX4 set-ups fuse
-        it (EKF2_EV_CTRL); the service calls this at the MoCap rate when
-        forwarding is enabled. Not part of :class:`~onboard.io.ports.Autopilot`.
+        (MAVSDK shifts it into autopilot time when timesync is on), the diagonal
+        covariance of ``vision_std`` (else unknown: NaN first element) and a reset
+        counter that goes up by one (mod 256) when a pose comes more than
+        :data:`VISION_RESET_GAP_S` after the previous one or not after it at all:
+        the MoCap source restarted or lost the body, and PX4 should reset its
+        vision fusion rather than take the jump as an innovation. Real indoor PX4
+        set-ups fuse it (EKF2_EV_CTRL); the service calls this at the MoCap rate
+        when forwarding is enabled. Not part of :class:`~onboard.io.ports.Autopilot`.
 
         Args:
             t_s: sample time (UNIX s, the shared clock), > 0.
@@ -629,11 +652,16 @@ class MavsdkAutopilot:
         roll, pitch, yaw = frames.euler_from_quat(frames.quat_enu_flu_to_ned_frd(q))
         if self._mocap is None:
             raise AutopilotError("forward_vision", NO_SYSTEM)
+        last = self._vision_t_s
+        if last is not None and not 0.0 < t - last <= VISION_RESET_GAP_S:
+            self._vision_resets = (self._vision_resets + 1) % 256
+        self._vision_t_s = t
         estimate = VisionPositionEstimate(
             time_usec=round(t * 1e6),
             position_body=PositionBody(float(p_ned[0]), float(p_ned[1]), float(p_ned[2])),
             angle_body=AngleBody(roll, pitch, yaw),
-            pose_covariance=Covariance([math.nan]),
+            pose_covariance=Covariance(list(self._vision_covariance)),
+            reset_counter=self._vision_resets,
         )
         try:
             if self._mocap_native is not None:
@@ -643,3 +671,17 @@ class MavsdkAutopilot:
         except MavsdkError as exc:
             raise AutopilotError("forward_vision", _result_name(exc)) from exc
         self.stats.vision_poses += 1
+
+
+def _vision_covariance(std: tuple[float, float] | None) -> tuple[float, ...]:
+    """MAVLink's 21-element pose covariance for 1-σ (position, attitude) noise; NaN first
+    when unknown."""
+    if std is None:
+        return (math.nan,)
+    p, a = std
+    if not (math.isfinite(p) and p > 0 and math.isfinite(a) and a > 0):
+        raise ValueError(f"vision_std: must be two finite values > 0, got {std!r}")
+    out = [0.0] * 21
+    for k, index in enumerate(_DIAGONAL):
+        out[index] = (p if k < 3 else a) ** 2
+    return tuple(out)

@@ -37,10 +37,12 @@ WIRE_ATOL = 1e-4
 
 @asynccontextmanager
 async def connected_adapter(
-    port: int, clock: Callable[[], float] = time.time
+    port: int,
+    clock: Callable[[], float] = time.time,
+    vision_std: tuple[float, float] | None = None,
 ) -> AsyncIterator[MavsdkAutopilot]:
     """A connected adapter on ``port``; closed on exit, also on failure."""
-    autopilot = MavsdkAutopilot(f"udpin://127.0.0.1:{port}", clock=clock)
+    autopilot = MavsdkAutopilot(f"udpin://127.0.0.1:{port}", clock=clock, vision_std=vision_std)
     try:
         await autopilot.connect(timeout_s=10.0)
         yield autopilot
@@ -136,7 +138,7 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
         return 1.7e9 + time.monotonic()
 
     async def main() -> None:
-        async with connected_adapter(sitl.base_port + 1, clock) as autopilot:
+        async with connected_adapter(sitl.base_port + 1, clock, (0.005, 0.02)) as autopilot:
             assert autopilot.connected
             snapshot = await ready(autopilot)
             truth = sitl.call(vehicle.state)
@@ -163,8 +165,22 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
                 [0.1, -0.2, math.pi / 2 - 0.3], abs=WIRE_ATOL
             )
             assert msg.usec == round(t_s * 1e6)  # UNIX µs (no timesync offset)
-            assert math.isnan(msg.covariance[0])
+            # the team file's noise on the diagonal (x, y, z, roll, pitch, yaw), 0 elsewhere
+            diagonal = [msg.covariance[k] for k in (0, 6, 11, 15, 18, 20)]
+            assert diagonal == pytest.approx([0.005**2] * 3 + [0.02**2] * 3, rel=1e-6)
+            assert sum(msg.covariance) == pytest.approx(sum(diagonal), rel=1e-6)
+            assert msg.reset_counter == 0
             assert autopilot.stats.vision_poses == 1
+            # the next pose 8 ms later is the same estimate; one after a 0.6 s gap (the
+            # MoCap source restarted) or stamped before the last is a new one
+            resets = []
+            for k, dt in enumerate((0.008, 0.6, -0.1)):
+                t_s += dt
+                await autopilot.forward_vision(t_s, (1.0, 2.0, 3.0), q)
+                count = k + 2
+                await wait_until(lambda: len(received) >= count, 2.0, "vision")  # noqa: B023
+                resets.append(received[-1].reset_counter)
+            assert resets == [0, 1, 2]
             with pytest.raises(ValueError, match="attitude"):
                 await autopilot.forward_vision(t_s, (0.0, 0.0, 0.0), (math.nan, 0.0, 0.0, 0.0))
             with pytest.raises(ValueError, match="t_s"):

@@ -690,6 +690,7 @@ def test_configs_stay_frozen_hashable_dataclasses() -> None:
         "graph",
         "safety",
         "arena",
+        "vision",
     ]
     with pytest.raises(dataclasses.FrozenInstanceError):
         team.name = "x"  # type: ignore[misc]
@@ -918,3 +919,9 @@ def test_team_edges_and_neighbours() -> None:
     ]
     with pytest.raises(IndexError):
         team.neighbours(6)
+
+
+@pytest.mark.parametrize("key", ["position_std_m", "angle_std_rad"])
+def test_vision_noise_must_be_positive_and_is_named(key: str) -> None:
+    with pytest.raises(ConfigError, match=rf"vision\.{key}: must be > 0"):
+        team_from_dict({"name": "t", "platform": {"regular": 3}, "vision": {key: 0.0}})
