@@ -54,6 +54,8 @@ SILENT_AFTER_S: Final = 1.0
 LOAD_POSE_FRESH_S: Final = 1.0
 #: Default redraw rate of the live view [Hz].
 REFRESH_HZ: Final = 10.0
+#: An autopilot message (PX4's STATUSTEXT) younger than this is shown with the alerts [s].
+AUTOPILOT_TEXT_SHOWN_S: Final = 10.0
 #: A MoCap body whose newest pose the bridge published longer ago than this is an alert [s].
 MOCAP_BODY_STALE_S: Final = 0.5
 #: The bridge's status (1 Hz) unheard for this long is an alert [s].
@@ -280,6 +282,11 @@ class TeamView:
             ):
                 out.append(f"agent {i}: MoCap stale")
             out += [f"agent {i}: {a}" for a in s.alerts if not a.startswith("alpha_near_bound")]
+            if state.heard_s is not None:
+                for t, text in s.autopilot_texts:  # age on the agent's clock, carried to now
+                    age = s.t_s - t + (now_s - state.heard_s)
+                    if age <= AUTOPILOT_TEXT_SHOWN_S:
+                        out.append(f"agent {i}: autopilot said {age:.1f} s ago: {text}")
             out += [
                 f"agent {i}: health {flag} false"
                 for flag, good in sorted(s.health.items())

@@ -29,6 +29,7 @@ import asyncio
 import logging
 import math
 import time
+from collections import deque
 from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any, TypeVar
@@ -66,6 +67,8 @@ ONE_SHOT_RETRY_S = 1.0
 #: An autopilot message this recent explains a flight-mode change (PX4 sends its
 #: message with the change; the mode arrives with the next 1 Hz heartbeat) [s].
 STATUS_TEXT_RECENT_S = 3.0
+#: How many of the autopilot's messages the status carries.
+AUTOPILOT_TEXTS = 5
 STATUS_PERIOD_S = 0.1
 #: Share of the control period the ADMM iterations may use; the rest is for
 #: sending the setpoint and for scheduling jitter.
@@ -199,6 +202,8 @@ class OnboardService:
         self._tick = 0
         self._connected = False
         self._last_telemetry: VehicleTelemetry | None = None
+        #: The autopilot's last messages (STATUSTEXT), oldest first.
+        self._autopilot_texts: deque[tuple[float, str]] = deque(maxlen=AUTOPILOT_TEXTS)
         #: The last tick's timings after its start k·T [s]: the loop ran it, its inputs
         #: were ready for the first solve, then per iteration (vector sent, everyone heard).
         self._started_s = 0.0
@@ -540,12 +545,19 @@ class OnboardService:
             self.mission.autopilot_lost(now)
             self._executed = None
         if telemetry is not None:
+            self._autopilot_said(telemetry.status_text)
             self.mission.armed(telemetry.armed, now)
             self.mission.in_air(telemetry.in_air, now)
             self.mission.robot_position(telemetry.position_m, now)
             self.mission.flight_mode(telemetry.flight_mode, _recent_text(telemetry, now), now)
         self._last_telemetry = telemetry
         return telemetry
+
+    def _autopilot_said(self, text: tuple[float, str] | None) -> None:
+        """Keep (and log) the autopilot's newest message: the status carries the last few."""
+        if text is not None and (not self._autopilot_texts or self._autopilot_texts[-1] != text):
+            self._autopilot_texts.append(text)
+            log.warning("autopilot says: %s", text[1])
 
     async def _execute(
         self, intent: MissionIntent, telemetry: VehicleTelemetry | None, now: float
@@ -950,6 +962,9 @@ class OnboardService:
             mode_since_s=self.mission.since_s,
             descent=None if descent is None else descent[0],
             descent_start_s=None if descent is None else descent[1],
+            autopilot_texts=tuple(
+                (t, text[: messages.MAX_TEXT_CHARS]) for t, text in self._autopilot_texts
+            ),
         ).to_json()
 
     def _team_notices(self, now: float) -> tuple[str, ...]:

@@ -585,6 +585,25 @@ class PoseSample(_JsonMessage):
         ).encode()
 
 
+def _timed_texts(value: Any, where: str) -> tuple[tuple[float, str], ...]:
+    """At most :data:`MAX_ENTRIES` ``[t_s, text]`` pairs."""
+    if not isinstance(value, list | tuple):
+        raise MessageError(f"{where}: must be a list, got {_kind(value)}")
+    if len(value) > MAX_ENTRIES:
+        raise MessageError(f"{where}: at most {MAX_ENTRIES} entries")
+    out = []
+    for k, item in enumerate(value):
+        if not isinstance(item, list | tuple) or len(item) != 2:
+            raise MessageError(f"{where}[{k}]: must be [t_s, text]")
+        out.append(
+            (
+                _float(item[0], f"{where}[{k}]", low=0.0),
+                _text(item[1], f"{where}[{k}]", MAX_TEXT_CHARS),
+            )
+        )
+    return tuple(out)
+
+
 @dataclass(frozen=True, eq=False)
 class AgentStatus(_JsonMessage):
     """Robot i's periodic status (``agent/<i>/status``); state fields ``None`` if unknown."""
@@ -630,10 +649,14 @@ class AgentStatus(_JsonMessage):
     #: its start time, UNIX s; both None otherwise. The other agents follow it.
     descent: TrajectorySpec | None = None
     descent_start_s: float | None = None
+    #: The autopilot's last few messages (PX4's STATUSTEXT: why it refused an arm, a
+    #: failsafe it took), oldest first: (time on the agent's clock, UNIX s; text).
+    autopilot_texts: tuple[tuple[float, str], ...] = ()
 
     def __post_init__(self) -> None:
         w = self._where
         self._set("agent_id", _int(self.agent_id, w("agent_id"), _U16_MAX))
+        self._set("autopilot_texts", _timed_texts(self.autopilot_texts, w("autopilot_texts")))
         self._set("descent", _optional(_trajectory, self.descent, w("descent")))
         if self.descent_start_s is not None:
             self._set(

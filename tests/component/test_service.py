@@ -435,3 +435,29 @@ def test_a_mocap_clock_behind_is_named_and_the_team_holds() -> None:
             assert "arrive >= 310 ms after their capture time" in alert, alert
 
     run(body)
+
+
+def test_the_autopilots_messages_reach_the_status_oldest_first() -> None:
+    """PX4's STATUSTEXT, as MAVSDK hands on the newest one: each new message is kept
+    once, and the status carries the last few for the monitor."""
+
+    async def body(t: Team) -> None:
+        await t.start()
+        v, s = t.vehicles[0], t.services[0]
+        first = (t.clock.time(), "CRITICAL Preflight Fail: ekf2 missing data")
+        v.status_text = first
+        await t.step(3)  # read on every tick, kept once
+        second = (t.clock.time(), "WARNING Arming denied: throttle above center")
+        v.status_text = second
+        await t.step()
+        status = messages.AgentStatus.from_json(s.status(t.clock.time()))
+        assert status.autopilot_texts == (first, second)
+        for k in range(10):
+            v.status_text = (t.clock.time() + k, f"INFO message {k}")
+            await t.step()
+        status = messages.AgentStatus.from_json(s.status(t.clock.time()))
+        assert [text for _, text in status.autopilot_texts] == [
+            f"INFO message {k}" for k in range(5, 10)
+        ]
+
+    run(body)

@@ -308,3 +308,12 @@ def test_the_mocap_row_and_its_alerts_come_from_the_bridges_status(team: TeamCon
     assert "mocap bridge: status silent for 4.0 s" in later
     view.on_mocap_status(b'{"t": 1}', NOW)
     assert view.malformed["mocap_status"].count == 1
+
+
+def test_the_autopilots_recent_messages_are_shown_with_the_alerts(team: TeamConfig) -> None:
+    view = TeamView(team)
+    texts = ((NOW - 30.0, "INFO Takeoff detected"), (NOW - 2.0, "CRITICAL Preflight Fail: ekf2"))
+    feed(view, status(0, autopilot_texts=texts), NOW)
+    text = render(view, NOW + 1.0, width=200)
+    assert "agent 0: autopilot said 3.0 s ago: CRITICAL Preflight Fail: ekf2" in text
+    assert "Takeoff detected" not in text  # older than AUTOPILOT_TEXT_SHOWN_S

@@ -70,6 +70,7 @@ VALID: dict[type, dict[str, Any]] = {
         "mode_since_s": T0 - 3.0,
         "descent": LINE.to_dict(),
         "descent_start_s": T0 + 1.0,
+        "autopilot_texts": [[T0 - 1.0, "CRITICAL Preflight Fail: ekf2 missing data"]],
     },
     AgentPlan: {"agent_id": 0, "tick": 10, "t0_s": T0, "dt_s": 0.05, **_plan_rows()},
     Command: {
@@ -221,6 +222,9 @@ def _bad_values(cls: type, key: str, value: Any) -> list[Any]:
         return ["text", None, [1], 1.0, {"x": "y"}, {"x": None}]
     if isinstance(value, list) and value and isinstance(value[0], str):
         return [{"x": 1}, None, "text", [1], [None], [["a"]]]
+    if key == "autopilot_texts":  # [t_s, text] pairs, any number of them (none too)
+        t, text = value[0]
+        return [{"x": 1}, None, "text", [[t]], [[text, t]], [[t, text, 1]], [[None, text]]]
     bad: list[Any] = [{"x": 1}, ["x"]]
     if (cls, key) not in NULLABLE:
         bad.append(None)
@@ -482,3 +486,12 @@ def test_pose_sample_encode_writes_what_to_json_writes() -> None:
     ]:
         with pytest.raises(m.MessageError):
             m.PoseSample.encode(t, p, q)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize(
+    "bad", [[[T0, 3]], [[T0]], [["x", "text"]], "text", [[-1.0, "t"]], [[T0, "t"]] * 100]
+)
+def test_malformed_autopilot_texts_are_refused_naming_the_key(bad: Any) -> None:
+    obj = {**VALID[AgentStatus], "autopilot_texts": bad}
+    with pytest.raises(m.MessageError, match=r"status\.autopilot_texts"):
+        AgentStatus.from_json(json.dumps(obj))

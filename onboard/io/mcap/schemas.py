@@ -168,6 +168,11 @@ STATUS_SCHEMA: Final = _object(
         "mode_since_s": {"type": ["number", "null"], "description": "UNIX s, agent's clock"},
         "descent": {"anyOf": [_SPEC, {"type": "null"}], "description": "coordinated landing"},
         "descent_start_s": {"type": ["number", "null"], "description": "UNIX s"},
+        "autopilot_texts": {
+            "type": "array",
+            "items": {"type": "array", "prefixItems": [_NUM, {"type": "string"}]},
+            "description": "the autopilot's last messages: [UNIX s, text], oldest first",
+        },
     },
 )
 
