@@ -344,6 +344,11 @@ class OnboardService:
             self._count_bad("command")
             reply = messages.CommandReply(False, f"bad command: {exc}", self.mission.mode.value, "")
             return reply.to_json()
+        misplaced = self._misplaced(now) if cmd.name == "arm" else None
+        if misplaced is not None:
+            log.warning("arm refused: %s", misplaced)
+            reply = messages.CommandReply(False, misplaced, self.mission.mode.value, cmd.request_id)
+            return reply.to_json()
         result = self.mission.command(
             cmd.name,
             now,
@@ -358,6 +363,30 @@ class OnboardService:
         return messages.CommandReply(
             result.ok, reason, self.mission.mode.value, cmd.request_id
         ).to_json()
+
+    def _misplaced(self, now: float) -> str | None:
+        """Why this drone does not stand where robot ``index`` of the team should — its
+        nominal formation position around the load as the MoCap sees it, horizontally
+        (``safety.max_stand_offset_m``) — or None when it does."""
+        tel = self._last_telemetry
+        if tel is None:
+            return "no position from the autopilot: cannot check where the drone stands"
+        load = self.estimator.estimate(now)
+        if load is None:
+            return "no fresh load pose: cannot check that the drone stands where it should"
+        alpha = np.full(self.team.n_robots, self.team.controller.alpha_nominal_rad)
+        spots = model.robot_positions(self.circles, load.p, load.q, alpha)
+        offset = float(np.hypot(*(tel.position_m[:2] - spots[self.index, :2])))
+        limit = self.team.safety.max_stand_offset_m
+        if offset <= limit:
+            return None
+        here = spots[:, :2] - tel.position_m[:2]
+        closest = int(np.argmin(np.hypot(here[:, 0], here[:, 1])))
+        where = "" if closest == self.index else f", at robot {closest}'s place"
+        return (
+            f"drone {self.index} stands {offset:.2f} m from where robot {self.index} of the "
+            f"team should{where} (max_stand_offset_m = {limit:g}): swapped or misplaced"
+        )
 
     # -- the control loop -------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:

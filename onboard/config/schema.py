@@ -327,6 +327,12 @@ class SafetyConfig:
     #: waits for the neighbours until 0.9·T − (K−1−k)·this after the tick start
     #: (docs/design.md §6), so late neighbours cost the early iterations first [s].
     iteration_deadline_s: Positive = 0.004
+    #: ``arm`` is refused unless the drone stands within this (horizontally) of where
+    #: robot i of the team stands around the load as the MoCap sees it lying (its
+    #: nominal formation position): two drones put down in each other's place, or a
+    #: drone whose id is another's, would cross during take-off. Half the paper
+    #: team's 0.89 m spacing would let a swap through; a third of it does not [m].
+    max_stand_offset_m: Positive = 0.3
     #: TAKEOFF lifts the load this high above its resting position (docs/design.md §7) [m].
     takeoff_height_m: Positive = 1.0
     #: The lifted load is settled once its speed stays below this [m/s] ...

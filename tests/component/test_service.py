@@ -461,3 +461,41 @@ def test_the_autopilots_messages_reach_the_status_oldest_first() -> None:
         ]
 
     run(body)
+
+
+def test_arm_is_refused_while_two_drones_stand_in_each_others_place() -> None:
+    """Drones 0 and 1 put down in each other's place would cross during take-off: both
+    refuse ``arm`` naming the place they stand at, so the team does not arm. Put back
+    (within max_stand_offset_m of their places), the team arms."""
+
+    async def body(t: Team) -> None:
+        await t.start()
+        await t.step(15)  # a ground station heard, the load seen
+        v0, v1 = t.vehicles[0], t.vehicles[1]
+        home0, home1 = v0.p.copy(), v1.p.copy()
+        v0.p, v1.p = home1.copy(), home0.copy()
+        await t.step()
+        replies = await t.command("arm")
+        assert [r.ok for r in replies] == [False, False, True]
+        assert "drone 0 stands" in replies[0].reason and "at robot 1's place" in replies[0].reason
+        assert "at robot 0's place" in replies[1].reason
+        await t.step(40)
+        assert not any(v.armed for v in t.vehicles)
+        v0.p, v1.p = home0 + np.array([0.2, 0.1, 0.0]), home1.copy()  # 0.22 m: within 0.3
+        await t.step()
+        assert all(r.ok for r in await t.command("arm"))
+        await t.until(lambda: all(v.armed for v in t.vehicles), 10, "arming")
+
+    run(body)
+
+
+def test_arm_is_refused_without_a_load_pose_to_check_the_places_against() -> None:
+    async def body(t: Team) -> None:
+        t.mocap_on = False
+        await t.start()
+        await t.step(15)
+        replies = await t.command("arm")
+        assert not any(r.ok for r in replies)
+        assert all("no fresh load pose" in r.reason for r in replies)
+
+    run(body)
