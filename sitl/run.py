@@ -23,11 +23,13 @@ companion computer (:mod:`sitl.testbed.netns`).
 
 **Simulator control** (for fault and formation tests): a JSON object published
 on ``flycrane/<team>/sim/control`` acts on the simulation (:class:`MocapDropout`,
-:class:`Push`, :class:`SensorFault`, :class:`RcOverride`, :class:`Battery`,
+:class:`MocapClock`, :class:`Push`, :class:`SensorFault`, :class:`RcOverride`, :class:`Battery`,
 :class:`LoadSpin`, :class:`CableSlip`).
 ``{"mocap_dropout_s": D}`` stops every MoCap publication (load and drones; ground
 truth goes on) for D seconds of simulation time from its arrival, like a
 motion-capture system that loses its cameras;
+``{"mocap_clock_s": D}`` puts the emulated MoCap computer's clock D s off the wall
+clock from now on (-0.3: 0.3 s behind), as the capture times its bridge stamps show;
 ``{"push": {"vehicle": I, "dv_mps": [x, y, z]}}`` kicks drone I;
 ``{"sensor_fault": {"vehicle": I, "sensor": "gyro", "faulty": true}}`` fails a
 sensor of autopilot I, so that its pre-arm checks refuse arming as PX4's do;
@@ -209,6 +211,14 @@ class MocapDropout:
 
 
 @dataclass(frozen=True)
+class MocapClock:
+    """``{"mocap_clock_s": D}``: from now on the emulated MoCap computer's clock is D s off
+    the wall clock (negative: behind), as the capture times its bridge stamps show."""
+
+    offset_s: float
+
+
+@dataclass(frozen=True)
 class Push:
     """``{"push": {"vehicle": I, "dv_mps": [x, y, z]}}``: an impulse on drone I."""
 
@@ -271,14 +281,24 @@ class WindControl:
 
 
 SimControl = (
-    MocapDropout | Push | SensorFault | RcOverride | Battery | LoadSpin | CableSlip | WindControl
+    MocapDropout
+    | MocapClock
+    | Push
+    | SensorFault
+    | RcOverride
+    | Battery
+    | LoadSpin
+    | CableSlip
+    | WindControl
 )
 #: The controls that act on one vehicle (an object with "vehicle").
 _VEHICLE_CONTROLS = ("push", "sensor_fault", "rc_override", "battery", "cable_slip")
 _KINDS = (
-    "'mocap_dropout_s', 'load_spin', 'wind', 'push', 'sensor_fault', 'rc_override', "
-    "'battery' or 'cable_slip'"
+    "'mocap_dropout_s', 'mocap_clock_s', 'load_spin', 'wind', 'push', 'sensor_fault', "
+    "'rc_override', 'battery' or 'cable_slip'"
 )
+#: Largest MoCap clock offset a ``mocap_clock_s`` may set [s].
+MAX_MOCAP_CLOCK_S = 10.0
 #: Largest angular impulse a ``load_spin`` may give [rad/s].
 MAX_SPIN_RADPS = 10.0
 #: Longest slip of a ``cable_slip`` [m].
@@ -308,6 +328,13 @@ def parse_control(payload: bytes, n_vehicles: int) -> SimControl:
         if isinstance(d, bool) or not isinstance(d, int | float) or not 0.0 < d <= MAX_DROPOUT_S:
             raise ValueError(f"{where}: must be in (0, {MAX_DROPOUT_S:g}], got {d!r}")
         return MocapDropout(float(d))
+    if kind == "mocap_clock_s":
+        d = value
+        if isinstance(d, bool) or not isinstance(d, int | float) or not abs(d) <= MAX_MOCAP_CLOCK_S:
+            raise ValueError(
+                f"{where}: must be in [-{MAX_MOCAP_CLOCK_S:g}, {MAX_MOCAP_CLOCK_S:g}], got {d!r}"
+            )
+        return MocapClock(float(d))
     if kind == "load_spin" and isinstance(value, dict):
         dw = _triple(value.get("dw_radps"), f"{where}.dw_radps", MAX_SPIN_RADPS, "rad/s")
         return LoadSpin(dw)
@@ -385,16 +412,19 @@ def _parse_battery(value: dict[str, Any], where: str, vehicle: int) -> Battery:
     return Battery(vehicle, remaining, drain)
 
 
-def _bridged(bridge: Bridge, samples: Sequence[tuple[str, PoseSample]]) -> list[tuple[str, bytes]]:
+def _bridged(
+    bridge: Bridge, samples: Sequence[tuple[str, PoseSample]], clock_offset_s: float = 0.0
+) -> list[tuple[str, bytes]]:
     """The emulator's samples as the MoCap system would send them to the bridge: one
-    frame per capture instant, received the system's latency after it (so the bridge
-    stamps the capture time back), then converted, gated and encoded by the bridge."""
+    frame per capture instant, received the system's latency after it on the MoCap
+    computer's clock (``clock_offset_s`` off the wall clock), so the bridge stamps the
+    capture time back; then converted, gated and encoded by the bridge."""
     frames: dict[float, dict[str, tuple[Any, Any]]] = {}
     for body, sample in samples:
         frames.setdefault(sample.t_s, {})[body] = (sample.p, sample.q)
-    latency_s = bridge.config.latency_s
+    delay_s = bridge.config.latency_s + clock_offset_s
     return [
-        out for t, bodies in frames.items() for out in bridge.process(Frame(t + latency_s, bodies))
+        out for t, bodies in frames.items() for out in bridge.process(Frame(t + delay_s, bodies))
     ]
 
 
@@ -468,6 +498,8 @@ class _Outputs:
         self._sim_now_s = float(world.time_s)
         #: Simulation time until which no MoCap sample is published (``mocap_dropout_s``).
         self.mocap_paused_until_s = -math.inf
+        #: The emulated MoCap computer's clock offset (``mocap_clock_s``) [s].
+        self.mocap_clock_s = 0.0
         self.bad_controls = 0
 
     def skip(self, dropped_sim_s: float) -> None:
@@ -486,6 +518,9 @@ class _Outputs:
         if isinstance(ctl, MocapDropout):
             self.mocap_paused_until_s = self._sim_now_s + ctl.seconds
             logger.info("MoCap dropout for %.3f s (sim time %.3f)", ctl.seconds, self._sim_now_s)
+        elif isinstance(ctl, MocapClock):
+            self.mocap_clock_s = ctl.offset_s
+            logger.info("MoCap clock %+.3f s off the wall clock from now", ctl.offset_s)
         elif isinstance(ctl, Push):
             self._world.push(ctl.vehicle, ctl.dv_mps)
             logger.info("vehicle %d pushed by %s m/s", ctl.vehicle, list(ctl.dv_mps))
@@ -551,7 +586,8 @@ class _Outputs:
             if self._bridge is None:
                 self._publisher.publish_samples(samples)
             else:
-                self._publisher.publish_encoded(_bridged(self._bridge, samples))
+                frames = _bridged(self._bridge, samples, self.mocap_clock_s)
+                self._publisher.publish_encoded(frames)
         if self._bridge is not None and self._status_gate.due(now_s):
             status = self._bridge.status(unix_s)
             self._publisher.publish_encoded([(self._status_key, status.to_json())])

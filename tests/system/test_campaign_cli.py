@@ -30,8 +30,8 @@ def test_cli_lists_rows_and_refuses_unknown_ones() -> None:
     out = _faults("--list")
     assert out.returncode == 0
     for name in ("loss-5", "loss-20", "delay-20", "delay-50", "reorder", "kill", "mocap-0.3",
-                 "mocap-2", "mavlink-cut", "skew-5", "skew-50", "solver-nan", "rc-track",
-                 "rc-takeoff"):  # fmt: skip
+                 "mocap-2", "mocap-clock", "mavlink-cut", "skew-5", "skew-50", "solver-nan",
+                 "rc-track", "rc-takeoff"):  # fmt: skip
         assert name in out.stdout
     bad = _faults("--rows", "loss-5,nope")
     assert bad.returncode == 2 and "'nope'" in bad.stderr

@@ -191,3 +191,18 @@ def test_the_simulators_mocap_takes_the_bridges_code_path() -> None:
     # the jitter reorders: those come after a newer one and are refused, never flown on
     assert sum(st.invalid for st in stats.values()) == len(sent) - len(got) > 0
     assert sum(st.rejected for st in stats.values()) == 0
+
+
+def test_a_mocap_clock_offset_shifts_the_stamps_the_bridge_writes() -> None:
+    """``{"mocap_clock_s": -0.3}``: the bridge stamps on a MoCap computer's clock 0.3 s
+    behind, so every pose it publishes is stamped 0.3 s before it was captured."""
+    from groundstation.mocap.bridge import Bridge, BridgeConfig
+    from sitl.run import _bridged
+
+    bridge = Bridge("t", BridgeConfig(bodies={"load": "load"}, latency_s=0.005), "sitl")
+    sample = PoseSample(t_s=1000.0, p=np.array([0.0, 0.0, 1.0]), q=quat.IDENTITY.copy())
+    ((_, payload),) = _bridged(bridge, [("load", sample)])
+    assert PoseSample.from_json(payload).t_s == pytest.approx(1000.0)
+    later = PoseSample(t_s=1001.0, p=np.array([0.0, 0.0, 1.0]), q=quat.IDENTITY.copy())
+    ((_, payload),) = _bridged(bridge, [("load", later)], clock_offset_s=-0.3)
+    assert PoseSample.from_json(payload).t_s == pytest.approx(1000.7)

@@ -12,6 +12,7 @@ from sitl.run import (
     Battery,
     CableSlip,
     LoadSpin,
+    MocapClock,
     MocapDropout,
     Push,
     RcOverride,
@@ -28,6 +29,7 @@ def _parse(obj: object, n: int = 3) -> object:
 
 def test_every_control_kind_is_parsed() -> None:
     assert _parse({"mocap_dropout_s": 2}) == MocapDropout(2.0)
+    assert _parse({"mocap_clock_s": -0.3}) == MocapClock(-0.3)
     assert _parse({"push": {"vehicle": 1, "dv_mps": [1, 0, 0.5]}}) == Push(1, (1.0, 0.0, 0.5))
     fault = {"sensor_fault": {"vehicle": 2, "sensor": "gyro", "faulty": True}}
     assert _parse(fault) == SensorFault(2, "gyro", True)
@@ -50,6 +52,8 @@ def test_every_control_kind_is_parsed() -> None:
         ([1], "one of the keys"),
         ({"mocap_dropout_s": 1, "push": {}}, "one of the keys"),
         ({"mocap_dropout_s": 0}, r"mocap_dropout_s: must be in"),
+        ({"mocap_clock_s": 11}, r"mocap_clock_s: must be in \[-10, 10\]"),
+        ({"mocap_clock_s": True}, r"mocap_clock_s: must be in"),
         ({"warp": {"vehicle": 0}}, "unknown control 'warp'"),
         (
             {"push": {"vehicle": 3, "dv_mps": [0, 0, 0]}},

@@ -45,6 +45,10 @@ rows, :data:`FAULT_AT_S` into the scenario for the others):
 - ``mocap-0.3``, ``mocap-2``: MoCap silent for 0.3 s (rides through: nobody
   leaves TRACKING) / 2 s (every agent in HOLD within ``mocap_timeout_s`` + 0.3 s),
   via the simulator control ``sim/control`` (:mod:`sitl.run`).
+- ``mocap-clock``: the MoCap computer's clock 0.3 s behind from the fault on
+  (``{"mocap_clock_s": -0.3}``): every agent names the offset in a
+  ``mocap_clock`` alert (>= 300 ms) and is in HOLD within ``mocap_timeout_s`` +
+  0.3 s, instead of flying on the plan's prediction of the load.
 - ``mavlink-cut``: agent 1's MAVLink link dropped for 2 s: the autopilot's
   offboard-loss failsafe holds the vehicle (the simulator logs it), and after
   the cut agent 1 has its autopilot link and fresh telemetry again.

@@ -6,6 +6,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass, field
 from typing import Any
@@ -23,6 +24,7 @@ from sitl.testbed.campaign.rows import (
     KILL_HOLD_S,
     MIN_HEIGHT_M,
     MIN_SEPARATION_M,
+    MOCAP_CLOCK_S,
     PILOT_STOP_S,
     TAIL_S,
     VICTIM,
@@ -352,6 +354,29 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
         f["hold_after_dropout_s"] = {str(i): d for i, d in delays.items()}
         words.append(f"HOLD after {f['hold_after_dropout_s']} s")
         passed = len(holds) == team.n_robots and all(d <= limit for d in delays.values()) and safe
+    elif row.judge == "mocap_clock":
+        limit = team.safety.mocap_timeout_s + 0.3
+        holds = _first_hold(flight, range(team.n_robots), flight.fault_s)
+        delays = {i: round(t - flight.fault_s, 3) for i, t in holds.items()}
+        f["hold_after_clock_s"] = {str(i): d for i, d in delays.items()}
+        alerts = {
+            s.agent_id: a
+            for t, s in flight.statuses
+            if t >= flight.fault_s
+            for a in s.alerts
+            if a.startswith("mocap_clock")
+        }
+        f["mocap_clock_alerts"] = {str(i): a for i, a in sorted(alerts.items())}
+        offset_ms = round(-1e3 * MOCAP_CLOCK_S)
+        named = len(alerts) == team.n_robots and all(
+            _alert_ms(a) >= offset_ms for a in alerts.values()
+        )
+        words.append(f"HOLD after {f['hold_after_clock_s']} s")
+        words.append(
+            f"mocap_clock alert from {sorted(alerts)}" if alerts else "NO mocap_clock alert"
+        )
+        in_time = len(holds) == team.n_robots and all(d <= limit for d in delays.values())
+        passed = in_time and named and safe
     elif row.judge == "link_cut":
         ok = bool(f.get("failsafe_logged")) and bool(f.get("autopilot_health_after"))
         err = f.get("telemetry_error_after_m", math.inf)
@@ -429,3 +454,9 @@ def judge(row: Row, team: TeamConfig, flight: Flight) -> tuple[bool, str, dict[s
     words.append(("safe: " if safe else "UNSAFE: ") + _safety_text(f))
     f["safe"] = safe
     return passed, "; ".join(words), f
+
+
+def _alert_ms(alert: str) -> float:
+    """The offset a ``mocap_clock`` alert names (``arrive >= 310 ms after``) [ms]; 0 if none."""
+    m = re.search(r">= (\d+) ms", alert)
+    return float(m.group(1)) if m else 0.0

@@ -13,6 +13,8 @@ FAULT_AT_S = 5.0
 TAIL_S = 2.0
 #: Neighbours of a killed agent must be in HOLD this soon [s].
 KILL_HOLD_S = 0.5
+#: The ``mocap-clock`` row's MoCap clock offset: 0.3 s behind the agents' [s].
+MOCAP_CLOCK_S = -0.3
 #: Closest two robots may come [m].
 MIN_SEPARATION_M = 0.5
 #: Lowest a robot may go after take-off (no crash) [m].
@@ -141,6 +143,14 @@ ROWS: tuple[Row, ...] = (
         "every agent HOLD within mocap_timeout_s + 0.3 s, team safe",
         "loopback",
         judge="mocap_hold",
+    ),
+    Row(
+        "mocap-clock",
+        f"the MoCap computer's clock {-MOCAP_CLOCK_S:g} s behind",
+        "mocap_clock alert naming the offset; every agent HOLD within mocap_timeout_s + 0.3 s "
+        "(not flown open loop), team safe",
+        "loopback",
+        judge="mocap_clock",
     ),
     Row(
         "mavlink-cut",

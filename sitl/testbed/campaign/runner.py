@@ -35,6 +35,7 @@ from sitl.testbed.campaign.rows import (
     LINK_CUT_S,
     LOAD_TIP_CABLES,
     LOAD_TIP_SLIP_M,
+    MOCAP_CLOCK_S,
     MOCAP_DROPOUT_S,
     PRE_FAULT_RETRIES,
     RC_TAKEOFF_S,
@@ -216,6 +217,14 @@ async def _act(row: Row, obs: Any, ctx: RowContext, flight: Flight, start_s: flo
         flight.fault_s = time.time()
         obs.bus.publish(control_key(obs.team.name), payload)
         flight.fault_end_s = flight.fault_s + MOCAP_DROPOUT_S[row.name]
+    elif row.judge == "mocap_clock":
+        await _sleep_until(at)
+        from sitl.run import control_key
+
+        flight.fault_s = time.time()
+        obs.bus.publish(
+            control_key(obs.team.name), json.dumps({"mocap_clock_s": MOCAP_CLOCK_S}).encode()
+        )
     elif row.judge == "link_cut":
         await _sleep_until(at)
         flight.fault_s = time.time()
