@@ -68,7 +68,8 @@ from cryptography.hazmat.primitives import hashes, serialization
 from cryptography.hazmat.primitives.asymmetric import ec
 from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 
-from onboard.config import ConfigError, TeamConfig, load_team
+from groundstation.usage import parse_with_team
+from onboard.config import TeamConfig
 from onboard.io.zenoh_config import (
     TlsIdentity,
     ZenohConfigError,
@@ -442,15 +443,10 @@ def _locator_host(locator: str) -> str | None:
 
 def certs_main(argv: Sequence[str]) -> int:
     """``flycrane-gs certs ...``; the exit status (0 written, 1 write failure, 2 bad usage)."""
-    ap = _parser()
-    try:
-        args = ap.parse_args(list(argv))
-    except SystemExit as exc:
-        return int(exc.code) if isinstance(exc.code, int) else 2
-    try:
-        team = load_team(args.team)
-    except (OSError, ConfigError) as exc:
-        return _fail(f"--team: {exc}", 2)
+    parsed = parse_with_team(_parser(), argv, lambda text: _fail(text, 2))
+    if isinstance(parsed, int):
+        return parsed
+    args, team = parsed
     try:
         hosts: list[str] = []
         member_hosts: dict[str, list[str]] = {}

@@ -57,7 +57,8 @@ from collections.abc import Sequence
 from typing import Any
 
 from groundstation import commands
-from onboard.config import ConfigError, TeamConfig, load_team
+from groundstation.usage import parse_with_team
+from onboard.config import TeamConfig
 
 EXIT_OK = 0
 EXIT_REFUSED = 1
@@ -179,16 +180,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         module_name, func_name = OFFLINE_COMMANDS[words[0]][0].split(":")
         func = getattr(importlib.import_module(module_name), func_name)
         return int(func(words[1:]))
-    ap = _parser()
-    try:
-        args = ap.parse_args(words)
-    except SystemExit as exc:  # argparse: --help (0) or a usage error (2)
-        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
-    try:
-        team = load_team(args.team)
-    except (OSError, ConfigError) as exc:
-        _err(f"--team: {exc}")
-        return EXIT_USAGE
+    parsed = parse_with_team(_parser(), words, _err)
+    if isinstance(parsed, int):
+        return parsed
+    args, team = parsed
     if args.command == "run":
         if not args.start_in >= 0.0:
             _err(f"--start-in: must be >= 0, got {args.start_in!r}")

@@ -54,7 +54,8 @@ from groundstation.mocap.sources import (
     SourceError,
     mock_rigid_bodies,
 )
-from onboard.config import ConfigError, TeamConfig, load_team
+from groundstation.usage import parse_with_team
+from onboard.config import TeamConfig
 from onboard.io.ports import Bus
 from onboard.io.sdnotify import Notifier
 from onboard.protocol import keys
@@ -153,16 +154,10 @@ def build(args: argparse.Namespace, team: TeamConfig) -> tuple[BridgeConfig, Sou
 
 def mocap_main(argv: Sequence[str]) -> int:
     """Run ``flycrane-gs mocap`` (module docstring); the exit status."""
-    ap = _parser()
-    try:
-        args = ap.parse_args(list(argv))
-    except SystemExit as exc:  # --help (0) or a usage error (2)
-        return int(exc.code) if isinstance(exc.code, int) else EXIT_USAGE
-    try:
-        team = load_team(args.team)
-    except (OSError, ConfigError) as exc:
-        _err(f"--team: {exc}")
-        return EXIT_USAGE
+    parsed = parse_with_team(_parser(), argv, _err)
+    if isinstance(parsed, int):
+        return parsed
+    args, team = parsed
     try:
         config, source = build(args, team)
     except SourceError as exc:
