@@ -583,10 +583,10 @@ class OnboardService:
         return telemetry
 
     def _autopilot_said(self, text: tuple[float, str] | None) -> None:
-        """Keep (and log) the autopilot's newest message: the status carries the last few."""
+        """Keep the autopilot's newest message (the adapter logs each): the status carries
+        the last few."""
         if text is not None and (not self._autopilot_texts or self._autopilot_texts[-1] != text):
             self._autopilot_texts.append(text)
-            log.warning("autopilot says: %s", text[1])
 
     async def _execute(
         self, intent: MissionIntent, telemetry: VehicleTelemetry | None, now: float
