@@ -41,7 +41,7 @@ from onboard.config import TeamConfig
 from onboard.control.central import make_agent
 from onboard.control.exchange import ConsensusExchange, apply_policy
 from onboard.control.mission import Intent as MissionIntent
-from onboard.control.mission import IntentKind, LiftDetector, Mission, Mode
+from onboard.control.mission import IntentKind, LiftDetector, Mission, Mode, takeoff_targets
 from onboard.control.supervisor import Supervisor
 from onboard.control.tick import DnmpcTick
 from onboard.core import admm, arena, formation, model
@@ -176,6 +176,8 @@ class OnboardService:
             ),
         )
         self.circles = model.team_circles(team)
+        #: Where every robot takes off to (above where it must stand at ``arm``).
+        self._takeoff_spots = takeoff_targets(team)
         #: Where every robot is: own autopilot, the others' statuses (10 Hz).
         self.positions = formation.RobotPositions(team.n_robots, POSITION_MAX_AGE_S)
         self.lift = LiftDetector(team.safety, team.load.initial_position_m[2])
@@ -365,27 +367,36 @@ class OnboardService:
         ).to_json()
 
     def _misplaced(self, now: float) -> str | None:
-        """Why this drone does not stand where robot ``index`` of the team should — its
-        nominal formation position around the load as the MoCap sees it, horizontally
-        (``safety.max_stand_offset_m``) — or None when it does."""
+        """Why the team cannot take off from here, or None: this drone must stand under its
+        TAKEOFF target and the load (MoCap) lie under the lifted load, each within
+        ``safety.max_stand_offset_m`` horizontally. TAKEOFF flies to those places (the
+        team file's ``load.initial_position_m``, docs/design.md §7), so from anywhere
+        else it would fly sideways with the load on its cables, and two drones in each
+        other's places would cross."""
+        limit = self.team.safety.max_stand_offset_m
         tel = self._last_telemetry
         if tel is None:
             return "no position from the autopilot: cannot check where the drone stands"
         load = self.estimator.estimate(now)
         if load is None:
-            return "no fresh load pose: cannot check that the drone stands where it should"
-        alpha = np.full(self.team.n_robots, self.team.controller.alpha_nominal_rad)
-        spots = model.robot_positions(self.circles, load.p, load.q, alpha)
-        offset = float(np.hypot(*(tel.position_m[:2] - spots[self.index, :2])))
-        limit = self.team.safety.max_stand_offset_m
+            return "no fresh load pose: cannot check that the load lies where the team lifts it"
+        start = np.asarray(self.team.load.initial_position_m, dtype=float)
+        load_off = float(np.hypot(*(load.p[:2] - start[:2])))
+        if load_off > limit:
+            return (
+                f"the load lies {load_off:.2f} m from where the team lifts it "
+                f"(load.initial_position_m; max_stand_offset_m = {limit:g}): carry it back"
+            )
+        spots = np.array(self._takeoff_spots)[:, :2]
+        here = np.hypot(*(spots - tel.position_m[:2]).T)
+        offset = float(here[self.index])
         if offset <= limit:
             return None
-        here = spots[:, :2] - tel.position_m[:2]
-        closest = int(np.argmin(np.hypot(here[:, 0], here[:, 1])))
+        closest = int(np.argmin(here))
         where = "" if closest == self.index else f", at robot {closest}'s place"
         return (
             f"drone {self.index} stands {offset:.2f} m from where robot {self.index} of the "
-            f"team should{where} (max_stand_offset_m = {limit:g}): swapped or misplaced"
+            f"team takes off{where} (max_stand_offset_m = {limit:g}): swapped or misplaced"
         )
 
     # -- the control loop -------------------------------------------------------

@@ -328,10 +328,11 @@ class SafetyConfig:
     #: (docs/design.md §6), so late neighbours cost the early iterations first [s].
     iteration_deadline_s: Positive = 0.004
     #: ``arm`` is refused unless the drone stands within this (horizontally) of where
-    #: robot i of the team stands around the load as the MoCap sees it lying (its
-    #: nominal formation position): two drones put down in each other's place, or a
-    #: drone whose id is another's, would cross during take-off. Half the paper
-    #: team's 0.89 m spacing would let a swap through; a third of it does not [m].
+    #: robot i takes off to, and the load (MoCap) lies within it of
+    #: ``load.initial_position_m``: TAKEOFF flies to those places, so from elsewhere
+    #: the team would fly sideways with the load on its cables, and two drones put
+    #: down in each other's place (or a drone whose id is another's) would cross. Half
+    #: the paper team's 0.89 m spacing would let a swap through; a third does not [m].
     max_stand_offset_m: Positive = 0.3
     #: TAKEOFF lifts the load this high above its resting position (docs/design.md §7) [m].
     takeoff_height_m: Positive = 1.0

@@ -499,3 +499,18 @@ def test_arm_is_refused_without_a_load_pose_to_check_the_places_against() -> Non
         assert all("no fresh load pose" in r.reason for r in replies)
 
     run(body)
+
+
+def test_arm_is_refused_while_the_load_lies_away_from_where_the_team_lifts_it() -> None:
+    """TAKEOFF flies to the places over ``load.initial_position_m``: with the load put
+    down 0.5 m away the team would fly sideways with it on its cables."""
+
+    async def body(t: Team) -> None:
+        t.p_load = t.p_load + np.array([0.5, 0.0, 0.0])
+        await t.start()
+        await t.step(15)
+        replies = await t.command("arm")
+        assert not any(r.ok for r in replies)
+        assert all("the load lies 0.50 m from where the team lifts it" in r.reason for r in replies)
+
+    run(body)
