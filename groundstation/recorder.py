@@ -153,6 +153,9 @@ class Recorder:
         elif rest == keys.REFERENCE:
             messages.ReferenceAnnouncement.from_json(data)
             self._add(key, schemas.JSON_ENCODING, "reference", data, now_s, now_s)
+        elif rest == keys.MOCAP_STATUS:
+            status = messages.MocapStatus.from_json(data)
+            self._add(key, schemas.JSON_ENCODING, "mocap_status", data, now_s, status.t_s)
         elif rest == keys.TRUTH:
             obj = json.loads(data)
             t = float(obj["t"])
@@ -179,6 +182,7 @@ class Recorder:
                 "plan": (schemas.PLAN_SCHEMA, "flycrane.AgentPlan"),
                 "reference": (schemas.REFERENCE_SCHEMA, "flycrane.ReferenceAnnouncement"),
                 "truth": (schemas.TRUTH_SCHEMA, "flycrane.Truth"),
+                "mocap_status": (schemas.MOCAP_STATUS_SCHEMA, "flycrane.MocapStatus"),
                 "generic": (schemas.GENERIC_SCHEMA, "flycrane.json"),
             }[kind]
             sid = self._writer.register_schema(

@@ -247,3 +247,27 @@ def test_record_topics_keeps_only_the_listed_key_expressions(tmp_path: Path) -> 
     asyncio.run(main())
     with pytest.raises(ValueError, match="--topics: invalid key expression"):
         topic_list("sim/truth,,reference")
+
+
+def test_the_bridges_status_is_recorded_with_its_schema_and_a_bad_one_raw(
+    tmp_path: Path,
+) -> None:
+    from mcap.reader import make_reader
+
+    team = load_team(TEAM_FILE)
+    status = messages.MocapStatus(
+        t_s=T0, system="vicon", latency_ms=5.0, frames=10, dropped_frames=0,
+        bridge_ms_p99=0.4, bodies={"load": {"rate_hz": 120.0, "published": 10.0}},
+    )  # fmt: skip
+    path = tmp_path / "bridge.mcap"
+    with Recorder(path, team, fsync=False) as r:
+        r.write(keys.mocap_status_key(team.name), status.to_json(), T0)
+        r.write(keys.mocap_status_key(team.name), b'{"t_s": 1}', T0)
+        assert r.stats.undecodable == 1
+    with open(path, "rb") as f:
+        seen = {
+            (channel.topic, schema.name if schema else None)
+            for schema, channel, _ in make_reader(f).iter_messages()
+        }
+    key = keys.mocap_status_key(team.name)
+    assert seen == {(key, "flycrane.MocapStatus"), (key + "#raw", None)}

@@ -23,6 +23,7 @@ key (after ``flycrane/<t>/``)  message encoding      schema       payload
 ``agent/<i>/plan``             ``json``              jsonschema   :class:`AgentPlan`, as sent
 ``reference``                  ``json``              jsonschema   :class:`ReferenceAnnouncement`
 ``sim/truth``                  ``json``              jsonschema   ground truth (:mod:`sitl.mocap`)
+``mocap_status``               ``json``              jsonschema   :class:`MocapStatus`, as sent
 ``agent/<i>/consensus``        ``flycrane.           none (id 0)  the binary consensus message
                                consensus.v1``                     of docs/design.md §6 (codec)
 any other JSON object          ``json``              permissive   as sent
@@ -208,6 +209,20 @@ TRUTH_SCHEMA: Final = _object(
         "sim_time_s": _NUM,
         "bodies": {"type": "object", "additionalProperties": _BODY},
         "extra": {"type": "object"},
+    },
+)
+
+MOCAP_STATUS_SCHEMA: Final = _object(
+    "flycrane.MocapStatus",
+    "mocap_status: the MoCap bridge's status (onboard.protocol.messages.MocapStatus)",
+    {
+        "t_s": {**_NUM, "description": "UNIX s"},
+        "system": {"type": "string"},
+        "latency_ms": _NUM,
+        "frames": {"type": "integer"},
+        "dropped_frames": {"type": "integer"},
+        "bridge_ms_p99": _NUM,
+        "bodies": {"type": "object", "additionalProperties": {"type": "object"}},
     },
 )
 
