@@ -124,6 +124,32 @@ from onboard.control.agreement import TeamExpectation
 from onboard.core.formation import Closest
 
 
+class _WindowMax:
+    """The largest value pushed within the last ``window_s`` (a deque of values that
+    decrease from its front, so the maximum is its first entry still in the window)."""
+
+    def __init__(self, window_s: float) -> None:
+        self._window_s = window_s
+        self._items: deque[tuple[float, float]] = deque()
+
+    def push(self, t_s: float, value: float) -> float:
+        """Add ``value`` pushed at ``t_s``; the largest in the window ending there."""
+        items = self._items
+        while items and items[-1][1] <= value:
+            items.pop()
+        items.append((t_s, value))
+        while items[0][0] < t_s - self._window_s:
+            items.popleft()
+        return items[0][1]
+
+    def value(self, now_s: float) -> float | None:
+        """The largest value pushed at ``now_s − window_s`` or later, or None."""
+        items = self._items
+        while items and items[0][0] < now_s - self._window_s:
+            items.popleft()
+        return items[0][1] if items else None
+
+
 class FaultKind(enum.Enum):
     """Faults that send an airborne agent to HOLD (docs/design.md §8)."""
 
@@ -285,10 +311,10 @@ class Supervisor:
         self._arena_margin_m = arena_margin_m
         self._skew_tolerance_s = skew_tolerance_s
         #: Per neighbour: (time, lead) with decreasing leads — a sliding-window maximum.
-        self._leads: dict[int, deque[tuple[float, float]]] = {j: deque() for j in neighbours}
+        self._leads = {j: _WindowMax(SKEW_WINDOW_S) for j in neighbours}
         self._skewed: set[int] = set()
-        #: Load poses' ages on arrival: (time, age) with increasing ages — a sliding minimum.
-        self._mocap_ages: deque[tuple[float, float]] = deque()
+        #: Load poses' ages on arrival, negated: the window's maximum is the youngest.
+        self._mocap_ages = _WindowMax(SKEW_WINDOW_S)
         self._mocap_clock_bounds_s = mocap_clock_bounds_s
         self._mocap_clock_off = False
         #: Neighbours whose presence went away, and when.
@@ -492,12 +518,7 @@ class Supervisor:
         leads = self._leads.get(j)
         if leads is None or not math.isfinite(lead_s):
             return
-        while leads and leads[-1][1] <= lead_s:
-            leads.pop()
-        leads.append((now_s, lead_s))
-        while leads[0][0] < now_s - SKEW_WINDOW_S:
-            leads.popleft()
-        skewed = leads[0][1] > self._skew_tolerance_s
+        skewed = leads.push(now_s, lead_s) > self._skew_tolerance_s
         if skewed and j not in self._skewed:
             self._counters.alerts[AlertKind.CLOCK_SKEW] += 1
         if skewed:
@@ -507,30 +528,26 @@ class Supervisor:
 
     def clock_lead_s(self, j: int, now_s: float) -> float | None:
         """How far ahead ``j``'s clock is at least (largest lead in the window), or None."""
-        leads = [lead for t, lead in self._leads.get(j, ()) if t >= now_s - SKEW_WINDOW_S]
-        return max(leads) if leads else None
+        leads = self._leads.get(j)
+        return None if leads is None else leads.value(now_s)
 
     def mocap_age(self, age_s: float, now_s: float) -> None:
         """A load pose arrived at ``now_s``, ``age_s`` after its capture time (module
         docstring, MoCap clock); every decoded pose, flown on or not."""
         if not math.isfinite(age_s):
             return
-        ages = self._mocap_ages
-        while ages and ages[-1][1] >= age_s:
-            ages.pop()
-        ages.append((now_s, age_s))
-        while ages[0][0] < now_s - SKEW_WINDOW_S:
-            ages.popleft()
-        off = self._mocap_clock_text(now_s) is not None
+        youngest = -self._mocap_ages.push(now_s, -age_s)
+        ahead, behind = self._mocap_clock_bounds_s
+        off = not ahead <= youngest <= behind
         if off and not self._mocap_clock_off:
             self._counters.alerts[AlertKind.MOCAP_CLOCK] += 1
         self._mocap_clock_off = off
 
     def _mocap_clock_text(self, now_s: float) -> str | None:
-        ages = [age for t, age in self._mocap_ages if t >= now_s - SKEW_WINDOW_S]
-        if not ages:
+        youngest = self._mocap_ages.value(now_s)
+        if youngest is None:
             return None
-        age, (ahead, behind) = min(ages), self._mocap_clock_bounds_s
+        age, (ahead, behind) = -youngest, self._mocap_clock_bounds_s
         if age > behind:
             return (
                 f"load poses arrive >= {1e3 * age:.0f} ms after their capture time: the MoCap "
