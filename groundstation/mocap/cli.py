@@ -188,10 +188,11 @@ async def _main(
     bridge = Bridge(team.name, config, src.system)
     say = (lambda text: None) if args.quiet else print
     async with team_bus(args.zenoh_config) as (bus, stop):
-        pump = asyncio.create_task(run(bus, team, bridge, src, args.wait, say))
+        pump = asyncio.create_task(run(bus, bridge, src, args.wait, say))
         waits = {pump, asyncio.create_task(stop.wait())}
-        timeout = args.duration
-        done, pending = await asyncio.wait(waits, timeout=timeout, return_when="FIRST_COMPLETED")
+        done, pending = await asyncio.wait(
+            waits, timeout=args.duration, return_when="FIRST_COMPLETED"
+        )
         src.close()
         for task in pending:
             task.cancel()
@@ -204,7 +205,6 @@ async def _main(
 
 async def run(
     bus: Bus,
-    team: TeamConfig,
     bridge: Bridge,
     source: Source,
     wait_s: float,
@@ -233,7 +233,7 @@ async def run(
     bridge.status(clock())  # the rates count from here
     notifier = Notifier.from_env()
     notifier.ready(f"publishing {len(bridge.config.bodies)} bodies")
-    status = asyncio.create_task(_status_loop(bus, team, bridge, source, say, clock, notifier))
+    status = asyncio.create_task(_status_loop(bus, bridge, source, say, clock, notifier))
     try:
         frame: Frame | None = first
         while frame is not None:
@@ -248,7 +248,6 @@ async def run(
 
 async def _status_loop(
     bus: Bus,
-    team: TeamConfig,
     bridge: Bridge,
     source: Source,
     say: Callable[[str], None],
@@ -257,7 +256,7 @@ async def _status_loop(
 ) -> None:
     """Every :data:`STATUS_PERIOD_S`: the status on the bus, the console and to systemd
     (``STATUS=``, and ``WATCHDOG=1``: the loop is alive)."""
-    key = keys.mocap_status_key(team.name)
+    key = keys.mocap_status_key(bridge.team_name)
     while True:
         await asyncio.sleep(STATUS_PERIOD_S)
         status = bridge.status(clock(), source.dropped)

@@ -27,12 +27,10 @@ from collections.abc import AsyncIterator, Callable, Mapping
 from pathlib import Path
 from typing import Any
 
-import numpy as np
-
 from groundstation.mocap.bridge import Frame, RawPose
 from groundstation.mocap.frames import SystemFrame
 from onboard.config import TeamConfig
-from onboard.core import model
+from onboard.control.mission import takeoff_targets
 from onboard.core import quaternion as quat
 
 #: libmotioncapture's backend names, as ``motioncapture.connect`` takes them.
@@ -214,17 +212,14 @@ class ReplaySource:
 
 def mock_rigid_bodies(team: TeamConfig, bodies: Mapping[str, str], frame: SystemFrame) -> str:
     """libmotioncapture's ``mock`` option ``rigid_bodies`` for ``team`` at rest — the load
-    at its initial position, each robot on the ground where take-off starts — written in
+    at its initial position, each robot on the ground below its TAKEOFF target — written in
     ``frame``'s axes and units under the body map's names (a dry run of the bridge)."""
-    p_load = np.asarray(team.load.initial_position_m, dtype=float)
-    q_load = quat.IDENTITY.copy()
-    alpha = np.full(team.n_robots, team.controller.alpha_nominal_rad)
-    robots = model.robot_positions(model.team_circles(team), p_load, q_load, alpha)
-    robots[:, 2] = 0.0
-    poses = {"load": p_load, **{f"uav{i}": robots[i] for i in range(team.n_robots)}}
+    poses = {"load": team.load.initial_position_m}
+    for i, (x, y, _) in enumerate(takeoff_targets(team)):
+        poses[f"uav{i}"] = (x, y, 0.0)
     out = []
     for body, name in bodies.items():
-        p, q = frame.from_world(poses[body].tolist(), quat.IDENTITY.tolist())
+        p, q = frame.from_world(poses[body], quat.IDENTITY.tolist())
         numbers = ",".join(f"{v:.6g}" for v in (*p, *q))
         out.append(f"{name}({numbers})")
     return ";".join(out)

@@ -70,7 +70,7 @@ async def bridge_for(
     config = BridgeConfig(bodies=config.bodies, frame=frame, latency_s=0.004)
     said: list[str] = []
     task = asyncio.create_task(
-        run(bus, team, Bridge(team.name, config, "mock"), source, 2.0, said.append)
+        run(bus, Bridge(team.name, config, "mock"), source, 2.0, said.append)
     )
     await asyncio.sleep(seconds)
     source.close()

@@ -29,11 +29,10 @@ from typing import Any
 
 import numpy as np
 
-from groundstation.mocap.bridge import Bridge, BridgeConfig
+from groundstation.mocap.bridge import Bridge, BridgeConfig, team_bodies
 from groundstation.mocap.cli import run
 from groundstation.mocap.frames import SystemFrame
 from groundstation.mocap.sources import LibMotionCaptureSource
-from onboard.config import regular_team
 from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import free_tcp_endpoint, loopback_config
 
@@ -110,8 +109,7 @@ def measure(n_bodies: int, rate_hz: float, seconds: float) -> dict[str, Any]:
 
 
 async def _measure(n_bodies: int, rate_hz: float, seconds: float) -> dict[str, Any]:
-    team = regular_team(3, name=TEAM)
-    names = ["load", *(f"uav{i}" for i in range(n_bodies - 1))]
+    names = team_bodies(n_bodies - 1)
     endpoint = free_tcp_endpoint()
     listener = subprocess.Popen(
         [
@@ -146,7 +144,7 @@ async def _measure(n_bodies: int, rate_hz: float, seconds: float) -> dict[str, A
                 "synthetic", {}, connect=lambda _s, _o: SyntheticSystem(names, rate_hz)
             )
             await source.connect(5.0)
-            task = asyncio.create_task(run(bus, team, bridge, source, 5.0, lambda _: None))
+            task = asyncio.create_task(run(bus, bridge, source, 5.0, lambda _: None))
             await asyncio.sleep(1.0)  # warm-up: not measured
             frames0, published0, dropped0 = bridge.frames, _published(bridge), source.dropped
             latencies.clear()
