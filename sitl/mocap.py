@@ -182,16 +182,11 @@ class ZenohMocapPublisher:
 
     def __init__(self, session: Any, team: str, body_names: Iterable[str]) -> None:
         self._session = session
-        self._team = team
         self._publishers = {
             mocap_key(team, name): session.declare_publisher(mocap_key(team, name))
             for name in body_names
         }
         self._truth = session.declare_publisher(truth_key(team))
-
-    def publish_samples(self, samples: Iterable[tuple[str, PoseSample]]) -> None:
-        """Each ``(body, sample)`` on ``mocap/<body>``."""
-        self.publish_encoded((mocap_key(self._team, body), s.to_json()) for body, s in samples)
 
     def publish_encoded(self, payloads: Iterable[tuple[str, bytes]]) -> None:
         """Each ``(key, payload)`` as it is (the MoCap bridge's output: its keys are

@@ -73,7 +73,14 @@ from typing import Any
 
 import numpy as np
 
-from groundstation.mocap.bridge import STATUS_PERIOD_S, Bridge, BridgeConfig, Frame
+from groundstation.mocap.bridge import (
+    STATUS_PERIOD_S,
+    Bridge,
+    BridgeConfig,
+    Frame,
+    body_map,
+    team_bodies,
+)
 from onboard.io.zenoh_config import config_or_local
 from onboard.protocol import keys
 from onboard.protocol.messages import PoseSample
@@ -474,17 +481,16 @@ class _Outputs:
         world: Any,
         publisher: ZenohMocapPublisher,
         emulator: MocapEmulator,
+        bridge: Bridge,
         truth_rate_hz: float,
         viewer: Any,
         stop: asyncio.Event,
         cores: Sequence[Any] = (),
-        bridge: Bridge | None = None,
     ) -> None:
         self._world = world
         #: The MoCap bridge's code path between the emulated system and the bus.
         self._bridge = bridge
         self._status_gate = RateGate(1.0 / STATUS_PERIOD_S)
-        self._status_key = keys.mocap_status_key(bridge.team_name) if bridge else ""
         #: The autopilots (sensor faults, the pilot's sticks, batteries).
         self._cores = list(cores)
         self._publisher = publisher
@@ -583,14 +589,11 @@ class _Outputs:
 
         samples = self._emulator.update(now_s, unix_s, lambda: _bodies(truth()))
         if now_s >= self.mocap_paused_until_s and samples:
-            if self._bridge is None:
-                self._publisher.publish_samples(samples)
-            else:
-                frames = _bridged(self._bridge, samples, self.mocap_clock_s)
-                self._publisher.publish_encoded(frames)
-        if self._bridge is not None and self._status_gate.due(now_s):
-            status = self._bridge.status(unix_s)
-            self._publisher.publish_encoded([(self._status_key, status.to_json())])
+            frames = _bridged(self._bridge, samples, self.mocap_clock_s)
+            self._publisher.publish_encoded(frames)
+        if self._status_gate.due(now_s):
+            key = keys.mocap_status_key(self._bridge.team_name)
+            self._publisher.publish_encoded([(key, self._bridge.status(unix_s).to_json())])
         if self._truth_gate.due(now_s):
             t = truth()
             self._publisher.publish_truth(encode_truth(unix_s, now_s, _bodies(t), _truth_extra(t)))
@@ -620,7 +623,7 @@ async def _serve(
     )
     emulator = MocapEmulator(mocap_config, np.random.default_rng(args.seed))
     viewer = _open_viewer(world) if args.viewer else None
-    names = ["load", *(f"uav{i}" for i in range(len(world.vehicles)))]
+    names = team_bodies(len(world.vehicles))
     try:
         with zenoh.open(zenoh_config) as session:
             publisher = ZenohMocapPublisher(session, team_name, names)
@@ -632,17 +635,17 @@ async def _serve(
                         flush=True,
                     )
                 bridge_config = BridgeConfig(
-                    bodies={n: n for n in names}, latency_s=mocap_config.latency_s
+                    bodies=body_map(len(world.vehicles)), latency_s=mocap_config.latency_s
                 )
                 outputs = _Outputs(
                     world,
                     publisher,
                     emulator,
+                    Bridge(team_name, bridge_config, "sitl"),
                     mocap_config.truth_rate_hz,
                     viewer,
                     stop,
                     cores=service.cores,
-                    bridge=Bridge(team_name, bridge_config, "sitl"),
                 )
 
                 def on_control(sample: Any) -> None:  # Zenoh's thread → the loop

@@ -14,6 +14,7 @@ import pytest
 
 from onboard.core import quaternion as quat
 from onboard.io.zenoh_config import loopback_config
+from onboard.protocol.keys import mocap_key
 from onboard.protocol.messages import PoseSample
 from onboard.protocol.truth import BodyState, decode_truth, encode_truth
 from sitl.mocap import MocapConfig, MocapEmulator, RateGate, ZenohMocapPublisher
@@ -136,7 +137,10 @@ def test_samples_and_truth_over_zenoh(tcp_port: int) -> None:
         try:
             t = 0.0
             for _ in range(3000):  # ≤ 3 s of simulated time; stop as soon as enough arrived
-                publisher.publish_samples(emulator.update(t, 2000.0 + t, bodies_at(t)))
+                samples = emulator.update(t, 2000.0 + t, bodies_at(t))
+                publisher.publish_encoded(
+                    (mocap_key("team_a", body), sample.to_json()) for body, sample in samples
+                )
                 if round(t / DT) % 10 == 0:
                     publisher.publish_truth(encode_truth(2000.0 + t, t, bodies_at(t)))
                 t += DT

@@ -155,7 +155,7 @@ def test_a_battery_control_reaches_that_vehicles_autopilot() -> None:
 
     cores = [AutopilotCore(PointMassVehicle(i)) for i in range(2)]
     world = SimpleNamespace(vehicles=[None, None], time_s=0.0)
-    outputs = _Outputs(world, None, None, 10.0, None, None, cores=cores)  # type: ignore[arg-type]
+    outputs = _Outputs(world, None, None, None, 10.0, None, None, cores=cores)  # type: ignore[arg-type]
     outputs.control(b'{"battery": {"vehicle": 1, "remaining_pct": 6, "drain_pct_per_min": 3}}')
     assert cores[1].battery_remaining_pct == 6.0
     assert cores[1].config.battery_drain_pct_per_min == 3.0
