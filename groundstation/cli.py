@@ -5,7 +5,9 @@
     flycrane-gs launch --team FILE [--zenoh-config FILE] [--timeout S]
     flycrane-gs run TRAJECTORY [--param k=v ...] [--start-in S] [--no-wait] [--force] --team FILE
     flycrane-gs land --team FILE ...
-    flycrane-gs arm|takeoff|hold|abort --team FILE [--zenoh-config FILE] [--timeout S]
+    flycrane-gs preflight --team FILE [--zenoh-config FILE] [--timeout S]
+    flycrane-gs arm [--force] --team FILE [--zenoh-config FILE] [--timeout S]
+    flycrane-gs takeoff|hold|abort --team FILE [--zenoh-config FILE] [--timeout S]
     flycrane-gs kill [--agent I ...] [--yes] --team FILE [--zenoh-config FILE] [--timeout S]
     flycrane-gs monitor --team FILE [--zenoh-config FILE] [--once]
     flycrane-gs certs --team FILE --out DIR [--days N] [--host [MEMBER=]HOST] [--force]
@@ -20,6 +22,12 @@ nobody while an agent is absent, and they wait until the team has done them
 (:mod:`groundstation.flight`). ``hold`` and ``abort`` go to every agent that
 is there and act at once; ``abort`` carries the coordinated landing's descent
 when the team can lower the load together (docs/design.md §7).
+
+``preflight`` asks every agent to check its autopilot against docs/px4-setup.md
+(PX4 parameters, version, identity, battery, health) and prints one line per
+agent and check; ``arm`` (and so ``launch``, which runs ``preflight`` first) is
+refused by an agent whose last pre-flight did not pass, unless ``arm --force``
+(the agent logs the override).
 
 ``kill`` is flight termination: the addressed agents (``--agent``, repeatable;
 default every agent) cut their motors at once, in the air too, and their
@@ -110,6 +118,20 @@ def _parser() -> argparse.ArgumentParser:
         p = sub.add_parser(name, help=what)
         common(p)
         timeout(p)
+        if name == "arm":
+            p.add_argument(
+                "--force", action="store_true", help="arm without a passed pre-flight (logged)"
+            )
+    pre = sub.add_parser("preflight", help="every agent checks its autopilot (docs/px4-setup.md)")
+    common(pre)
+    pre.add_argument(
+        "--timeout",
+        type=float,
+        default=commands.PREFLIGHT_TIMEOUT_S,
+        metavar="S",
+        help="seconds each agent has to be seen and to answer "
+        f"(default {commands.PREFLIGHT_TIMEOUT_S:g})",
+    )
 
     kill = sub.add_parser("kill", help="flight termination: motors off at once (asks first)")
     kill.add_argument(
@@ -264,9 +286,11 @@ async def _fly(bus: Any, team: TeamConfig, args: argparse.Namespace) -> int:
             await flight.launch(bus, watch, say=print)
         elif args.command == "land":
             await flight.land(bus, watch, say=print)
+        elif args.command == "preflight":
+            await flight.preflight(bus, team, timeout_s=args.timeout, say=print)
         elif args.command == "arm":
             await watch.heard_all(args.timeout)
-            await flight.arm(bus, watch, say=print)
+            await flight.arm(bus, watch, force=args.force, say=print)
         elif args.command == "run":
             await flight.run_trajectory(
                 bus,

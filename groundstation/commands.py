@@ -32,6 +32,9 @@ from onboard.protocol import keys, messages
 
 #: Default time an agent has to be seen and to answer one command query [s].
 DEFAULT_TIMEOUT_S: Final = 3.0
+#: How long each agent has to be seen and to answer ``preflight`` (it reads about a
+#: dozen parameters from its autopilot, one round trip each) [s].
+PREFLIGHT_TIMEOUT_S: Final = 15.0
 #: Commands carried out only once every agent accepted them (onboard.control.mission.TEAM_COMMANDS):
 #: they are sent to nobody unless every agent of the team is present.
 TEAM_COMMANDS: Final = frozenset({"arm", "takeoff", "start", "land"})
@@ -169,6 +172,7 @@ async def ask_agent(
     start_time_s: float | None = None,
     timeout_s: float = DEFAULT_TIMEOUT_S,
     request_id: str | None = None,
+    force: bool = False,
 ) -> AgentAnswer:
     """Send command ``name`` to one agent and wait up to ``timeout_s`` for its reply."""
     request_id = request_id or new_request_id()
@@ -177,6 +181,7 @@ async def ask_agent(
         request_id=request_id,
         trajectory=trajectory,
         start_time_s=start_time_s,
+        force=force,
     )
     try:
         replies = await bus.query(keys.cmd_key(team.name, agent_id), cmd.to_json(), timeout_s)
@@ -200,6 +205,7 @@ async def send_command(
     retry_s: float = 0.0,
     agents: Collection[int] | None = None,
     request_id: str | None = None,
+    force: bool = False,
 ) -> list[AgentAnswer]:
     """Ask every agent (or ``agents``) at once; one answer per agent, sorted by id.
 
@@ -222,6 +228,7 @@ async def send_command(
         request_id="check",
         trajectory=trajectory,
         start_time_s=start_time_s,
+        force=force,
     )
     rid = request_id or new_request_id()
     absent = await wait_for_agents(bus, team, ids, timeout_s)
@@ -247,6 +254,7 @@ async def send_command(
                     start_time_s=start_time_s,
                     timeout_s=timeout_s,
                     request_id=rid,
+                    force=force,
                 )
                 for i in pending
             )

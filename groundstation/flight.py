@@ -12,8 +12,12 @@ not, and why (its mode and the reason it gave). Nothing here retries a
 command on its own: a team that did not do what it was asked is reported, and
 the operator decides.
 
+- :func:`preflight`: every agent checks its autopilot (docs/px4-setup.md); one
+  line per agent and check. ``arm`` is refused by an agent whose last pre-flight
+  did not pass (``force`` overrides).
 - :func:`arm`: ``arm``, then every autopilot reports armed.
-- :func:`launch`: every agent IDLE and healthy → ``arm`` → every autopilot
+- :func:`launch`: every agent IDLE and healthy → :func:`preflight` passes →
+  ``arm`` → every autopilot
   reports armed → ``takeoff`` at once (never racing PX4's pre-flight
   auto-disarm, COM_DISARM_PRFLT) → every agent HOVER with the load lifted.
 - :func:`run_trajectory`: a hovering, healthy team → a minimum-jerk transfer
@@ -40,6 +44,7 @@ from numpy.typing import NDArray
 
 from groundstation import commands
 from onboard.config import TeamConfig
+from onboard.control.preflight import Check
 from onboard.core import arena
 from onboard.core import quaternion as quat
 from onboard.core.reference import (
@@ -241,6 +246,7 @@ def launch_problems(team: TeamConfig, statuses: Mapping[int, messages.AgentStatu
 #: What an operator does about a health flag that is false.
 HEALTH_HINTS = {
     "ground_station": "no ground-station heartbeat: keep flycrane-gs monitor (or live) running",
+    "autopilot_health": "the autopilot's pre-arm checks fail: see its messages",
 }
 
 
@@ -252,10 +258,44 @@ def _unhealthy(s: messages.AgentStatus) -> list[str]:
     ]
 
 
-async def arm(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
+async def preflight(
+    bus: Bus,
+    team: TeamConfig,
+    *,
+    timeout_s: float = commands.PREFLIGHT_TIMEOUT_S,
+    say: Say = _quiet,
+) -> None:
+    """Every agent checks its autopilot (:mod:`onboard.control.preflight`); one line per
+    agent and check. :class:`FlightError` naming every failure and every agent that
+    did not answer."""
+    answers = await commands.send_command(bus, team, "preflight", timeout_s=timeout_s)
+    failed: list[str] = []
+    for a in answers:
+        if a.reply is None or not a.reply.checks:
+            say(a.line())
+            failed.append(a.line())
+            continue
+        for row in a.reply.checks:
+            check = Check(*row)
+            say(f"agent {a.agent_id} {check.line()}")
+            if not check.ok:
+                failed.append(f"agent {a.agent_id} {check.name}")
+    if failed:
+        raise FlightError(
+            f"pre-flight failed ({len(failed)}): "
+            + "; ".join(failed)
+            + " (docs/px4-setup.md says how to set each; arm --force overrides)"
+        )
+    say(f"pre-flight passed on every agent ({len(answers)})")
+
+
+async def arm(bus: Bus, watch: TeamWatch, *, force: bool = False, say: Say = _quiet) -> None:
     """``arm`` (a team command) and wait until every autopilot reports armed, so that a
-    ``takeoff`` right after finds the team ready (:class:`FlightError` otherwise)."""
-    await team_command(bus, watch, "arm", lambda s: s.mode in ("ARMED", "TAKEOFF"), say=say)
+    ``takeoff`` right after finds the team ready (:class:`FlightError` otherwise).
+    ``force``: the agents arm without a passed pre-flight (and log it)."""
+    await team_command(
+        bus, watch, "arm", lambda s: s.mode in ("ARMED", "TAKEOFF"), say=say, force=force
+    )
 
     def armed(statuses: Mapping[int, messages.AgentStatus]) -> bool | str:
         for i, s in sorted(statuses.items()):
@@ -277,6 +317,7 @@ async def launch(bus: Bus, watch: TeamWatch, *, say: Say = _quiet) -> None:
     except FlightError:
         problems = launch_problems(team, watch.statuses)
         raise FlightError("launch refused: " + ("; ".join(problems) or "not ready")) from None
+    await preflight(bus, team, say=say)
     await arm(bus, watch, say=say)
     await team_command(bus, watch, "takeoff", lambda s: s.mode in ("TAKEOFF", "HOVER"), say=say)
     say("taking off: the team lifts the load")

@@ -2,8 +2,8 @@
 
 ::
 
-    flycrane-onboard run --team FILE --id I [--mavlink URL] [--zenoh-config FILE]
-                         [--log-dir DIR] [--no-compile]
+    flycrane-onboard run --team FILE --id I [--mavlink URL] [--system-id S]
+                         [--zenoh-config FILE] [--log-dir DIR] [--no-compile]
     flycrane-onboard warmup --team FILE --id I
 
 ``warmup`` compiles robot I's OCP linearisation to C into the code-generation
@@ -45,6 +45,12 @@ def parse_args(argv: Sequence[str]) -> argparse.Namespace:
     run.add_argument("--team", required=True, help="team TOML file")
     run.add_argument("--id", type=int, required=True, help="robot index 0..N-1")
     run.add_argument("--mavlink", help="MAVSDK connection URL (default udpin://0.0.0.0:14540+id)")
+    run.add_argument(
+        "--system-id",
+        type=int,
+        help="MAVLink system id of this drone's autopilot (MAV_SYS_ID; default id+1); "
+        "the service shares it as a companion computer and preflight checks it",
+    )
     run.add_argument(
         "--zenoh-config",
         help="Zenoh JSON5 config (default: loopback, connect to the simulator's "
@@ -101,6 +107,13 @@ def main(argv: Sequence[str] | None = None) -> int:
         return 2
     if args.command == "warmup":
         return warmup(team, args.id)
+    if args.system_id is None:
+        args.system_id = args.id + 1
+    if not 1 <= args.system_id <= 254:
+        sys.stderr.write(
+            f"flycrane-onboard: --system-id: must be in 1..254, got {args.system_id}\n"
+        )
+        return 2
     try:
         return asyncio.run(serve(team, args))
     except KeyboardInterrupt:
@@ -162,7 +175,11 @@ async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
     notifier = Notifier.from_env()
     tick_log = TickLog(args.log_dir, prefix=f"agent{args.id}") if args.log_dir else None
     vision = team.vision
-    autopilot = MavsdkAutopilot(url, vision_std=(vision.position_std_m, vision.angle_std_rad))
+    autopilot = MavsdkAutopilot(
+        url,
+        vision_std=(vision.position_std_m, vision.angle_std_rad),
+        system_id=args.system_id,
+    )
     bus = await ZenohBus.open(zenoh_config)
     try:
         service = OnboardService(
@@ -175,8 +192,15 @@ async def serve(team: TeamConfig, args: argparse.Namespace) -> int:
             tick_log=tick_log,
             notify=notifier.notify,
             forward_vision=args.forward_vision,
+            system_id=args.system_id,
         )
-        log.info("agent %d of team %s: mavlink %s", args.id, team.name, url)
+        log.info(
+            "agent %d of team %s: mavlink %s, system id %d",
+            args.id,
+            team.name,
+            url,
+            args.system_id,
+        )
         if args.clock_offset_s:
             log.warning("TEST ONLY: clock offset %+.4f s", args.clock_offset_s)
         if injector:

@@ -38,6 +38,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from onboard.config import TeamConfig
+from onboard.control import preflight
 from onboard.control.central import make_agent
 from onboard.control.exchange import ConsensusExchange, apply_policy
 from onboard.control.mission import Intent as MissionIntent
@@ -134,9 +135,12 @@ class OnboardService:
         tick_log: Any = None,
         notify: Callable[..., None] | None = None,
         forward_vision: bool = False,
+        system_id: int | None = None,
     ) -> None:
         self.team = team
         self.index = index
+        #: The MAVLink system id this drone's autopilot must have (pre-flight).
+        self.system_id = index + 1 if system_id is None else system_id
         self.autopilot = autopilot
         self.bus = bus
         self.clock = clock
@@ -212,6 +216,10 @@ class OnboardService:
         self._prepared_s = 0.0
         self._timeline: list[float] = []
         self._logged_mode: Mode | None = None
+        #: This drone's newest MoCap pose (``mocap/uav<i>``) and its arrival time.
+        self._own_pose: tuple[float, messages.PoseSample] | None = None
+        #: The last pre-flight passed, on this autopilot link (``arm`` needs it).
+        self._preflight_passed = False
         self._layout_mismatch_s: float | None = None  # last consensus with another team hash
         self._cpu_mark: tuple[int, float] | None = None  # (tick, process CPU s) last logged
 
@@ -220,9 +228,8 @@ class OnboardService:
         """Subscriptions, the command queryable and the liveliness token."""
         name = self.team.name
         self._subs.append(self.bus.subscribe(keys.mocap_key(name, "load"), self._on_mocap))
-        if self.forward_vision:
-            own = keys.mocap_key(name, f"uav{self.index}")
-            self._subs.append(self.bus.subscribe(own, self._on_own_pose))
+        own = keys.mocap_key(name, f"uav{self.index}")
+        self._subs.append(self.bus.subscribe(own, self._on_own_pose))
         if self._consensus:
             for j in self.agent.neighbours:
                 key = keys.consensus_key(name, j)
@@ -269,9 +276,13 @@ class OnboardService:
             self.supervisor.mocap_sample(now)
 
     def _on_own_pose(self, key: str, payload: bytes) -> None:
-        """Forward this drone's MoCap pose to the autopilot as external vision."""
+        """This drone's MoCap pose: kept for the pre-flight's identity check and, with
+        ``forward_vision``, sent to the autopilot as external vision."""
         sample = self._decode(messages.PoseSample.from_json, payload, "mocap")
-        if sample is not None:
+        if sample is None:
+            return
+        self._own_pose = (self.clock.time(), sample)
+        if self.forward_vision:
             self._forward_vision(sample)
 
     def _forward_vision(self, sample: messages.PoseSample) -> None:
@@ -346,10 +357,12 @@ class OnboardService:
             self._count_bad("command")
             reply = messages.CommandReply(False, f"bad command: {exc}", self.mission.mode.value, "")
             return reply.to_json()
-        misplaced = self._misplaced(now) if cmd.name == "arm" else None
-        if misplaced is not None:
-            log.warning("arm refused: %s", misplaced)
-            reply = messages.CommandReply(False, misplaced, self.mission.mode.value, cmd.request_id)
+        if cmd.name == "preflight":
+            return (await self._preflight(cmd.request_id)).to_json()
+        refused = self._arm_refusal(cmd.force, now) if cmd.name == "arm" else None
+        if refused is not None:
+            log.warning("arm refused: %s", refused)
+            reply = messages.CommandReply(False, refused, self.mission.mode.value, cmd.request_id)
             return reply.to_json()
         result = self.mission.command(
             cmd.name,
@@ -366,38 +379,105 @@ class OnboardService:
             result.ok, reason, self.mission.mode.value, cmd.request_id
         ).to_json()
 
+    def _arm_refusal(self, force: bool, now: float) -> str | None:
+        """Why ``arm`` is refused before the mission sees it, or None: the team must stand
+        where it takes off (:func:`~onboard.control.preflight.stand_problem`) and, unless
+        ``force``, the last pre-flight must have passed (docs/px4-setup.md)."""
+        misplaced = self._misplaced(now)
+        if misplaced is not None:
+            return misplaced
+        if self._preflight_passed:
+            return None
+        if force:
+            log.warning("arm FORCED without a passed pre-flight (operator's --force)")
+            return None
+        return "no passed pre-flight: run flycrane-gs preflight (or arm --force)"
+
     def _misplaced(self, now: float) -> str | None:
-        """Why the team cannot take off from here, or None: this drone must stand under its
-        TAKEOFF target and the load (MoCap) lie under the lifted load, each within
-        ``safety.max_stand_offset_m`` horizontally. TAKEOFF flies to those places (the
-        team file's ``load.initial_position_m``, docs/design.md §7), so from anywhere
-        else it would fly sideways with the load on its cables, and two drones in each
-        other's places would cross."""
-        limit = self.team.safety.max_stand_offset_m
+        """Why the team cannot take off from where this drone and the load are, or None
+        (:func:`~onboard.control.preflight.stand_problem` on the autopilot's position)."""
         tel = self._last_telemetry
         if tel is None:
             return "no position from the autopilot: cannot check where the drone stands"
         load = self.estimator.estimate(now)
-        if load is None:
-            return "no fresh load pose: cannot check that the load lies where the team lifts it"
-        start = np.asarray(self.team.load.initial_position_m, dtype=float)
-        load_off = float(np.hypot(*(load.p[:2] - start[:2])))
-        if load_off > limit:
-            return (
-                f"the load lies {load_off:.2f} m from where the team lifts it "
-                f"(load.initial_position_m; max_stand_offset_m = {limit:g}): carry it back"
-            )
-        spots = np.array(self._takeoff_spots)[:, :2]
-        here = np.hypot(*(spots - tel.position_m[:2]).T)
-        offset = float(here[self.index])
-        if offset <= limit:
-            return None
-        closest = int(np.argmin(here))
-        where = "" if closest == self.index else f", at robot {closest}'s place"
-        return (
-            f"drone {self.index} stands {offset:.2f} m from where robot {self.index} of the "
-            f"team takes off{where} (max_stand_offset_m = {limit:g}): swapped or misplaced"
+        return preflight.stand_problem(
+            self.index,
+            tel.position_m,
+            None if load is None else load.p,
+            self._takeoff_spots,
+            self.team.load.initial_position_m,
+            self.team.safety.max_stand_offset_m,
         )
+
+    async def _preflight(self, request_id: str) -> messages.CommandReply:
+        """Read what the pre-flight judges (docs/px4-setup.md) and judge it; ``arm``
+        needs the last one to have passed."""
+        now = self.clock.time()
+        if self._connected:
+            checks = preflight.evaluate(self.team, await self._preflight_facts(now))
+        else:
+            checks = [preflight.Check("autopilot link", "connected", "no autopilot heard", False)]
+        failed = preflight.failures(checks)
+        self._preflight_passed = self._connected and not failed  # (the link may drop meanwhile)
+        for c in failed:
+            log.warning("pre-flight: %s", c.line())
+        log.info("pre-flight: %d checks, %d failed", len(checks), len(failed))
+        if self.tick_log is not None:
+            self.tick_log.log("events", now, {"command": "preflight", "ok": not failed})
+        reason = "passed" if not failed else "failed: " + "; ".join(c.name for c in failed)
+        return messages.CommandReply(
+            not failed,
+            reason[: messages.MAX_TEXT_CHARS],
+            self.mission.mode.value,
+            request_id,
+            checks=tuple((c.name, c.expected, c.actual, c.ok) for c in checks),
+        )
+
+    async def _preflight_facts(self, now: float) -> preflight.Facts:
+        ap = self.autopilot
+        params: dict[str, float | str] = {}
+        for rule in preflight.PARAMS:
+            try:
+                params[rule.name] = await ap.read_param(rule.name, rule.integer)
+            except AutopilotError as exc:
+                params[rule.name] = exc.result
+        version: tuple[int, int, int] | str
+        system_id: int | str
+        try:
+            who = await ap.identity()
+            version, system_id = who.version, who.system_id
+        except AutopilotError as exc:
+            version = system_id = exc.result
+        tel = self._last_telemetry if self._connected else None
+        return preflight.Facts(
+            params=params,
+            version=version,
+            system_id=system_id,
+            expected_system_id=self.system_id,
+            battery_pct=None if tel is None else tel.battery_pct,
+            healthy=tel is not None and tel.healthy,
+            armed=tel is None or tel.armed,
+            stand=self._stand(now),
+        )
+
+    def _stand(self, now: float) -> str | None:
+        """The arm-time check (:meth:`_misplaced`), and the same for this drone's own
+        MoCap body when it is fresh: a body map that names another drone ``uav<i>``
+        puts it at another robot's place."""
+        problem = self._misplaced(now)
+        own = self._own_pose
+        if problem is not None or own is None or now - own[0] > self.team.safety.mocap_timeout_s:
+            return problem
+        load = self.estimator.estimate(now)
+        seen = preflight.stand_problem(
+            self.index,
+            own[1].p,
+            None if load is None else load.p,
+            self._takeoff_spots,
+            self.team.load.initial_position_m,
+            self.team.safety.max_stand_offset_m,
+        )
+        return None if seen is None else f"MoCap body uav{self.index}: {seen}"
 
     # -- the control loop -------------------------------------------------------
     async def run(self, stop: asyncio.Event) -> None:
@@ -582,6 +662,7 @@ class OnboardService:
             self.mission.autopilot_connected(telemetry.in_air, telemetry.armed, now)
         elif not connected and self._connected:
             self._connected = False
+            self._preflight_passed = False  # the autopilot that comes back is checked anew
             self.mission.autopilot_lost(now)
             self._executed = None
         if telemetry is not None:
@@ -973,6 +1054,9 @@ class OnboardService:
             deadline_policy=self.team.controller.deadline_policy,
             health={
                 "autopilot": self._connected,
+                # the autopilot's own health: sensors, local position and, disarmed, its
+                # pre-arm checks (PX4 says why in its messages); the pre-flight needs it
+                "autopilot_health": self._connected and tel is not None and tel.healthy,
                 # a usable load pose within mocap_timeout_s (the MOCAP_STALE rule)
                 "mocap_fresh": sup.mocap_age_s <= self.team.safety.mocap_timeout_s,
                 # every other member heard within peer_lost_s (the PEER_LOST rule)

@@ -87,6 +87,7 @@ from onboard.protocol.messages import PoseSample
 from onboard.protocol.truth import BodyState, encode_truth
 from sitl.mocap import MocapConfig, MocapEmulator, RateGate, ZenohMocapPublisher
 from sitl.px4.autopilot import SENSORS, AutopilotConfig
+from sitl.px4.params import param_problem, read_params_file
 from sitl.px4.realtime import run_realtime
 from sitl.px4.service import DEFAULT_BASE_PORT, AutopilotService
 
@@ -114,9 +115,19 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--seed", type=int, default=0, help="seed of wind gusts and MoCap noise")
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument(
-        "--offboard-loss-action", choices=("hold", "land"), default="hold", help="failsafe action"
+        "--params",
+        metavar="FILE",
+        help="PX4 parameters for every autopilot, a QGroundControl .params file "
+        "(e.g. onboard/config/px4/indoor.params; default: PX4's defaults)",
     )
-    p.add_argument("--offboard-loss-timeout", type=float, default=1.0, help="COM_OF_LOSS_T [s]")
+    p.add_argument(
+        "--param",
+        action="append",
+        default=[],
+        metavar="[I:]NAME=VALUE",
+        help="a PX4 parameter at boot, for vehicle I only or for every vehicle "
+        "(repeatable; after --params)",
+    )
     p.add_argument(
         "--vision-timeout",
         type=float,
@@ -142,11 +153,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         stream=sys.stderr,
     )
     try:
-        autopilot_config = AutopilotConfig(
-            offboard_loss_timeout_s=args.offboard_loss_timeout,
-            offboard_loss_action=args.offboard_loss_action,
-            vision_timeout_s=args.vision_timeout,
-        )
+        autopilot_config = AutopilotConfig(vision_timeout_s=args.vision_timeout)
         mocap_config = MocapConfig(
             rate_hz=args.mocap_rate,
             latency_s=args.mocap_latency,
@@ -191,7 +198,37 @@ def main(argv: Sequence[str] | None = None) -> int:
         parser.error(
             f"--mavlink-targets: need {len(world.vehicles)} hosts, got {len(args.mavlink_targets)}"
         )
+    try:
+        args.boot_params = boot_params(args.params, args.param, len(world.vehicles))
+    except (OSError, ValueError) as exc:
+        parser.error(str(exc))
     return asyncio.run(_serve(world, team.name, args, autopilot_config, mocap_config, zenoh_config))
+
+
+def boot_params(path: str | None, items: Sequence[str], n_vehicles: int) -> list[dict[str, float]]:
+    """Per vehicle, the PX4 parameters it boots with: ``path`` (a QGroundControl
+    ``.params`` file, :func:`sitl.px4.params.read_params_file`) for every vehicle,
+    then each ``[I:]NAME=VALUE`` of ``items`` for vehicle I or every vehicle.
+    ValueError naming the option and the bad item."""
+    base = read_params_file(path) if path is not None else {}
+    out = [dict(base) for _ in range(n_vehicles)]
+    for item in items:
+        target, _, assignment = item.rpartition(":")
+        name, sep, text = assignment.partition("=")
+        if not sep or not name:
+            raise ValueError(f"--param: expected [I:]NAME=VALUE, got {item!r}")
+        if target and not (target.isdigit() and int(target) < n_vehicles):
+            raise ValueError(f"--param {item}: vehicle must be in 0..{n_vehicles - 1}")
+        try:
+            value = float(text)
+        except ValueError:
+            raise ValueError(f"--param {item}: {text!r} is not a number") from None
+        problem = param_problem(name, value)
+        if problem is not None:
+            raise ValueError(f"--param {item}: {problem}")
+        for i in [int(target)] if target else range(n_vehicles):
+            out[i][name] = value
+    return out
 
 
 def control_key(team_name: str) -> str:
@@ -620,6 +657,7 @@ async def _serve(
         host=args.mavlink_bind,
         config=autopilot_config,
         targets=args.mavlink_targets,
+        params=args.boot_params,
     )
     emulator = MocapEmulator(mocap_config, np.random.default_rng(args.seed))
     viewer = _open_viewer(world) if args.viewer else None

@@ -14,7 +14,7 @@ import contextlib
 import math
 import socket
 import threading
-from collections.abc import Callable, Iterator, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from concurrent.futures import Future
 from dataclasses import dataclass
 from typing import Any, TypeVar
@@ -214,7 +214,8 @@ class SitlHandle:
 
 @pytest.fixture
 def start_sitl() -> Iterator[Callable[..., SitlHandle]]:
-    """Factory: ``start_sitl(n_vehicles=1, config=None, realtime_factor=1.0)``.
+    """Factory: ``start_sitl(n_vehicles=1, config=None, realtime_factor=1.0, params=None)``
+    (``params``: PX4 parameters every vehicle boots with).
 
     Runs the point-mass world and an AutopilotService on a background event
     loop, with a free UDP base port. Everything is stopped at teardown, even
@@ -225,7 +226,12 @@ def start_sitl() -> Iterator[Callable[..., SitlHandle]]:
 
     started: list[tuple[threading.Thread, asyncio.AbstractEventLoop, asyncio.Event]] = []
 
-    def start(n_vehicles: int = 1, config: Any = None, realtime_factor: float = 1.0) -> SitlHandle:
+    def start(
+        n_vehicles: int = 1,
+        config: Any = None,
+        realtime_factor: float = 1.0,
+        params: Mapping[str, float] | None = None,
+    ) -> SitlHandle:
         world = PointMassWorld(n_vehicles)
         base_port = free_udp_port(n_vehicles)
         loop = asyncio.new_event_loop()
@@ -236,7 +242,11 @@ def start_sitl() -> Iterator[Callable[..., SitlHandle]]:
             stop = asyncio.Event()
             stop_holder.append(stop)
             service = AutopilotService(
-                world.vehicles, lambda: world.time_s, base_port=base_port, config=config
+                world.vehicles,
+                lambda: world.time_s,
+                base_port=base_port,
+                config=config,
+                params=None if params is None else [params] * n_vehicles,
             )
             try:
                 await service.start()

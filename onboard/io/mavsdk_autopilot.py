@@ -49,9 +49,10 @@ from dataclasses import dataclass, field
 from typing import Any, TypeVar
 
 import numpy as np
-from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkError
+from mavsdk.asyncio import Configuration, Mavsdk, MavsdkError
 from mavsdk.asyncio import __version__ as mavsdk_version
 from mavsdk.asyncio.plugins.action import ActionAsync
+from mavsdk.asyncio.plugins.info import InfoAsync
 from mavsdk.asyncio.plugins.mocap import (
     AngleBody,
     Covariance,
@@ -65,11 +66,12 @@ from mavsdk.asyncio.plugins.offboard import (
     PositionNedYaw,
     VelocityNedYaw,
 )
+from mavsdk.asyncio.plugins.param import ParamAsync
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 from numpy.typing import ArrayLike
 
 from onboard.core import frames
-from onboard.io.ports import AutopilotError, FloatArray, VehicleTelemetry
+from onboard.io.ports import AutopilotError, AutopilotIdentity, FloatArray, VehicleTelemetry
 
 logger = logging.getLogger(__name__)
 
@@ -89,6 +91,10 @@ CLOSE_COMMAND_WAIT_S = 5.0
 _BAD_ITEM_LOG_EVERY = 100
 #: Result name used when there is no vehicle to talk to (before connect, after close).
 NO_SYSTEM = "NO_SYSTEM"
+#: The component id this adapter takes on its vehicle: MAVSDK's own for a companion
+#: computer (195), the one id for which ``mavsdk`` 4.1's manual configuration sends
+#: heartbeats of type MAV_TYPE_ONBOARD_CONTROLLER (checked: 191 gives MAV_TYPE_GENERIC).
+COMPANION_COMPONENT_ID = 195
 
 
 @dataclass
@@ -260,12 +266,17 @@ class MavsdkAutopilot:
         *,
         clock: Callable[[], float] = time.time,
         vision_std: tuple[float, float] | None = None,
+        system_id: int = 1,
     ) -> None:
         """``vision_std``: the 1-σ (position [m], attitude [rad]) noise of the external
         vision sent by :meth:`forward_vision` (the team file's ``[vision]``); None:
-        unknown (MAVLink's NaN covariance)."""
+        unknown (MAVLink's NaN covariance). ``system_id``: the vehicle's MAVLink system
+        id, which this companion computer shares (component :data:`COMPANION_COMPONENT_ID`)."""
         if not url:
             raise ValueError("url: must not be empty")
+        if not 1 <= system_id <= 254:
+            raise ValueError(f"system_id: must be in 1..254, got {system_id!r}")
+        self.system_id = system_id
         self._vision_covariance = _vision_covariance(vision_std)
         #: VISION_POSITION_ESTIMATE.reset_counter, the newest pose's time (forward_vision).
         self._vision_resets = 0
@@ -279,6 +290,8 @@ class MavsdkAutopilot:
         self._action: Any = None
         self._offboard: Any = None
         self._mocap: Any = None
+        self._param: Any = None
+        self._info: Any = None
         self._offboard_native: Any = None
         self._mocap_native: Any = None
         self._tasks: list[asyncio.Task[None]] = []
@@ -320,7 +333,9 @@ class MavsdkAutopilot:
             raise RuntimeError("MavsdkAutopilot: connect() called twice")
         loop = asyncio.get_running_loop()
         deadline = loop.time() + timeout_s
-        config = Configuration.create_with_component_type(ComponentType.GROUND_STATION)
+        # a companion computer on its vehicle, not a ground station: PX4 judges its
+        # data link to a ground station (NAV_DLL_ACT) by GCS heartbeats only
+        config = Configuration.create_manual(self.system_id, COMPANION_COMPONENT_ID, True)
         mavsdk = self._mavsdk = Mavsdk(config)
         try:
             try:
@@ -338,6 +353,10 @@ class MavsdkAutopilot:
             self._action = ActionAsync(system)
             self._offboard = OffboardAsync(system)
             self._mocap = MocapAsync(system)
+            self._param = ParamAsync(system)
+            self._info = InfoAsync(system)
+            # vision timestamps (UNIX µs) reach PX4 in its own clock (TIMESYNC)
+            await system.enable_timesync()
             self._offboard_native = _native(self._offboard)
             self._mocap_native = _native(self._mocap)
             if self._offboard_native is None or self._mocap_native is None:
@@ -399,6 +418,7 @@ class MavsdkAutopilot:
             mavsdk, self._mavsdk = self._mavsdk, None
             self._system = self._telemetry = self._action = None
             self._offboard = self._mocap = self._offboard_native = self._mocap_native = None
+            self._param = self._info = None
             if mavsdk is not None:
                 try:
                     mavsdk.destroy()
@@ -528,22 +548,14 @@ class MavsdkAutopilot:
     # --- commands -----------------------------------------------------------------------
 
     async def _command(self, call: str, make: Callable[[], Awaitable[Any]]) -> None:
-        """Run one acknowledged MAVSDK call; its errors become :class:`AutopilotError`.
-
-        The call runs in its own task so that a caller giving up (cancelled)
-        does not leave a native call behind that :meth:`close` cannot see.
-        """
+        """Run one acknowledged MAVSDK command (:meth:`_query`), logged."""
         if self._system is None:
             raise AutopilotError(call, NO_SYSTEM)
-        task = asyncio.ensure_future(make())
-        self._inflight.add(task)
-        task.add_done_callback(self._command_done)
         try:
-            await asyncio.shield(task)
-        except MavsdkError as exc:
-            result = _result_name(exc)
-            logger.warning("autopilot on %s: %s refused: %s", self.url, call, result)
-            raise AutopilotError(call, result) from exc
+            await self._query(call, make)
+        except AutopilotError as exc:
+            logger.warning("autopilot on %s: %s refused: %s", self.url, call, exc.result)
+            raise
         logger.info("autopilot on %s: %s accepted", self.url, call)
 
     def _command_done(self, task: asyncio.Future[Any]) -> None:
@@ -578,6 +590,57 @@ class MavsdkAutopilot:
     async def land(self) -> None:
         """Land where the vehicle is; the autopilot disarms after touchdown."""
         await self._command("land", lambda: self._action.land())
+
+    async def read_param(self, name: str, integer: bool) -> float:
+        """One parameter through MAVSDK's Param plugin (PARAM_REQUEST_READ).
+
+        Raises:
+            AutopilotError: ``("param NAME", result)``: not connected (NO_SYSTEM),
+                the autopilot has no such parameter (DOES_NOT_EXIST), another type
+                (WRONG_TYPE), no answer (TIMEOUT).
+        """
+        call = f"param {name}"
+        if self._param is None:
+            raise AutopilotError(call, NO_SYSTEM)
+        read = self._param.get_param_int if integer else self._param.get_param_float
+        value = await self._query(call, lambda: read(name))
+        return float(value)
+
+    async def identity(self) -> AutopilotIdentity:
+        """The autopilot's system id (heartbeats) and flight software version
+        (AUTOPILOT_VERSION, MAVSDK's Info plugin).
+
+        Raises:
+            AutopilotError: ``("identity", result)`` when not connected or the
+                autopilot has not sent its version.
+        """
+        if self._system is None or self._info is None:
+            raise AutopilotError("identity", NO_SYSTEM)
+        version = await self._query("identity", lambda: self._info.get_version())
+        system_id = int(await self._system.get_system_id())
+        return AutopilotIdentity(
+            system_id,
+            (
+                int(version.flight_sw_major),
+                int(version.flight_sw_minor),
+                int(version.flight_sw_patch),
+            ),
+        )
+
+    async def _query(self, call: str, make: Callable[[], Awaitable[T]]) -> T:
+        """Run one MAVSDK call that waits for an answer; its errors become
+        :class:`AutopilotError`.
+
+        The call runs in its own task so that a caller giving up (cancelled)
+        does not leave a native call behind that :meth:`close` cannot see.
+        """
+        task = asyncio.ensure_future(make())
+        self._inflight.add(task)
+        task.add_done_callback(self._command_done)
+        try:
+            return await asyncio.shield(task)
+        except MavsdkError as exc:
+            raise AutopilotError(call, _result_name(exc)) from exc
 
     async def set_setpoint(
         self,
@@ -623,8 +686,10 @@ class MavsdkAutopilot:
         """Send the drone's own MoCap pose to the autopilot as external vision.
 
         MAVSDK's Mocap plugin sends VISION_POSITION_ESTIMATE: NED position,
-        roll/pitch/yaw of the FRD body in NED, the sample time in UNIX µs
-        (MAVSDK shifts it into autopilot time when timesync is on), the diagonal
+        roll/pitch/yaw of the FRD body in NED, the sample time in PX4's clock (the
+        capture time goes to MAVSDK on the system clock, UNIX µs, and its timesync,
+        enabled at :meth:`connect`, maps that into PX4's boot time: PX4 fuses the pose
+        at its capture instant, EKF2_EV_DELAY aside), the diagonal
         covariance of ``vision_std`` (else unknown: NaN first element) and a reset
         counter that goes up by one (mod 256) when a pose comes more than
         :data:`VISION_RESET_GAP_S` after the previous one or not after it at all:
@@ -656,8 +721,12 @@ class MavsdkAutopilot:
         if last is not None and not 0.0 < t - last <= VISION_RESET_GAP_S:
             self._vision_resets = (self._vision_resets + 1) % 256
         self._vision_t_s = t
+        # MAVSDK takes the sample time on this computer's system clock (UNIX µs; measured:
+        # its timesync offset is PX4's clock minus the system clock) and shifts it into
+        # PX4's; ``t`` is on the service's clock, which may be shifted (tests)
+        system_s = time.time() - (self._clock() - t)
         estimate = VisionPositionEstimate(
-            time_usec=round(t * 1e6),
+            time_usec=max(1, round(system_s * 1e6)),
             position_body=PositionBody(float(p_ned[0]), float(p_ned[1]), float(p_ned[2])),
             angle_body=AngleBody(roll, pitch, yaw),
             pose_covariance=Covariance(list(self._vision_covariance)),

@@ -45,6 +45,16 @@ class VehicleTelemetry:
     battery_v: float | None = None
 
 
+@dataclass(frozen=True)
+class AutopilotIdentity:
+    """Who the autopilot is (pre-flight, docs/px4-setup.md)."""
+
+    #: Its MAVLink system id (from its heartbeats).
+    system_id: int
+    #: Its flight software version (major, minor, patch), from AUTOPILOT_VERSION.
+    version: tuple[int, int, int]
+
+
 class AutopilotError(RuntimeError):
     """A command the autopilot refused or that failed; ``call`` names the command."""
 
@@ -95,6 +105,13 @@ class Autopilot(Protocol):
         self, t_s: float, position_m: FloatArray, attitude: FloatArray
     ) -> None:
         """The drone's own MoCap pose (ENU, [w,x,y,z] FLU→ENU) as external vision."""
+
+    async def read_param(self, name: str, integer: bool) -> float:
+        """One parameter's value (an INT32 one when ``integer``); AutopilotError
+        ``("param NAME", result)`` when the autopilot does not answer or has none."""
+
+    async def identity(self) -> AutopilotIdentity:
+        """System id and version; AutopilotError ``("identity", result)`` if unknown."""
 
     async def close(self) -> None: ...
 

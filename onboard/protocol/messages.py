@@ -154,7 +154,7 @@ from onboard.protocol.modes import MODE_NAMES
 FloatArray = NDArray[np.float64]
 T = TypeVar("T")
 
-CommandName = Literal["arm", "takeoff", "start", "hold", "land", "abort", "kill"]
+CommandName = Literal["arm", "takeoff", "start", "hold", "land", "abort", "kill", "preflight"]
 #: Mission states of docs/design.md §7, by wire name (:class:`onboard.protocol.modes.Mode`).
 MODES: Final[tuple[str, ...]] = MODE_NAMES
 #: Command names accepted on ``agent/<i>/cmd``.
@@ -585,6 +585,22 @@ class PoseSample(_JsonMessage):
         ).encode()
 
 
+def _checks(value: Any, where: str) -> tuple[tuple[str, str, str, bool], ...]:
+    """At most :data:`MAX_ENTRIES` ``[name, expected, actual, ok]`` rows (a pre-flight)."""
+    if not isinstance(value, list | tuple):
+        raise MessageError(f"{where}: must be a list, got {_kind(value)}")
+    if len(value) > MAX_ENTRIES:
+        raise MessageError(f"{where}: at most {MAX_ENTRIES} entries")
+    out = []
+    for k, item in enumerate(value):
+        at = f"{where}[{k}]"
+        if not isinstance(item, list | tuple) or len(item) != 4:
+            raise MessageError(f"{at}: must be [name, expected, actual, ok]")
+        name, expected, actual = (_text(x, at, MAX_TEXT_CHARS) for x in item[:3])
+        out.append((name, expected, actual, _bool(item[3], at)))
+    return tuple(out)
+
+
 def _timed_texts(value: Any, where: str) -> tuple[tuple[float, str], ...]:
     """At most :data:`MAX_ENTRIES` ``[t_s, text]`` pairs."""
     if not isinstance(value, list | tuple):
@@ -766,11 +782,16 @@ class Command(_JsonMessage):
     request_id: str
     trajectory: TrajectorySpec | None = None
     start_time_s: float | None = None
+    #: ``arm`` only: arm without a passed pre-flight (the agent logs it).
+    force: bool = False
 
     def __post_init__(self) -> None:
         w = self._where
         self._set("name", _choice(self.name, w("name"), COMMANDS))
         self._set("request_id", _text(self.request_id, w("request_id"), MAX_ID_CHARS, 1))
+        self._set("force", _bool(self.force, w("force")))
+        if self.force and self.name != "arm":
+            raise MessageError(f"{w('force')}: only allowed with the 'arm' command")
         self._set("trajectory", _optional(_trajectory, self.trajectory, w("trajectory")))
         if self.start_time_s is not None:
             self._set("start_time_s", _float(self.start_time_s, w("start_time_s"), low=0.0))
@@ -798,10 +819,14 @@ class CommandReply(_JsonMessage):
     reason: str
     mode: str
     request_id: str
+    #: ``preflight`` only: every check as [name, expected, actual, ok]
+    #: (:class:`onboard.control.preflight.Check`).
+    checks: tuple[tuple[str, str, str, bool], ...] = ()
 
     def __post_init__(self) -> None:
         w = self._where
         self._set("ok", _bool(self.ok, w("ok")))
+        self._set("checks", _checks(self.checks, w("checks")))
         min_chars = 0 if self.ok else 1
         self._set("reason", _text(self.reason, w("reason"), MAX_TEXT_CHARS, min_chars))
         self._set("mode", _choice(self.mode, w("mode"), MODES))

@@ -18,8 +18,10 @@ Behaviour, PX4-like (PX4 parameter names in brackets):
   PX4's position mode does with the sticks released). The vehicle boots
   disarmed in HOLD.
 - **The pilot** (:meth:`AutopilotCore.rc_override`): moving the sticks takes
-  an armed vehicle out of OFFBOARD or an AUTO mode into POSCTL with "Pilot
-  took over using sticks", as PX4 does with COM_RC_OVERRIDE allowing both;
+  an armed vehicle out of an AUTO mode (COM_RC_OVERRIDE bit 0, PX4's default)
+  or out of OFFBOARD (bit 1, which PX4 leaves off by default: an indoor team
+  must set it, docs/px4-setup.md) into POSCTL with "Pilot took over using
+  sticks"; where the bit is clear the sticks are ignored, as on PX4;
   any MAVLink client (a second ground station) may select a mode too. Only a
   new mode command leaves POSCTL: streamed setpoints never do.
 - **Arming** is refused unless the vehicle is healthy (finite state, no
@@ -90,6 +92,9 @@ _STREAM_RESTART_GAP_S = 3.0
 _LAND_RAMP_OVERSHOOT_M = 0.5
 #: Acceleration of the TAKEOFF / LAND speed profiles [m/s²].
 _RAMP_ACCEL_MPS2 = 1.5
+#: COM_RC_OVERRIDE bits: the sticks override the AUTO modes, OFFBOARD.
+_RC_OVERRIDE_AUTO = 1
+_RC_OVERRIDE_OFFBOARD = 2
 #: HOLD on the ground holds this far below the current position (stays landed) [m].
 _GROUND_PRESS_M = 0.3
 
@@ -206,6 +211,9 @@ class AutopilotConfig:
 
     #: Offboard-loss timeout [COM_OF_LOSS_T] [s].
     offboard_loss_timeout_s: float = 1.0
+    #: When the pilot's sticks take over [COM_RC_OVERRIDE]: bit 0 (1) in the AUTO
+    #: modes (HOLD, TAKEOFF, LAND), bit 1 (2) in OFFBOARD; PX4's default 1.
+    rc_override_mask: int = 1
     #: What the failsafe does on offboard loss [COM_OBL_RC_ACT]: "hold" or "land".
     offboard_loss_action: OffboardLossAction = "hold"
     #: OFFBOARD is accepted only if setpoints stream faster than this [Hz].
@@ -262,6 +270,8 @@ class AutopilotConfig:
         }.items():
             if not math.isfinite(value):
                 raise ValueError(f"{key}: must be finite, got {value!r}")
+        if not 0 <= self.rc_override_mask <= 3:
+            raise ValueError(f"rc_override_mask: must be in 0..3, got {self.rc_override_mask!r}")
         if self.offboard_loss_action not in ("hold", "land"):
             raise ValueError(
                 f"offboard_loss_action: must be 'hold' or 'land', got {self.offboard_loss_action!r}"
@@ -558,9 +568,14 @@ class AutopilotCore:
         return Decision(CommandResult.ACCEPTED)
 
     def rc_override(self, now_s: float) -> Decision:
-        """The pilot moves the sticks: armed and not already in POSCTL → POSCTL."""
+        """The pilot moves the sticks: armed, not already in POSCTL and allowed in the
+        current mode by COM_RC_OVERRIDE → POSCTL."""
         if not self._armed:
             return self._deny(now_s, "Stick input ignored: disarmed")
+        bit = _RC_OVERRIDE_OFFBOARD if self._mode is FlightMode.OFFBOARD else _RC_OVERRIDE_AUTO
+        if self._mode is not FlightMode.POSCTL and not self.config.rc_override_mask & bit:
+            # PX4 ignores the sticks then; only the RC mode switch would change the mode
+            return Decision(CommandResult.DENIED, "stick override not enabled in this mode")
         if self._mode is not FlightMode.POSCTL:
             self._enter(now_s, FlightMode.POSCTL)
             self._info(now_s, "Pilot took over using sticks")

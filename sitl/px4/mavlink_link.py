@@ -20,7 +20,8 @@ REQUEST_AUTOPILOT_CAPABILITIES; anything else → UNSUPPORTED);
 PARAM_REQUEST_READ / PARAM_REQUEST_LIST / PARAM_SET (:mod:`sitl.px4.params`);
 SET_POSITION_TARGET_LOCAL_NED in frames LOCAL_NED (1) and BODY_NED (8) with
 any type_mask made of whole position / velocity / acceleration groups plus
-yaw or yaw rate (MAVSDK's 2552, 2503, 2496, 2048, 3135, 1479); TIMESYNC.
+yaw or yaw rate (MAVSDK's 2552, 2503, 2496, 2048, 3135, 1479); TIMESYNC; the
+clients' HEARTBEATs (recorded per sender, :attr:`LinkStats.peers`).
 Telemetry at PX4-SITL-like rates, adjustable by SET_MESSAGE_INTERVAL.
 SYS_STATUS and BATTERY_STATUS carry the core's battery (charge, voltage, and
 in BATTERY_STATUS the per-cell voltages and the charge state); PX4's battery
@@ -42,7 +43,7 @@ import asyncio
 import logging
 import math
 import os
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
 
@@ -157,6 +158,15 @@ class LinkStats:
     sent: int = 0
     #: (coordinate_frame, type_mask) of every accepted SET_POSITION_TARGET_LOCAL_NED kind.
     setpoint_kinds: set[tuple[int, int]] = field(default_factory=set)
+    #: MAV_TYPE of the newest HEARTBEAT of every (system id, component id) heard. PX4
+    #: counts a ground-station link (COM_DL_LOSS_T, NAV_DLL_ACT) only from MAV_TYPE_GCS
+    #: heartbeats; an onboard controller's feed COM_OBC_LOSS_T's warning only.
+    peers: dict[tuple[int, int], int] = field(default_factory=dict)
+    #: TIMESYNC requests answered (a client that syncs its clock to ours).
+    timesync_requests: int = 0
+    #: Age of the newest external-vision pose on arrival by its time_usec, read in this
+    #: autopilot's clock (time since boot) as PX4 reads it once timesync converged [s].
+    vision_age_s: float | None = None
 
 
 @dataclass
@@ -176,15 +186,18 @@ class MavlinkEndpoint:
         component_id: int = mavlink.MAV_COMP_ID_AUTOPILOT1,
         origin: sim_frames.GeodeticOrigin | None = None,
         boot_s: float = 0.0,
+        params: Mapping[str, float] | None = None,
     ) -> None:
+        """``params``: parameter values at boot (:class:`~sitl.px4.params.ParamTable`); a
+        MAV_SYS_ID among them replaces ``system_id``, as on PX4."""
         if not 1 <= system_id <= 254:
             raise ValueError(f"system_id: must be in 1..254, got {system_id}")
         self.core = core
-        self.system_id = system_id
+        self.params = ParamTable(core, system_id, params)
+        self.system_id = system_id = self.params.system_id
         self.component_id = component_id
         self.origin = origin if origin is not None else sim_frames.GeodeticOrigin()
         self.stats = LinkStats()
-        self.params = ParamTable(core, system_id)
         self._boot_s = boot_s
         self._tx = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._rx = mavlink.MAVLink(None)
@@ -212,6 +225,7 @@ class MavlinkEndpoint:
             "PARAM_REQUEST_LIST": self._on_param_request_list,
             "PARAM_SET": self._on_param_set,
             "TIMESYNC": self._on_timesync,
+            "HEARTBEAT": self._on_heartbeat,
             "VISION_POSITION_ESTIMATE": self._on_vision_position_estimate,
         }
 
@@ -445,6 +459,7 @@ class MavlinkEndpoint:
         values = (msg.x, msg.y, msg.z, msg.roll, msg.pitch, msg.yaw)
         if all(math.isfinite(float(v)) for v in values):
             self.core.vision_estimate(now_s)
+            self.stats.vision_age_s = (now_s - self._boot_s) - int(msg.usec) * 1e-6
         else:
             self.stats.rejected_vision += 1
         return []
@@ -527,9 +542,14 @@ class MavlinkEndpoint:
             )
         return [self._pack(self._param_value(index))]  # echo the (possibly unchanged) value
 
+    def _on_heartbeat(self, msg: Any, now_s: float) -> list[bytes]:
+        self.stats.peers[(int(msg.get_srcSystem()), int(msg.get_srcComponent()))] = int(msg.type)
+        return []
+
     def _on_timesync(self, msg: Any, now_s: float) -> list[bytes]:
         if int(msg.tc1) != 0:
             return []
+        self.stats.timesync_requests += 1
         now_ns = int(max(0.0, now_s - self._boot_s) * 1e9)
         return [self._pack(self._tx.timesync_encode(now_ns, int(msg.ts1)))]
 

@@ -1,14 +1,15 @@
 """N fake PX4 autopilots over UDP: one core, endpoint and socket per vehicle.
 
-Vehicle i gets MAVLink system id i+1 and sends to ``host:(base_port + i)``
-(PX4 SITL convention). Call :meth:`AutopilotService.tick` with the simulation
-time after every batch of physics steps (see :mod:`sitl.px4.realtime`).
+Vehicle i gets MAVLink system id i+1 (unless its boot MAV_SYS_ID says otherwise)
+and sends to ``host:(base_port + i)`` (PX4 SITL convention). Call
+:meth:`AutopilotService.tick` with the simulation time after every batch of
+physics steps (see :mod:`sitl.px4.realtime`).
 """
 
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 
 from sitl.plants.vehicle import SimVehicle
@@ -44,10 +45,17 @@ class AutopilotService:
         config: AutopilotConfig | None = None,
         origin: GeodeticOrigin | None = None,
         targets: Sequence[str] | None = None,
+        params: Sequence[Mapping[str, float]] | None = None,
     ) -> None:
+        """``params``: per vehicle, PX4 parameter values at boot (``--param``); a
+        vehicle's MAV_SYS_ID defaults to its index + 1."""
         if not 1 <= base_port <= 65535 - len(vehicles):
             raise ValueError(
                 f"base_port: must leave room for {len(vehicles)} ports, got {base_port}"
+            )
+        if params is not None and len(params) != len(vehicles):
+            raise ValueError(
+                f"params: need one mapping per vehicle ({len(vehicles)}), got {len(params)}"
             )
         if targets is not None and len(targets) != len(vehicles):
             raise ValueError(
@@ -61,7 +69,13 @@ class AutopilotService:
         now = clock()
         self.cores = [AutopilotCore(v, config, now_s=now) for v in vehicles]
         self.endpoints = [
-            MavlinkEndpoint(core, system_id=i + 1, origin=origin, boot_s=now)
+            MavlinkEndpoint(
+                core,
+                system_id=i + 1,
+                origin=origin,
+                boot_s=now,
+                params=None if params is None else params[i],
+            )
             for i, core in enumerate(self.cores)
         ]
         self.links: list[UdpLink] = []

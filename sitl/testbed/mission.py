@@ -249,7 +249,7 @@ async def _fly_mission(obs: Observer, plan: FlightPlan, flight: FlightLog) -> Fl
     await obs.wait_modes({"IDLE"}, 120.0, "start-up")
     obs.set_phase("launch")
     await gs_flight.launch(obs.bus, obs.watch, say=obs.say)
-    flight.commands += ["arm", "takeoff"]
+    flight.commands += ["preflight", "arm", "takeoff"]
     obs.set_phase("hover")
     await asyncio.sleep(plan.hover_s)
     hover = obs.load_position()

@@ -27,6 +27,7 @@ from pathlib import Path
 from typing import Protocol
 
 from onboard.config import load_team
+from onboard.control.preflight import PARAMS_FILE
 from onboard.io.zenoh_config import peer_config
 from sitl.testbed.lifecycle import StartStop
 
@@ -114,6 +115,9 @@ class Stack(StartStop):
     secure: bool = False
     #: None: everything on loopback; else where members run (see :class:`StackNetwork`).
     network: StackNetwork | None = None
+    #: PX4 parameters of every autopilot (``flycrane-sitl run --params``): a team set up
+    #: as docs/px4-setup.md says, by default; None: PX4's defaults.
+    px4_params: Path | None = PARAMS_FILE
     #: Extra ``flycrane-onboard`` options for some agents only (by index).
     agent_args: Mapping[int, Sequence[str]] = field(default_factory=dict)
     members: list[Member] = field(default_factory=list)
@@ -170,6 +174,7 @@ class Stack(StartStop):
                 *("--base-port", str(self.base_port)),
                 *("--zenoh-config", str(self.zenoh_configs["sitl"])),
                 *(self.network.sitl_args() if self.network is not None else ()),
+                *(("--params", str(self.px4_params)) if self.px4_params is not None else ()),
                 *self.sitl_args,
             ],
         )

@@ -36,7 +36,11 @@ async def _launch_while(
         reached.append("arm")
         raise flight.FlightError("stop here")
 
+    async def preflight(*_a: object, **_k: object) -> None:
+        reached.append("preflight")
+
     monkeypatch.setattr(flight, "arm", arm)
+    monkeypatch.setattr(flight, "preflight", preflight)
     net = MemoryNetwork()
     async with net.bus("gs") as gs, net.bus("agents") as agents:
         watch = flight.TeamWatch(gs, TEAM)
@@ -64,7 +68,8 @@ def test_launch_waits_until_every_agent_hears_the_others(
 ) -> None:
     # a generous wait: launch goes on as soon as the team is healthy, however busy the machine
     out = asyncio.run(_launch_while([False] * 3 + [True] * 12, 60.0, monkeypatch))
-    assert out == "['arm'] stop here"  # it went on to arm once agent 2 heard the team
+    # it went on (pre-flight, then arm) once agent 2 heard the team
+    assert out == "['preflight', 'arm'] stop here"
 
 
 def test_launch_refuses_a_team_that_does_not_find_itself(monkeypatch: pytest.MonkeyPatch) -> None:

@@ -26,7 +26,7 @@ os.environ.setdefault("MAVLINK20", "1")
 from onboard.core import frames
 from onboard.core import quaternion as quat
 from onboard.io.mavsdk_autopilot import MavsdkAutopilot, StreamStats, supervise_stream
-from onboard.io.ports import AutopilotError, VehicleTelemetry
+from onboard.io.ports import AutopilotError, AutopilotIdentity, VehicleTelemetry
 from tests.conftest import SitlHandle, free_udp_port
 
 pytestmark = pytest.mark.timeout(30)
@@ -40,9 +40,13 @@ async def connected_adapter(
     port: int,
     clock: Callable[[], float] = time.time,
     vision_std: tuple[float, float] | None = None,
+    system_id: int = 1,
 ) -> AsyncIterator[MavsdkAutopilot]:
-    """A connected adapter on ``port``; closed on exit, also on failure."""
-    autopilot = MavsdkAutopilot(f"udpin://127.0.0.1:{port}", clock=clock, vision_std=vision_std)
+    """A connected adapter on ``port`` (the vehicle's system id ``system_id``); closed on
+    exit, also on failure."""
+    autopilot = MavsdkAutopilot(
+        f"udpin://127.0.0.1:{port}", clock=clock, vision_std=vision_std, system_id=system_id
+    )
     try:
         await autopilot.connect(timeout_s=10.0)
         yield autopilot
@@ -138,7 +142,7 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
         return 1.7e9 + time.monotonic()
 
     async def main() -> None:
-        async with connected_adapter(sitl.base_port + 1, clock, (0.005, 0.02)) as autopilot:
+        async with connected_adapter(sitl.base_port + 1, clock, (0.005, 0.02), 2) as autopilot:
             assert autopilot.connected
             snapshot = await ready(autopilot)
             truth = sitl.call(vehicle.state)
@@ -164,7 +168,6 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
             assert [msg.roll, msg.pitch, msg.yaw] == pytest.approx(
                 [0.1, -0.2, math.pi / 2 - 0.3], abs=WIRE_ATOL
             )
-            assert msg.usec == round(t_s * 1e6)  # UNIX µs (no timesync offset)
             # the team file's noise on the diagonal (x, y, z, roll, pitch, yaw), 0 elsewhere
             diagonal = [msg.covariance[k] for k in (0, 6, 11, 15, 18, 20)]
             assert diagonal == pytest.approx([0.005**2] * 3 + [0.02**2] * 3, rel=1e-6)
@@ -185,6 +188,20 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
                 await autopilot.forward_vision(t_s, (0.0, 0.0, 0.0), (math.nan, 0.0, 0.0, 0.0))
             with pytest.raises(ValueError, match="t_s"):
                 await autopilot.forward_vision(math.inf, (0.0, 0.0, 0.0), quat.IDENTITY)
+            # stamped in the autopilot's clock (timesync): the fake reads the pose's age
+            await wait_until(
+                lambda: sitl.call(lambda: endpoint.stats.timesync_requests) > 0, 5.0, "TIMESYNC"
+            )
+            await asyncio.sleep(0.1)  # the answer reached MAVSDK
+            before = sitl.call(lambda: endpoint.stats.vision_age_s)
+            await autopilot.forward_vision(clock() - 0.05, (1.0, 2.0, 3.0), q)
+            await wait_until(
+                lambda: sitl.call(lambda: endpoint.stats.vision_age_s) != before,
+                2.0,
+                "a stamped pose",
+            )
+            age = sitl.call(lambda: endpoint.stats.vision_age_s)
+            assert age == pytest.approx(0.05, abs=0.02), age
 
             # The fake PX4's battery, through MAVSDK: 0..100 % and the pack voltage
             await wait_until(lambda: tel(autopilot).battery_pct == 100.0, 3.0, "battery 100 %")
@@ -427,7 +444,7 @@ def _set_mode_posctl(system_id: int) -> bytes:
 def test_the_pilot_takes_offboard_over_with_the_sticks_or_a_second_client(
     start_sitl: Any,
 ) -> None:
-    sitl: SitlHandle = start_sitl()
+    sitl: SitlHandle = start_sitl(params={"COM_RC_OVERRIDE": 3})  # docs/px4-setup.md
     core = sitl.service.cores[0]
 
     async def main() -> None:
@@ -457,6 +474,40 @@ def test_the_pilot_takes_offboard_over_with_the_sticks_or_a_second_client(
                     ack = pilot.recv(512)  # the answer goes to the client that asked
                 assert ack and sitl.call(lambda: core.mode.value) == "posctl"
                 await wait_until(lambda: tel(autopilot).flight_mode == "POSCTL", 2.0, "POSCTL")
+
+    asyncio.run(main())
+
+
+# --- parameters, identity, registration ---------------------------------------------------
+
+
+def test_parameters_identity_and_the_companion_computer_registration(start_sitl: Any) -> None:
+    """The real MAVSDK Param and Info plugins read what the fake PX4 holds, with PX4's
+    names, types and defaults; the adapter shows itself to PX4 as its vehicle's companion
+    computer (same system id, MAV_TYPE_ONBOARD_CONTROLLER), never as a ground station,
+    and syncs its clock (TIMESYNC)."""
+    sitl: SitlHandle = start_sitl(n_vehicles=2, params={"EKF2_HGT_REF": 3, "COM_OF_LOSS_T": 0.5})
+    endpoint = sitl.service.endpoints[1]
+
+    async def main() -> None:
+        async with connected_adapter(sitl.base_port + 1, system_id=2) as autopilot:
+            assert await autopilot.read_param("EKF2_HGT_REF", True) == 3  # set at boot
+            assert await autopilot.read_param("EKF2_GPS_CTRL", True) == 7  # PX4's default
+            assert await autopilot.read_param("COM_RC_OVERRIDE", True) == 1
+            assert await autopilot.read_param("COM_OF_LOSS_T", False) == pytest.approx(0.5)
+            assert await autopilot.read_param("MPC_XY_VEL_MAX", False) == pytest.approx(12.0)
+            with pytest.raises(AutopilotError) as wrong:
+                await autopilot.read_param("EKF2_HGT_REF", False)
+            assert wrong.value.call == "param EKF2_HGT_REF" and wrong.value.result == "WRONG_TYPE"
+            with pytest.raises(AutopilotError) as missing:
+                await autopilot.read_param("NO_SUCH_PARAM", True)
+            assert missing.value.result in ("DOES_NOT_EXIST", "TIMEOUT"), missing.value.result
+            assert await autopilot.identity() == AutopilotIdentity(2, (1, 15, 0))
+            await wait_until(
+                lambda: sitl.call(lambda: endpoint.stats.timesync_requests) > 0, 5.0, "TIMESYNC"
+            )
+            peers = sitl.call(lambda: dict(endpoint.stats.peers))
+            assert peers == {(2, 195): 18}, peers  # MAV_TYPE_ONBOARD_CONTROLLER, no GCS
 
     asyncio.run(main())
 

@@ -30,6 +30,7 @@ from mavsdk.asyncio.plugins.offboard import (
     VelocityBodyYawspeed,
     VelocityNedYaw,
 )
+from mavsdk.asyncio.plugins.param import ParamAsync, ParamError
 from mavsdk.asyncio.plugins.telemetry import FlightMode, TelemetryAsync
 
 from onboard.core import frames
@@ -203,6 +204,39 @@ def test_mavsdk_takeoff_hold_land_and_params(start_sitl: Any) -> None:
             await wait_for(telemetry.subscribe_flight_mode(), lambda m: m == FlightMode.LAND, 3.0)
             await wait_for(telemetry.subscribe_armed(), lambda a: not a, 10.0)
             await wait_for(telemetry.subscribe_in_air(), lambda a: not a, 3.0)
+
+    asyncio.run(main())
+
+
+def test_mavsdk_reads_and_sets_px4s_parameters(start_sitl: Any) -> None:
+    """MAVSDK's Param plugin on the fake PX4: the whole list with PX4's names and types,
+    a set that changes the behaviour (COM_RC_OVERRIDE, COM_OF_LOSS_T), a stored one
+    (EKF2_HGT_REF), refusals of a value out of PX4's range and of a read-only one."""
+    from sitl.px4 import params as px4_params
+
+    sitl = start_sitl()
+    core = sitl.service.cores[0]
+
+    async def main() -> None:
+        async with connected(sitl.base_port) as (_mavsdk, system, _handle):
+            param = ParamAsync(system)
+            every = await param.get_all_params()
+            ints = {p.name: p.value for p in every.int_params}
+            floats = {p.name: p.value for p in every.float_params}
+            assert set(ints) | set(floats) == set(px4_params.BY_NAME)
+            assert ints["EKF2_HGT_REF"] == 1 and ints["COM_RC_OVERRIDE"] == 1
+            assert floats["COM_OF_LOSS_T"] == pytest.approx(1.0)
+            await param.set_param_int("COM_RC_OVERRIDE", 3)
+            assert sitl.call(lambda: core.config.rc_override_mask) == 3
+            await param.set_param_float("COM_OF_LOSS_T", 0.5)
+            assert sitl.call(lambda: core.config.offboard_loss_timeout_s) == pytest.approx(0.5)
+            await param.set_param_int("EKF2_HGT_REF", 3)
+            assert await param.get_param_int("EKF2_HGT_REF") == 3
+            for name, value in (("EKF2_HGT_REF", 9), ("MAV_SYS_ID", 5)):
+                with pytest.raises(ParamError):
+                    await param.set_param_int(name, value)
+            assert await param.get_param_int("EKF2_HGT_REF") == 3
+            assert await param.get_param_int("MAV_SYS_ID") == 1
 
     asyncio.run(main())
 

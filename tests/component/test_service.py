@@ -19,14 +19,16 @@ import numpy as np
 import pytest
 
 from onboard.control.mission import Mode
+from onboard.control.preflight import PARAMS_FILE
 from onboard.core import model
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec
 from onboard.core.solver import StepInfo
 from onboard.io.bus.memory import MemoryNetwork
-from onboard.io.ports import VehicleTelemetry
+from onboard.io.ports import AutopilotError, AutopilotIdentity, VehicleTelemetry
 from onboard.protocol import keys, messages
 from onboard.service import OnboardService
+from sitl.px4 import params as px4_params
 from tests.helpers import team
 
 pytestmark = pytest.mark.timeout(120)
@@ -43,10 +45,22 @@ class ManualClock:
         self.t_s = max(self.t_s, t_s)
 
 
-class KinematicVehicle:
-    """Test double of :class:`onboard.io.ports.Autopilot` (see the module docstring)."""
+#: What a PX4 set up as docs/px4-setup.md says answers: its defaults and the file.
+SET_UP_PX4 = {s.name: float(s.default) for s in px4_params.SPECS} | px4_params.read_params_file(
+    str(PARAMS_FILE)
+)
 
-    def __init__(self, p: np.ndarray, clock: ManualClock) -> None:
+
+class KinematicVehicle:
+    """Test double of :class:`onboard.io.ports.Autopilot` (see the module docstring).
+
+    Its parameters are those of a PX4 set up for the team (:data:`SET_UP_PX4`); a
+    parameter removed from :attr:`params` does not exist."""
+
+    def __init__(self, p: np.ndarray, clock: ManualClock, system_id: int = 1) -> None:
+        self.params = dict(SET_UP_PX4)
+        self.system_id = system_id
+        self.version = (1, 15, 2)
         self.p, self.v = p.astype(float), np.zeros(3)
         self.clock = clock
         self.armed = self.in_air = False
@@ -103,6 +117,17 @@ class KinematicVehicle:
     async def forward_vision(self, t_s: float, p: np.ndarray, q: np.ndarray) -> None:
         pass
 
+    async def read_param(self, name: str, integer: bool) -> float:
+        spec = px4_params.BY_NAME.get(name)
+        if name not in self.params or spec is None:
+            raise AutopilotError(f"param {name}", "DOES_NOT_EXIST")
+        if integer != (spec.type is px4_params.ParamType.INT32):
+            raise AutopilotError(f"param {name}", "WRONG_TYPE")
+        return self.params[name]
+
+    async def identity(self) -> AutopilotIdentity:
+        return AutopilotIdentity(self.system_id, self.version)
+
     async def close(self) -> None:
         self.connected = False
 
@@ -121,7 +146,7 @@ class Team:
         self.alpha = alpha
         starts = model.robot_positions(self.circles, self.p_load, self.q_load, alpha)
         starts[:, 2] = 0.0
-        self.vehicles = [KinematicVehicle(p, self.clock) for p in starts]
+        self.vehicles = [KinematicVehicle(p, self.clock, i + 1) for i, p in enumerate(starts)]
         self.services: list[OnboardService] = []
         self.mocap_on = True
         #: A ground station's heartbeat (groundstation.heartbeat) goes out every 0.5 s.
@@ -222,10 +247,17 @@ class Team:
         for v, p in zip(self.vehicles, rest, strict=True):
             np.testing.assert_allclose(v.p, p, atol=1e-12)
 
+    async def ready(self) -> None:
+        """Start the services; a ground station heard, the load seen, the pre-flight
+        passed on every agent (``arm`` needs it)."""
+        await self.start()
+        await self.step(15)
+        replies = await self.command("preflight")
+        assert all(r.ok for r in replies), [r.reason for r in replies]
+
     async def armed(self) -> None:
         """Start the services and arm the team."""
-        await self.start()
-        await self.step(15)  # a ground station heard
+        await self.ready()
         assert self.modes() == [Mode.IDLE] * 3
         assert all(r.ok for r in await self.command("arm"))
         await self.until(lambda: all(v.armed for v in self.vehicles), 10, "arming")
@@ -469,8 +501,7 @@ def test_arm_is_refused_while_two_drones_stand_in_each_others_place() -> None:
     (within max_stand_offset_m of their places), the team arms."""
 
     async def body(t: Team) -> None:
-        await t.start()
-        await t.step(15)  # a ground station heard, the load seen
+        await t.ready()
         v0, v1 = t.vehicles[0], t.vehicles[1]
         home0, home1 = v0.p.copy(), v1.p.copy()
         v0.p, v1.p = home1.copy(), home0.copy()
@@ -483,6 +514,7 @@ def test_arm_is_refused_while_two_drones_stand_in_each_others_place() -> None:
         assert not any(v.armed for v in t.vehicles)
         v0.p, v1.p = home0 + np.array([0.2, 0.1, 0.0]), home1.copy()  # 0.22 m: within 0.3
         await t.step()
+        assert all(r.ok for r in await t.command("preflight"))
         assert all(r.ok for r in await t.command("arm"))
         await t.until(lambda: all(v.armed for v in t.vehicles), 10, "arming")
 
@@ -512,5 +544,59 @@ def test_arm_is_refused_while_the_load_lies_away_from_where_the_team_lifts_it() 
         replies = await t.command("arm")
         assert not any(r.ok for r in replies)
         assert all("the load lies 0.50 m from where the team lifts it" in r.reason for r in replies)
+
+    run(body)
+
+
+def test_arm_needs_a_passed_preflight_on_the_current_link_or_force(
+    caplog: pytest.LogCaptureFixture,
+) -> None:
+    """No pre-flight: every agent refuses ``arm``. A PX4 not set up (drone 1's
+    COM_RC_OVERRIDE at PX4's default) fails its pre-flight naming the parameter and
+    refuses ``arm``, so the team does not arm; ``arm --force`` arms it, logged. A link
+    that drops takes the passed pre-flight with it."""
+
+    async def body(t: Team) -> None:
+        await t.start()
+        await t.step(15)
+        replies = await t.command("arm")
+        assert all("no passed pre-flight" in r.reason for r in replies), replies
+        t.vehicles[1].params["COM_RC_OVERRIDE"] = 1
+        replies = await t.command("preflight")
+        assert [r.ok for r in replies] == [True, False, True]
+        assert replies[1].reason == "failed: COM_RC_OVERRIDE"
+        row = next(c for c in replies[1].checks if c[0] == "COM_RC_OVERRIDE")
+        assert row[2:] == ("1", False) and "override during offboard mode" in row[1]
+        assert len(replies[0].checks) == len(replies[1].checks) >= 19
+        replies = await t.command("arm")
+        assert [r.ok for r in replies] == [True, False, True]
+        await t.step(40)
+        assert not any(v.armed for v in t.vehicles)
+        with caplog.at_level("WARNING", logger="onboard.service"):
+            assert all(r.ok for r in await t.command("arm", force=True))
+        assert "arm FORCED without a passed pre-flight" in caplog.text
+        await t.until(lambda: all(v.armed for v in t.vehicles), 10, "arming")
+        await t.command("abort")  # back on the ground, disarmed
+
+    run(body)
+
+
+def test_a_dropped_link_voids_the_preflight_and_an_unlinked_agent_says_so() -> None:
+    async def body(t: Team) -> None:
+        await t.ready()
+        v = t.vehicles[0]
+        v.connected = False
+        await t.step(3)
+        v.connected = True  # the link is back: maybe another PX4, or a rebooted one
+        await t.step(3)
+        replies = await t.command("arm")
+        assert [r.ok for r in replies] == [False, True, True]
+        assert "no passed pre-flight" in replies[0].reason
+        v.connected = False
+        await t.step(3)
+        (reply,) = await t.command("preflight", only=(0,))
+        assert not reply.ok and reply.checks == (
+            ("autopilot link", "connected", "no autopilot heard", False),
+        )
 
     run(body)

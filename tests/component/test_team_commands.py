@@ -37,8 +37,7 @@ def test_agents_act_only_together_and_a_late_one_joins() -> None:
     third accepting it later (a retry, within team_agree_s) completes the agreement."""
 
     async def body(t: Team) -> None:
-        await t.start()
-        await t.step(15)  # a ground station heard
+        await t.ready()
         first = await t.command("arm", only=(0, 1))
         assert all(r.ok and "carried out once agents" in r.reason for r in first), first
         assert all("2 accepted it too" in r.reason for r in first), first
@@ -69,9 +68,8 @@ def test_a_command_half_received_is_dropped_by_everyone() -> None:
 def test_an_autopilot_refusing_to_arm_lifts_nobody() -> None:
     async def body(t: Team) -> None:
         v = t.vehicles[2]
-        t.vehicles[2] = RefusingVehicle(v.p, t.clock)
-        await t.start()
-        await t.step(15)  # a ground station heard
+        t.vehicles[2] = RefusingVehicle(v.p, t.clock, v.system_id)
+        await t.ready()
         assert all(r.ok for r in await t.command("arm"))
         # agent 2 gives up after its arm timeout; the others see it IDLE and disarm
         await t.until(

@@ -27,25 +27,10 @@ from onboard.io.bus.zenoh import ZenohBus
 from onboard.io.zenoh_config import load_config
 from onboard.protocol import keys, messages
 from sitl.testbed.stack import Stack
+from tests.system.helpers import wait_all_idle
 
 pytestmark = pytest.mark.timeout(240)
 TEAM = TEAMS_DIR / "paper3.toml"
-
-
-async def _wait_all_idle(stack: Stack, timeout_s: float) -> None:
-    team = stack.team
-    deadline = time.monotonic() + timeout_s
-    async with ZenohBus.open(load_config(stack.zenoh_configs["gs"])) as bus:
-        while True:
-            statuses = await commands.collect_statuses(bus, team, 0.3)
-            modes = {i: s.mode for i, s in statuses.items()}
-            watched = all(s.health.get("ground_station") for s in statuses.values())
-            if len(modes) == team.n_robots and set(modes.values()) == {"IDLE"} and watched:
-                return
-            if time.monotonic() > deadline:
-                raise TimeoutError(
-                    f"agents not IDLE hearing a ground station after {timeout_s} s: {modes}"
-                )
 
 
 @contextlib.contextmanager
@@ -81,7 +66,7 @@ def stack(tmp_path_factory: pytest.TempPathFactory) -> Iterator[Stack]:
         _operator_watching(s, workdir),
     ):
         try:
-            asyncio.run(_wait_all_idle(s, 120.0))
+            asyncio.run(wait_all_idle(s, 120.0))
             yield s
         except BaseException:
             print(s.logs())
@@ -157,7 +142,19 @@ def test_commands_right_after_each_other_reach_every_agent(
         assert len(out) == 3 and all(": NACK: hold is only accepted in" in x for x in out), out
 
 
-def test_arm_is_acked_by_every_agent(stack: Stack, capsys: pytest.CaptureFixture[str]) -> None:
+def test_arm_needs_a_passed_preflight_then_is_acked_by_every_agent(
+    stack: Stack, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert main(gs(stack, "arm")) == 1  # no pre-flight yet: every agent refuses
+    out = capsys.readouterr().out.splitlines()
+    assert len(out) == 3 and all("NACK: no passed pre-flight" in x for x in out), out
+    assert main(gs(stack, "preflight")) == 0  # the stack's PX4s are set up as documented
+    out = capsys.readouterr().out.splitlines()
+    for i in range(3):
+        mine = [x for x in out if x.startswith(f"agent {i} ")]
+        assert len(mine) >= 13 and all(": ok (expected" in x for x in mine), mine
+        assert f"agent {i} MAVLink system id: ok (expected {i + 1}, got {i + 1})" in mine
+    assert out[-1] == "pre-flight passed on every agent (3)"
     code = main(gs(stack, "arm"))
     out = capsys.readouterr().out.splitlines()
     assert code == 0, out

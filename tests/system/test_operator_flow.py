@@ -1,9 +1,10 @@
 """The README's flight typed by hand: exactly its commands, separate processes, default options.
 
-``flycrane-sitl run``, three ``flycrane-onboard run``, ``flycrane-gs monitor`` (the
-operator's terminal: its heartbeat is what the agents' ground-station watchdog
-hears), then ``flycrane-gs launch``, ``run circle``, ``land`` — each with nothing
-but ``--team`` (and ``--id``), as the README tells an operator, while
+``flycrane-sitl run`` (its PX4s set up: ``--params``), three ``flycrane-onboard
+run``, ``flycrane-gs monitor`` (the operator's terminal: its heartbeat is what the
+agents' ground-station watchdog hears), then ``flycrane-gs launch``, ``run
+circle``, ``land`` — each with nothing but ``--team`` (and ``--id``, and the
+simulator's ``--params``), as the README tells an operator, while
 ``flycrane-gs record --topics`` keeps what the judge reads: the simulator's ground
 truth, the reference and the statuses. Judged from that truth with ``flycrane-gs
 report``: robots never closer than 0.5 m, α inside its bounds, the circle within
@@ -41,6 +42,8 @@ pytestmark = pytest.mark.timeout(900)
 
 ROOT = Path(__file__).resolve().parents[2]
 TEAM = "onboard/config/teams/paper3.toml"
+#: The PX4 parameters the README gives the simulator (docs/px4-setup.md).
+PX4_PARAMS = "onboard/config/px4/indoor.params"
 BIN = Path(sys.executable).parent
 #: What ``flycrane-gs report`` judges the flight from (module docstring).
 JUDGED = "sim/truth,reference,agent/*/status"
@@ -132,7 +135,7 @@ def _wait_until_idle(f: Flight, timeout_s: float) -> None:
 
 def test_the_readme_flight_by_hand_is_safe(flight: Flight) -> None:
     f = flight
-    f.start("sitl", "flycrane-sitl", "run", "--team", TEAM)
+    f.start("sitl", "flycrane-sitl", "run", "--team", TEAM, "--params", PX4_PARAMS)
     for i in range(3):
         f.start(f"agent{i}", "flycrane-onboard", "run", "--team", TEAM, "--id", str(i))
     f.start("monitor", "flycrane-gs", "monitor", "--team", TEAM)  # the operator's terminal
@@ -174,7 +177,7 @@ def test_the_pilot_taking_a_drone_over_stops_the_team_and_is_never_undone(
     HOLD saying why and the others holding with it; the autopilot's own mode log shows
     no OFFBOARD after the takeover; ``land`` puts every drone down and disarmed."""
     f = flight
-    f.start("sitl", "flycrane-sitl", "run", "--team", TEAM)
+    f.start("sitl", "flycrane-sitl", "run", "--team", TEAM, "--params", PX4_PARAMS)
     for i in range(3):
         f.start(f"agent{i}", "flycrane-onboard", "run", "--team", TEAM, "--id", str(i))
     f.start("monitor", "flycrane-gs", "monitor", "--team", TEAM)  # the operator's terminal

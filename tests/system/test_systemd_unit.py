@@ -22,7 +22,10 @@ ENV_KEYS = {
     "FLYCRANE_ZENOH_CONFIG",
     "FLYCRANE_LOG_DIR",
     "FLYCRANE_FORWARD_VISION",
+    "FLYCRANE_SYSTEM_ID",
 }
+#: Keys the unit splits at spaces (``$KEY``): each is empty or whole options.
+SPLIT_KEYS = {"FLYCRANE_FORWARD_VISION", "FLYCRANE_SYSTEM_ID"}
 
 Unit = dict[str, dict[str, list[str]]]
 
@@ -159,9 +162,10 @@ def test_environment_file_and_exec_start(unit: Unit) -> None:
     assert argv[0].endswith("/flycrane-onboard")
     assert argv[1] == "run"
     assert "--id %i" in exec_start
-    for key in ENV_KEYS - {"FLYCRANE_FORWARD_VISION"}:
+    for key in ENV_KEYS - SPLIT_KEYS:
         assert "${" + key + "}" in exec_start, key
-    assert exec_start.endswith(" $FLYCRANE_FORWARD_VISION")  # split: empty is no argument
+    # split: empty is no argument
+    assert exec_start.endswith(" $FLYCRANE_FORWARD_VISION $FLYCRANE_SYSTEM_ID")
     assert not exec_start.startswith(("/bin/sh", "/usr/bin/env")), "the main PID must notify"
 
 
@@ -264,6 +268,11 @@ def test_exec_start_is_accepted_by_the_cli(unit: Unit) -> None:
         assert args.log_dir == env["FLYCRANE_LOG_DIR"] == "/var/log/flycrane/onboard-0"
         # the unit alone forwards nothing; the example (a MoCap-only PX4) forwards vision
         assert args.forward_vision is (env_file is example)
+        assert args.system_id is None  # both leave it to the CLI: id + 1
+    with_id = runtime_environment(
+        unit, {**example, "FLYCRANE_SYSTEM_ID": "--system-id 7"}, instance="0"
+    )
+    assert cli.parse_args(expand_exec_start(unit, with_id, instance="0")[1:]).system_id == 7
     # The warm-up before it compiles the same robot's OCP of the same team file.
     pre = shlex.split(specifiers(one(unit, "Service", "ExecStartPre"), "0"))
     assert pre[0] == expand_exec_start(unit, {}, "0")[0]

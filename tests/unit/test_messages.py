@@ -78,8 +78,18 @@ VALID: dict[type, dict[str, Any]] = {
         "request_id": "gs-42",
         "trajectory": LINE.to_dict(),
         "start_time_s": T0 + 2.0,
+        "force": False,
     },
-    CommandReply: {"ok": False, "reason": "illegal in IDLE", "mode": "IDLE", "request_id": "gs-42"},
+    CommandReply: {
+        "ok": False,
+        "reason": "failed: EKF2_HGT_REF",
+        "mode": "IDLE",
+        "request_id": "gs-42",
+        "checks": [
+            ["EKF2_HGT_REF", "= 3 (Vision)", "1", False],
+            ["battery", ">= 30 %", "98 %", True],
+        ],
+    },
     ReferenceAnnouncement: {"trajectory": LINE.to_dict(), "start_time_s": T0},
 }
 CLASSES = list(VALID)
@@ -176,7 +186,11 @@ def test_every_mode_and_command_name() -> None:
         assert Command.from_json(cmd.to_json()) == cmd
     descent = Command(name="land", request_id="r", trajectory=LINE, start_time_s=T0)
     assert Command.from_json(descent.to_json()) == descent  # the coordinated landing
-    assert set(m.COMMANDS) == {"arm", "takeoff", "start", "hold", "land", "abort", "kill"}
+    assert set(m.COMMANDS) == {
+        "arm", "takeoff", "start", "hold", "land", "abort", "kill", "preflight"
+    }  # fmt: skip
+    forced = Command(name="arm", request_id="r", force=True)
+    assert Command.from_json(forced.to_json()) == forced
 
 
 def test_command_carries_the_trajectory_spec() -> None:
@@ -225,6 +239,10 @@ def _bad_values(cls: type, key: str, value: Any) -> list[Any]:
     if key == "autopilot_texts":  # [t_s, text] pairs, any number of them (none too)
         t, text = value[0]
         return [{"x": 1}, None, "text", [[t]], [[text, t]], [[t, text, 1]], [[None, text]]]
+    if key == "checks":  # [name, expected, actual, ok] rows, any number of them
+        name, expected, actual, ok = value[0]
+        return [{"x": 1}, None, "text", [[name, expected, actual]], [[name, expected, actual, 1]],
+                [[name, None, actual, ok]], [[name, expected, actual, ok, ok]]]  # fmt: skip
     bad: list[Any] = [{"x": 1}, ["x"]]
     if (cls, key) not in NULLABLE:
         bad.append(None)
@@ -394,6 +412,16 @@ def test_payload_type_and_size_limits() -> None:
         (CommandReply, {"reason": ""}, r"reply\.reason"),
         (CommandReply, {"mode": "NOPE"}, r"reply\.mode"),
         (CommandReply, {"ok": "yes"}, r"reply\.ok"),
+        (CommandReply, {"checks": "all fine"}, r"reply\.checks: must be a list"),
+        (CommandReply, {"checks": [["EKF2_HGT_REF", "3", "1"]]}, r"reply\.checks\[0\]"),
+        (CommandReply, {"checks": [["a", "b", "c", "yes"]]}, r"reply\.checks\[0\]"),
+        (CommandReply, {"checks": [["a", 3, "c", True]]}, r"reply\.checks\[0\]"),
+        (
+            Command,
+            {"name": "hold", "trajectory": None, "start_time_s": None, "force": True},
+            r"command\.force: only allowed with the 'arm'",
+        ),
+        (Command, {"force": 1}, r"command\.force"),
         (ReferenceAnnouncement, {"trajectory": None}, r"reference\.trajectory"),
         (ReferenceAnnouncement, {"start_time_s": -1.0}, r"reference\.start_time_s"),
     ],

@@ -309,6 +309,10 @@ def test_the_pilots_sticks_take_offboard_over_and_setpoints_never_take_it_back()
     sim.core.set_mode(0.0, FlightMode.OFFBOARD)
     sim.run(3.0, setpoint_hz=20.0, command=cmd)
     sim.core.drain_status_texts()
+    # PX4's default COM_RC_OVERRIDE (1) lets the sticks override the auto modes only
+    assert not sim.core.rc_override(sim.t).accepted
+    assert sim.core.mode is FlightMode.OFFBOARD
+    sim.core.reconfigure(rc_override_mask=3)  # the indoor set-up (docs/px4-setup.md)
     assert sim.core.rc_override(sim.t).accepted
     assert sim.core.mode is FlightMode.POSCTL
     assert [s.text for s in sim.core.drain_status_texts()] == ["Pilot took over using sticks"]
@@ -320,7 +324,7 @@ def test_the_pilots_sticks_take_offboard_over_and_setpoints_never_take_it_back()
 
 
 def test_position_mode_brakes_at_mpc_acc_hor_and_holds_where_it_stopped() -> None:
-    sim = Sim()
+    sim = Sim(AutopilotConfig(rc_override_mask=3))
     sim.vehicle.p[2] = 1.0  # in the air
     sim.core.arm(0.0, force=True)
     cmd = OffboardCommand(Setpoint(velocity_mps=np.array([1.5, 0.0, 0.0]), yaw_rad=0.0))
