@@ -585,39 +585,41 @@ class PoseSample(_JsonMessage):
         ).encode()
 
 
-def _checks(value: Any, where: str) -> tuple[tuple[str, str, str, bool], ...]:
-    """At most :data:`MAX_ENTRIES` ``[name, expected, actual, ok]`` rows (a pre-flight)."""
+def _rows(
+    value: Any, where: str, shape: str, parse: Callable[[Sequence[Any], str], T]
+) -> tuple[T, ...]:
+    """At most :data:`MAX_ENTRIES` rows, each a list like ``shape`` (``[t_s, text]``),
+    each made by ``parse(row, where)``."""
     if not isinstance(value, list | tuple):
         raise MessageError(f"{where}: must be a list, got {_kind(value)}")
     if len(value) > MAX_ENTRIES:
         raise MessageError(f"{where}: at most {MAX_ENTRIES} entries")
+    n = shape.count(",") + 1
     out = []
     for k, item in enumerate(value):
-        at = f"{where}[{k}]"
-        if not isinstance(item, list | tuple) or len(item) != 4:
-            raise MessageError(f"{at}: must be [name, expected, actual, ok]")
-        name, expected, actual = (_text(x, at, MAX_TEXT_CHARS) for x in item[:3])
-        out.append((name, expected, actual, _bool(item[3], at)))
+        if not isinstance(item, list | tuple) or len(item) != n:
+            raise MessageError(f"{where}[{k}]: must be {shape}")
+        out.append(parse(item, f"{where}[{k}]"))
     return tuple(out)
+
+
+def _checks(value: Any, where: str) -> tuple[tuple[str, str, str, bool], ...]:
+    """Pre-flight rows ``[name, expected, actual, ok]``."""
+
+    def row(item: Sequence[Any], at: str) -> tuple[str, str, str, bool]:
+        name, expected, actual = (_text(x, at, MAX_TEXT_CHARS) for x in item[:3])
+        return name, expected, actual, _bool(item[3], at)
+
+    return _rows(value, where, "[name, expected, actual, ok]", row)
 
 
 def _timed_texts(value: Any, where: str) -> tuple[tuple[float, str], ...]:
-    """At most :data:`MAX_ENTRIES` ``[t_s, text]`` pairs."""
-    if not isinstance(value, list | tuple):
-        raise MessageError(f"{where}: must be a list, got {_kind(value)}")
-    if len(value) > MAX_ENTRIES:
-        raise MessageError(f"{where}: at most {MAX_ENTRIES} entries")
-    out = []
-    for k, item in enumerate(value):
-        if not isinstance(item, list | tuple) or len(item) != 2:
-            raise MessageError(f"{where}[{k}]: must be [t_s, text]")
-        out.append(
-            (
-                _float(item[0], f"{where}[{k}]", low=0.0),
-                _text(item[1], f"{where}[{k}]", MAX_TEXT_CHARS),
-            )
-        )
-    return tuple(out)
+    """``[t_s, text]`` pairs."""
+
+    def row(item: Sequence[Any], at: str) -> tuple[float, str]:
+        return _float(item[0], at, low=0.0), _text(item[1], at, MAX_TEXT_CHARS)
+
+    return _rows(value, where, "[t_s, text]", row)
 
 
 @dataclass(frozen=True, eq=False)
