@@ -5,7 +5,7 @@ parameters and identity through its :class:`~onboard.io.ports.Autopilot` port
 and judges them here against **one** table, :data:`PARAMS`: what a PX4 must be
 set to for a MoCap-only indoor team flown in offboard by this service. The
 table is the source of docs/px4-setup.md (a test keeps the two equal) and of
-``docs/px4-indoor.params``, the file an operator loads into PX4 and the
+``onboard/config/px4/indoor.params``, the file an operator loads into PX4 and the
 simulator's ``--params`` reads.
 
 Besides the parameters, :func:`evaluate` checks
@@ -57,8 +57,8 @@ class Requirement:
     ok: Callable[[float], bool]
 
 
-def equal(value: float) -> Requirement:
-    return Requirement(f"= {_number(value)}", lambda x: x == value)
+def equal(value: float, label: str) -> Requirement:
+    return Requirement(f"= {_number(value)} ({label})", lambda x: x == value)
 
 
 def bits_set(mask: int, labels: str) -> Requirement:
@@ -88,7 +88,7 @@ class ParamRule:
 
     ``requirement`` may depend on the team (the controller's v_max / a_max);
     ``doc`` is the requirement as docs/px4-setup.md writes it, ``value`` the one
-    ``docs/px4-indoor.params`` sets (None: PX4's default already meets it)."""
+    ``onboard/config/px4/indoor.params`` sets (None: PX4's default already meets it)."""
 
     name: str
     integer: bool
@@ -122,8 +122,8 @@ PARAMS: tuple[ParamRule, ...] = (
     ParamRule(
         "EKF2_HGT_REF",
         True,
-        _fixed(equal(3)),
-        "3 (Vision)",
+        _fixed(equal(3, "Vision")),
+        "= 3 (Vision)",
         3,
         "the height must be the MoCap's, the frame of the team's plans; PX4's default "
         "(1, GPS) has no GPS indoors and the barometer drifts in the rotors' downwash",
@@ -131,8 +131,8 @@ PARAMS: tuple[ParamRule, ...] = (
     ParamRule(
         "EKF2_GPS_CTRL",
         True,
-        _fixed(equal(0)),
-        "0 (GPS not fused)",
+        _fixed(equal(0, "GPS not fused")),
+        "= 0 (GPS not fused)",
         0,
         "no GPS indoors; a fix through a window would pull the estimate out of the MoCap frame",
     ),
@@ -159,8 +159,8 @@ PARAMS: tuple[ParamRule, ...] = (
     ParamRule(
         "COM_OBL_RC_ACT",
         True,
-        _fixed(equal(5)),
-        "5 (Hold mode)",
+        _fixed(equal(5, "Hold mode")),
+        "= 5 (Hold mode)",
         5,
         "on an offboard loss the drone must stop where it is: PX4's default (0, "
         "Position mode) needs a pilot on the sticks, and Return or Land would drag the "
@@ -187,8 +187,8 @@ PARAMS: tuple[ParamRule, ...] = (
     ParamRule(
         "COM_LOW_BAT_ACT",
         True,
-        _fixed(equal(0)),
-        "0 (Warning)",
+        _fixed(equal(0, "Warning")),
+        "= 0 (Warning)",
         None,
         "a drone that lands or returns on its own drags the load and the others; the "
         "services hold and land the team together (safety.battery_hold_pct, "
@@ -197,8 +197,8 @@ PARAMS: tuple[ParamRule, ...] = (
     ParamRule(
         "NAV_DLL_ACT",
         True,
-        _fixed(equal(0)),
-        "0 (Disabled)",
+        _fixed(equal(0, "Disabled")),
+        "= 0 (Disabled)",
         None,
         "the ground station talks Zenoh to the services, not MAVLink to PX4, and the "
         "service registers as a companion computer (PX4 counts only GCS heartbeats); a "
@@ -207,8 +207,8 @@ PARAMS: tuple[ParamRule, ...] = (
     ParamRule(
         "MAV_FWDEXTSP",
         True,
-        _fixed(equal(1)),
-        "1 (forward external setpoints)",
+        _fixed(equal(1, "forward external setpoints")),
+        "= 1 (forward external setpoints)",
         None,
         "with 0 PX4 ignores the offboard setpoints the service streams",
     ),
