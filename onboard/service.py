@@ -1046,6 +1046,9 @@ class OnboardService:
             alpha = agent_measurement(self.circle, load, robot_p, tel.velocity_mps)[1].alpha
         rejected = {k: v for k, v in self.exchange.decoder.counters.items() if k != "accepted"}
         rejected |= self.bad_messages
+        jumps = self.estimator.counters["jump"]
+        if jumps:  # load poses out of the load's reach (onboard.core.gate)
+            rejected["mocap_jump"] = jumps
         return messages.AgentStatus(
             agent_id=self.index,
             mode=self.mission.mode.value,

@@ -12,11 +12,12 @@ read them, and the time it was received) and each body of the team's body map
    with its capture time, receive time minus the system's latency;
 4. a capture time not after the body's last accepted one → *invalid* (a
    repeated or reordered frame);
-5. farther from the body's last accepted pose than it can have moved since —
-   ``max_speed_mps · Δt + position_slack_m`` in position or
-   ``max_rate_rad_s · Δt + angle_slack_rad`` in orientation — → *rejected*
-   (a marker swap or a ghost; the allowance grows with the time since the last
-   accepted pose, so a body that really moved while occluded is taken back);
+5. farther from the body's last accepted pose than it can have moved since
+   (:class:`onboard.core.gate.JumpGate`: ``max_speed_mps · Δt + position_slack_m``
+   in position or ``max_rate_rad_s · Δt + angle_slack_rad`` in orientation) →
+   *rejected* (a marker swap or a ghost; the allowance grows with the time since
+   the last accepted pose, so a body that really moved while occluded is taken
+   back);
 6. otherwise *published* as a :class:`~onboard.protocol.messages.PoseSample`
    on ``mocap/<body>``.
 
@@ -35,6 +36,7 @@ from typing import SupportsFloat
 import numpy as np
 
 from groundstation.mocap.frames import Quaternion, SystemFrame, Vector
+from onboard.core.gate import JumpGate
 from onboard.protocol import keys, messages
 
 #: A quaternion whose norm falls outside this is not a rotation (a zeroed body, say).
@@ -67,13 +69,8 @@ class BridgeConfig:
     frame: SystemFrame = field(default_factory=SystemFrame)
     #: Receive time minus capture time [s] (the system's processing and transport).
     latency_s: float = 0.0
-    #: The fastest any body of the team moves [m/s].
-    max_speed_mps: float = 5.0
-    #: The fastest any body of the team turns [rad/s].
-    max_rate_rad_s: float = 20.0
-    #: Noise and jitter allowed on top of the motion [m], [rad].
-    position_slack_m: float = 0.05
-    angle_slack_rad: float = 0.2
+    #: How far a body can have moved since its last accepted pose.
+    gate: JumpGate = field(default_factory=JumpGate)
 
     def __post_init__(self) -> None:
         if not self.bodies:
@@ -82,14 +79,8 @@ class BridgeConfig:
         twice = sorted({n for n in names if names.count(n) > 1})
         if twice:
             raise ValueError(f"bodies: one MoCap body for two team bodies: {', '.join(twice)}")
-        for key in ("max_speed_mps", "max_rate_rad_s"):
-            value = getattr(self, key)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{key}: must be > 0, got {value!r}")
-        for key in ("latency_s", "position_slack_m", "angle_slack_rad"):
-            value = getattr(self, key)
-            if not (math.isfinite(value) and value >= 0):
-                raise ValueError(f"{key}: must be >= 0, got {value!r}")
+        if not (math.isfinite(self.latency_s) and self.latency_s >= 0):
+            raise ValueError(f"latency_s: must be >= 0, got {self.latency_s!r}")
 
 
 def team_bodies(n_robots: int) -> list[str]:
@@ -156,7 +147,10 @@ class Bridge:
                 stats.invalid += 1
                 continue
             p, q = pose
-            if stats.last is not None and not self._reachable(stats.last, t_capture, p, q):
+            last = stats.last
+            if last is not None and not self.config.gate.reachable(
+                t_capture - last[0], last[1], last[2], p, q
+            ):
                 stats.rejected += 1
                 continue
             stats.last = (t_capture, p, q)
@@ -180,17 +174,6 @@ class Bridge:
         if not low <= math.hypot(*q) <= high:
             return None
         return self.config.frame.to_world(p, q)
-
-    def _reachable(
-        self, last: tuple[float, Vector, Quaternion], t_s: float, p: Vector, q: Quaternion
-    ) -> bool:
-        cfg = self.config
-        dt = t_s - last[0]
-        if math.dist(p, last[1]) > cfg.max_speed_mps * dt + cfg.position_slack_m:
-            return False
-        q0 = last[2]
-        dot = abs(q0[0] * q[0] + q0[1] * q[1] + q0[2] * q[2] + q0[3] * q[3])
-        return 2.0 * math.acos(min(1.0, dot)) <= cfg.max_rate_rad_s * dt + cfg.angle_slack_rad
 
     def status(self, now_s: float, dropped_frames: int = 0) -> messages.MocapStatus:
         """The status to publish at ``now_s``; the rates cover the time since the last one.

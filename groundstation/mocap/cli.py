@@ -56,6 +56,7 @@ from groundstation.mocap.sources import (
 )
 from groundstation.usage import parse_with_team
 from onboard.config import TeamConfig
+from onboard.core.gate import JumpGate
 from onboard.io.ports import Bus
 from onboard.io.sdnotify import Notifier
 from onboard.protocol import keys
@@ -135,8 +136,9 @@ def build(args: argparse.Namespace, team: TeamConfig) -> tuple[BridgeConfig, Sou
         bodies=body_map(team.n_robots, args.bodies),
         frame=frame,
         latency_s=args.latency_ms * 1e-3,
-        max_speed_mps=args.max_speed_mps,
-        max_rate_rad_s=math.radians(args.max_rate_dps),
+        gate=JumpGate(
+            max_speed_mps=args.max_speed_mps, max_rate_rad_s=math.radians(args.max_rate_dps)
+        ),
     )
     if args.system == "replay":
         if not args.file:

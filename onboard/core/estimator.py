@@ -40,7 +40,9 @@ dropout.
 Sample hygiene (each counted in :attr:`LoadEstimator.counters`):
 non-finite or mis-shaped samples, non-unit quaternions, duplicates (same
 capture time), samples older than ``newest − window_s`` and, optionally,
-samples stamped in the future are rejected; late samples inside the window are
+samples stamped in the future are rejected, and so are jumps farther than the
+load can have moved since its neighbour in time (:mod:`onboard.core.gate`, the
+MoCap bridge's gate); late samples inside the window are
 inserted in time order (``reordered``); a quaternion whose sign flipped with
 respect to its neighbour in time is negated (``sign_flip``) so the stored
 samples stay in one continuous hemisphere (q and −q are the same rotation).
@@ -61,6 +63,7 @@ from numpy.typing import ArrayLike, NDArray
 from onboard.config import CableCircle
 from onboard.core import model
 from onboard.core import quaternion as quat
+from onboard.core.gate import JumpGate
 from onboard.core.mpc import LoadMeasurement, RobotMeasurement
 
 FloatArray = NDArray[np.float64]
@@ -74,6 +77,8 @@ QUATERNION_NORM_TOLERANCE = 0.05
 #: positions, :data:`onboard.protocol.messages.MAX_ABS_POSITION_M`).
 MAX_ABS_POSITION_M = 1e4
 
+#: The load's jump gate: the bridge's defaults (a load carried at a few m/s).
+DEFAULT_GATE = JumpGate()
 #: Keys of :attr:`LoadEstimator.counters`.
 COUNTER_KEYS: tuple[str, ...] = (
     "accepted",
@@ -83,6 +88,7 @@ COUNTER_KEYS: tuple[str, ...] = (
     "duplicate",
     "too_old",
     "future",
+    "jump",
     "reordered",
     "sign_flip",
 )
@@ -143,6 +149,12 @@ class LoadEstimator:
     max_future_s:
         With ``add(..., t_receive_s=...)``, samples stamped more than this after
         their reception time are rejected (clock error) [s].
+    gate:
+        A sample the load cannot have reached from its neighbour in time
+        (:class:`~onboard.core.gate.JumpGate`) is rejected (``jump``) while that
+        neighbour is at most ``max_extrapolation_s`` away in time; after a longer
+        gap the next sample is taken (a ghost accepted first locks the true poses
+        out for that long at most). None: no gate.
     """
 
     def __init__(
@@ -153,6 +165,7 @@ class LoadEstimator:
         degree: int = 1,
         min_samples: int = 3,
         max_future_s: float = 0.05,
+        gate: JumpGate | None = DEFAULT_GATE,
     ) -> None:
         if not (math.isfinite(window_s) and window_s > 0):
             raise ValueError(f"window_s: must be > 0, got {window_s!r}")
@@ -169,6 +182,7 @@ class LoadEstimator:
         self.degree = degree
         self.min_samples = min_samples
         self.max_future_s = float(max_future_s)
+        self.gate = gate
         self._samples: list[_Sample] = []
         self._times: list[float] = []
         self._counters = dict.fromkeys(COUNTER_KEYS, 0)
@@ -214,6 +228,8 @@ class LoadEstimator:
         for j in (k - 1, k):
             if 0 <= j < len(times) and abs(times[j] - t) <= DUPLICATE_TOLERANCE_S:
                 return self._reject("duplicate")
+        if times and self.gate is not None and self._jumped(k, t, p_arr, q_arr):
+            return self._reject("jump")
         if times:
             # Hemisphere of the neighbour in time (the stored samples are continuous).
             neighbour = self._samples[k - 1] if k > 0 else self._samples[0]
@@ -228,6 +244,18 @@ class LoadEstimator:
         self._counters["accepted"] += 1
         self._fit_valid = False
         return True
+
+    def _jumped(self, k: int, t: float, p: FloatArray, q: FloatArray) -> bool:
+        """Whether the sample at insertion index ``k`` is out of reach of its nearest
+        neighbour in time, when that one is recent enough to judge by."""
+        assert self.gate is not None
+        near = [j for j in (k - 1, k) if 0 <= j < len(self._times)]
+        ref = self._samples[min(near, key=lambda j: abs(self._times[j] - t))]
+        if abs(ref.t - t) > self.max_extrapolation_s:
+            return False
+        return not self.gate.reachable(
+            t - ref.t, ref.p.tolist(), ref.q.tolist(), p.tolist(), q.tolist()
+        )
 
     def reset(self) -> None:
         """Forget every sample (counters are kept)."""

@@ -550,7 +550,8 @@ def test_service_counts_each_bad_payload_and_keeps_running(harness: ServiceHarne
 async def _feed(h: ServiceHarness, inputs: list[tuple[str, bytes]]) -> None:
     svc, name = h.service, h.cfg.name
     bad_before = dict(svc.bad_messages)
-    est_before = sum(svc.estimator.counters[k] for k in COUNTER_KEYS[:7])
+    verdicts = [k for k in COUNTER_KEYS if k not in ("reordered", "sign_flip")]  # one each
+    est_before = sum(svc.estimator.counters[k] for k in verdicts)
     ticks_before = svc.stats.ticks
     expected: Counter[str] = Counter()
     good_mocap = 0
@@ -583,7 +584,7 @@ async def _feed(h: ServiceHarness, inputs: list[tuple[str, bytes]]) -> None:
         got = svc.bad_messages.get(reason, 0) - bad_before.get(reason, 0)
         assert got == expected[reason], (reason, got, expected[reason])
     assert svc.exchange.decoder.counters == h.twin.counters
-    est_after = sum(svc.estimator.counters[k] for k in COUNTER_KEYS[:7])
+    est_after = sum(svc.estimator.counters[k] for k in verdicts)
     assert est_after - est_before == good_mocap
     stats = h.bus.stats()
     assert stats.handler_errors == 0 and stats.query_errors == 0
@@ -718,8 +719,9 @@ def test_regression_report_skips_any_undecodable_payload(tmp_path: Path) -> None
 def test_regression_estimate_never_leaves_the_workspace() -> None:
     """Was: valid samples jumping −1e4 → 0 m in 20 ms gave a load estimate at 2.5e4 m,
     and the service's status (which carries it) raised MessageError, so the agent
-    stopped publishing its status."""
-    est = LoadEstimator()
+    stopped publishing its status. (The jump gate would refuse these jumps; without it the
+    workspace bound alone must hold.)"""
+    est = LoadEstimator(gate=None)
     now = fuzz.T0
     for k, x in enumerate((-1e4, -5e3, 0.0)):
         assert est.add(now - 0.02 + 0.01 * k, [x, 0.0, 0.0], [1.0, 0.0, 0.0, 0.0], now)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable
 
 import numpy as np
@@ -318,6 +319,27 @@ def test_recovers_after_a_dropout_longer_than_the_window() -> None:
     e = est.estimate(T0 + 43 / RATE_HZ)
     assert e is not None
     np.testing.assert_allclose(e.v, v, rtol=1e-5, atol=1e-9)
+
+
+def test_a_jump_out_of_the_loads_reach_is_rejected_and_a_gap_re_anchors() -> None:
+    """A marker swap 8 ms after a pose (0.5 m: the default gate allows 5 m/s · 8 ms +
+    5 cm) is rejected, as is a flip by 180°; motion within reach is not. A ghost
+    accepted first locks the true poses out for max_extrapolation_s at most."""
+    est = LoadEstimator()
+    dt = 1 / RATE_HZ
+    for k in range(5):
+        assert est.add(T0 + k * dt, [0.02 * k, 0.0, 1.0], quat.IDENTITY)
+    assert not est.add(T0 + 5 * dt, [0.6, 0.0, 1.0], quat.IDENTITY)
+    assert not est.add(T0 + 6 * dt, [0.1, 0.0, 1.0], quat.from_euler(math.pi, 0.0, 0.0))
+    assert est.add(T0 + 7 * dt, [0.12, 0.0, 1.0], quat.IDENTITY)
+    assert est.counters["jump"] == 2
+    ghost = LoadEstimator()
+    assert ghost.add(T0, [3.0, 0.0, 1.0], quat.IDENTITY)  # the first pose is a ghost
+    assert not ghost.add(T0 + dt, [0.0, 0.0, 1.0], quat.IDENTITY)
+    assert ghost.add(T0 + 0.11, [0.0, 0.0, 1.0], quat.IDENTITY)  # past 0.1 s: taken
+    ungated = LoadEstimator(gate=None)
+    assert ungated.add(T0, [0.0, 0.0, 1.0], quat.IDENTITY)
+    assert ungated.add(T0 + dt, [3.0, 0.0, 1.0], quat.IDENTITY)
 
 
 def test_stale_flips_after_the_timeout() -> None:

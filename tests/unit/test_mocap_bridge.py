@@ -17,6 +17,7 @@ from groundstation.mocap.bridge import (
 )
 from groundstation.mocap.frames import SystemFrame
 from onboard.core import quaternion as quat
+from onboard.core.gate import JumpGate
 from onboard.protocol import keys, messages
 
 T0 = 1_800_000_000.0
@@ -142,7 +143,7 @@ def test_absent_and_invalid_bodies_are_counted_not_published() -> None:
 
 
 def test_a_jump_farther_than_the_body_can_move_is_rejected_until_it_could_have() -> None:
-    b = bridge(max_speed_mps=2.0, position_slack_m=0.05)
+    b = bridge(gate=JumpGate(max_speed_mps=2.0, position_slack_m=0.05))
     assert one(b, T0, [0.0, 0.0, 1.0]) is not None
     # 8 ms later 0.5 m away: 2 m/s allows 0.016 + 0.05 m
     assert one(b, T0 + 0.008, [0.5, 0.0, 1.0]) is None
@@ -154,7 +155,7 @@ def test_a_jump_farther_than_the_body_can_move_is_rejected_until_it_could_have()
 
 
 def test_an_orientation_flip_is_rejected() -> None:
-    b = bridge(max_rate_rad_s=10.0, angle_slack_rad=0.1)
+    b = bridge(gate=JumpGate(max_rate_rad_s=10.0, angle_slack_rad=0.1))
     assert one(b, T0, [0, 0, 1]) is not None
     flipped = quat.from_euler(math.pi, 0.0, 0.0)  # a marker swap on a symmetric body
     assert one(b, T0 + 0.008, [0, 0, 1], flipped) is None
@@ -189,7 +190,7 @@ def test_a_body_never_seen_has_no_age() -> None:
 
 def test_a_bridge_config_names_a_bad_value() -> None:
     with pytest.raises(ValueError, match="max_speed_mps"):
-        BridgeConfig(bodies={"load": "load"}, max_speed_mps=0.0)
+        BridgeConfig(bodies={"load": "load"}, gate=JumpGate(max_speed_mps=0.0))
     with pytest.raises(ValueError, match="latency_s"):
         BridgeConfig(bodies={"load": "load"}, latency_s=-0.001)
     with pytest.raises(ValueError, match="body map is empty"):
