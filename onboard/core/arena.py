@@ -21,7 +21,7 @@ from numpy.typing import ArrayLike, NDArray
 from onboard.config import ArenaConfig, TeamConfig
 from onboard.core import quaternion as quat
 from onboard.core.model import robot_positions, team_circles
-from onboard.core.reference import Trajectory
+from onboard.core.reference import ReferenceSample, Trajectory
 
 FloatArray = NDArray[np.float64]
 
@@ -45,14 +45,37 @@ def clamp(p: ArrayLike, arena: ArenaConfig) -> FloatArray:
     return np.clip(np.asarray(p, dtype=float), arena.min_m, arena.max_m)
 
 
-def reference_problem(trajectory: Trajectory, team: TeamConfig) -> str | None:
-    """Why ``trajectory`` may not be flown in ``team.arena`` (None: it may)."""
-    a = team.arena
+def _samples(trajectory: Trajectory) -> tuple[FloatArray, ReferenceSample]:
+    """The check's times over ``trajectory`` and the reference sampled at them."""
     duration = trajectory.duration_s
     span = duration if math.isfinite(duration) else ENDLESS_CHECK_S
     t = np.linspace(0.0, span, max(2, int(span * CHECK_RATE_HZ) + 1))
-    s = trajectory.sample(t)
+    return t, trajectory.sample(t)
+
+
+def nominal_bodies(trajectory: Trajectory, team: TeamConfig) -> FloatArray:
+    """The load and every robot of the nominal formation (constraint (4), α_i = α^d) along
+    ``trajectory``, at the check's times: shape (K, 1 + N, 3), the load first."""
+    return _bodies(team, _samples(trajectory)[1])
+
+
+def _bodies(team: TeamConfig, s: ReferenceSample) -> FloatArray:
     p, q = np.atleast_2d(s.p), np.atleast_2d(s.q)
+    # with α_i fixed, (4) makes each robot a point fixed in the load frame
+    alpha = np.full(team.n_robots, team.controller.alpha_nominal_rad)
+    offsets = robot_positions(team_circles(team), np.zeros(3), quat.IDENTITY, alpha)
+    R = np.moveaxis(
+        quat.to_rotation_matrix((q / np.linalg.norm(q, axis=1, keepdims=True)).T), -1, 0
+    )
+    robots = p[:, None, :] + np.einsum("kij,nj->kni", R, offsets)  # (K, N, 3)
+    out: FloatArray = np.concatenate([p[:, None, :], robots], axis=1)
+    return out
+
+
+def reference_problem(trajectory: Trajectory, team: TeamConfig) -> str | None:
+    """Why ``trajectory`` may not be flown in ``team.arena`` (None: it may)."""
+    a = team.arena
+    t, s = _samples(trajectory)
     speed = np.linalg.norm(np.atleast_2d(s.v), axis=-1)
     accel = np.linalg.norm(np.atleast_2d(s.a), axis=-1)
     if float(speed.max()) > a.max_speed_mps:
@@ -67,14 +90,7 @@ def reference_problem(trajectory: Trajectory, team: TeamConfig) -> str | None:
             f"the load's reference reaches {accel[k]:.2f} m/s² at t = {t[k]:.1f} s "
             f"(arena.max_accel_mps2 = {a.max_accel_mps2:g})"
         )
-    # with α_i fixed, (4) makes each robot a point fixed in the load frame
-    alpha = np.full(team.n_robots, team.controller.alpha_nominal_rad)
-    offsets = robot_positions(team_circles(team), np.zeros(3), quat.IDENTITY, alpha)
-    R = np.moveaxis(
-        quat.to_rotation_matrix((q / np.linalg.norm(q, axis=1, keepdims=True)).T), -1, 0
-    )
-    robots = p[:, None, :] + np.einsum("kij,nj->kni", R, offsets)  # (K, N, 3)
-    bodies = np.concatenate([p[:, None, :], robots], axis=1)  # the load first
+    bodies = _bodies(team, s)
     lo, hi = np.asarray(a.min_m), np.asarray(a.max_m)
     out = np.linalg.norm(np.maximum(lo - bodies, 0.0) + np.maximum(bodies - hi, 0.0), axis=-1)
     if not np.any(out > 0.0):

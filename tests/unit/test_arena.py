@@ -39,6 +39,21 @@ def test_a_reference_leaving_the_box_is_refused_naming_who_where_and_when() -> N
     assert why is not None and why.startswith("robot ")
 
 
+def test_the_nominal_bodies_fit_a_box_just_around_them() -> None:
+    """The arena-gust row's ceiling: a box whose top is the highest robot of the circle's
+    nominal formation takes the circle; one a centimetre lower does not."""
+    circle = make_trajectory(TrajectorySpec("circle", {}))
+    bodies = arena.nominal_bodies(circle, TEAM)
+    assert bodies.shape[1:] == (TEAM.n_robots + 1, 3)
+    top = float(bodies[:, 1:, 2].max())
+    assert top > float(bodies[:, 0, 2].max())  # the robots hang the load from above
+    hi = BOX.max_m
+    fits = dataclasses.replace(BOX, max_m=(hi[0], hi[1], top + 1e-6))
+    low = dataclasses.replace(BOX, max_m=(hi[0], hi[1], top - 0.01))
+    assert arena.reference_problem(circle, dataclasses.replace(TEAM, arena=fits)) is None
+    assert arena.reference_problem(circle, dataclasses.replace(TEAM, arena=low)) is not None
+
+
 def test_a_reference_too_fast_or_too_hard_is_refused() -> None:
     fast = _problem("line", end_m=[0.0, 6.0, 1.0], duration_s=4.0)
     assert fast is not None and "m/s at t =" in fast and "arena.max_speed_mps = 2" in fast

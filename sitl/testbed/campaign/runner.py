@@ -32,6 +32,7 @@ from sitl.testbed.campaign.rows import (
     BATTERY_START_PCT,
     CABLE_SLIP_M,
     FAULT_AT_S,
+    GUST_DV_MPS,
     LINK_CUT_S,
     LOAD_TIP_CABLES,
     LOAD_TIP_SLIP_M,
@@ -304,6 +305,9 @@ async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
         for vehicle, cable in LOAD_TIP_CABLES:
             slip = {"cable_slip": {"vehicle": vehicle, "cable": cable, "dl_m": LOAD_TIP_SLIP_M}}
             obs.bus.publish(control_key(obs.team.name), json.dumps(slip).encode())
+    elif row.name == "arena-gust":
+        push = {"push": {"vehicle": VICTIM, "dv_mps": [0.0, 0.0, GUST_DV_MPS]}}
+        obs.bus.publish(control_key(obs.team.name), json.dumps(push).encode())
     elif row.name == "slack-cable":
         slip = {"cable_slip": {"vehicle": VICTIM, "cable": 0, "dl_m": CABLE_SLIP_M}}
         obs.bus.publish(control_key(obs.team.name), json.dumps(slip).encode())
@@ -402,6 +406,25 @@ def _link_cut_after(obs: Any, ctx: RowContext, flight: Flight) -> None:
 # --- child: one row ----------------------------------------------------------------------
 
 
+def _row_arena(row: Row, scenario: str, team: Any) -> Any:
+    """The row's arena: the team file's, or with its ceiling ``row.arena_ceiling_m`` above
+    the highest robot of the nominal formation over the take-off and the scenario."""
+    from onboard.control.mission import takeoff_targets
+    from onboard.core.arena import nominal_bodies
+    from sitl.testbed.demo import SCENARIOS
+
+    if row.arena_ceiling_m is None:
+        return team.arena
+    flown = nominal_bodies(make_trajectory(SCENARIOS[scenario].spec), team)[:, 1:, 2]
+    top = max(float(flown.max()), max(p[2] for p in takeoff_targets(team)))
+    hi = team.arena.max_m
+    return dataclasses.replace(
+        team.arena,
+        max_m=(hi[0], hi[1], top + row.arena_ceiling_m),
+        margin_m=row.arena_margin_m if row.arena_margin_m is not None else team.arena.margin_m,
+    )
+
+
 def run_row(
     row: Row, scenario: str, team_file: Path, workdir: Path, plan_file: Path | None
 ) -> dict[str, Any]:
@@ -410,9 +433,9 @@ def run_row(
     from sitl.testbed.stack import Stack
 
     team = load_team(team_file)
-    if row.safety:  # the row's own team file, beside its logs
+    if row.safety or row.arena_ceiling_m is not None:  # the row's own team file, beside its logs
         safety = dataclasses.replace(team.safety, **dict(row.safety))
-        team = dataclasses.replace(team, safety=safety)
+        team = dataclasses.replace(team, safety=safety, arena=_row_arena(row, scenario, team))
         workdir.mkdir(parents=True, exist_ok=True)
         team_file = workdir / "team.toml"
         team_file.write_text(dump_team_toml(team))
