@@ -53,10 +53,12 @@ def _samples(trajectory: Trajectory) -> tuple[FloatArray, ReferenceSample]:
     return t, trajectory.sample(t)
 
 
-def nominal_bodies(trajectory: Trajectory, team: TeamConfig) -> FloatArray:
-    """The load and every robot of the nominal formation (constraint (4), α_i = α^d) along
-    ``trajectory``, at the check's times: shape (K, 1 + N, 3), the load first."""
-    return _bodies(team, _samples(trajectory)[1])
+def nominal_bodies(trajectory: Trajectory, team: TeamConfig) -> tuple[FloatArray, FloatArray]:
+    """The check's times (K,) and the load and every robot of the nominal formation
+    (constraint (4), α_i = α^d) along ``trajectory`` at them: (K, 1 + N, 3), the load
+    first."""
+    t, s = _samples(trajectory)
+    return t, _bodies(team, s)
 
 
 def _bodies(team: TeamConfig, s: ReferenceSample) -> FloatArray:

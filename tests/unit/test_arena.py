@@ -40,16 +40,16 @@ def test_a_reference_leaving_the_box_is_refused_naming_who_where_and_when() -> N
 
 
 def test_the_nominal_bodies_fit_a_box_just_around_them() -> None:
-    """The arena-gust row's ceiling: a box whose top is the highest robot of the circle's
-    nominal formation takes the circle; one a centimetre lower does not."""
+    """The arena-gust row's wall: a box whose +x side is at the farthest robot of the
+    circle's nominal formation takes the circle; one a centimetre nearer does not."""
     circle = make_trajectory(TrajectorySpec("circle", {}))
-    bodies = arena.nominal_bodies(circle, TEAM)
-    assert bodies.shape[1:] == (TEAM.n_robots + 1, 3)
-    top = float(bodies[:, 1:, 2].max())
-    assert top > float(bodies[:, 0, 2].max())  # the robots hang the load from above
+    t, bodies = arena.nominal_bodies(circle, TEAM)
+    assert bodies.shape == (len(t), TEAM.n_robots + 1, 3) and t[-1] == circle.duration_s
+    wall = float(bodies[:, 1:, 0].max())
+    assert wall > float(bodies[:, 0, 0].max())  # the robots stand around the load
     hi = BOX.max_m
-    fits = dataclasses.replace(BOX, max_m=(hi[0], hi[1], top + 1e-6))
-    low = dataclasses.replace(BOX, max_m=(hi[0], hi[1], top - 0.01))
+    fits = dataclasses.replace(BOX, max_m=(wall + 1e-6, hi[1], hi[2]))
+    low = dataclasses.replace(BOX, max_m=(wall - 0.01, hi[1], hi[2]))
     assert arena.reference_problem(circle, dataclasses.replace(TEAM, arena=fits)) is None
     assert arena.reference_problem(circle, dataclasses.replace(TEAM, arena=low)) is not None
 

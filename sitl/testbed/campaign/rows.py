@@ -45,14 +45,18 @@ LOAD_TIP_CABLES = ((0, 1), (1, 0))
 CABLE_SLIP_M = 0.15
 #: The arena-ref row's circle: robots would leave the default arena (x up to 4 m) [m].
 ARENA_REF_RADIUS_M = 4.0
-#: The arena-gust row: the arena's ceiling this far above the highest robot of the
-#: nominal formation (take-off and scenario), its margin, and the updraft that pushes
-#: agent VICTIM's drone up (a velocity change; a sideways wind bends the formation
-#: before a robot leaves the box: position control and the clamped setpoints hold it)
-#: [m], [m], [m/s].
-GUST_CEILING_M = 0.15
-GUST_MARGIN_M = 0.15
-GUST_DV_MPS = 4.0
+#: The arena-gust row: the arena's +x wall this far beyond the farthest body of the
+#: nominal formation (take-off and scenario), its margin, and the gust: agent GUST_AGENT's
+#: drone (robot 0 hangs over the load's +x side) pushed outward along +x (a velocity
+#: change) when its nominal place is nearest the wall, after FAULT_AT_S. Pushed another
+#: way, a drone runs into its neighbour (2 m/s along +x on robot 1: the separation guard
+#: held it at 0.45 m). (A steady wind bends the formation before a robot leaves the box,
+#: position control and the clamped setpoints hold it; an updraft of 4 m/s tipped the
+#: load past 100°) [m], [m], [m/s].
+GUST_WALL_M = 0.1
+GUST_MARGIN_M = 0.1
+GUST_DV_MPS = 2.0
+GUST_AGENT = 0
 #: Runs again of a row whose team failed before its fault began.
 PRE_FAULT_RETRIES = 1
 
@@ -89,9 +93,9 @@ class Row:
     #: judge "stop": the team lowers the load together (every agent's status shows one
     #: descent), judged safe until the load rests; the row is watched until all are down.
     together: bool = False
-    #: The row's arena: its ceiling this far above the highest robot of the nominal
+    #: The row's arena: its +x wall this far beyond the farthest body of the nominal
     #: formation (take-off and scenario), with this margin (None: the team file's) [m].
-    arena_ceiling_m: float | None = None
+    arena_wall_m: float | None = None
     arena_margin_m: float | None = None
 
 
@@ -313,8 +317,8 @@ ROWS += (
     ),
     Row(
         "arena-gust",
-        f"an updraft pushes agent {VICTIM}'s drone up at {GUST_DV_MPS:g} m/s mid-trajectory, "
-        f"under an arena ceiling {GUST_CEILING_M:g} m above the formation "
+        f"a gust pushes agent {GUST_AGENT}'s drone out along +x at {GUST_DV_MPS:g} m/s where it "
+        f"passes nearest the arena's wall, {GUST_WALL_M:g} m beyond the formation "
         f"(margin {GUST_MARGIN_M:g} m)",
         "the drone out of the arena by more than the margin: every agent HOLDs within 1 s; "
         "team safe",
@@ -323,7 +327,7 @@ ROWS += (
         stop=("HOLD",),
         stop_s=1.0,
         alpha_judged=False,
-        arena_ceiling_m=GUST_CEILING_M,
+        arena_wall_m=GUST_WALL_M,
         arena_margin_m=GUST_MARGIN_M,
     ),
 )

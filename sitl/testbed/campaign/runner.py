@@ -32,6 +32,7 @@ from sitl.testbed.campaign.rows import (
     BATTERY_START_PCT,
     CABLE_SLIP_M,
     FAULT_AT_S,
+    GUST_AGENT,
     GUST_DV_MPS,
     LINK_CUT_S,
     LOAD_TIP_CABLES,
@@ -244,6 +245,8 @@ async def _act(row: Row, obs: Any, ctx: RowContext, flight: Flight, start_s: flo
     elif row.judge in SKEW_JUDGES:
         flight.fault_s = start_s  # skewed from the start; judged over the scenario
     elif row.judge == "stop":
+        if row.name == "arena-gust" and flight.reference is not None:
+            at = start_s + _gust_at_s(obs.team, flight.reference.trajectory)
         await _sleep_until(at)
         flight.fault_s = time.time()
         await _stop_fault(row, obs, ctx)
@@ -306,7 +309,7 @@ async def _stop_fault(row: Row, obs: Any, ctx: RowContext) -> None:
             slip = {"cable_slip": {"vehicle": vehicle, "cable": cable, "dl_m": LOAD_TIP_SLIP_M}}
             obs.bus.publish(control_key(obs.team.name), json.dumps(slip).encode())
     elif row.name == "arena-gust":
-        push = {"push": {"vehicle": VICTIM, "dv_mps": [0.0, 0.0, GUST_DV_MPS]}}
+        push = {"push": {"vehicle": GUST_AGENT, "dv_mps": [GUST_DV_MPS, 0.0, 0.0]}}
         obs.bus.publish(control_key(obs.team.name), json.dumps(push).encode())
     elif row.name == "slack-cable":
         slip = {"cable_slip": {"vehicle": VICTIM, "cable": 0, "dl_m": CABLE_SLIP_M}}
@@ -407,22 +410,32 @@ def _link_cut_after(obs: Any, ctx: RowContext, flight: Flight) -> None:
 
 
 def _row_arena(row: Row, scenario: str, team: Any) -> Any:
-    """The row's arena: the team file's, or with its ceiling ``row.arena_ceiling_m`` above
-    the highest robot of the nominal formation over the take-off and the scenario."""
+    """The row's arena: the team file's, or with its +x wall ``row.arena_wall_m`` beyond
+    the farthest body of the nominal formation over the take-off and the scenario."""
     from onboard.control.mission import takeoff_targets
     from onboard.core.arena import nominal_bodies
     from sitl.testbed.demo import SCENARIOS
 
-    if row.arena_ceiling_m is None:
+    if row.arena_wall_m is None:
         return team.arena
-    flown = nominal_bodies(make_trajectory(SCENARIOS[scenario].spec), team)[:, 1:, 2]
-    top = max(float(flown.max()), max(p[2] for p in takeoff_targets(team)))
+    _, flown = nominal_bodies(make_trajectory(SCENARIOS[scenario].spec), team)
+    far = max(float(flown[:, :, 0].max()), max(p[0] for p in takeoff_targets(team)))
     hi = team.arena.max_m
     return dataclasses.replace(
         team.arena,
-        max_m=(hi[0], hi[1], top + row.arena_ceiling_m),
+        max_m=(far + row.arena_wall_m, hi[1], hi[2]),
         margin_m=row.arena_margin_m if row.arena_margin_m is not None else team.arena.margin_m,
     )
+
+
+def _gust_at_s(team: Any, spec: Any) -> float:
+    """When, FAULT_AT_S or later into the scenario, agent GUST_AGENT's nominal place is
+    farthest along +x (nearest the arena-gust row's wall) [s]."""
+    from onboard.core.arena import nominal_bodies
+
+    t, bodies = nominal_bodies(make_trajectory(spec), team)
+    later = t >= FAULT_AT_S
+    return float(t[later][int(np.argmax(bodies[later, 1 + GUST_AGENT, 0]))])
 
 
 def run_row(
@@ -433,7 +446,7 @@ def run_row(
     from sitl.testbed.stack import Stack
 
     team = load_team(team_file)
-    if row.safety or row.arena_ceiling_m is not None:  # the row's own team file, beside its logs
+    if row.safety or row.arena_wall_m is not None:  # the row's own team file, beside its logs
         safety = dataclasses.replace(team.safety, **dict(row.safety))
         team = dataclasses.replace(team, safety=safety, arena=_row_arena(row, scenario, team))
         workdir.mkdir(parents=True, exist_ok=True)
