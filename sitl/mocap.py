@@ -56,6 +56,10 @@ class MocapConfig:
     orientation_noise_rad: float = 0.002
     #: Probability that one body's sample is lost.
     dropout_probability: float = 0.0
+    #: Occlusions: per body, they begin at this mean rate (a Poisson process) and last
+    #: a time uniform in ``occlusion_s``; the body is absent meanwhile [Hz], [s].
+    occlusion_rate_hz: float = 0.0
+    occlusion_s: tuple[float, float] = (0.03, 0.1)
     #: Ground-truth publication rate [Hz].
     truth_rate_hz: float = 100.0
 
@@ -68,6 +72,11 @@ class MocapConfig:
             value = getattr(self, key)
             if not (math.isfinite(value) and value >= 0):
                 raise ValueError(f"{key}: must be >= 0, got {value!r}")
+        lo, hi = self.occlusion_s
+        if not (math.isfinite(self.occlusion_rate_hz) and self.occlusion_rate_hz >= 0):
+            raise ValueError(f"occlusion_rate_hz: must be >= 0, got {self.occlusion_rate_hz!r}")
+        if not (math.isfinite(lo) and math.isfinite(hi) and 0.0 <= lo <= hi):
+            raise ValueError(f"occlusion_s: must be 0 <= low <= high, got {self.occlusion_s!r}")
         if not 0.0 <= self.dropout_probability <= 1.0:
             raise ValueError(
                 f"dropout_probability: must be in [0, 1], got {self.dropout_probability!r}"
@@ -78,6 +87,8 @@ class MocapConfig:
 class MocapStats:
     captured: int = 0
     dropped: int = 0
+    #: Samples not taken because the body was occluded (also counted in ``dropped``).
+    occluded: int = 0
     delivered: int = 0
 
 
@@ -96,6 +107,8 @@ class MocapEmulator:
         self._next_capture_s: float | None = None
         self._queue: list[tuple[float, int, str, PoseSample]] = []
         self._order = itertools.count()
+        #: Per body, until when (simulation time) it is occluded.
+        self._occluded_until: dict[str, float] = {}
 
     def update(
         self,
@@ -124,6 +137,10 @@ class MocapEmulator:
         cfg = self.config
         for name, body in bodies.items():
             self.stats.captured += 1
+            if self._occluded(name, now_s):
+                self.stats.dropped += 1
+                self.stats.occluded += 1
+                continue
             if cfg.dropout_probability > 0 and self._rng.random() < cfg.dropout_probability:
                 self.stats.dropped += 1
                 continue
@@ -141,6 +158,17 @@ class MocapEmulator:
                 delay += cfg.latency_jitter_s * float(self._rng.random())
             sample = PoseSample(t_s=unix_s, p=np.array(p), q=np.array(q))
             heapq.heappush(self._queue, (now_s + delay, next(self._order), name, sample))
+
+    def _occluded(self, name: str, now_s: float) -> bool:
+        """Whether ``name`` is occluded at this capture (one may begin now)."""
+        cfg = self.config
+        if now_s < self._occluded_until.get(name, -math.inf):
+            return True
+        begins = cfg.occlusion_rate_hz / cfg.rate_hz  # per capture, for rate << rate_hz
+        if begins > 0 and self._rng.random() < begins:
+            self._occluded_until[name] = now_s + float(self._rng.uniform(*cfg.occlusion_s))
+            return True
+        return False
 
 
 def _perturbed(q: list[float], phi: list[float]) -> list[float]:

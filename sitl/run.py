@@ -12,8 +12,9 @@ bridge, whose ``mocap_status`` goes out every second too.
 
 Without ``--zenoh-config`` the Zenoh session is a loopback peer listening on
 ``tcp/127.0.0.1:7447`` with multicast scouting off; onboard services connect
-to that endpoint. One line per vehicle is printed on stdout when it is ready,
-e.g. ``vehicle 0 ready: sysid 1 udp 127.0.0.1:14540``. SIGINT/SIGTERM shut
+to that endpoint. At start the profile's draw is printed on stdout (``profile:
+{...}``, JSON; :mod:`sitl.profile`, ``--profile``, ``--seed``), then one line per
+vehicle when it is ready, e.g. ``vehicle 0 ready: sysid 1 udp 127.0.0.1:14540``. SIGINT/SIGTERM shut
 down cleanly (exit 0). Exit 2 on a bad command line or team file.
 
 MAVLink sockets bind on ``--mavlink-bind`` (default 127.0.0.1); vehicle i's
@@ -68,7 +69,7 @@ import signal
 import sys
 import time
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Any
 
 import numpy as np
@@ -86,6 +87,7 @@ from onboard.protocol import keys
 from onboard.protocol.messages import PoseSample
 from onboard.protocol.truth import BodyState, encode_truth
 from sitl.mocap import MocapConfig, MocapEmulator, RateGate, ZenohMocapPublisher
+from sitl.profile import EFFECTS, draw, parse_profile, sag_thrust_scale
 from sitl.px4.autopilot import SENSORS, AutopilotConfig
 from sitl.px4.params import param_problem, read_params_file
 from sitl.px4.realtime import run_realtime
@@ -112,7 +114,15 @@ def build_parser() -> argparse.ArgumentParser:
         help="comma-separated host per vehicle that its MAVLink goes to (default: the bind host)",
     )
     p.add_argument("--zenoh-config", help="Zenoh JSON5 config (default: loopback peer)")
-    p.add_argument("--seed", type=int, default=0, help="seed of wind gusts and MoCap noise")
+    p.add_argument(
+        "--seed", type=int, default=0, help="seed of wind gusts, MoCap noise and the profile"
+    )
+    p.add_argument(
+        "--profile",
+        default="nominal",
+        help="what the world gets wrong against the team file: nominal, realistic, or "
+        f"effects among {','.join(EFFECTS)} (sitl.profile; drawn from --seed)",
+    )
     p.add_argument("--viewer", action="store_true", help="open the MuJoCo viewer (needs a display)")
     p.add_argument(
         "--params",
@@ -160,6 +170,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             position_noise_m=args.mocap_noise,
             dropout_probability=args.mocap_dropout,
         )
+        args.effects = parse_profile(args.profile)
         if not args.realtime_factor > 0:
             raise ValueError(f"--realtime-factor: must be > 0, got {args.realtime_factor}")
         targets = args.mavlink_targets.split(",") if args.mavlink_targets else None
@@ -189,8 +200,11 @@ def main(argv: Sequence[str] | None = None) -> int:
         sys.stderr.write(f"flycrane-sitl run: --zenoh-config: {exc}\n")
         return 2
 
+    perturbation = draw(team, args.effects, args.seed, mocap_config)
+    autopilot_config = replace(autopilot_config, position_lag_s=perturbation.position_lag_s)
+    args.perturbation = perturbation
     try:
-        world = World(team, seed=args.seed)
+        world = World(team, seed=args.seed, mismatch=perturbation.mismatch, wind=perturbation.wind)
     except ValueError as exc:  # e.g. a geometry the world cannot lay out
         sys.stderr.write(f"flycrane-sitl run: {args.team}: cannot build the world: {exc}\n")
         return 2
@@ -202,7 +216,10 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.boot_params = boot_params(args.params, args.param, len(world.vehicles))
     except (OSError, ValueError) as exc:
         parser.error(str(exc))
-    return asyncio.run(_serve(world, team.name, args, autopilot_config, mocap_config, zenoh_config))
+    print("profile: " + json.dumps(perturbation.summary()), flush=True)
+    return asyncio.run(
+        _serve(world, team.name, args, autopilot_config, perturbation.mocap, zenoh_config)
+    )
 
 
 def boot_params(path: str | None, items: Sequence[str], n_vehicles: int) -> list[dict[str, float]]:
@@ -523,8 +540,11 @@ class _Outputs:
         viewer: Any,
         stop: asyncio.Event,
         cores: Sequence[Any] = (),
+        battery_sag: bool = False,
     ) -> None:
         self._world = world
+        #: The rotors' thrust follows each autopilot's battery (sitl.profile), at 1 Hz.
+        self._sag_gate = RateGate(1.0) if battery_sag else None
         #: The MoCap bridge's code path between the emulated system and the bus.
         self._bridge = bridge
         self._status_gate = RateGate(1.0 / STATUS_PERIOD_S)
@@ -601,6 +621,9 @@ class _Outputs:
             logger.info("vehicle %d: sensor %s %s", ctl.vehicle, ctl.sensor, state)
 
     def __call__(self, now_s: float) -> None:
+        if self._sag_gate is not None and self._sag_gate.due(now_s):
+            for i, core in enumerate(self._cores):
+                self._world.set_thrust_scale(i, sag_thrust_scale(core.battery_remaining_pct))
         try:
             self._publish(now_s)
         except Exception:  # never let a bus hiccup stop the simulation
@@ -673,7 +696,8 @@ async def _serve(
                         flush=True,
                     )
                 bridge_config = BridgeConfig(
-                    bodies=body_map(len(world.vehicles)), latency_s=mocap_config.latency_s
+                    bodies=body_map(len(world.vehicles)),
+                    latency_s=args.perturbation.bridge_latency_s,
                 )
                 outputs = _Outputs(
                     world,
@@ -684,6 +708,7 @@ async def _serve(
                     viewer,
                     stop,
                     cores=service.cores,
+                    battery_sag=args.perturbation.battery_sag,
                 )
 
                 def on_control(sample: Any) -> None:  # Zenoh's thread → the loop

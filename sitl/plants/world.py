@@ -27,7 +27,7 @@ number of physics steps); autopilots drive it through :attr:`World.vehicles`
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, replace
 
 import mujoco
@@ -98,10 +98,15 @@ class Mismatch:
 
     load_mass_scale: float = 1.0
     robot_mass_scale: float = 1.0
+    #: Per robot, a mass scale on top of ``robot_mass_scale`` (empty: none).
+    robot_mass_scales: tuple[float, ...] = ()
     #: Per robot (l_i1, l_i2) offsets added to the cable lengths [m].
     cable_length_offsets_m: tuple[tuple[float, float], ...] = ()
     #: Per robot (ΔB_i1, ΔB_i2) added to the attachment points (load frame) [m].
     attach_point_errors_m: tuple[tuple[Vec3, Vec3], ...] = ()
+    #: Per robot, the thrust each of its four rotors gives per commanded newton (a
+    #: worn propeller, a weaker motor; empty: 1). The controllers do not know them.
+    rotor_thrust_scales: tuple[tuple[float, float, float, float], ...] = ()
 
     @classmethod
     def random(
@@ -130,11 +135,15 @@ class Mismatch:
         for name, value in (
             ("cable_length_offsets_m", self.cable_length_offsets_m),
             ("attach_point_errors_m", self.attach_point_errors_m),
+            ("robot_mass_scales", self.robot_mass_scales),
+            ("rotor_thrust_scales", self.rotor_thrust_scales),
         ):
             if value and len(value) != n:
                 raise ValueError(f"mismatch.{name}: expected {n} entries, got {len(value)}")
-        if self.load_mass_scale <= 0 or self.robot_mass_scale <= 0:
-            raise ValueError("mismatch: mass scales must be > 0")
+        scales = [self.load_mass_scale, self.robot_mass_scale, *self.robot_mass_scales]
+        scales += [x for rotors in self.rotor_thrust_scales for x in rotors]
+        if not all(math.isfinite(x) and x > 0 for x in scales):
+            raise ValueError("mismatch: mass and thrust scales must be finite and > 0")
         robots = []
         for i, r in enumerate(team.robots):
             lengths = r.cable_lengths_m
@@ -145,12 +154,13 @@ class Mismatch:
             if self.attach_point_errors_m:
                 e = self.attach_point_errors_m[i]
                 attach = (_add3(attach[0], e[0]), _add3(attach[1], e[1]))
+            own = self.robot_mass_scales[i] if self.robot_mass_scales else 1.0
             robots.append(
                 replace(
                     r,
                     cable_lengths_m=lengths,
                     attach_points_m=attach,
-                    mass_kg=r.mass_kg * self.robot_mass_scale,
+                    mass_kg=r.mass_kg * self.robot_mass_scale * own,
                 )
             )
         load = replace(team.load, mass_kg=team.load.mass_kg * self.load_mass_scale)
@@ -260,7 +270,8 @@ def build_mjcf(
             out.append(f'      <site site="uav{i}_hook"/><site site="load_attach_{i}_{k}"/>')
             out.append("    </spatial>")
     out.append("  </tendon>")
-    out += _actuators(airframes)
+    gains = mismatch.rotor_thrust_scales if mismatch is not None else ()
+    out += _actuators(airframes, gains)
     out.append("</mujoco>")
     return "\n".join(out) + "\n"
 
@@ -284,16 +295,18 @@ def _header(name: str, timestep_s: float, wind_mean: Vec3) -> list[str]:
     ]
 
 
-def _actuators(airframes: list[Airframe]) -> list[str]:
+def _actuators(airframes: list[Airframe], gains: Sequence[Sequence[float]] = ()) -> list[str]:
+    """Rotor j of drone i: thrust = gain · (lagged command), gain ``gains[i][j]`` (1)."""
     out = ["  <actuator>"]
     for i, af in enumerate(airframes):
         for j in range(4):
             yaw_gear = af.yaw_sign[j] * af.yaw_moment_coeff_m
+            gain = gains[i][j] if gains else 1.0
             out.append(
                 f'    <general name="uav{i}_rotor{j}" site="uav{i}_rotor{j}"'
                 f' gear="0 0 1 0 0 {yaw_gear:.9g}" ctrlrange="0 {af.max_thrust_per_rotor_n!r}"'
                 f' dyntype="filterexact" dynprm="{af.motor_time_constant_s:.9g}"'
-                ' gaintype="fixed" gainprm="1" biastype="none"/>'
+                f' gaintype="fixed" gainprm="{gain:.9g}" biastype="none"/>'
             )
     out.append("  </actuator>")
     return out
@@ -565,10 +578,23 @@ class DronePlant:
         self.data.qvel[adr : adr + 3] += dv
         mujoco.mj_forward(self.model, self.data)
 
+    def set_thrust_scale(self, i: int, scale: float) -> None:
+        """Drone ``i``'s rotors give ``scale`` times their built-in thrust from now on (a
+        sagging battery: thrust ∝ voltage²), limit included."""
+        if not (math.isfinite(scale) and 0.0 < scale <= 2.0):
+            raise ValueError(f"thrust scale: must be in (0, 2], got {scale!r}")
+        a = self._ctrl_adr[i]
+        if self._base_gains is None:
+            self._base_gains = self.model.actuator_gainprm[:, 0].copy()
+        self.model.actuator_gainprm[a : a + 4, 0] = self._base_gains[a : a + 4] * scale
+
+    _base_gains: FloatArray | None = None
+
     def rotor_thrusts(self) -> FloatArray:
-        """Actual (lagged) rotor thrusts (N, 4) [N]."""
+        """Actual rotor thrusts (N, 4) [N]: the lagged commands times the rotors' gains."""
         n = len(self.airframes)
-        return np.asarray(self.data.act[: 4 * n], dtype=float).reshape(n, 4)
+        gains = self.model.actuator_gainprm[: 4 * n, 0]
+        return (np.asarray(self.data.act[: 4 * n], dtype=float) * gains).reshape(n, 4)
 
 
 class SoloDrone(DronePlant):

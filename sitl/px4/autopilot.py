@@ -236,6 +236,10 @@ class AutopilotConfig:
     #: (VISION_POSITION_ESTIMATE) no older than this, as an indoor PX4 fusing
     #: MoCap in EKF2 [EKF2_EV_CTRL]; 0: the simulator's state is the estimate [s].
     vision_timeout_s: float = 0.0
+    #: The local position and velocity it reports lag the vehicle by this, as an EKF's
+    #: estimate fusing delayed vision does (the attitude, from the gyros, does not);
+    #: 0: the simulator's state as it is [s].
+    position_lag_s: float = 0.0
     #: POSCTL with the sticks centred brakes at this deceleration [MPC_ACC_HOR] [m/s²].
     posctl_brake_mps2: float = 3.0
     #: Battery charge at boot [%], 0..100.
@@ -264,6 +268,8 @@ class AutopilotConfig:
         for key, value in positive.items():
             if not (math.isfinite(value) and value > 0.0):
                 raise ValueError(f"{key}: must be a finite number > 0, got {value!r}")
+        if not (math.isfinite(self.position_lag_s) and 0.0 <= self.position_lag_s <= 1.0):
+            raise ValueError(f"position_lag_s: must be in [0, 1], got {self.position_lag_s!r}")
         for key, value in {
             "land_disarm_delay_s": self.land_disarm_delay_s,
             "preflight_disarm_s": self.preflight_disarm_s,

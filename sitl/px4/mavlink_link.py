@@ -40,9 +40,11 @@ the simulator's world origin, at geodetic :class:`~sitl.sim_frames.GeodeticOrigi
 from __future__ import annotations
 
 import asyncio
+import dataclasses
 import logging
 import math
 import os
+from collections import deque
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from typing import Any, cast
@@ -53,6 +55,7 @@ os.environ.setdefault("MAVLINK20", "1")  # before any pymavlink import (mavutil 
 from pymavlink.dialects.v20 import common as mavlink
 
 from onboard.core import frames
+from sitl.plants.vehicle import VehicleState
 from sitl.px4 import frames as sim_frames
 from sitl.px4.autopilot import (
     BATTERY_CELLS,
@@ -204,6 +207,8 @@ class MavlinkEndpoint:
         self._rx.robust_parsing = True
         self._streams = {mid: _Stream(hz) for mid, hz in DEFAULT_RATES_HZ.items()}
         self._ned_now: sim_frames.NedState | None = None
+        #: (t, position, velocity) of the last ``position_lag_s`` (the lagged estimate).
+        self._past: deque[tuple[float, np.ndarray, np.ndarray]] = deque()
         self._builders: dict[int, Callable[[float], Any]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
@@ -263,6 +268,8 @@ class MavlinkEndpoint:
     def poll(self, now_s: float) -> list[bytes]:
         """Telemetry that is due at ``now_s``, plus pending status texts."""
         self._ned_now = None  # the state changed since the last poll
+        if self.core.config.position_lag_s > 0.0:
+            self._estimate(self.core.vehicle.state())  # the lag's history, at every poll
         out: list[bytes] = []
         for message_id, stream in self._streams.items():
             if stream.rate_hz <= 0.0:
@@ -565,8 +572,23 @@ class MavlinkEndpoint:
         """The vehicle's state in NED, converted once per :meth:`poll` (several telemetry
         messages of one poll read it)."""
         if self._ned_now is None:
-            self._ned_now = sim_frames.state_to_ned(self.core.vehicle.state())
+            self._ned_now = sim_frames.state_to_ned(self._estimate(self.core.vehicle.state()))
         return self._ned_now
+
+    def _estimate(self, state: VehicleState) -> VehicleState:
+        """``state`` as the autopilot's estimator reports it: position and velocity as they
+        were ``position_lag_s`` ago (AutopilotConfig; recorded at every :meth:`poll`)."""
+        lag = self.core.config.position_lag_s
+        if lag <= 0.0:
+            self._past.clear()
+            return state
+        past = self._past
+        if not past or past[-1][0] < state.t_s:
+            past.append((state.t_s, state.position_m, state.velocity_mps))
+        while len(past) > 1 and past[1][0] <= state.t_s - lag:
+            past.popleft()
+        _, p, v = past[0]
+        return dataclasses.replace(state, position_m=p, velocity_mps=v)
 
     def _heartbeat(self, now_s: float) -> Any:
         armed = self.core.armed

@@ -101,6 +101,7 @@ from onboard.config import (
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.protocol import messages
+from sitl.profile import parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.bench.closed_loop import PAPER_OBSTACLE  # the paper's sphere (§IV-B2)
 from sitl.testbed.closed_loop import with_controller
@@ -383,14 +384,15 @@ async def _fly(run: Run, stack: Stack, team_toml: str, stream: TextIO) -> None:
             run.gs_samples_dropped = bus.stats().dropped
 
 
-def fly_run(run: Run, compile_ocp: bool, stream: TextIO) -> None:
-    """Launch the stack in ``run.out_dir``, fly and record; a failure goes to ``run.error``."""
+def fly_run(run: Run, compile_ocp: bool, stream: TextIO, sitl_args: Sequence[str] = ()) -> None:
+    """Launch the stack in ``run.out_dir``, fly and record; a failure goes to ``run.error``.
+    ``sitl_args``: extra ``flycrane-sitl run`` options (``--profile``, ``--seed``)."""
     run.out_dir.mkdir(parents=True, exist_ok=True)
     team_toml = dump_team_toml(run.team)
     team_file = run.out_dir / "team.toml"
     team_file.write_text(team_toml, encoding="utf-8")
     onboard_args = () if compile_ocp else ("--no-compile",)
-    stack = Stack(team_file, run.out_dir, onboard_args=onboard_args)
+    stack = Stack(team_file, run.out_dir, onboard_args=onboard_args, sitl_args=sitl_args)
     try:
         with stack:
             asyncio.run(_fly(run, stack, team_toml, stream))
@@ -443,6 +445,7 @@ def score_run(run: Run) -> dict[str, Any]:
         "land_s": None if flight is None else _finite_or_none(flight.land_s),
         "landing": None if flight is None else flight.landing,
         "gs_samples_dropped": run.gs_samples_dropped,
+        "perturbation": drawn_perturbation(run.out_dir / "sitl.log"),
         "error": run.error
         or (None if completed or flight is None else "not landed and disarmed at the end"),
         "out_dir": str(run.out_dir),
@@ -451,6 +454,22 @@ def score_run(run: Run) -> dict[str, Any]:
     out["files"] = sorted(names)
     (run.out_dir / "report.json").write_text(json.dumps(out, indent=2) + "\n")
     return out
+
+
+def drawn_perturbation(sitl_log: Path) -> dict[str, Any] | None:
+    """What ``flycrane-sitl run`` drew for its profile (its ``profile: {...}`` line)."""
+    try:
+        lines = sitl_log.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        if line.startswith("profile: "):
+            try:
+                drawn = json.loads(line[len("profile: ") :])
+            except ValueError:
+                return None
+            return drawn if isinstance(drawn, dict) else None
+    return None
 
 
 # --- report table ---------------------------------------------------------------------
@@ -529,7 +548,18 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--team", metavar="FILE", help="fly this team file (default: the scenario's)")
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
     ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
+    ap.add_argument(
+        "--profile",
+        default="nominal",
+        help="the simulator's realism profile: nominal, realistic or effects (sitl.profile)",
+    )
+    ap.add_argument("--seed", type=int, default=0, help="seed of the profile's draw")
     args = ap.parse_args(list(argv))
+    try:
+        parse_profile(args.profile)
+    except ValueError as exc:
+        ap.error(str(exc))
+    sitl_args = ("--profile", args.profile, "--seed", str(args.seed))
     scenario = SCENARIOS[args.scenario]
     controller = args.controller or scenario.default_controller
     out_dir = Path(args.out or f"demo-out/{scenario.name}-{controller}")
@@ -554,7 +584,7 @@ def main(argv: Sequence[str]) -> int:
     results = []
     try:
         for run in runs:
-            fly_run(run, args.compile, sys.stderr)
+            fly_run(run, args.compile, sys.stderr, sitl_args)
             results.append(score_run(run))
     except Exception:  # a bug, not a figure: never exit 1 (= acceptance failed) for it
         traceback.print_exc()

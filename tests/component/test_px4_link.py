@@ -439,3 +439,25 @@ def test_autopilot_keeps_answering_after_garbage_over_udp(start_sitl: Any) -> No
     finally:
         raw.close()
         client.close()
+
+
+def test_the_reported_local_position_lags_like_an_ekf() -> None:
+    """AutopilotConfig.position_lag_s: LOCAL_POSITION_NED shows where the vehicle was that
+    long ago (recorded at every poll); the attitude is current."""
+    from sitl.px4.autopilot import AutopilotConfig
+
+    vehicle = PointMassVehicle(0)
+    endpoint = MavlinkEndpoint(
+        AutopilotCore(vehicle, AutopilotConfig(position_lag_s=0.05)), system_id=1
+    )
+    gcs = Gcs()
+    last = None
+    for k in range(101):  # 1 kHz polls while the vehicle moves east at 1 m/s
+        vehicle.t = k * 0.001
+        vehicle.p = np.array([vehicle.t, 0.0, 1.0])
+        vehicle.v = np.array([1.0, 0.0, 0.0])
+        msgs = gcs.parse(endpoint.poll(vehicle.t))
+        last = next((m for m in msgs if m.get_type() == "LOCAL_POSITION_NED"), last)
+    assert last is not None
+    # the newest LOCAL_POSITION_NED went out at t = 0.1 s (100 Hz) showing east = 0.05 m
+    assert last.y == pytest.approx(0.05, abs=1.5e-3) and last.vy == pytest.approx(1.0)

@@ -89,6 +89,28 @@ def test_mismatch_changes_only_the_simulated_world() -> None:
         Mismatch(cable_length_offsets_m=((0.0, 0.0),)).apply(team)
 
 
+def test_per_robot_masses_rotor_gains_and_a_sagging_pack() -> None:
+    """The realistic profile's plant effects: each robot its own mass, each rotor its own
+    thrust per commanded newton, and a thrust scale (the battery) on top, limit included."""
+    team = regular_team(3)
+    rotors = ((1.0, 0.97, 1.03, 1.0), (1.0,) * 4, (0.98, 1.0, 1.0, 1.02))
+    mismatch = Mismatch(robot_mass_scales=(1.1, 0.9, 1.0), rotor_thrust_scales=rotors)
+    m = _compile(team, mismatch=mismatch)
+    assert m.body_mass[m.body("uav0").id] == pytest.approx(1.1 * team.robots[0].mass_kg)
+    assert m.body_mass[m.body("uav1").id] == pytest.approx(0.9 * team.robots[1].mass_kg)
+    gain = [m.actuator(f"uav0_rotor{j}").gainprm[0] for j in range(4)]
+    assert gain == pytest.approx(rotors[0])
+    world = World(team, mismatch=mismatch)
+    world.set_thrust_scale(0, 0.8)
+    assert world.model.actuator_gainprm[0:4, 0] == pytest.approx(0.8 * np.array(rotors[0]))
+    world.set_thrust_scale(0, 1.0)  # back: the built-in gains again, not compounded
+    assert world.model.actuator_gainprm[0:4, 0] == pytest.approx(rotors[0])
+    with pytest.raises(ValueError, match="thrust scale"):
+        world.set_thrust_scale(1, 0.0)
+    with pytest.raises(ValueError, match="rotor_thrust_scales"):
+        Mismatch(rotor_thrust_scales=((1.0,) * 4,)).apply(team)
+
+
 def test_initial_state_load_on_ground_cables_slack() -> None:
     team = regular_team(3)
     world = World(team)
