@@ -45,6 +45,11 @@ COMMANDS: tuple[tuple[tuple[str, ...], str, str], ...] = (
         "fly a paper experiment on the full stack, record, report",
     ),
     (
+        ("campaign",),
+        "sitl.testbed.montecarlo:main",
+        "seeded full-stack flights on a realism profile: p50 / p95 figures",
+    ),
+    (
         ("bench", "scaling"),
         "sitl.testbed.bench.scaling:main",
         "N, graph and controller scaling study",
