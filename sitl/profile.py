@@ -38,8 +38,10 @@ is marked assumed above.
 
 from __future__ import annotations
 
+import json
 from collections.abc import Collection, Mapping
 from dataclasses import dataclass, replace
+from pathlib import Path
 from typing import Any
 
 import numpy as np
@@ -198,15 +200,37 @@ def sag_thrust_scale(remaining_pct: float) -> float:
     return (cell_voltage_v(remaining_pct) / CELL_FULL_V) ** 2
 
 
+#: How ``flycrane-sitl run`` prints its draw on stdout (then JSON, :meth:`Perturbation.summary`).
+LOG_PREFIX = "profile: "
+
+
+def drawn(sitl_log: Path) -> dict[str, Any] | None:
+    """The draw a ``flycrane-sitl run`` printed in ``sitl_log`` (None: none found)."""
+    try:
+        lines = sitl_log.read_text(errors="replace").splitlines()
+    except OSError:
+        return None
+    for line in lines:
+        if line.startswith(LOG_PREFIX):
+            try:
+                found = json.loads(line[len(LOG_PREFIX) :])
+            except ValueError:
+                return None
+            return found if isinstance(found, dict) else None
+    return None
+
+
 def _vec3(a: np.ndarray) -> tuple[float, float, float]:
     return (float(a[0]), float(a[1]), float(a[2]))
 
 
 __all__ = [
     "EFFECTS",
+    "LOG_PREFIX",
     "PROFILES",
     "Perturbation",
     "draw",
+    "drawn",
     "parse_profile",
     "sag_thrust_scale",
 ]

@@ -87,7 +87,7 @@ from onboard.protocol import keys
 from onboard.protocol.messages import PoseSample
 from onboard.protocol.truth import BodyState, encode_truth
 from sitl.mocap import MocapConfig, MocapEmulator, RateGate, ZenohMocapPublisher
-from sitl.profile import EFFECTS, draw, parse_profile, sag_thrust_scale
+from sitl.profile import EFFECTS, LOG_PREFIX, draw, parse_profile, sag_thrust_scale
 from sitl.px4.autopilot import SENSORS, AutopilotConfig
 from sitl.px4.params import param_problem, read_params_file
 from sitl.px4.realtime import run_realtime
@@ -216,7 +216,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         args.boot_params = boot_params(args.params, args.param, len(world.vehicles))
     except (OSError, ValueError) as exc:
         parser.error(str(exc))
-    print("profile: " + json.dumps(perturbation.summary()), flush=True)
+    print(LOG_PREFIX + json.dumps(perturbation.summary()), flush=True)
     return asyncio.run(
         _serve(world, team.name, args, autopilot_config, perturbation.mocap, zenoh_config)
     )

@@ -101,7 +101,7 @@ from onboard.config import (
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.protocol import messages
-from sitl.profile import parse_profile
+from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.bench.closed_loop import PAPER_OBSTACLE  # the paper's sphere (§IV-B2)
 from sitl.testbed.closed_loop import with_controller
@@ -445,7 +445,7 @@ def score_run(run: Run) -> dict[str, Any]:
         "land_s": None if flight is None else _finite_or_none(flight.land_s),
         "landing": None if flight is None else flight.landing,
         "gs_samples_dropped": run.gs_samples_dropped,
-        "perturbation": drawn_perturbation(run.out_dir / "sitl.log"),
+        "perturbation": drawn(run.out_dir / "sitl.log"),
         "error": run.error
         or (None if completed or flight is None else "not landed and disarmed at the end"),
         "out_dir": str(run.out_dir),
@@ -454,22 +454,6 @@ def score_run(run: Run) -> dict[str, Any]:
     out["files"] = sorted(names)
     (run.out_dir / "report.json").write_text(json.dumps(out, indent=2) + "\n")
     return out
-
-
-def drawn_perturbation(sitl_log: Path) -> dict[str, Any] | None:
-    """What ``flycrane-sitl run`` drew for its profile (its ``profile: {...}`` line)."""
-    try:
-        lines = sitl_log.read_text(errors="replace").splitlines()
-    except OSError:
-        return None
-    for line in lines:
-        if line.startswith("profile: "):
-            try:
-                drawn = json.loads(line[len("profile: ") :])
-            except ValueError:
-                return None
-            return drawn if isinstance(drawn, dict) else None
-    return None
 
 
 # --- report table ---------------------------------------------------------------------

@@ -38,6 +38,7 @@ from onboard.config import TEAMS_DIR, ConfigError, TeamConfig, dump_team_toml, l
 from onboard.core.reference import TrajectorySpec
 from onboard.protocol import keys, messages
 from onboard.protocol.truth import decode_truth
+from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.closed_loop import with_controller
 from sitl.testbed.stack import Stack
@@ -359,21 +360,28 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
     ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
     ap.add_argument("--json", metavar="PATH")
+    ap.add_argument(
+        "--profile", default="nominal", help="the simulator's realism profile (sitl.profile)"
+    )
+    ap.add_argument("--seed", type=int, default=0, help="seed of the profile's draw")
     args = ap.parse_args(list(argv))
     try:
+        parse_profile(args.profile)
         team = with_controller(load_team(args.team), schedule=args.schedule, rate_hz=args.rate_hz)
-    except ConfigError as exc:
+    except (ConfigError, ValueError) as exc:
         ap.error(str(exc))
+    sitl_args = ("--profile", args.profile, "--seed", str(args.seed))
     with tempfile.TemporaryDirectory() as tmp:
         workdir = Path(args.workdir or tmp)
         workdir.mkdir(parents=True, exist_ok=True)
         team_file = workdir / "team.toml"
         team_file.write_text(dump_team_toml(team), encoding="utf-8")
         onboard_args = () if args.compile else ("--no-compile",)
-        with Stack(team_file, workdir, onboard_args=onboard_args) as stack:
+        with Stack(team_file, workdir, onboard_args=onboard_args, sitl_args=sitl_args) as stack:
             result = asyncio.run(fly(stack))
             codes = stack.returncodes()
-    out = result.as_dict() | {"returncodes": codes}
+        perturbation = drawn(workdir / "sitl.log")
+    out = result.as_dict() | {"returncodes": codes, "perturbation": perturbation}
     for key, value in out.items():
         print(f"{key:>26}: {value:.4g}" if isinstance(value, float) else f"{key:>26}: {value}")
     if args.json:

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -86,7 +87,10 @@ def test_a_mission_that_fails_exits_2_with_a_report(
 ) -> None:
     from sitl.cli import main
 
-    def failing_flight(run: demo.Run, compile_ocp: bool, stream: Any) -> None:
+    def failing_flight(
+        run: demo.Run, compile_ocp: bool, stream: Any, sitl_args: Sequence[str] = ()
+    ) -> None:
+        assert list(sitl_args) == ["--profile", "nominal", "--seed", "0"]
         run.out_dir.mkdir(parents=True)
         run.error = "MissionError: take-off: agents in {0: 'TAKEOFF'} after 60.0 s"
 

@@ -54,7 +54,7 @@ class RunningSitl:
 
 
 def _start(base_port: int, zenoh_config: Path) -> tuple[subprocess.Popen[str], list[str]]:
-    """Start ``flycrane-sitl run`` and wait for its ready lines."""
+    """Start ``flycrane-sitl run`` and wait for its ready lines (after its profile line)."""
     cmd = [
         sys.executable,
         "-m",
@@ -76,6 +76,8 @@ def _start(base_port: int, zenoh_config: Path) -> tuple[subprocess.Popen[str], l
         lines: list[str] = []
         deadline = time.monotonic() + 30.0
         assert proc.stdout is not None
+        drawn = proc.stdout.readline().strip()  # first the profile's draw (sitl.profile)
+        assert drawn == 'profile: {"profile": "nominal", "seed": 3, "battery_sag": false}', drawn
         while len(lines) < N_VEHICLES:
             assert time.monotonic() < deadline, f"not ready: {lines}"
             line = proc.stdout.readline()

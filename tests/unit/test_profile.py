@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import json
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -84,3 +86,13 @@ def test_occlusions_take_a_body_away_for_tens_of_milliseconds() -> None:
     assert 30 <= len(long) <= 90  # about 2 per second
     # a gap is one occlusion (uniform 30-100 ms) plus a frame; two back to back are rare
     assert long.min() >= 0.03 and np.quantile(long, 0.9) <= 0.1 + 2 / 120.0
+
+
+def test_the_draw_is_read_back_from_the_simulators_log(tmp_path: Path) -> None:
+    p = profile.draw(TEAM, ("wind", "ekf"), 5, BASE)
+    log = tmp_path / "sitl.log"
+    log.write_text(f"starting\n{profile.LOG_PREFIX}{json.dumps(p.summary())}\nvehicle 0 ready\n")
+    assert profile.drawn(log) == json.loads(json.dumps(p.summary()))
+    log.write_text(f"{profile.LOG_PREFIX}{{not json\n")
+    assert profile.drawn(log) is None
+    assert profile.drawn(tmp_path / "missing.log") is None
