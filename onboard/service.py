@@ -399,10 +399,15 @@ class OnboardService:
         tel = self._last_telemetry
         if tel is None:
             return "no position from the autopilot: cannot check where the drone stands"
+        return self._stand_problem(tel.position_m, now)
+
+    def _stand_problem(self, position_m: FloatArray, now: float) -> str | None:
+        """:func:`~onboard.control.preflight.stand_problem` of this drone at ``position_m``
+        with the load as estimated now."""
         load = self.estimator.estimate(now)
         return preflight.stand_problem(
             self.index,
-            tel.position_m,
+            position_m,
             None if load is None else load.p,
             self._takeoff_spots,
             self.team.load.initial_position_m,
@@ -468,15 +473,7 @@ class OnboardService:
         own = self._own_pose
         if problem is not None or own is None or now - own[0] > self.team.safety.mocap_timeout_s:
             return problem
-        load = self.estimator.estimate(now)
-        seen = preflight.stand_problem(
-            self.index,
-            own[1].p,
-            None if load is None else load.p,
-            self._takeoff_spots,
-            self.team.load.initial_position_m,
-            self.team.safety.max_stand_offset_m,
-        )
+        seen = self._stand_problem(own[1].p, now)
         return None if seen is None else f"MoCap body uav{self.index}: {seen}"
 
     # -- the control loop -------------------------------------------------------

@@ -136,30 +136,22 @@ def draw(team: TeamConfig, effects: Collection[str], seed: int, mocap: MocapConf
     def uniform(effect: str, half: float, shape: tuple[int, ...]) -> np.ndarray:
         return streams[effect].uniform(-half, half, size=shape)
 
-    mismatch = Mismatch()
+    drawn: dict[str, Any] = {}  # Mismatch's fields, as the effects draw them
     if "masses" in effects:
         scales = 1.0 + uniform("masses", MASS_REL, (n + 1,))
-        mismatch = replace(
-            mismatch,
-            load_mass_scale=float(scales[0]),
-            robot_mass_scales=tuple(float(x) for x in scales[1:]),
-        )
+        drawn["load_mass_scale"] = float(scales[0])
+        drawn["robot_mass_scales"] = tuple(float(x) for x in scales[1:])
     if "cables" in effects:
         lengths = uniform("cables", CABLE_M, (n, 2))
         attach = uniform("cables", ATTACH_M, (n, 2, 3))
-        mismatch = replace(
-            mismatch,
-            cable_length_offsets_m=tuple((float(a), float(b)) for a, b in lengths),
-            attach_point_errors_m=tuple((_vec3(pair[0]), _vec3(pair[1])) for pair in attach),
-        )
+        drawn["cable_length_offsets_m"] = tuple((float(a), float(b)) for a, b in lengths)
+        drawn["attach_point_errors_m"] = tuple((_vec3(e[0]), _vec3(e[1])) for e in attach)
     if "thrust" in effects:
         rotors = 1.0 + uniform("thrust", ROTOR_REL, (n, 4))
-        mismatch = replace(
-            mismatch,
-            rotor_thrust_scales=tuple(
-                (float(r[0]), float(r[1]), float(r[2]), float(r[3])) for r in rotors
-            ),
+        drawn["rotor_thrust_scales"] = tuple(
+            (float(r[0]), float(r[1]), float(r[2]), float(r[3])) for r in rotors
         )
+    mismatch = Mismatch(**drawn)
     wind = None
     if "wind" in effects:
         rng = streams["wind"]

@@ -14,8 +14,8 @@ Without ``--zenoh-config`` the Zenoh session is a loopback peer listening on
 ``tcp/127.0.0.1:7447`` with multicast scouting off; onboard services connect
 to that endpoint. At start the profile's draw is printed on stdout (``profile:
 {...}``, JSON; :mod:`sitl.profile`, ``--profile``, ``--seed``), then one line per
-vehicle when it is ready, e.g. ``vehicle 0 ready: sysid 1 udp 127.0.0.1:14540``. SIGINT/SIGTERM shut
-down cleanly (exit 0). Exit 2 on a bad command line or team file.
+vehicle when it is ready, e.g. ``vehicle 0 ready: sysid 1 udp 127.0.0.1:14540``.
+SIGINT/SIGTERM shut down cleanly (exit 0). Exit 2 on a bad command line or team file.
 
 MAVLink sockets bind on ``--mavlink-bind`` (default 127.0.0.1); vehicle i's
 telemetry goes to ``--mavlink-targets``' i-th host (default: the bind host),

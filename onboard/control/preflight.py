@@ -77,11 +77,6 @@ def at_least(value: float, what: str = "") -> Requirement:
     return Requirement(f">= {_number(value)}{label}", lambda x: x >= value)
 
 
-def one_of(values: Mapping[int, str]) -> Requirement:
-    names = ", ".join(f"{v} {label}" for v, label in values.items())
-    return Requirement(f"one of {names}", lambda x: int(x) in values and x == int(x))
-
-
 @dataclass(frozen=True)
 class ParamRule:
     """One row of the PX4 table: the parameter, its MAVLink type, what it must be and why.
