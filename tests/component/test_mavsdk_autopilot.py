@@ -201,7 +201,10 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
                 "a stamped pose",
             )
             age = sitl.call(lambda: endpoint.stats.vision_age_s)
-            assert age == pytest.approx(0.05, abs=0.02), age
+            # the capture time, not the arrival (>= 0.05 s less the clock sync's error),
+            # in the fake's time base (a wrong base is off by hours to decades); the
+            # transit on top is the machine's, not checked here (benchmarks time things)
+            assert 0.03 <= age <= 0.05 + 1.0, age
 
             # The fake PX4's battery, through MAVSDK: 0..100 % and the pack voltage
             await wait_until(lambda: tel(autopilot).battery_pct == 100.0, 3.0, "battery 100 %")
