@@ -417,13 +417,13 @@ class OnboardService:
     async def _preflight(self, request_id: str) -> messages.CommandReply:
         """Read what the pre-flight judges (docs/px4-setup.md) and judge it; ``arm``
         needs the last one to have passed."""
-        now = self.clock.time()
         if self._connected:
-            checks = preflight.evaluate(self.team, await self._preflight_facts(now))
+            checks = preflight.evaluate(self.team, await self._preflight_facts())
         else:
             checks = [preflight.Check("autopilot link", "connected", "no autopilot heard", False)]
         failed = preflight.failures(checks)
         self._preflight_passed = self._connected and not failed  # (the link may drop meanwhile)
+        now = self.clock.time()
         for c in failed:
             log.warning("pre-flight: %s", c.line())
         log.info("pre-flight: %d checks, %d failed", len(checks), len(failed))
@@ -438,7 +438,7 @@ class OnboardService:
             checks=tuple((c.name, c.expected, c.actual, c.ok) for c in checks),
         )
 
-    async def _preflight_facts(self, now: float) -> preflight.Facts:
+    async def _preflight_facts(self) -> preflight.Facts:
         ap = self.autopilot
         params: dict[str, float | str] = {}
         for rule in preflight.PARAMS:
@@ -462,7 +462,8 @@ class OnboardService:
             battery_pct=None if tel is None else tel.battery_pct,
             healthy=tel is not None and tel.healthy,
             armed=tel is None or tel.armed,
-            stand=self._stand(now),
+            # judged now, after the reads: the load estimate refuses a time it has passed
+            stand=self._stand(self.clock.time()),
         )
 
     def _stand(self, now: float) -> str | None:

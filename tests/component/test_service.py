@@ -600,3 +600,27 @@ def test_a_dropped_link_voids_the_preflight_and_an_unlinked_agent_says_so() -> N
         )
 
     run(body)
+
+
+def test_the_preflight_judges_the_stand_after_its_reads_not_before() -> None:
+    """Reading the parameters takes time (a round trip each) while MoCap poses keep
+    coming: the stand check must use the load estimate at its end, not at the request
+    (the estimator refuses a time it has moved past by more than its 0.1 s)."""
+
+    async def body(t: Team) -> None:
+        await t.start()
+        await t.step(15)
+        for v in t.vehicles:
+            original = v.read_param
+
+            async def slow(name: str, integer: bool, original: Any = original) -> float:
+                t.clock.t_s += 0.02  # 14 reads: 0.28 s, MoCap at 50 Hz meanwhile
+                t.publish_load(t.clock.t_s - 0.01, t.p_load, t.q_load)
+                await asyncio.sleep(0.002)
+                return float(await original(name, integer))
+
+            v.read_param = slow  # type: ignore[method-assign]
+        replies = await t.command("preflight")
+        assert all(r.ok for r in replies), [r.reason for r in replies]
+
+    run(body)
