@@ -785,6 +785,7 @@ class OnboardService:
             t_tick,
             now,
             self.estimator.newest_time_s,
+            learn=self.mission.descent is None,
         )
         self._prepared_s = self.clock.time() - t_tick
         self.stats.bridged_ticks = dnmpc.bridged_ticks
@@ -943,6 +944,7 @@ class OnboardService:
                 "ok": ok,
                 "load_p": load_m.p,
                 "ref_p": ref_p,
+                "load_offset_m": self.agent.mpc.load_offset_m,
                 "load_q": load_m.q,
                 "robot_p": robot_m.p,
                 "robot_v": robot_m.v,

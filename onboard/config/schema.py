@@ -164,6 +164,22 @@ class Weights:
 
 
 @config_class
+class DisturbanceConfig:
+    """The disturbance estimate (:mod:`onboard.core.disturbance`, docs/design.md §5):
+    each agent fits the load's offset from the position its OCP was asked for,
+    d0 + γ·a per axis, and asks the OCP for the reference minus that offset."""
+
+    enabled: Boolean = True
+    #: Memory of the exponentially weighted fit [s].
+    memory_s: Positive = 5.0
+    #: The offset at any node is capped at this, in norm [m].
+    max_offset_m: Positive = 0.1
+    #: While the load is farther than this from its reference, the error is a fault
+    #: or a transient, not a model error: not learned [m].
+    gate_m: Positive = 0.05
+
+
+@config_class
 class ConsensusPart:
     """One part of the consensus vector z_i and its ADMM penalty rho (docs/design.md §5)."""
 
@@ -261,6 +277,8 @@ class ControllerConfig:
     #: late vector makes the two dual steps of an edge differ; the difference would
     #: act on the agreed load plan for good if carried unchanged [s].
     dual_memory_s: Positive = 0.5
+    #: What the model leaves out, estimated and compensated (off by default).
+    disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
     @model_validator(mode="after")
     def _consistent(self) -> ControllerConfig:

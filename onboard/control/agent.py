@@ -50,15 +50,19 @@ class AgentBase:
         self.last_info = StepInfo(False, 0, float("nan"), "not solved yet")
 
     def reset(self) -> None:
-        """Forget the plan, the consensus copies and the dual: the next tick starts clean."""
+        """Forget the plan, the consensus copies, the dual and the disturbance estimate:
+        the next tick starts clean."""
         self.mpc.w = None
+        if self.mpc.offset is not None:
+            self.mpc.offset.reset()
         self.z = None
         self.z_neighbours = {}
         self.q[:] = 0.0
 
-    def _set_reference(self, reference: ReferenceSample) -> None:
-        """The tick's reference (after its initial state); z from the plan, the first time."""
-        self.mpc.set_reference(reference)
+    def _set_reference(self, reference: ReferenceSample, learn: bool) -> None:
+        """The tick's reference (after its initial state; ``learn``: see
+        :meth:`Mpc.set_reference`); z from the plan, the first time."""
+        self.mpc.set_reference(reference, learn)
         if self.z is None:
             self.z = self.consensus.select(self.mpc.consensus_full())
 
@@ -79,10 +83,16 @@ class DistributedAgent(AgentBase):
         )
 
     def begin_tick(
-        self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
+        self,
+        load: LoadMeasurement,
+        robot: RobotMeasurement,
+        reference: ReferenceSample,
+        learn: bool = True,
     ) -> None:
+        """Initial state and reference of this tick's (16); ``learn``: whether the load is
+        a measurement the disturbance estimate may learn from (:meth:`Mpc.set_reference`)."""
         self.mpc.set_state(load, [robot])
-        self._set_reference(reference)
+        self._set_reference(reference, learn)
 
     def _neighbour_z(self) -> list[FloatArray]:
         assert self.z is not None

@@ -66,9 +66,14 @@ class CentralizedAgent(AgentBase):
         super().__init__(team, index, centralized_mpc(team, options), others)
 
     def begin_tick(
-        self, load: LoadMeasurement, robot: RobotMeasurement, reference: ReferenceSample
+        self,
+        load: LoadMeasurement,
+        robot: RobotMeasurement,
+        reference: ReferenceSample,
+        learn: bool = True,
     ) -> None:
-        """Initial state: the load and own robot measured, the others from the plan.
+        """Initial state: the load and own robot measured, the others from the plan
+        (``learn``: see :meth:`DistributedAgent.begin_tick`).
 
         Before the first plan, the own robot too starts from its nominal
         configuration if its measurement is within ``robot_state_tolerance_m``
@@ -78,7 +83,7 @@ class CentralizedAgent(AgentBase):
         if self.mpc.w is not None or not self._near_nominal(load, robot):
             robots[self.index] = robot
         self.mpc.set_state(load, robots)
-        self._set_reference(reference)
+        self._set_reference(reference, learn)
 
     def _near_nominal(self, load: LoadMeasurement, robot: RobotMeasurement) -> bool:
         nominal = self.mpc.nominal_robot_state(self.index, load)

@@ -89,13 +89,16 @@ class DnmpcTick:
         t_tick: float,
         now: float,
         newest_sample_s: float | None = None,
+        learn: bool = True,
     ) -> TickStart:
         """Warm start (or restart), measure, sample the reference, begin the agent's tick.
 
         Without a load estimate (``load`` None) the load is bridged from the plan
         *after* it moved to this tick's time: node 0 of the unshifted plan is the
         load of the previous tick (``newest_sample_s``: the newest MoCap capture,
-        for the estimate's age).
+        for the estimate's age). The disturbance estimate learns from measured
+        loads only, and not at all when ``learn`` is False (the coordinated
+        landing, whose load stops on the ground).
         """
         c = self.team.controller
         if self._trajectory is None or self._trajectory[0] != reference:
@@ -108,10 +111,11 @@ class DnmpcTick:
         elif t_tick > self.plan_t_s:
             self.agent.end_tick(t_tick - self.plan_t_s)
         self.plan_t_s = t_tick
+        measured = load is not None
         if load is None:
             load = self._bridge(now, newest_sample_s)
         load_m, robot_m = agent_measurement(self.circle, load, robot_p, robot_v)
-        self.agent.begin_tick(load_m, robot_m, ref)
+        self.agent.begin_tick(load_m, robot_m, ref, learn=learn and measured)
         self._ok = True
         iterations = c.iterations_per_tick
         return TickStart(load_m, robot_m, ref, entered, iterations)

@@ -13,6 +13,7 @@ The expensive part (symbolic OCP, QP solver, optional C code) is built once per
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
@@ -23,6 +24,8 @@ from numpy.typing import NDArray
 from onboard.config import TeamConfig
 from onboard.core import formation, model
 from onboard.core import quaternion as quat
+from onboard.core.codegen import cache_dir
+from onboard.core.disturbance import LoadOffset
 from onboard.core.ocp import REF_SIZE, Z_FULL, OcpLayout, build_ocp, weight_vector
 from onboard.core.reference import ReferenceSample
 from onboard.core.solver import Bounds, OcpSolver, SolverOptions, StepInfo
@@ -39,8 +42,11 @@ SEPARATION_LEAD_S = 0.25
 
 
 def shared_solver(layout: OcpLayout, bounds: Bounds, options: SolverOptions) -> OcpSolver:
-    """One solver per problem structure, shared by every controller that needs it."""
-    key = repr((layout, bounds, options))
+    """One solver per problem structure, shared by every controller that needs it (and,
+    compiled, per cache directory: ``flycrane-onboard warmup`` must fill the one it
+    is pointed at even in a process that compiled into another)."""
+    where = str(cache_dir()) if options.compile else None
+    key = repr((layout, bounds, options, where))
     if key not in _SOLVERS:
         _SOLVERS[key] = OcpSolver(build_ocp(layout), bounds, options)
     return _SOLVERS[key]
@@ -134,6 +140,13 @@ class Mpc:
         #: The upper bounds with this tick's α ceilings (computed once per state).
         self._ubw: FloatArray | None = None
         self._lead_node = min(L.horizon, max(1, math.ceil(SEPARATION_LEAD_S / c.dt_s - 1e-9)))
+        d = c.disturbance
+        #: The load offset the model leaves out (None: not estimated), see :meth:`set_reference`.
+        self.offset = (
+            LoadOffset(d.memory_s * c.rate_hz, d.max_offset_m, d.gate_m) if d.enabled else None
+        )
+        #: The offset the last :meth:`set_reference` took off node 0 (zero without estimate).
+        self.load_offset_m = np.zeros(3)
 
     # -- inputs ---------------------------------------------------------------
     def set_state(self, load: LoadMeasurement, robots: Sequence[RobotMeasurement | None]) -> None:
@@ -230,10 +243,28 @@ class Mpc:
         self._ubw = ubw
         return ubw
 
-    def set_reference(self, ref: ReferenceSample) -> None:
-        """Reference at nodes 0..H (H+1 samples); quaternions put in the guess's hemisphere."""
+    def set_reference(self, ref: ReferenceSample, learn: bool = True) -> None:
+        """Reference at nodes 0..H (H+1 samples); quaternions put in the guess's hemisphere.
+
+        With the disturbance estimate on (:attr:`offset`), the load position
+        asked for at node h is p_d,h − d(R(q_d,h)); first, unless ``learn`` is False
+        (the initial state is not a measurement, or the load is meant to stop
+        on the ground), the estimate learns from node 0: the measured load of
+        :meth:`set_state` against what the OCP would be asked for with the
+        estimate so far (:mod:`onboard.core.disturbance`).
+        """
         L = self.layout
         n = L.horizon + 1
+        if self.offset is not None:
+            p_d = np.reshape(ref.p, (n, 3))
+            R_d = quat.rotation_matrices(np.reshape(ref.q, (n, 4)))
+            if learn:
+                x0 = self.p[L.params["x0"]]
+                asked = p_d[0] - self.offset.offset(R_d[0])
+                self.offset.update(x0[0:3] - asked, quat.to_rotation_matrix(x0[3:7]))
+            offsets = self.offset.offset(R_d)
+            self.load_offset_m = offsets[0].copy()
+            ref = dataclasses.replace(ref, p=p_d - offsets)
         q = np.array(ref.q, dtype=float).reshape(n, 4)
         if self.w is not None:
             q_guess = self.w[L.states[:, 3:7]]

@@ -71,6 +71,17 @@ def to_rotation_matrix(q: ArrayLike) -> FloatArray:
     )
 
 
+def rotation_matrices(q: ArrayLike) -> FloatArray:
+    """R(q) of each row of ``q`` (n, 4) → (n, 3, 3) (:func:`to_rotation_matrix`, vectorised)."""
+    w, x, y, z = np.moveaxis(np.asarray(q, dtype=float), -1, 0)
+    rows = [
+        [1 - 2 * (y * y + z * z), 2 * (x * y - w * z), 2 * (x * z + w * y)],
+        [2 * (x * y + w * z), 1 - 2 * (x * x + z * z), 2 * (y * z - w * x)],
+        [2 * (x * z - w * y), 2 * (y * z + w * x), 1 - 2 * (x * x + y * y)],
+    ]
+    return np.moveaxis(np.array(rows), (0, 1), (-2, -1))
+
+
 def from_rotation_matrix(R: ArrayLike) -> FloatArray:
     """Unit quaternion (w >= 0) of a rotation matrix (Shepperd's method)."""
     R = np.asarray(R, dtype=float)

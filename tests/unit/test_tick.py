@@ -41,6 +41,7 @@ class StubAgent:
         self.last_info = StepInfo(ok, 1, 0.0)
         self.z_neighbours: dict[int, np.ndarray] = {}
         self.z = np.zeros((20, 6))
+        self.learned: list[bool] = []
 
     def reset(self) -> None:
         self.calls.append("reset")
@@ -49,8 +50,9 @@ class StubAgent:
         self.calls.append(("shift", round(dt_s, 6)))
         self.mpc.shifted_s += dt_s
 
-    def begin_tick(self, load: Any, robot: Any, ref: Any) -> None:
+    def begin_tick(self, load: Any, robot: Any, ref: Any, learn: bool = True) -> None:
         self.calls.append(("begin", tuple(load.p)))
+        self.learned.append(learn)
         self.mpc.w = np.zeros(3)
 
     def primal(self) -> np.ndarray:
@@ -90,6 +92,9 @@ def test_a_mocap_gap_flies_on_the_plans_prediction_of_the_load() -> None:
     # the prediction at this tick: the plan moved 0.03 s first (not last tick's load)
     np.testing.assert_allclose(start.load.p, [0.13, 0.0, 1.0])
     assert t.bridged_ticks == 1
+    # the disturbance estimate learns from measured loads only, and never when told not to
+    t.begin(HOVER, 10.0, LOAD, np.array([0.5, 0.0, 2.0]), np.zeros(3), 10.06, 10.06, learn=False)
+    assert agent.learned == [True, False, False]
 
 
 def test_a_failed_solve_sends_the_old_plan_only_while_reuse_is_allowed() -> None:

@@ -266,6 +266,10 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
             "load_p": _VEC3,
             "load_q": _QUAT,
             "ref_p": _VEC3,
+            "load_offset_m": {
+                **_VEC3,
+                "description": "disturbance estimate at node 0: the OCP was asked ref_p minus it",
+            },
             "robot_p": _VEC3,
             "robot_v": _VEC3,
             "alpha": {"type": ["number", "null"]},
