@@ -180,6 +180,7 @@ class ClosedLoopLog:
     q_load: list[FloatArray] = field(default_factory=list)
     p_ref: list[FloatArray] = field(default_factory=list)
     q_ref: list[FloatArray] = field(default_factory=list)
+    a_ref: list[FloatArray] = field(default_factory=list)
     alpha: list[FloatArray] = field(default_factory=list)
     p_robots: list[FloatArray] = field(default_factory=list)
     compute_s: list[list[float]] = field(default_factory=list)
@@ -206,6 +207,21 @@ def with_controller(team: TeamConfig, **overrides: Any) -> TeamConfig:
     return dataclasses.replace(team, controller=ctl)
 
 
+def with_disturbance(team: TeamConfig, enabled: bool | None) -> TeamConfig:
+    """``team`` with ``controller.disturbance.enabled`` set (None: as the team has it)."""
+    if enabled is None:
+        return team
+    d = dataclasses.replace(team.controller.disturbance, enabled=enabled)
+    return dataclasses.replace(team, controller=dataclasses.replace(team.controller, disturbance=d))
+
+
+def on_off(text: str) -> bool:
+    """``--disturbance on|off`` as a bool (argparse ``type``)."""
+    if text not in ("on", "off"):
+        raise ValueError(f"expected on or off, got {text!r}")
+    return text == "on"
+
+
 def run_closed_loop(
     team: TeamConfig,
     trajectory: Trajectory,
@@ -230,6 +246,7 @@ def run_closed_loop(
         log.q_load.append(load.q)
         log.p_ref.append(np.asarray(now.p))
         log.q_ref.append(np.asarray(now.q))
+        log.a_ref.append(np.asarray(now.a))
         log.alpha.append(np.array([r.alpha for r in robots]))
         log.p_robots.append(np.array([r.p for r in robots]))
         log.compute_s.append(result.compute_s)
@@ -255,6 +272,7 @@ def metrics(team: TeamConfig, log: ClosedLoopLog, skip_s: float = 2.0) -> dict[s
     violations = int(np.sum((alpha < c.alpha_min_rad - tol) | (alpha > c.alpha_max_rad + tol)))
     compute_ms = 1e3 * np.array(log.compute_s)
     return {
+        "mean_radial_error_m": mean_radial_error(log, keep),
         "rms_pos_m": float(np.sqrt(np.mean(pos_err**2))),
         "max_pos_m": float(np.max(pos_err)),
         "rms_ori_deg": float(np.sqrt(np.mean(ori_err**2))),
@@ -266,6 +284,24 @@ def metrics(team: TeamConfig, log: ClosedLoopLog, skip_s: float = 2.0) -> dict[s
         "ticks": len(log.t),
         "duration_s": float(t[-1] + 1.0 / c.rate_hz) if len(t) else 0.0,
     }
+
+
+#: Ticks count for the radial error where the reference turns at least this hard [m/s²].
+TURNING_MPS2 = 0.2
+
+
+def mean_radial_error(log: ClosedLoopLog, keep: NDArray[np.bool_]) -> float:
+    """Mean of the load's position error along the outward normal of the turn, −a_d/|a_d|
+    horizontally, over the kept ticks where the reference turns (|a_d,xy| ≥
+    :data:`TURNING_MPS2`): > 0 when the load flies a wider circle. NaN without a turn."""
+    a = np.array(log.a_ref)[:, 0:2]
+    e = (np.array(log.p_load) - np.array(log.p_ref))[:, 0:2]
+    norm = np.linalg.norm(a, axis=1)
+    turning = keep & (norm >= TURNING_MPS2)
+    if not np.any(turning):
+        return float("nan")
+    outward = -a[turning] / norm[turning, None]
+    return float(np.mean(np.sum(e[turning] * outward, axis=1)))
 
 
 def initial_plant_state(
@@ -284,5 +320,7 @@ __all__ = [
     "Plant",
     "initial_plant_state",
     "metrics",
+    "on_off",
     "run_closed_loop",
+    "with_disturbance",
 ]

@@ -104,7 +104,7 @@ from onboard.protocol import messages
 from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.bench.closed_loop import PAPER_OBSTACLE  # the paper's sphere (§IV-B2)
-from sitl.testbed.closed_loop import with_controller
+from sitl.testbed.closed_loop import on_off, with_controller, with_disturbance
 from sitl.testbed.mission import FlightLog, FlightPlan, MissionError, Observer, fly_mission
 from sitl.testbed.stack import Stack
 
@@ -436,6 +436,7 @@ def score_run(run: Run) -> dict[str, Any]:
         "agents": team.n_robots,
         "graph": team.graph.kind,
         "controller": run.controller,
+        "disturbance_estimate": team.controller.disturbance.enabled,
         "completed": completed,
         "passed": completed and all(c["ok"] for c in checks),
         "acceptance": checks,
@@ -533,6 +534,9 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
     ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
     ap.add_argument(
+        "--disturbance", type=on_off, help="on|off: override controller.disturbance.enabled"
+    )
+    ap.add_argument(
         "--profile",
         default="nominal",
         help="the simulator's realism profile: nominal, realistic or effects (sitl.profile)",
@@ -553,10 +557,13 @@ def main(argv: Sequence[str]) -> int:
             Run(
                 scenario,
                 kind,
-                with_controller(
-                    build_team(args.agents, args.graph, kind, scenario, args.team),
-                    schedule=args.schedule,
-                    rate_hz=args.rate_hz,
+                with_disturbance(
+                    with_controller(
+                        build_team(args.agents, args.graph, kind, scenario, args.team),
+                        schedule=args.schedule,
+                        rate_hz=args.rate_hz,
+                    ),
+                    args.disturbance,
                 ),
                 out_dir / kind if controller == "both" else out_dir,
             )

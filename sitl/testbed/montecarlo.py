@@ -4,12 +4,18 @@
 
     flycrane-sitl campaign [--profile realistic] [--scenario circle|line|yaw] [--runs 20]
                            [--seed 0] [--controller distributed|centralized] [--agents 3]
+                           [--team FILE] [--disturbance on|off] [--plant stack|mujoco]
                            [--out DIR] [--json PATH] [--compile]
 
 Run r flies the demo's full stack (:mod:`sitl.testbed.demo`: ``flycrane-sitl run``,
 N ``flycrane-onboard``, launch, transfer, the scenario, land, recorded and reported)
 with ``flycrane-sitl run --profile P --seed K + r``: each run its own draw of what the
-world gets wrong (:mod:`sitl.profile`). Runs go one after another (two cores) and the
+world gets wrong (:mod:`sitl.profile`). ``--plant mujoco`` flies the scenario on the
+lockstep MuJoCo plant instead (``bench closed-loop --plant mujoco --profile P --seed
+K + r``), which applies the profile's world effects only
+(:data:`~sitl.testbed.bench.closed_loop.LOCKSTEP_EFFECTS`), in a fraction of the
+time. ``--disturbance`` switches the disturbance estimate (same seeds: the same
+draws, so on and off compare run by run). Runs go one after another (two cores) and the
 command prints each as it ends. One row per run: the report's figures, the drawn
 perturbation, whether the team was safe and whether the run met :data:`ACCEPTANCE`;
 then the summary: p50 and p95 of the RMS and maximum position error and of the
@@ -33,8 +39,11 @@ from typing import Any
 
 import numpy as np
 
-from onboard.config import ConfigError
+from onboard.config import ConfigError, TeamConfig
+from onboard.core.solver import SolverOptions
 from sitl.profile import parse_profile
+from sitl.testbed.bench.closed_loop import fly, lockstep_draw
+from sitl.testbed.closed_loop import on_off, with_disturbance
 from sitl.testbed.demo import (
     CONTROLLERS,
     SCENARIOS,
@@ -122,6 +131,22 @@ def _line(row: dict[str, Any]) -> str:
     )
 
 
+def lockstep_report(
+    team: TeamConfig, scenario: str, controller: str, profile: str, seed: int
+) -> dict[str, Any]:
+    """One ``--plant mujoco`` run as a report :func:`row_of` reads (it always completes)."""
+    flight = fly(
+        team,
+        scenario,
+        controller,
+        "mujoco",
+        seed,
+        lockstep_draw(team, profile, seed),
+        SolverOptions(compile=True),
+    )
+    return {**flight, "completed": True, "error": None, "deadline_miss_ratio": None}
+
+
 def main(argv: Sequence[str]) -> int:
     ap = argparse.ArgumentParser(prog="flycrane-sitl campaign", description=__doc__.split("\n")[0])
     ap.add_argument("--profile", default="realistic", help="sitl.profile (default realistic)")
@@ -130,6 +155,16 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--seed", type=int, default=0, help="seed of the first run (K)")
     ap.add_argument("--controller", choices=CONTROLLERS, default="distributed")
     ap.add_argument("--agents", type=int, default=3)
+    ap.add_argument("--team", metavar="FILE", help="fly this team file (default: the scenario's)")
+    ap.add_argument(
+        "--disturbance", type=on_off, help="on|off: override controller.disturbance.enabled"
+    )
+    ap.add_argument(
+        "--plant",
+        choices=("stack", "mujoco"),
+        default="stack",
+        help="the full SITL stack (default) or the lockstep MuJoCo plant",
+    )
     ap.add_argument("--out", help="output directory (default ./campaign-out/<scenario>)")
     ap.add_argument("--json", metavar="PATH", help="also write rows and summary here")
     ap.add_argument("--compile", action="store_true", help="compile the OCP to C onboard")
@@ -139,7 +174,8 @@ def main(argv: Sequence[str]) -> int:
         if args.runs < 1:
             raise ValueError(f"--runs: must be >= 1, got {args.runs}")
         scenario = SCENARIOS[args.scenario]
-        team = build_team(args.agents, "complete", args.controller, scenario)
+        team = build_team(args.agents, "complete", args.controller, scenario, args.team)
+        team = with_disturbance(team, args.disturbance)
     except (ValueError, DemoError, ConfigError) as exc:
         ap.error(str(exc))
     out_dir = Path(args.out or f"campaign-out/{scenario.name}")
@@ -147,14 +183,28 @@ def main(argv: Sequence[str]) -> int:
     for r in range(args.runs):
         seed = args.seed + r
         t0 = time.monotonic()
-        run = Run(scenario, args.controller, team, out_dir / f"seed{seed}")
-        fly_run(run, args.compile, sys.stderr, ("--profile", args.profile, "--seed", str(seed)))
-        row = row_of(seed, score_run(run))
+        if args.plant == "mujoco":
+            report = lockstep_report(team, args.scenario, args.controller, args.profile, seed)
+        else:
+            run = Run(scenario, args.controller, team, out_dir / f"seed{seed}")
+            fly_run(run, args.compile, sys.stderr, ("--profile", args.profile, "--seed", str(seed)))
+            report = score_run(run)
+        row = row_of(seed, report)
         rows.append(row)
         print(f"[{r + 1}/{args.runs}] {_line(row)} ({time.monotonic() - t0:.0f} s)", flush=True)
     summary = summarize(rows)
+    summary |= {
+        "plant": args.plant,
+        "profile": args.profile,
+        "scenario": scenario.name,
+        "controller": args.controller,
+        "disturbance_estimate": team.controller.disturbance.enabled,
+        "seeds": [args.seed, args.seed + args.runs - 1],
+    }
+    estimate = "on" if team.controller.disturbance.enabled else "off"
     print(
-        f"{scenario.name}, {args.profile}, {args.controller}, {len(rows)} runs: "
+        f"{scenario.name}, {args.profile}, {args.controller}, {args.plant}, disturbance "
+        f"estimate {estimate}, {len(rows)} runs: "
         f"RMS p50 {_fmt(summary['rms_pos_m_p50'], 1e3)} / p95 "
         f"{_fmt(summary['rms_pos_m_p95'], 1e3)} mm, max p95 "
         f"{_fmt(summary['max_pos_m_p95'], 1e3)} mm, orientation p95 "

@@ -80,3 +80,29 @@ def test_bench_solver_writes_the_documented_keys(tmp_path: Path) -> None:
     assert {"median", "p90"} <= set(data["ipopt_agent_ms"])
     assert data["horizon"] == 20
     assert 0 <= data["rti_u0_error"] < 0.05
+
+
+def test_a_realism_profile_needs_the_mujoco_plant(capsys: pytest.CaptureFixture[str]) -> None:
+    argv = ["bench", "closed-loop", "--plant", "kinematic", "--profile", "realistic"]
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(argv)
+    assert exit_.value.code == 2
+    assert "--profile: the kinematic plant has no world to perturb" in capsys.readouterr().err
+
+
+def test_a_lockstep_campaign_flies_its_draws_and_summarises_them(tmp_path: Path) -> None:
+    """``campaign --plant mujoco``: each seed's world drawn (different masses), flown on the
+    lockstep plant with the disturbance estimate as asked, one row each and the summary."""
+    out = tmp_path / "c.json"
+    argv = ["campaign", "--plant", "mujoco", "--scenario", "line", "--runs", "2"]
+    argv += ["--seed", "5", "--disturbance", "on", "--json", str(out)]
+    assert cli.main(argv) == 0
+    data = json.loads(out.read_text())
+    rows, summary = data["rows"], data["summary"]
+    assert [r["seed"] for r in rows] == [5, 6] and summary["runs"] == 2
+    masses = [r["perturbation"]["load_mass_scale"] for r in rows]
+    assert masses[0] != masses[1] and all(0.9 <= m <= 1.1 for m in masses)
+    assert "mocap_latency_s" not in rows[0]["perturbation"]  # a world effect only
+    assert all(r["safe"] and r["completed"] for r in rows)
+    assert summary["plant"] == "mujoco" and summary["disturbance_estimate"] is True
+    assert summary["rms_pos_m_p50"] < 0.05
