@@ -403,8 +403,13 @@ class OnboardService:
 
     def _stand_problem(self, position_m: FloatArray, now: float) -> str | None:
         """:func:`~onboard.control.preflight.stand_problem` of this drone at ``position_m``
-        with the load as estimated now."""
+        with the load as estimated now or, the load resting on the ground, as last seen
+        within ``safety.mocap_timeout_s``: a short occlusion at the moment of the check
+        (the realistic profile's MoCap) must not fail the pre-flight."""
         load = self.estimator.estimate(now)
+        newest = self.estimator.newest_time_s
+        if load is None and newest is not None and now - newest <= self.team.safety.mocap_timeout_s:
+            load = self.estimator.estimate(newest)
         return preflight.stand_problem(
             self.index,
             position_m,

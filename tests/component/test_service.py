@@ -533,6 +533,25 @@ def test_arm_is_refused_without_a_load_pose_to_check_the_places_against() -> Non
     run(body)
 
 
+def test_a_short_occlusion_of_the_resting_load_does_not_fail_the_preflight() -> None:
+    """The load lies still on the ground: its pose last seen 0.3 s ago (within
+    ``safety.mocap_timeout_s``) is where it lies; one seen 0.6 s ago is not fresh."""
+
+    async def body(t: Team) -> None:
+        await t.start()
+        await t.step(15)
+        t.mocap_on = False
+        await t.step(9)  # 0.3 s without a load pose
+        replies = await t.command("preflight")
+        assert all(r.ok for r in replies), [r.reason for r in replies]
+        await t.step(9)
+        replies = await t.command("preflight")
+        assert not any(r.ok for r in replies)
+        assert all("no fresh load pose" in str(r.checks) for r in replies)
+
+    run(body)
+
+
 def test_arm_is_refused_while_the_load_lies_away_from_where_the_team_lifts_it() -> None:
     """TAKEOFF flies to the places over ``load.initial_position_m``: with the load put
     down 0.5 m away the team would fly sideways with it on its cables."""
