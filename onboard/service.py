@@ -407,13 +407,18 @@ class OnboardService:
         within ``safety.mocap_timeout_s``: a short occlusion at the moment of the check
         (the realistic profile's MoCap) must not fail the pre-flight."""
         load = self.estimator.estimate(now)
+        load_p = None if load is None else load.p
         newest = self.estimator.newest_time_s
-        if load is None and newest is not None and now - newest <= self.team.safety.mocap_timeout_s:
-            load = self.estimator.estimate(newest)
+        if (
+            load_p is None
+            and newest is not None
+            and now - newest <= self.team.safety.mocap_timeout_s
+        ):
+            load_p = self.estimator.newest_position  # (too few samples since a gap to fit)
         return preflight.stand_problem(
             self.index,
             position_m,
-            None if load is None else load.p,
+            load_p,
             self._takeoff_spots,
             self.team.load.initial_position_m,
             self.team.safety.max_stand_offset_m,

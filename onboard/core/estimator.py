@@ -277,6 +277,12 @@ class LoadEstimator:
         return self._times[-1] if self._times else None
 
     @property
+    def newest_position(self) -> FloatArray | None:
+        """Position of the newest accepted sample as captured (no fit, no extrapolation),
+        ``None`` before the first: where a load resting on the ground lies."""
+        return self._samples[-1].p.copy() if self._samples else None
+
+    @property
     def n_samples(self) -> int:
         """Samples currently in the window."""
         return len(self._samples)

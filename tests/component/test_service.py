@@ -544,7 +544,12 @@ def test_a_short_occlusion_of_the_resting_load_does_not_fail_the_preflight() -> 
         await t.step(9)  # 0.3 s without a load pose
         replies = await t.command("preflight")
         assert all(r.ok for r in replies), [r.reason for r in replies]
-        await t.step(9)
+        t.publish_load(t.clock.t_s - 0.01, t.p_load, t.q_load)  # one pose after the gap:
+        await t.step(1)  # too few in the window to fit a twist, enough to tell where it lies
+        assert all(s.estimator.estimate(t.clock.t_s) is None for s in t.services)
+        replies = await t.command("preflight")
+        assert all(r.ok for r in replies), [r.reason for r in replies]
+        await t.step(18)
         replies = await t.command("preflight")
         assert not any(r.ok for r in replies)
         assert all("no fresh load pose" in str(r.checks) for r in replies)
