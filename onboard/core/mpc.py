@@ -194,8 +194,11 @@ class Mpc:
     def set_formation(self, alphas: Mapping[int, float]) -> None:
         """The current cable angles of robots outside this problem (e.g. from MoCap).
 
-        They cap this problem's α's (:meth:`alpha_ceilings`); a robot never
-        reported is taken at α^d.
+        They cap this problem's α's (:meth:`alpha_ceilings`) and place those
+        robots' cables in the feed-forward's force split (:meth:`cable_feedforward`);
+        a robot never reported is taken at α^d, one not in ``alphas`` keeps its
+        last angle (the service reports the robots whose status is fresh; a peer
+        gone stale is a fault of its own, docs/design.md §8).
         """
         self.formation.update(
             (int(j), float(a)) for j, a in alphas.items() if math.isfinite(float(a))
@@ -393,11 +396,17 @@ class Mpc:
         F_i are the cable forces (:func:`onboard.core.model.cable_forces`) the
         load's wrench needs with the reference's acceleration and angular
         velocity/acceleration at that time, in the plan's load attitude and cable
-        angles (robots outside this problem: α^d); F_i° the same for the load
-        hanging still, level, at α^d. A low-level integrator holds a constant
-        share (F_i° or near it) and cannot follow the rest: on a circle it
-        rotates, in a rotation the static share moves between the robots.
-        Each robot's term is capped at m_L g / m_i.
+        angles; F_i° the same for the load hanging still, level, at α^d. A
+        low-level integrator holds a constant share (F_i° or near it) and cannot
+        follow the rest: on a circle it rotates, in a rotation the static share
+        moves between the robots. Each robot's term is capped at m_L g / m_i.
+
+        Robots outside this problem (a local problem (16)) are at their current
+        angle, :attr:`formation`, as the separation cap takes them; α^d when never
+        reported. At α^d for all of them, the split of a local problem differed
+        from the centralized plan's wherever the formation leaves α^d: on the yaw
+        rotation (roll and pitch of 10°) the load strayed 16 mm RMS against
+        2.5 mm centralized (lockstep MuJoCo; 3.1 mm with the current angles).
         """
         L = self.layout
         c = self.team.controller
@@ -407,7 +416,9 @@ class Mpc:
         omega = (1.0 - f) * ref[h, 10:13] + f * ref[h + 1, 10:13]
         omega_dot = (ref[h + 1, 10:13] - ref[h, 10:13]) / c.dt_s
         x = self.states()[h]
-        alpha = np.full(self.team.n_robots, c.alpha_nominal_rad)
+        alpha = np.array(
+            [self.formation.get(i, c.alpha_nominal_rad) for i in range(self.team.n_robots)]
+        )
         for j, i in enumerate(self.robots):
             alpha[i] = x[L.robot_x(j) + 6]
         rel = np.array([ci.point(float(a)) for ci, a in zip(self.circles, alpha, strict=True)])

@@ -7,7 +7,7 @@ import pytest
 
 from onboard.core import model
 from onboard.core import quaternion as quat
-from onboard.core.mpc import centralized_mpc, local_mpc
+from onboard.core.mpc import LoadMeasurement, RobotMeasurement, centralized_mpc, local_mpc
 from onboard.core.reference import TrajectorySpec, make_trajectory, sample_horizon
 from tests.helpers import hover_reference, hover_state, team
 
@@ -96,3 +96,31 @@ def test_feedforward_is_capped_at_the_load_weight() -> None:
     limit = t.load.mass_kg * model.GRAVITY_MPS2 / t.robots[0].mass_kg
     assert np.all(np.linalg.norm(ff, axis=1) <= limit + 1e-12)
     assert np.max(np.linalg.norm(ff, axis=1)) == pytest.approx(limit)
+
+
+def test_a_local_problem_splits_the_wrench_over_the_formation_the_team_flies() -> None:
+    # The load tilted by the rotation's roll and pitch, the robots' cables off α^d:
+    # robot 0's local problem, told the others' current angles, asks its robot for
+    # the same feed-forward as the centralized plan of the same team state does
+    # (which holds every cable's angle); at α^d for the others it does not.
+    t = team(3)
+    c = t.controller
+    spec = TrajectorySpec("yaw_rotation", {"position_m": [0.0, 0.0, 1.0]})
+    q = quat.from_euler(0.15, -0.1, 0.4)
+    alphas = np.array([1.15, 1.40, 1.25])
+    p_load = np.array([0.0, 0.0, 1.0])
+    positions = model.robot_positions(model.team_circles(t), p_load, q, alphas)
+    load = LoadMeasurement(p_load, q)
+    robots = [RobotMeasurement(positions[i], ZERO, float(alphas[i])) for i in range(3)]
+    ref = sample_horizon(make_trajectory(spec), 6.0, c.dt_s, c.horizon_steps + 1)
+    central = centralized_mpc(t)
+    central.set_state(load, robots)
+    central.set_reference(ref)
+    local = local_mpc(t, 0)
+    local.set_state(load, robots[:1])
+    local.set_reference(ref)
+    blind = local.cable_feedforward(0, 0.0)[0]
+    local.set_formation({1: alphas[1], 2: alphas[2]})
+    want = central.cable_feedforward(0, 0.0)[0]
+    np.testing.assert_allclose(local.cable_feedforward(0, 0.0)[0], want, atol=1e-9)
+    assert np.linalg.norm(blind - want) > 0.05  # m/s²: what α^d for the others got wrong
