@@ -955,6 +955,7 @@ class OnboardService:
                 "load_p": load_m.p,
                 "ref_p": ref_p,
                 "load_offset_m": self.agent.mpc.load_offset_m,
+                "alpha_offset_rad": self.agent.mpc.alpha_offset_of(self.index),
                 "load_q": load_m.q,
                 "robot_p": robot_m.p,
                 "robot_v": robot_m.v,

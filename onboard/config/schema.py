@@ -217,8 +217,11 @@ class ControllerConfig:
     alpha_max_rad: Angle = 2 * math.pi / 3
     #: The plans keep α this far inside [alpha_min_rad, alpha_max_rad] (constraint
     #: tightening of (5)), so that the robots' tracking error does not take the
-    #: real cable angles outside the bounds [rad].
-    alpha_tightening_rad: NonNegative = 0.035
+    #: real cable angles outside the bounds; a robot's lasting offset of its real
+    #: angle from its plan's moves its bounds on top (:meth:`onboard.core.mpc.Mpc.set_state`).
+    #: 0.035 let a robot overshoot its plan's bound by 0.07 where the yaw rotation
+    #: brings α down to it fast (lockstep MuJoCo, realistic seed 3) [rad].
+    alpha_tightening_rad: NonNegative = 0.07
     #: Desired cable angle alpha^d of (9).
     alpha_nominal_rad: Angle = 5 * math.pi / 12
     #: No plan brings two robots closer than this: from ``SEPARATION_LEAD_S`` ahead

@@ -39,6 +39,11 @@ _SOLVERS: dict[str, OcpSolver] = {}
 #: into the plan on: a formation that is already too tight gets this long to open
 #: up instead of an infeasible first step [s].
 SEPARATION_LEAD_S = 0.25
+#: Memory of the α offset (:meth:`Mpc.set_state`): how far a robot's real cable angle
+#: sits below its plan's, which cables cut short or attachment points off make last [s].
+ALPHA_OFFSET_MEMORY_S = 1.0
+#: The α offset is never taken larger than this [rad].
+ALPHA_OFFSET_MAX_RAD = 0.1
 
 
 def shared_solver(layout: OcpLayout, bounds: Bounds, options: SolverOptions) -> OcpSolver:
@@ -137,8 +142,11 @@ class Mpc:
         )
         #: Last known α of robots outside this problem (robot index → rad).
         self.formation: dict[int, float] = {}
-        #: The upper bounds with this tick's α ceilings (computed once per state).
-        self._ubw: FloatArray | None = None
+        #: This tick's (lower, upper) bounds, :meth:`_bounds` (computed once per state).
+        self._bounds_cache: tuple[FloatArray | None, FloatArray | None] | None = None
+        #: Per robot of the problem: how far its real cable angle sits below the
+        #: plan's, filtered (:meth:`set_state`); the plan's α bounds move by it.
+        self.alpha_offset = np.zeros(len(robots))
         self._lead_node = min(L.horizon, max(1, math.ceil(SEPARATION_LEAD_S / c.dt_s - 1e-9)))
         d = c.disturbance
         #: The load offset the model leaves out (None: not estimated), see :meth:`set_reference`.
@@ -158,6 +166,16 @@ class Mpc:
         absorbs what the kinematic model leaves out, e.g. the cable tension);
         otherwise the measurement, which restarts the robot's plan from reality.
 
+        While a robot flies on its plan, the plan never sees its real cable angle: a
+        cable cut short or an attachment point off keeps the real α off the plan's
+        (lockstep MuJoCo, realistic seed 3: robot 2 0.03 rad below on average,
+        0.1 at worst on the yaw rotation). :attr:`alpha_offset` filters α_plan −
+        α_measured over :data:`ALPHA_OFFSET_MEMORY_S` and moves the robot's α bounds
+        by it (:meth:`_bounds`); it restarts at 0 with the plan, skips a
+        non-finite α and is capped at :data:`ALPHA_OFFSET_MAX_RAD`, so a wrong pose
+        moves the bounds by at most that (the supervisor judges the measured α
+        itself, docs/design.md §8).
+
         A robot given as ``None`` is not measured by whoever runs this problem
         (one agent of the team solving (8) for everyone, see
         :mod:`onboard.control.central`): it is always its shifted plan, and before the
@@ -175,12 +193,14 @@ class Mpc:
                 state = self.nominal_robot_state(k, load) if planned is None else planned
             elif planned is not None and tol > 0 and np.linalg.norm(planned[0:3] - r.p) < tol:
                 state = planned
+                self._learn_alpha_offset(k, float(planned[6]) - float(r.alpha))
             else:
                 state = np.concatenate([r.p, r.v, [r.alpha]])
+                self.alpha_offset[k] = 0.0
             parts.append(state)
         x0 = np.concatenate(parts).astype(float)
         self.p[self.layout.params["x0"]] = x0
-        self._ubw = None
+        self._bounds_cache = None
         if self.w is None:
             self.w = self._hover_guess(x0)
 
@@ -203,7 +223,7 @@ class Mpc:
         self.formation.update(
             (int(j), float(a)) for j, a in alphas.items() if math.isfinite(float(a))
         )
-        self._ubw = None
+        self._bounds_cache = None
 
     def alpha_ceilings(self) -> FloatArray:
         """Per robot of the problem, the largest α that keeps ``controller.min_separation_m``
@@ -228,23 +248,52 @@ class Mpc:
             )
         return out
 
-    def _upper_bounds(self) -> FloatArray | None:
-        """The solver's upper bounds with the α ceilings from the lead node on (None: none).
+    def alpha_offset_of(self, robot: int) -> float:
+        """:attr:`alpha_offset` of team robot ``robot`` (0 when it is not in this problem)."""
+        k = self.robots.index(robot) if robot in self.robots else None
+        return 0.0 if k is None else float(self.alpha_offset[k])
 
-        The ceilings depend on node 0 and the others' angles only, so one computation
-        serves every ADMM iteration of a tick.
+    def _learn_alpha_offset(self, k: int, sample: float) -> None:
+        """Fold one tick's α_plan − α_measured of the problem's k-th robot into
+        :attr:`alpha_offset` (EW over :data:`ALPHA_OFFSET_MEMORY_S`, capped at
+        :data:`ALPHA_OFFSET_MAX_RAD`; a non-finite sample is skipped)."""
+        if not math.isfinite(sample):
+            return
+        lam = math.exp(-1.0 / (ALPHA_OFFSET_MEMORY_S * self.team.controller.rate_hz))
+        new = lam * self.alpha_offset[k] + (1.0 - lam) * sample
+        self.alpha_offset[k] = float(np.clip(new, -ALPHA_OFFSET_MAX_RAD, ALPHA_OFFSET_MAX_RAD))
+
+    def _bounds(self) -> tuple[FloatArray | None, FloatArray | None]:
+        """The solver's (lower, upper) bounds for this tick (None: the configured ones).
+
+        Upper: the α ceilings from the lead node on. Both: each robot's α bounds of
+        (5) moved by its :attr:`alpha_offset` from node 1 on, so that the real cable
+        angle, not the plan's, keeps the tightened bounds: a floor raised by a positive
+        offset, a ceiling lowered by a negative one, the floor never above the
+        ceiling (the separation cap outranks it). The offset moves little per tick
+        (its filter), so node 1 can always follow. Computed once per state: the
+        ceilings and the offset depend on node 0 only, so every ADMM iteration of a
+        tick shares them.
         """
-        if not any(self._close[i] for i in self.robots):
-            return None
-        if self._ubw is not None:
-            return self._ubw
-        ubw = self.solver.ubw.copy()
-        nodes = range(self._lead_node, self.layout.horizon + 1)
-        for k, ceiling in enumerate(self.alpha_ceilings()):
-            i = [self.solver.alpha_index(h, k) for h in nodes]
-            ubw[i] = np.minimum(ubw[i], ceiling)
-        self._ubw = ubw
-        return ubw
+        if self._bounds_cache is not None:
+            return self._bounds_cache
+        lbw: FloatArray | None = None
+        ubw: FloatArray | None = None
+        if any(self._close[i] for i in self.robots):
+            ubw = self.solver.ubw.copy()
+            nodes = range(self._lead_node, self.layout.horizon + 1)
+            for k, ceiling in enumerate(self.alpha_ceilings()):
+                i = [self.solver.alpha_index(h, k) for h in nodes]
+                ubw[i] = np.minimum(ubw[i], ceiling)
+        if np.any(self.alpha_offset != 0.0):
+            lbw = self.solver.lbw.copy()
+            ubw = self.solver.ubw.copy() if ubw is None else ubw
+            for k, delta in enumerate(self.alpha_offset):
+                i = [self.solver.alpha_index(h, k) for h in range(1, self.layout.horizon + 1)]
+                ubw[i] = np.minimum(ubw[i], self.solver.ubw[i] - max(0.0, -delta))
+                lbw[i] = np.minimum(lbw[i] + max(0.0, delta), ubw[i])
+        self._bounds_cache = (lbw, ubw)
+        return self._bounds_cache
 
     def set_reference(self, ref: ReferenceSample, learn: bool = True) -> None:
         """Reference at nodes 0..H (H+1 samples); quaternions put in the guess's hemisphere.
@@ -300,12 +349,14 @@ class Mpc:
 
     def rti(self) -> StepInfo:
         assert self.w is not None, "set_state first"
-        w, info = self.solver.rti_step(self.w, self.p, self._upper_bounds())
+        lbw, ubw = self._bounds()
+        w, info = self.solver.rti_step(self.w, self.p, ubw, lbw)
         return self._accept(w, info)
 
     def converge(self, tol: float = 1e-8, max_iter: int = 100) -> StepInfo:
         assert self.w is not None, "set_state first"
-        w, info = self.solver.solve(self.w, self.p, tol, max_iter, self._upper_bounds())
+        lbw, ubw = self._bounds()
+        w, info = self.solver.solve(self.w, self.p, tol, max_iter, ubw, lbw)
         return self._accept(w, info)
 
     def _accept(self, w: FloatArray, info: StepInfo) -> StepInfo:

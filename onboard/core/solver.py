@@ -149,7 +149,11 @@ class OcpSolver:
         return L.x_index(h) + L.robot_x(k) + 6
 
     def rti_step(
-        self, w: FloatArray, p: FloatArray, ubw: FloatArray | None = None
+        self,
+        w: FloatArray,
+        p: FloatArray,
+        ubw: FloatArray | None = None,
+        lbw: FloatArray | None = None,
     ) -> tuple[FloatArray, StepInfo]:
         """One SQP step from ``w`` (node 0 is reset to the parameter x0 first).
 
@@ -167,7 +171,7 @@ class OcpSolver:
             a=jac,
             lba=self.lbg - g,
             uba=self.ubg - g,
-            lbx=self._step_bound(self.lbw, w),
+            lbx=self._step_bound(self.lbw if lbw is None else lbw, w),
             ubx=self._step_bound(self.ubw if ubw is None else ubw, w),
         )
         stats = self._qp.stats()
@@ -191,6 +195,7 @@ class OcpSolver:
         tol: float = 1e-8,
         max_iter: int = 100,
         ubw: FloatArray | None = None,
+        lbw: FloatArray | None = None,
     ) -> tuple[FloatArray, StepInfo]:
         """Solve the NLP to ``tol`` with IPOPT, warm-started at ``w`` (converged mode).
 
@@ -203,7 +208,7 @@ class OcpSolver:
         w = np.array(w, dtype=float)
         x0 = p[L.params["x0"]]
         w[self._x0_idx] = x0
-        lbw = self.lbw.copy()
+        lbw = (self.lbw if lbw is None else lbw).copy()
         ubw = (self.ubw if ubw is None else ubw).copy()
         lbw[self._x0_idx] = x0
         ubw[self._x0_idx] = x0

@@ -273,6 +273,10 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
             "robot_p": _VEC3,
             "robot_v": _VEC3,
             "alpha": {"type": ["number", "null"]},
+            "alpha_offset_rad": {
+                "type": "number",
+                "description": "own plan's α minus the measured α, filtered: moves its α bounds",
+            },
             "z": {"type": "array", "description": "own consensus vector (H x n_z)"},
             "neighbours": {"type": "object", "description": "neighbours' vectors used"},
             "missing": {"type": "array", "description": "neighbours missed in the last slot"},
