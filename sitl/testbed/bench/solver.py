@@ -36,7 +36,7 @@ FloatArray = NDArray[np.float64]
 
 
 #: One recorded RTI call: the guess, the parameters and the upper bounds it had.
-Call = tuple[FloatArray, FloatArray, FloatArray | None]
+Call = tuple[FloatArray, FloatArray, FloatArray | None, FloatArray | None]
 
 
 class RecordingSolver:
@@ -55,14 +55,22 @@ class RecordingSolver:
         return getattr(self.inner, name)
 
     def rti_step(
-        self, w: FloatArray, p: FloatArray, ubw: FloatArray | None = None
+        self,
+        w: FloatArray,
+        p: FloatArray,
+        ubw: FloatArray | None = None,
+        lbw: FloatArray | None = None,
     ) -> tuple[FloatArray, StepInfo]:
         if self.keep_calls:
-            self.calls.append((w.copy(), p.copy(), None if ubw is None else ubw.copy()))
+            self.calls.append((w.copy(), p.copy(), _copy(ubw), _copy(lbw)))
         t0 = time.perf_counter()
-        out = self.inner.rti_step(w, p, ubw)
+        out = self.inner.rti_step(w, p, ubw, lbw)
         self.times_s.append(time.perf_counter() - t0)
         return out
+
+
+def _copy(bound: FloatArray | None) -> FloatArray | None:
+    return None if bound is None else bound.copy()
 
 
 def stats_ms(times_s: Sequence[float]) -> dict[str, float]:
@@ -101,9 +109,9 @@ def replay(solver: OcpSolver, calls: list[Call], u0_ref: list[FloatArray]) -> di
     """Time ``solver`` on recorded calls; largest u0 deviation from the references."""
     times, errs, failures = [], [], 0
     u0 = solver.layout.inputs[0]
-    for (w, p, ubw), ref in zip(calls, u0_ref, strict=True):
+    for (w, p, ubw, lbw), ref in zip(calls, u0_ref, strict=True):
         t0 = time.perf_counter()
-        w_new, info = solver.rti_step(w, p, ubw)
+        w_new, info = solver.rti_step(w, p, ubw, lbw)
         times.append(time.perf_counter() - t0)
         failures += 0 if info.ok else 1
         errs.append(float(np.max(np.abs(w_new[u0] - ref))))
@@ -116,9 +124,9 @@ def converged_references(
     """IPOPT to convergence on every recorded call: u0 and the time it took."""
     u0 = solver.layout.inputs[0]
     refs, times = [], []
-    for w, p, ubw in calls:
+    for w, p, ubw, lbw in calls:
         t0 = time.perf_counter()
-        w_opt, info = solver.solve(w, p, tol=1e-10, max_iter=200, ubw=ubw)
+        w_opt, info = solver.solve(w, p, tol=1e-10, max_iter=200, ubw=ubw, lbw=lbw)
         times.append(time.perf_counter() - t0)
         if not info.ok:
             raise RuntimeError(f"IPOPT failed on a recorded problem: {info.message}")
