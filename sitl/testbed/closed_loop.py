@@ -258,7 +258,13 @@ def run_closed_loop(
     return log
 
 
-def metrics(team: TeamConfig, log: ClosedLoopLog, skip_s: float = 2.0) -> dict[str, float]:
+#: ``bench closed-loop`` scores the tracking from this far into the flight on [s].
+SCORED_AFTER_S = 2.0
+
+
+def metrics(
+    team: TeamConfig, log: ClosedLoopLog, skip_s: float = SCORED_AFTER_S
+) -> dict[str, float]:
     """The figures of ``bench closed-loop`` (tracking after ``skip_s``)."""
     c = team.controller
     t = np.array(log.t)

@@ -534,7 +534,10 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
     ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
     ap.add_argument(
-        "--disturbance", type=on_off, help="on|off: override controller.disturbance.enabled"
+        "--disturbance",
+        type=on_off,
+        metavar="on|off",
+        help="override controller.disturbance.enabled",
     )
     ap.add_argument(
         "--profile",

@@ -157,7 +157,10 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--agents", type=int, default=3)
     ap.add_argument("--team", metavar="FILE", help="fly this team file (default: the scenario's)")
     ap.add_argument(
-        "--disturbance", type=on_off, help="on|off: override controller.disturbance.enabled"
+        "--disturbance",
+        type=on_off,
+        metavar="on|off",
+        help="override controller.disturbance.enabled",
     )
     ap.add_argument(
         "--plant",

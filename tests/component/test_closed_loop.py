@@ -90,6 +90,16 @@ def test_a_realism_profile_needs_the_mujoco_plant(capsys: pytest.CaptureFixture[
     assert "--profile: the kinematic plant has no world to perturb" in capsys.readouterr().err
 
 
+@pytest.mark.parametrize("duration", ["1", "2", "-3", "inf", "nan"])
+def test_a_flight_too_short_to_score_is_refused_before_it_flies(
+    duration: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    with pytest.raises(SystemExit) as exit_:
+        cli.main(["bench", "closed-loop", "--duration", duration])
+    assert exit_.value.code == 2
+    assert "--duration: the first 2 s are not scored" in capsys.readouterr().err
+
+
 def test_a_lockstep_campaign_flies_its_draws_and_summarises_them(tmp_path: Path) -> None:
     """``campaign --plant mujoco``: each seed's world drawn (different masses), flown on the
     lockstep plant with the disturbance estimate as asked, one row each and the summary."""

@@ -10,6 +10,7 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
+import math
 from collections.abc import Sequence
 from typing import Any
 
@@ -29,6 +30,7 @@ from sitl.mocap import MocapConfig
 from sitl.plants.kinematic import KinematicPlant, cableless
 from sitl.profile import Perturbation, draw, parse_profile
 from sitl.testbed.closed_loop import (
+    SCORED_AFTER_S,
     ClosedLoopLog,
     Plant,
     initial_plant_state,
@@ -108,6 +110,11 @@ def fly(
     """One lockstep flight of ``scenario`` (its own duration unless ``duration_s``):
     :func:`metrics` plus the closest robots, the obstacle distance and what was flown."""
     spec, duration = SCENARIOS[scenario]
+    if duration_s and not (math.isfinite(duration_s) and duration_s > SCORED_AFTER_S):
+        raise ValueError(
+            f"--duration: the first {SCORED_AFTER_S:g} s are not scored; fly longer than "
+            f"that, got {duration_s:g} s"
+        )
     team = scenario_team(team, scenario)
     if plant_kind == "kinematic":
         team = cableless(team)
@@ -189,7 +196,10 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
     ap.add_argument("--rate-hz", type=float, default=0.0, help="override controller.rate_hz")
     ap.add_argument(
-        "--disturbance", type=on_off, help="on|off: override controller.disturbance.enabled"
+        "--disturbance",
+        type=on_off,
+        metavar="on|off",
+        help="override controller.disturbance.enabled",
     )
     ap.add_argument("--duration", type=float, default=0.0, help="seconds (default: scenario)")
     ap.add_argument("--seed", type=int, default=0, help="the plant's and the profile's seed")
