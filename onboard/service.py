@@ -544,12 +544,11 @@ class OnboardService:
         load = self.estimator.estimate(now)
         if load is not None:
             self.mission.load_pose(load.p, load.q)
-        if (
-            load is not None
-            and self.mission.mode is Mode.TAKEOFF
-            and self.lift.sample(load.p, load.v, now)
-        ):
-            self.mission.load_lifted_and_settled(now)
+        if load is not None and self.mission.mode is Mode.TAKEOFF:
+            if self.lift.sample(load.p, load.v, now):
+                self.mission.load_lifted_and_settled(now)
+            elif self.lift.lifted:
+                self.mission.load_lifted(now)
         self._guard_formation(telemetry, load, now)
         self.supervisor.expect_team(self.mission.team_expectation())
         for fault in self.supervisor.check(now):

@@ -344,6 +344,8 @@ class LiftDetector:
         self._safety = safety
         self._lift_z = rest_height_m + 0.5 * safety.takeoff_height_m
         self._calm_since_s: float | None = None
+        #: Whether the last sample had the load lifted (settled or not).
+        self.lifted = False
 
     def sample(self, position_m: ArrayLike, velocity_mps: ArrayLike, now_s: float) -> bool:
         """One load estimate (world ENU); True once lifted and settled."""
@@ -351,6 +353,7 @@ class LiftDetector:
         v = np.asarray(velocity_mps, dtype=float)
         speed = float(np.linalg.norm(v))
         lifted = bool(np.all(np.isfinite(p))) and float(p[2]) >= self._lift_z
+        self.lifted = lifted
         calm = math.isfinite(speed) and speed <= self._safety.load_settled_speed_mps
         if not (lifted and calm):
             self._calm_since_s = None
@@ -362,6 +365,7 @@ class LiftDetector:
     def reset(self) -> None:
         """Forget the calm period (e.g. when a new take-off begins)."""
         self._calm_since_s = None
+        self.lifted = False
 
 
 def _agents(ids: tuple[int, ...]) -> str:
@@ -1137,6 +1141,27 @@ class Mission:
         self._advance(now_s)
         if self._mode is Mode.TAKEOFF:
             self._enter_hover(self._lifted_hover, now_s, "load lifted and settled")
+
+    def load_lifted(self, now_s: float) -> None:
+        """The own :class:`LiftDetector` sees the load lifted but not yet settled: in
+        TAKEOFF, follow a peer that has judged it settled (HOVER or TRACKING) into HOVER.
+
+        Every agent judges the settle on its own load estimate, and an occlusion or a
+        noisy speed restarts one agent's calm period but not another's; a peer in
+        HOVER gives one in TAKEOFF only ``safety.team_agree_s`` before it holds (the
+        take-off is then given up). Not below half the take-off height: there the
+        peer's HOLD and the landing stand.
+        """
+        self._advance(now_s)
+        if self._mode is not Mode.TAKEOFF:
+            return
+        settled = sorted(j for j, m in self._peer_modes.items() if m in ("HOVER", "TRACKING"))
+        if settled:
+            self._enter_hover(
+                self._lifted_hover,
+                now_s,
+                f"load lifted, and agent {settled[0]} judged it settled: the team hovers",
+            )
 
     def fault(self, kind: FaultKind, detail: str, now_s: float) -> None:
         """A fault from the supervisor (docs/design.md §8): HOVER, TRACKING → HOLD; TAKEOFF →

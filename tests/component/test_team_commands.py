@@ -12,7 +12,7 @@ import dataclasses
 import numpy as np
 import pytest
 
-from onboard.control.mission import Mode
+from onboard.control.mission import LiftDetector, Mode
 from onboard.core.reference import descent_spec, make_trajectory
 from onboard.io.ports import AutopilotError
 from onboard.protocol import messages
@@ -105,6 +105,28 @@ def test_a_robot_dropping_out_of_the_takeoff_makes_the_others_land() -> None:
             assert "take-off given up" in s.mission.reason
         heights = [float(x.p[2]) for x in t.vehicles]
         assert max(heights) < 1.0, heights  # well before the load (1 m lift) hangs from them
+
+    run(body)
+
+
+def test_an_agent_slow_to_judge_the_load_settled_follows_the_others_into_hover() -> None:
+    """Agent 0's calm period needs 3 s more than the others' (as a MoCap occlusion that
+    restarts one agent's and not another's): the others hover first, and agent 0,
+    seeing the load lifted, follows them at once instead of holding the team up
+    until they hold and the take-off is given up (a realistic line campaign's seed 3)."""
+
+    async def body(t: Team) -> None:
+        await t.armed()
+        slow = t.services[0]
+        safety = dataclasses.replace(t.cfg.safety, load_settled_s=t.cfg.safety.load_settled_s + 3.0)
+        slow.lift = LiftDetector(safety, t.cfg.load.initial_position_m[2])
+        assert all(r.ok for r in await t.command("takeoff")), t.modes()
+        await t.until(lambda: Mode.HOVER in t.modes(), 30 * 30, "take-off")
+        assert t.modes()[0] is Mode.TAKEOFF  # the others first
+        await t.until(lambda: t.modes() == [Mode.HOVER] * 3, 10, "agent 0 follows")
+        assert "judged it settled" in slow.mission.reason, slow.mission.reason
+        await t.step(60)  # two seconds: nobody holds
+        assert t.modes() == [Mode.HOVER] * 3, [s.mission.reason for s in t.services]
 
     run(body)
 

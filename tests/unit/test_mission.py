@@ -643,6 +643,28 @@ def test_takeoff_is_complete_only_in_takeoff() -> None:
     assert f.m.mode is Mode.HOLD
 
 
+def test_a_lifted_load_follows_a_peer_that_judged_it_settled_into_hover() -> None:
+    f = _takeoff()
+    f.m.peer_mode(1, "TAKEOFF", f.step())
+    f.m.load_lifted(f.step())  # nobody has judged it settled yet
+    assert f.m.mode is Mode.TAKEOFF
+    f.m.peer_mode(2, "HOVER", f.step())
+    f.m.load_lifted(f.step())
+    assert f.m.mode is Mode.HOVER
+    assert "agent 2 judged it settled" in f.m.status().reason
+    # a peer in HOLD or LANDING is no reason to hover
+    for mode in ("HOLD", "LANDING", "ARMED"):
+        g = _takeoff()
+        g.m.peer_mode(2, mode, g.step())
+        g.m.load_lifted(g.step())
+        assert g.m.mode is Mode.TAKEOFF, mode
+    # and outside TAKEOFF it does nothing
+    h = _hold()
+    h.m.peer_mode(2, "HOVER", h.step())
+    h.m.load_lifted(h.step())
+    assert h.m.mode is Mode.HOLD
+
+
 def test_link_loss_forgets_the_position() -> None:
     f = _hover()
     f.m.autopilot_lost(f.step())
@@ -674,7 +696,9 @@ def test_lift_detector_needs_height_and_calm_for_load_settled_s() -> None:
     lifted = [0.0, 0.0, 0.1 + 0.5 * safety.takeoff_height_m]
     slow = [safety.load_settled_speed_mps, 0.0, 0.0]
     assert not det.sample([0.0, 0.0, lifted[2] - MS], [0, 0, 0], T0)  # not high enough
+    assert not det.lifted
     assert not det.sample(lifted, slow, T0 + 1)
+    assert det.lifted  # lifted, not yet settled
     assert not det.sample(lifted, slow, T0 + 1 + safety.load_settled_s - MS)
     assert det.sample(lifted, slow, T0 + 1 + safety.load_settled_s)
     # Any fast sample restarts the calm period.
@@ -684,6 +708,7 @@ def test_lift_detector_needs_height_and_calm_for_load_settled_s() -> None:
     assert det.sample(lifted, [0, 0, 0], T0 + 3.1 + safety.load_settled_s)
     assert not det.sample(lifted, [math.nan, 0, 0], T0 + 5)
     det.reset()
+    assert not det.lifted
     assert not det.sample(lifted, [0, 0, 0], T0 + 6)
 
 
