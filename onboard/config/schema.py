@@ -167,7 +167,7 @@ class Weights:
 class DisturbanceConfig:
     """The disturbance estimate (:mod:`onboard.core.disturbance`, docs/design.md §5):
     each agent fits the load's offset from the position its OCP was asked for,
-    d0 + γ·a per axis, and asks the OCP for the reference minus that offset."""
+    d0 + R(q_L)·d_b, and asks the OCP for the reference minus that offset."""
 
     enabled: Boolean = True
     #: Memory of the exponentially weighted fit [s].
@@ -280,7 +280,7 @@ class ControllerConfig:
     #: late vector makes the two dual steps of an edge differ; the difference would
     #: act on the agreed load plan for good if carried unchanged [s].
     dual_memory_s: Positive = 0.5
-    #: What the model leaves out, estimated and compensated (off by default).
+    #: What the model leaves out, estimated and compensated (on by default).
     disturbance: DisturbanceConfig = field(default_factory=DisturbanceConfig)
 
     @model_validator(mode="after")

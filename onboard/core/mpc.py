@@ -147,6 +147,8 @@ class Mpc:
         #: Per robot of the problem: how far its real cable angle sits below the
         #: plan's, filtered (:meth:`set_state`); the plan's α bounds move by it.
         self.alpha_offset = np.zeros(len(robots))
+        #: Its filter's weight on the old value per tick.
+        self._alpha_forget = math.exp(-1.0 / (ALPHA_OFFSET_MEMORY_S * c.rate_hz))
         self._lead_node = min(L.horizon, max(1, math.ceil(SEPARATION_LEAD_S / c.dt_s - 1e-9)))
         d = c.disturbance
         #: The load offset the model leaves out (None: not estimated), see :meth:`set_reference`.
@@ -259,7 +261,7 @@ class Mpc:
         :data:`ALPHA_OFFSET_MAX_RAD`; a non-finite sample is skipped)."""
         if not math.isfinite(sample):
             return
-        lam = math.exp(-1.0 / (ALPHA_OFFSET_MEMORY_S * self.team.controller.rate_hz))
+        lam = self._alpha_forget
         new = lam * self.alpha_offset[k] + (1.0 - lam) * sample
         self.alpha_offset[k] = float(np.clip(new, -ALPHA_OFFSET_MAX_RAD, ALPHA_OFFSET_MAX_RAD))
 

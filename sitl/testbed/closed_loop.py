@@ -8,6 +8,7 @@ interface works: the kinematic plant here, the MuJoCo lockstep world in SITL.
 
 from __future__ import annotations
 
+import argparse
 import dataclasses
 import time
 from dataclasses import dataclass, field
@@ -222,6 +223,17 @@ def on_off(text: str) -> bool:
     return text == "on"
 
 
+def add_disturbance_option(ap: argparse.ArgumentParser) -> None:
+    """``--disturbance on|off`` (``args.disturbance``: None when not given), the override
+    that :func:`with_disturbance` applies: one option for demo, bench and campaign."""
+    ap.add_argument(
+        "--disturbance",
+        type=on_off,
+        metavar="on|off",
+        help="override controller.disturbance.enabled",
+    )
+
+
 def run_closed_loop(
     team: TeamConfig,
     trajectory: Trajectory,
@@ -324,6 +336,7 @@ __all__ = [
     "ClosedLoopLog",
     "DistributedTeam",
     "Plant",
+    "add_disturbance_option",
     "initial_plant_state",
     "metrics",
     "on_off",

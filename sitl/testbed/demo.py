@@ -104,7 +104,7 @@ from onboard.protocol import messages
 from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.bench.closed_loop import PAPER_OBSTACLE  # the paper's sphere (§IV-B2)
-from sitl.testbed.closed_loop import on_off, with_controller, with_disturbance
+from sitl.testbed.closed_loop import add_disturbance_option, with_controller, with_disturbance
 from sitl.testbed.mission import FlightLog, FlightPlan, MissionError, Observer, fly_mission
 from sitl.testbed.stack import Stack
 
@@ -533,12 +533,7 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--team", metavar="FILE", help="fly this team file (default: the scenario's)")
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
     ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
-    ap.add_argument(
-        "--disturbance",
-        type=on_off,
-        metavar="on|off",
-        help="override controller.disturbance.enabled",
-    )
+    add_disturbance_option(ap)
     ap.add_argument(
         "--profile",
         default="nominal",

@@ -43,7 +43,7 @@ from onboard.config import ConfigError, TeamConfig
 from onboard.core.solver import SolverOptions
 from sitl.profile import parse_profile
 from sitl.testbed.bench.closed_loop import fly, lockstep_draw
-from sitl.testbed.closed_loop import on_off, with_disturbance
+from sitl.testbed.closed_loop import add_disturbance_option, with_disturbance
 from sitl.testbed.demo import (
     CONTROLLERS,
     SCENARIOS,
@@ -156,12 +156,7 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--controller", choices=CONTROLLERS, default="distributed")
     ap.add_argument("--agents", type=int, default=3)
     ap.add_argument("--team", metavar="FILE", help="fly this team file (default: the scenario's)")
-    ap.add_argument(
-        "--disturbance",
-        type=on_off,
-        metavar="on|off",
-        help="override controller.disturbance.enabled",
-    )
+    add_disturbance_option(ap)
     ap.add_argument(
         "--plant",
         choices=("stack", "mujoco"),

@@ -33,10 +33,10 @@ from sitl.testbed.closed_loop import (
     SCORED_AFTER_S,
     ClosedLoopLog,
     Plant,
+    add_disturbance_option,
     initial_plant_state,
     make_controller,
     metrics,
-    on_off,
     run_closed_loop,
     with_controller,
     with_disturbance,
@@ -195,12 +195,7 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--admm-iterations", type=int, default=0, help="override K")
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
     ap.add_argument("--rate-hz", type=float, default=0.0, help="override controller.rate_hz")
-    ap.add_argument(
-        "--disturbance",
-        type=on_off,
-        metavar="on|off",
-        help="override controller.disturbance.enabled",
-    )
+    add_disturbance_option(ap)
     ap.add_argument("--duration", type=float, default=0.0, help="seconds (default: scenario)")
     ap.add_argument("--seed", type=int, default=0, help="the plant's and the profile's seed")
     ap.add_argument(
