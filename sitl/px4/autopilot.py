@@ -7,14 +7,19 @@ Everything here is ENU (docs/design.md §2); NED lives in the MAVLink adapter.
 
 Behaviour, PX4-like (PX4 parameter names in brackets):
 
-- **Modes**: HOLD (AUTO_LOITER: position hold where the mode was entered; on
-  the ground it means "stay landed": the setpoint is pressed below the ground),
+- **Modes**: HOLD (AUTO_LOITER: in the air the vehicle brakes its horizontal
+  velocity at ``brake_mps2`` [MPC_ACC_HOR] and holds the point where it stops,
+  at the height where the mode was entered, as PX4's navigator does for a
+  multicopter (it pre-projects the stop point from the velocity rather than
+  stepping back to where the mode began); on the ground it means "stay
+  landed": the setpoint is pressed below the ground),
   TAKEOFF (climb to ``takeoff_altitude_m`` above home [MIS_TAKEOFF_ALT], then
-  HOLD there), LAND (descend at ``land_speed_mps`` [MPC_LAND_SPEED]; disarm
+  HOLD there), LAND (descend at ``land_speed_mps`` [MPC_LAND_SPEED] over the
+  horizontal stop point, braked to as in HOLD; disarm
   ``land_disarm_delay_s`` [COM_DISARM_LAND] after touchdown), OFFBOARD (track
   the streamed setpoints), POSCTL (Position: the pilot flies; the simulator
   has no sticks, so they stay centred, and the vehicle brakes along its
-  velocity at ``posctl_brake_mps2`` [MPC_ACC_HOR] and holds where it stops, as
+  velocity at ``brake_mps2`` [MPC_ACC_HOR] and holds where it stops, as
   PX4's position mode does with the sticks released). The vehicle boots
   disarmed in HOLD.
 - **The pilot** (:meth:`AutopilotCore.rc_override`): moving the sticks takes
@@ -75,7 +80,7 @@ from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
-from numpy.typing import NDArray
+from numpy.typing import ArrayLike, NDArray
 
 from onboard.core import quaternion as quat
 from onboard.core.brake import Brake
@@ -240,8 +245,9 @@ class AutopilotConfig:
     #: estimate fusing delayed vision does (the attitude, from the gyros, does not);
     #: 0: the simulator's state as it is [s].
     position_lag_s: float = 0.0
-    #: POSCTL with the sticks centred brakes at this deceleration [MPC_ACC_HOR] [m/s²].
-    posctl_brake_mps2: float = 3.0
+    #: HOLD and LAND brake the horizontal velocity, POSCTL with the sticks centred
+    #: the whole velocity, at this deceleration [MPC_ACC_HOR] [m/s²].
+    brake_mps2: float = 3.0
     #: Battery charge at boot [%], 0..100.
     battery_start_pct: float = 100.0
     #: Battery drain while armed [%/min], >= 0 (0: no drain); 8 = full to empty in
@@ -256,7 +262,7 @@ class AutopilotConfig:
 
     def __post_init__(self) -> None:
         positive = {
-            "posctl_brake_mps2": self.posctl_brake_mps2,
+            "brake_mps2": self.brake_mps2,
             "offboard_loss_timeout_s": self.offboard_loss_timeout_s,
             "offboard_min_rate_hz": self.offboard_min_rate_hz,
             "takeoff_altitude_m": self.takeoff_altitude_m,
@@ -382,7 +388,8 @@ class AutopilotCore:
         self._yaw_hold_rad = 0.0
         self._yaw_rate_last_s: float | None = None
         self._ramp: _Ramp | None = None
-        #: POSCTL: when the stop began and its profile (:mod:`onboard.core.brake`).
+        #: HOLD, LAND, POSCTL in the air: when the stop began and its profile
+        #: (:mod:`onboard.core.brake`); LAND descends over its horizontal part.
         self._brake: tuple[float, Brake] | None = None
         self._armed_at_s = now_s
         self._airborne_since_arm = False
@@ -588,7 +595,7 @@ class AutopilotCore:
         return Decision(CommandResult.ACCEPTED)
 
     def hold(self, now_s: float) -> Decision:
-        """Position hold at the current position."""
+        """Position hold: in the air at the point the horizontal velocity brakes to."""
         self._enter(now_s, FlightMode.HOLD)
         return Decision(CommandResult.ACCEPTED)
 
@@ -604,18 +611,21 @@ class AutopilotCore:
         target_z = float(self._home_m[2]) + alt
         speed = math.copysign(self.config.takeoff_speed_mps, target_z - start[2])
         self._ramp = _Ramp(start, now_s, speed, target_z, _yaw_of(state))
+        self._brake = None
         self._set_mode(now_s, FlightMode.TAKEOFF)
         self._apply_mode_setpoint(now_s, state)
         return Decision(CommandResult.ACCEPTED)
 
     def land(self, now_s: float) -> Decision:
-        """Descend at the current horizontal position; disarm after touchdown."""
+        """Brake the horizontal velocity and descend over the stop point; disarm after
+        touchdown."""
         if not self._armed:
             return self._deny(now_s, "Land denied: disarmed")
         state = self.vehicle.state()
         start = np.array(state.position_m, dtype=float)
         end_z = min(float(self._home_m[2]), float(start[2])) - _LAND_RAMP_OVERSHOOT_M
         self._ramp = _Ramp(start, now_s, -self.config.land_speed_mps, end_z, _yaw_of(state))
+        self._brake = self._stop(now_s, state, horizontal=True)
         self._set_mode(now_s, FlightMode.LAND)
         self._apply_mode_setpoint(now_s, state)
         return Decision(CommandResult.ACCEPTED)
@@ -657,7 +667,9 @@ class AutopilotCore:
         else:
             self._ground_since_s = None
             self._airborne_since_arm = True
-        if self._mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.POSCTL):
+        if self._mode in (FlightMode.TAKEOFF, FlightMode.LAND, FlightMode.POSCTL) or (
+            self._mode is FlightMode.HOLD and self._brake is not None
+        ):
             self._apply_mode_setpoint(now_s, state)
             if self._mode is FlightMode.TAKEOFF:
                 self._check_takeoff_done(now_s, state)
@@ -763,15 +775,26 @@ class AutopilotCore:
 
     def _enter(self, now_s: float, mode: FlightMode) -> None:
         self._ramp = None
+        state = self.vehicle.state()
         self._brake = None
-        if mode is FlightMode.POSCTL:
-            state = self.vehicle.state()
-            v = state.velocity_mps if not state.on_ground else np.zeros(3)
-            brake = Brake.start(state.position_m, v, self.config.posctl_brake_mps2)
-            self._brake = (now_s, brake)
+        if mode in (FlightMode.HOLD, FlightMode.POSCTL):
+            self._brake = self._stop(now_s, state, horizontal=mode is FlightMode.HOLD)
             self._yaw_hold_rad = _yaw_of(state)
         self._set_mode(now_s, mode)
-        self._apply_mode_setpoint(now_s, self.vehicle.state())
+        self._apply_mode_setpoint(now_s, state)
+
+    def _stop(
+        self, now_s: float, state: VehicleState, *, horizontal: bool
+    ) -> tuple[float, Brake] | None:
+        """The stop a mode brakes along from ``state``: its whole velocity, or only the
+        horizontal part (PX4's pre-projected stop point); ``None`` on the ground or
+        without a finite state (the mode then holds the current position)."""
+        if state.on_ground or not _finite(state):
+            return None
+        v = np.array(state.velocity_mps, dtype=float)
+        if horizontal:
+            v[2] = 0.0
+        return now_s, Brake.start(state.position_m, v, self.config.brake_mps2)
 
     def _set_mode(self, now_s: float, mode: FlightMode) -> None:
         if mode is not self._mode:
@@ -782,40 +805,40 @@ class AutopilotCore:
         """Issue the setpoint of the current mode (only when armed)."""
         if not self._armed:
             return
-        if self._mode is FlightMode.HOLD:
-            yaw = _yaw_of(state)
-            self._yaw_hold_rad = yaw
-            position = np.array(state.position_m, dtype=float)
-            if state.on_ground:  # stay landed: press below the ground (PX4's landed idle)
-                position[2] -= _GROUND_PRESS_M
-            self.vehicle.set_setpoint(
-                Setpoint(position_m=position, velocity_mps=np.zeros(3), yaw_rad=yaw)
-            )
-        elif self._mode is FlightMode.OFFBOARD:
+        if self._mode is FlightMode.OFFBOARD:
             if self._offboard is not None:
                 self.vehicle.set_setpoint(self._offboard_setpoint(now_s))
-        elif self._mode is FlightMode.POSCTL and self._brake is not None:
-            t0, brake = self._brake
-            p, v, a = brake.sample(now_s - t0)
-            if state.on_ground and not self._airborne_since_arm:
+        elif self._ramp is not None:
+            ramp = self._ramp
+            z, vz, az = _ramp_z(ramp, now_s)
+            p, v, a = self._braked(now_s, ramp.start_m)
+            self.vehicle.set_setpoint(
+                Setpoint(
+                    position_m=np.array([p[0], p[1], z]),
+                    velocity_mps=np.array([v[0], v[1], vz]),
+                    acceleration_mps2=np.array([a[0], a[1], az]),
+                    yaw_rad=ramp.yaw_rad,
+                )
+            )
+        elif self._mode in (FlightMode.HOLD, FlightMode.POSCTL):
+            if self._brake is None:  # on the ground: hold here, facing as it stands
+                self._yaw_hold_rad = _yaw_of(state)
+            p, v, a = self._braked(now_s, state.position_m)
+            if state.on_ground and (self._mode is FlightMode.HOLD or not self._airborne_since_arm):
                 p = np.array(p, dtype=float)
-                p[2] -= _GROUND_PRESS_M  # stay landed, as in HOLD
+                p[2] -= _GROUND_PRESS_M  # stay landed: press below the ground (PX4's landed idle)
             self.vehicle.set_setpoint(
                 Setpoint(
                     position_m=p, velocity_mps=v, acceleration_mps2=a, yaw_rad=self._yaw_hold_rad
                 )
             )
-        elif self._ramp is not None:
-            ramp = self._ramp
-            z, vz, az = _ramp_z(ramp, now_s)
-            self.vehicle.set_setpoint(
-                Setpoint(
-                    position_m=np.array([ramp.start_m[0], ramp.start_m[1], z]),
-                    velocity_mps=np.array([0.0, 0.0, vz]),
-                    acceleration_mps2=np.array([0.0, 0.0, az]),
-                    yaw_rad=ramp.yaw_rad,
-                )
-            )
+
+    def _braked(self, now_s: float, here_m: ArrayLike) -> tuple[FloatArray, FloatArray, FloatArray]:
+        """The stop's setpoint (p, v, a) now; without a stop, ``here_m`` at rest."""
+        if self._brake is None:
+            return np.array(here_m, dtype=float), np.zeros(3), np.zeros(3)
+        t0, brake = self._brake
+        return brake.sample(now_s - t0)
 
     def _offboard_setpoint(self, now_s: float) -> Setpoint:
         command = self._offboard
@@ -833,6 +856,7 @@ class AutopilotCore:
         self._drain_battery(now_s)
         self._armed = False
         self._ramp = None
+        self._brake = None
         self._ground_since_s = None
         self.vehicle.set_armed(False)
         if self._mode in (FlightMode.TAKEOFF, FlightMode.LAND):

@@ -106,7 +106,7 @@ SPECS: tuple[ParamSpec, ...] = (
     ParamSpec("MIS_TAKEOFF_ALT", R, 2.5, 0.0, 100.0, "takeoff_altitude_m"),
     ParamSpec("MPC_TKO_SPEED", R, 1.5, 1.0, 5.0, "takeoff_speed_mps"),
     ParamSpec("MPC_LAND_SPEED", R, 0.7, 0.6, 5.0, "land_speed_mps"),
-    ParamSpec("MPC_ACC_HOR", R, 3.0, 2.0, 15.0, "posctl_brake_mps2"),
+    ParamSpec("MPC_ACC_HOR", R, 3.0, 2.0, 15.0, "brake_mps2"),
     ParamSpec("MPC_XY_VEL_MAX", R, 12.0, 0.0, 20.0),
     ParamSpec("COM_OF_LOSS_T", R, 1.0, 0.0, 60.0, "offboard_loss_timeout_s"),
     ParamSpec(

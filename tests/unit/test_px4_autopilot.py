@@ -199,19 +199,60 @@ def test_takeoff_to_explicit_altitude() -> None:
     assert sim.vehicle.p[2] == pytest.approx(1.0, abs=0.02)
 
 
-def test_hold_is_position_hold_at_the_current_position() -> None:
-    sim = Sim()
+def _flying_offboard(sim: Sim, velocity: list[float]) -> OffboardCommand:
+    """Arm, take OFFBOARD and fly ``velocity`` for 1.5 s (climbing off the ground)."""
     sim.core.arm(0.0)
-    sim.core.offboard_setpoint(0.0, OffboardCommand(Setpoint(velocity_mps=np.array([0.5, 0, 0.5]))))
+    cmd = OffboardCommand(Setpoint(velocity_mps=np.array(velocity), yaw_rad=0.0))
+    sim.core.offboard_setpoint(0.0, cmd)
     assert sim.core.set_mode(0.0, FlightMode.OFFBOARD).accepted
-    sim.run(1.5, setpoint_hz=20, command=sim.core.offboard_command)
+    sim.run(1.5, setpoint_hz=20, command=cmd)
+    return cmd
+
+
+def test_hold_brakes_to_px4s_stop_point_instead_of_stepping_back() -> None:
+    sim = Sim()
+    _flying_offboard(sim, [1.2, 0.0, 0.5])
+    p0, v0 = sim.vehicle.p.copy(), sim.vehicle.v.copy()
+    assert v0[0] == pytest.approx(1.2, abs=0.05)
     assert sim.core.hold(sim.t).accepted
-    held = sim.vehicle.setpoint.position_m
-    assert held is not None and np.allclose(held, sim.vehicle.p)
-    sim.run(3.0)
-    assert np.linalg.norm(sim.vehicle.p - held) < 0.3  # brakes, then comes back
+    xs = []
+    for _ in range(200):
+        sim.run(0.02)
+        xs.append(sim.vehicle.p[0])
+    # along its velocity only: never back towards where HOLD began
+    assert min(xs) >= p0[0] - 1e-3
+    assert np.all(np.diff(xs) >= -1e-3)
+    stop_x = p0[0] + v0[0] ** 2 / (2.0 * sim.core.config.brake_mps2)  # MPC_ACC_HOR: 0.24 m
+    assert sim.vehicle.p[0] == pytest.approx(stop_x, abs=0.01)
+    assert sim.vehicle.p[2] == pytest.approx(p0[2], abs=0.01)  # the height HOLD began at
+    assert np.linalg.norm(sim.vehicle.v) < 0.01
+
+
+def test_hold_at_rest_holds_where_it_is() -> None:
+    sim = Sim()
+    cmd = _flying_offboard(sim, [0.0, 0.0, 0.5])
+    sim.core.offboard_setpoint(sim.t, replace(cmd, setpoint=Setpoint(velocity_mps=np.zeros(3))))
+    sim.run(1.0)
+    here = sim.vehicle.p.copy()
+    sim.core.hold(sim.t)
     sim.run(2.0)
-    assert np.linalg.norm(sim.vehicle.p - held) < 0.01
+    assert np.linalg.norm(sim.vehicle.p - here) < 0.01
+
+
+def test_land_brakes_then_descends_over_the_stop_point() -> None:
+    sim = Sim()
+    _flying_offboard(sim, [1.2, 0.0, 0.5])
+    p0, v0 = sim.vehicle.p.copy(), sim.vehicle.v.copy()
+    assert sim.core.land(sim.t).accepted
+    sim.run_until(lambda: sim.vehicle.on_ground, 5.0)
+    stop_x = p0[0] + v0[0] ** 2 / (2.0 * sim.core.config.brake_mps2)
+    assert sim.vehicle.p[0] == pytest.approx(stop_x, abs=0.01)
+    sim.run_until(lambda: not sim.core.armed, 3.0)
+    # re-armed on the ground, it stays where it stands, not at the old stop point
+    here = sim.vehicle.p.copy()
+    assert sim.core.arm(sim.t).accepted
+    sim.run(1.0)
+    assert np.linalg.norm(sim.vehicle.p[:2] - here[:2]) < 1e-3
 
 
 def test_land_descends_and_disarms_two_seconds_after_touchdown() -> None:
@@ -335,7 +376,7 @@ def test_position_mode_brakes_at_mpc_acc_hor_and_holds_where_it_stopped() -> Non
     assert v0[0] == pytest.approx(1.5, abs=0.05)
     p0 = sim.vehicle.p.copy()
     sim.core.rc_override(sim.t)
-    stop = v0[0] ** 2 / (2.0 * sim.core.config.posctl_brake_mps2)  # 0.375 m
+    stop = v0[0] ** 2 / (2.0 * sim.core.config.brake_mps2)  # 0.375 m
     sim.run(0.25)
     assert 0.0 < sim.vehicle.v[0] < 1.5  # braking, not stopped dead
     sim.run(3.0)
