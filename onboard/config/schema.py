@@ -342,8 +342,13 @@ class SafetyConfig:
     #: A failing solver may reuse the shifted previous plan this long, then HOLD [s].
     plan_reuse_s: Positive = 0.3
     #: HOLD brakes the robot to a stop along its velocity at this deceleration,
-    #: then holds the stopping point (:mod:`onboard.core.brake`) [m/s²].
-    hold_decel_mps2: Positive = 1.5
+    #: then holds the stopping point (:mod:`onboard.core.brake`) [m/s²]. A trade
+    #: between two faults (docs/results.md): a robot whose setpoints froze (its
+    #: autopilot link cut, noticed after the telemetry timeout) has already stopped,
+    #: and the others must stop soon after it (1.5: α left its bounds); one whose
+    #: agent died flies on along its last setpoint, and survivors that stop too
+    #: hard close on it (3.0, PX4's MPC_ACC_HOR: 0.64 m apart).
+    hold_decel_mps2: Positive = 2.25
     #: Time kept back for each later ADMM iteration of the tick: iteration k of K
     #: waits for the neighbours until 0.9·T − (K−1−k)·this after the tick start
     #: (docs/design.md §6), so late neighbours cost the early iterations first [s].
