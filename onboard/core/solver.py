@@ -33,6 +33,25 @@ QpBackend = Literal["hpipm", "osqp", "qrqp"]
 
 log = logging.getLogger(__name__)
 
+#: HPIPM's interior point (docs/results.md, "The RTI step's QP"). The ``robust``
+#: preset, whose residual checks and LQ fallback catch an ill-conditioned QP, but:
+#: - it stops at residuals of 1e-6 instead of 1e-8: one interior-point iteration
+#:   fewer (2 instead of 3) at the same u0 to 1e-7. An RTI step's own error is
+#:   four orders larger; ``speed_abs`` at 1e-7 already failed QPs on the yaw
+#:   rotation, this preset at 1e-8 none;
+#: - no iterative refinement of the corrector step (``itref_corr_max``; 4 in
+#:   ``robust``). Dropping the LQ fallback too (``lq_fact`` 0) failed hundreds of
+#:   QPs on the yaw rotation and the obstacle, so that stays.
+HPIPM_OPTIONS: dict[str, Any] = {
+    "mode": "robust",
+    "iter_max": 50,
+    "res_g_max": 1e-6,
+    "res_b_max": 1e-6,
+    "res_d_max": 1e-6,
+    "res_m_max": 1e-6,
+    "itref_corr_max": 0,
+}
+
 
 @dataclass(frozen=True)
 class SolverOptions:
@@ -91,8 +110,8 @@ class OcpSolver:
         self._lin = compiled(lin) if self.options.compile else lin
         self._h_sparsity = hess.sparsity()
         self._a_sparsity = jac.sparsity()
-
         n_g = fns.constraints.numel()
+
         lbg = np.where(fns.eq_mask > 0, 0.0, -np.inf)
         ubg = np.where(fns.eq_mask > 0, 0.0, np.inf)
         ubg[fns.acc_rows] = bounds.a_max_mps2**2
@@ -115,6 +134,7 @@ class OcpSolver:
         self.lbw[self._x0_idx] = 0.0
         self.ubw[self._x0_idx] = 0.0
         self._qp = self._make_qp()
+        self._buffers = _StepBuffers(self._lin, self._qp, L.n_w, n_g)
 
     def _make_qp(self) -> ca.Function:
         L = self.layout
@@ -129,7 +149,7 @@ class OcpSolver:
                 # With the plugin's default 1e8 the IPM stalls at iter_max on this
                 # OCP; 1e4 (far outside any physical value here) converges in ~5.
                 "inf": 1e4,
-                "hpipm": {"iter_max": 50, "mode": "robust"},
+                "hpipm": HPIPM_OPTIONS,
             }
         elif self.options.qp == "osqp":
             opts |= {"osqp": {"verbose": False, "eps_abs": 1e-6, "eps_rel": 1e-6}}
@@ -161,32 +181,27 @@ class OcpSolver:
         configured ones, :attr:`ubw`; :meth:`onboard.core.mpc.Mpc.set_formation` lowers α's).
         """
         L = self.layout
+        b = self._buffers
         w = np.array(w, dtype=float)
         w[self._x0_idx] = p[L.params["x0"]]
-        hess, grad, g_dm, jac = self._lin(w, p)
-        g = np.asarray(g_dm).ravel()
-        sol = self._qp(
-            h=hess,
-            g=grad,
-            a=jac,
-            lba=self.lbg - g,
-            uba=self.ubg - g,
-            lbx=self._step_bound(self.lbw if lbw is None else lbw, w),
-            ubx=self._step_bound(self.ubw if ubw is None else ubw, w),
-        )
-        stats = self._qp.stats()
-        dw = np.asarray(sol["x"]).ravel()
+        b.w[:] = w
+        b.p[:] = p
+        b.lin()
+        np.subtract(self.lbg, b.g, out=b.lba)
+        np.subtract(self.ubg, b.g, out=b.uba)
+        np.subtract(self.lbw if lbw is None else lbw, w, out=b.lbx)
+        np.subtract(self.ubw if ubw is None else ubw, w, out=b.ubx)
+        b.lbx[self._x0_idx] = 0.0
+        b.ubx[self._x0_idx] = 0.0
+        b.qp()
+        stats = b.qp.stats()
+        dw = b.dw.copy()
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(dw)))
         qp_iterations = int(stats.get("iter_count", 0))
         if not ok:
             msg = str(stats.get("return_status", "QP failed"))
             return w, StepInfo(False, 1, float("nan"), msg, qp_iterations)
         return w + dw, StepInfo(True, 1, float(np.max(np.abs(dw))), "", qp_iterations)
-
-    def _step_bound(self, bound: FloatArray, w: FloatArray) -> FloatArray:
-        out = bound - w
-        out[self._x0_idx] = 0.0
-        return out
 
     def solve(
         self,
@@ -231,6 +246,66 @@ class OcpSolver:
     def constraint_values(self, w: FloatArray, p: FloatArray) -> FloatArray:
         """The constraint vector g(w) (for checks and diagnostics)."""
         return np.asarray(self._lin(w, p)[2]).ravel()
+
+
+class _Evaluation:
+    """A CasADi function evaluated on fixed numpy arrays, without conversions.
+
+    Handing CasADi a numpy vector costs about 25 µs per conversion here (the QP
+    alone takes seven); :meth:`casadi.Function.buffer` evaluates on the arrays'
+    memory instead. The pointers are handed over again before every evaluation:
+    the HPIPM plugin does not leave its result pointers as it found them (after
+    one evaluation it writes its solution nowhere we read).
+    """
+
+    def __init__(self, fn: ca.Function, given: dict[str, FloatArray]) -> None:
+        def array(name: str, size: int) -> FloatArray:
+            return given[name] if name in given else np.zeros(size)
+
+        # Every argument and result gets memory, even those left at zero (a guess)
+        # or never read (the cost, the multipliers): plugins dereference them.
+        self.args = [array(fn.name_in(i), fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.results = [array(fn.name_out(i), fn.nnz_out(i)) for i in range(fn.n_out())]
+        for name, a in given.items():
+            i = fn.index_in(name) if name in fn.name_in() else fn.index_out(name)
+            size = fn.nnz_in(i) if name in fn.name_in() else fn.nnz_out(i)
+            assert a.shape == (size,) and a.dtype == np.float64 and a.flags.c_contiguous, name
+        self._buffer, self._eval = fn.buffer()
+
+    def __call__(self) -> None:
+        # casadi's stub asks for a size in bytes that its binding takes from the view
+        for i, a in enumerate(self.args):
+            self._buffer.set_arg(i, a.data)  # type: ignore[call-arg]
+        for i, a in enumerate(self.results):
+            self._buffer.set_res(i, a.data)  # type: ignore[call-arg]
+        self._eval()
+
+    def stats(self) -> dict[str, Any]:
+        return dict(self._buffer.stats())
+
+
+class _StepBuffers:
+    """The arrays one RTI step works in: the linearisation's and the QP's data.
+
+    A solver serves one call at a time (every caller is on one thread: the event
+    loop, or a lockstep test), so one set of arrays per solver is enough.
+    """
+
+    def __init__(self, lin: ca.Function, qp: ca.Function, n_w: int, n_g: int) -> None:
+        self.w, self.p = np.zeros(n_w), np.zeros(lin.nnz_in(1))
+        self.hess, self.grad = np.zeros(lin.nnz_out(0)), np.zeros(n_w)
+        self.g, self.jac = np.zeros(n_g), np.zeros(lin.nnz_out(3))
+        self.lba, self.uba = np.zeros(n_g), np.zeros(n_g)
+        self.lbx, self.ubx = np.zeros(n_w), np.zeros(n_w)
+        self.dw = np.zeros(n_w)
+        names = [lin.name_in(0), lin.name_in(1)] + [lin.name_out(i) for i in range(4)]
+        arrays = [self.w, self.p, self.hess, self.grad, self.g, self.jac]
+        self.lin = _Evaluation(lin, dict(zip(names, arrays, strict=True)))
+        self.qp = _Evaluation(
+            qp,
+            {"h": self.hess, "g": self.grad, "a": self.jac, "lba": self.lba}
+            | {"uba": self.uba, "lbx": self.lbx, "ubx": self.ubx, "x": self.dw},
+        )
 
 
 def ipopt_solver(fns: OcpFunctions, tol: float = 1e-8, max_iter: int = 100) -> ca.Function:

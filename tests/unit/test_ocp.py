@@ -119,3 +119,29 @@ def test_the_plan_stays_in_the_arena() -> None:
     reach = max(float(x[:, L.robot_x(k)].max()) for k in range(3))
     assert reach <= wall + 1e-6 and reach > wall - 1e-3  # inside, and the box shaped it
     assert float(x[:, 0].max()) <= wall + 1e-6
+
+
+def test_each_rti_step_solves_its_own_qp() -> None:
+    """The step evaluated on the solver's fixed arrays is the QP CasADi solves from
+    the same data through an ordinary call, step after step, bounds overridden or not
+    (a buffer that kept an earlier step's answer, or an earlier step's bounds, fails)."""
+    t = team(3)
+    mpc = local_mpc(t, 1)
+    setup(mpc, t, (1,), target=(0.4, -0.2, 1.3), yaw_rad=0.4)
+    s, L = mpc.solver, mpc.layout
+    ubw = s.ubw.copy()
+    ubw[s.alpha_index(1, 0)] -= 0.2  # as Mpc.set_formation lowers an α
+    for k, bound in enumerate((None, ubw, None)):
+        w, p = mpc.w.copy(), mpc.p.copy()
+        p[L.params["x0"]] += 0.01 * k
+        w_new, info = s.rti_step(w, p, ubw=bound)
+        assert info.ok, info
+        w[s._x0_idx] = p[L.params["x0"]]
+        hess, grad, g, jac = s._lin(w, p)
+        ub = (s.ubw if bound is None else bound) - w
+        lb = s.lbw - w
+        ub[s._x0_idx] = lb[s._x0_idx] = 0.0
+        g = np.asarray(g).ravel()
+        sol = s._qp(h=hess, g=grad, a=jac, lba=s.lbg - g, uba=s.ubg - g, lbx=lb, ubx=ub)
+        np.testing.assert_allclose(w_new, w + np.asarray(sol["x"]).ravel(), rtol=0, atol=1e-12)
+        mpc.w = w_new
