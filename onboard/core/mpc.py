@@ -144,6 +144,13 @@ class Mpc:
         self.formation: dict[int, float] = {}
         #: This tick's (lower, upper) bounds, :meth:`_bounds` (computed once per state).
         self._bounds_cache: tuple[FloatArray | None, FloatArray | None] | None = None
+        #: Offsets in w of the problem's k-th robot's α at nodes 0..H, row k.
+        self._alpha_at = np.array(
+            [
+                [self.solver.alpha_index(h, k) for h in range(c.horizon_steps + 1)]
+                for k in range(len(robots))
+            ]
+        )
         #: Per robot of the problem: how far its real cable angle sits below the
         #: plan's, filtered (:meth:`set_state`); the plan's α bounds move by it.
         self.alpha_offset = np.zeros(len(robots))
@@ -239,8 +246,8 @@ class Mpc:
         own = {i: float(x0[self.layout.robot_x(k) + 6]) for k, i in enumerate(self.robots)}
         out = np.empty(len(self.robots))
         for k, i in enumerate(self.robots):
-            hi = float(self.solver.ubw[self.solver.alpha_index(1, k)])
-            lo = float(self.solver.lbw[self.solver.alpha_index(1, k)])
+            hi = float(self.solver.ubw[self._alpha_at[k, 1]])
+            lo = float(self.solver.lbw[self._alpha_at[k, 1]])
             others = [
                 (self.circles[j], own.get(j, self.formation.get(j, c.alpha_nominal_rad)))
                 for j in self._close[i]
@@ -283,17 +290,15 @@ class Mpc:
         ubw: FloatArray | None = None
         if any(self._close[i] for i in self.robots):
             ubw = self.solver.ubw.copy()
-            nodes = range(self._lead_node, self.layout.horizon + 1)
-            for k, ceiling in enumerate(self.alpha_ceilings()):
-                i = [self.solver.alpha_index(h, k) for h in nodes]
-                ubw[i] = np.minimum(ubw[i], ceiling)
+            i = self._alpha_at[:, self._lead_node :]
+            ubw[i] = np.minimum(ubw[i], self.alpha_ceilings()[:, None])
         if np.any(self.alpha_offset != 0.0):
             lbw = self.solver.lbw.copy()
             ubw = self.solver.ubw.copy() if ubw is None else ubw
-            for k, delta in enumerate(self.alpha_offset):
-                i = [self.solver.alpha_index(h, k) for h in range(1, self.layout.horizon + 1)]
-                ubw[i] = np.minimum(ubw[i], self.solver.ubw[i] - max(0.0, -delta))
-                lbw[i] = np.minimum(lbw[i] + max(0.0, delta), ubw[i])
+            i = self._alpha_at[:, 1:]
+            delta = self.alpha_offset[:, None]
+            ubw[i] = np.minimum(ubw[i], self.solver.ubw[i] - np.maximum(0.0, -delta))
+            lbw[i] = np.minimum(lbw[i] + np.maximum(0.0, delta), ubw[i])
         self._bounds_cache = (lbw, ubw)
         return self._bounds_cache
 
