@@ -131,6 +131,10 @@ def test_each_rti_step_solves_its_own_qp() -> None:
     s, L = mpc.solver, mpc.layout
     ubw = s.ubw.copy()
     ubw[s.alpha_index(1, 0)] -= 0.2  # as Mpc.set_formation lowers an α
+    bad = mpc.p.copy()
+    bad[L.params["x0"]] = np.nan  # CasADi refuses the QP's NaN bounds: the steps after
+    with pytest.raises(RuntimeError, match="Ill-posed"):  # it must not see its data
+        s.rti_step(mpc.w, bad)
     for k, bound in enumerate((None, ubw, None)):
         w, p = mpc.w.copy(), mpc.p.copy()
         p[L.params["x0"]] += 0.01 * k
