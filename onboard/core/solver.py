@@ -182,10 +182,10 @@ class OcpSolver:
         """
         L = self.layout
         b = self._buffers
-        w = np.array(w, dtype=float)
-        w[self._x0_idx] = p[L.params["x0"]]
         b.w[:] = w
+        b.w[self._x0_idx] = p[L.params["x0"]]
         b.p[:] = p
+        w = b.w
         b.lin()
         np.subtract(self.lbg, b.g, out=b.lba)
         np.subtract(self.ubg, b.g, out=b.uba)
@@ -195,12 +195,12 @@ class OcpSolver:
         b.ubx[self._x0_idx] = 0.0
         b.qp()
         stats = b.qp.stats()
-        dw = b.dw.copy()
+        dw = b.dw
         ok = bool(stats.get("success", False)) and bool(np.all(np.isfinite(dw)))
         qp_iterations = int(stats.get("iter_count", 0))
         if not ok:
             msg = str(stats.get("return_status", "QP failed"))
-            return w, StepInfo(False, 1, float("nan"), msg, qp_iterations)
+            return w.copy(), StepInfo(False, 1, float("nan"), msg, qp_iterations)
         return w + dw, StepInfo(True, 1, float(np.max(np.abs(dw))), "", qp_iterations)
 
     def solve(
@@ -259,17 +259,19 @@ class _Evaluation:
     """
 
     def __init__(self, fn: ca.Function, given: dict[str, FloatArray]) -> None:
-        def array(name: str, size: int) -> FloatArray:
-            return given[name] if name in given else np.zeros(size)
+        assert set(given) <= set(fn.name_in()) | set(fn.name_out()), sorted(given)
+
+        def memory(name: str, size: int) -> FloatArray:
+            a = given.get(name)
+            if a is None:
+                return np.zeros(size)
+            assert a.shape == (size,) and a.dtype == np.float64 and a.flags.c_contiguous, name
+            return a
 
         # Every argument and result gets memory, even those left at zero (a guess)
         # or never read (the cost, the multipliers): plugins dereference them.
-        self.args = [array(fn.name_in(i), fn.nnz_in(i)) for i in range(fn.n_in())]
-        self.results = [array(fn.name_out(i), fn.nnz_out(i)) for i in range(fn.n_out())]
-        for name, a in given.items():
-            i = fn.index_in(name) if name in fn.name_in() else fn.index_out(name)
-            size = fn.nnz_in(i) if name in fn.name_in() else fn.nnz_out(i)
-            assert a.shape == (size,) and a.dtype == np.float64 and a.flags.c_contiguous, name
+        self.args = [memory(fn.name_in(i), fn.nnz_in(i)) for i in range(fn.n_in())]
+        self.results = [memory(fn.name_out(i), fn.nnz_out(i)) for i in range(fn.n_out())]
         self._buffer, self._eval = fn.buffer()
 
     def __call__(self) -> None:
