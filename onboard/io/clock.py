@@ -16,6 +16,16 @@ no accumulated error — unlike ``asyncio.sleep(T)`` after each tick, which adds
 every tick's processing time and timer latency. Wall-clock steps are honoured
 at the next check: a step forward makes the current wait end at the next
 re-check, a step back lengthens it.
+
+**Why the last millisecond is slept apart.** On Linux asyncio waits in
+``epoll_wait``, whose timeout is whole milliseconds rounded up: a loop timer
+fires 0–1 ms late (a tick started 0.7 ms after k·T at the median, measured
+2026-12-24, docs/results.md). So the loop's timer is armed
+:data:`TIMER_GRAIN_S` early and the rest is slept with ``time.sleep``
+(``clock_nanosleep``: tens of microseconds late). That blocks the loop for less
+than a millisecond; messages that arrived meanwhile (queued by the bus threads)
+are handed to their callbacks by one more pass of the loop before returning, so
+the tick still starts on the newest MoCap sample.
 """
 
 from __future__ import annotations
@@ -35,6 +45,8 @@ __all__ = ["OffsetClock", "SystemClock"]
 
 #: Longest single timer sleep [s]; the wall clock is re-checked at least this often.
 MAX_SLEEP_SLICE_S = 1.0
+#: The last part of a wait slept outside the loop (epoll's millisecond; module docstring).
+TIMER_GRAIN_S = 1e-3
 
 
 class SystemClock:
@@ -45,22 +57,20 @@ class SystemClock:
         return time.time()
 
     async def sleep_until(self, t_s: float) -> None:
-        """Return at, or just after, wall time ``t_s`` (never before).
-
-        A target in the past returns at once (after yielding to the loop once,
-        so a late control loop still lets other tasks run).
-        """
+        """Return at, or just after, wall time ``t_s`` (never before; module docstring)."""
         if not math.isfinite(t_s):
             raise ValueError(f"sleep_until: target must be finite, got {t_s!r}")
-        remaining = t_s - time.time()
-        if remaining <= 0.0:
-            await asyncio.sleep(0)
-            return
-        while remaining > 0.0:
-            # asyncio.sleep(d) arms the loop's timer at loop.time() + d: the wall target
-            # becomes a deadline on the monotonic clock, with the offset sampled just now.
-            await asyncio.sleep(min(remaining, MAX_SLEEP_SLICE_S))
-            remaining = t_s - time.time()
+        while (remaining := t_s - time.time()) > 0.0:
+            if remaining > TIMER_GRAIN_S:
+                # asyncio.sleep(d) arms the loop's timer at loop.time() + d: the wall target
+                # becomes a deadline on the monotonic clock, with the offset sampled now.
+                await asyncio.sleep(min(remaining - TIMER_GRAIN_S, MAX_SLEEP_SLICE_S))
+            else:  # never more than one grain outside the loop, whatever the clock does
+                time.sleep(remaining)
+        # what arrived during the last grain is handled first; a target in the past
+        # returns at once, after yielding to the loop once (a late control loop still
+        # lets other tasks run)
+        await asyncio.sleep(0)
 
 
 class OffsetClock:

@@ -28,11 +28,12 @@ from typing import Any, TypeVar
 import pytest
 import zenoh
 
+from onboard.io import clock as clock_module
 from onboard.io.bus.common import BusClosedError, key_expr_includes, validate_key_expr
 from onboard.io.bus.impair import Impairment
 from onboard.io.bus.memory import MemoryBus, MemoryNetwork
 from onboard.io.bus.zenoh import ZenohBus
-from onboard.io.clock import OffsetClock, SystemClock
+from onboard.io.clock import TIMER_GRAIN_S, OffsetClock, SystemClock
 from onboard.io.zenoh_config import (
     ZenohConfigError,
     free_tcp_endpoint,
@@ -828,6 +829,44 @@ def test_sleep_until_is_never_early_and_barely_late() -> None:
     lateness = run(body())
     assert min(lateness) >= 0.0, lateness  # never early
     assert max(lateness) < 0.010, lateness
+
+
+def test_sleep_until_blocks_the_loop_one_grain_at_most_and_then_runs_what_arrived(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The last millisecond is slept outside the loop (epoll's grain), never more, even
+    when the wall clock steps back 30 ms during it; a message a bus thread queued in
+    that time has reached its callback when the wait returns."""
+    blocking: list[float] = []
+    step = [0.0]
+    handled: list[str] = []
+    real_sleep, real_time = time.sleep, time.time
+
+    async def body() -> None:
+        loop = asyncio.get_running_loop()
+
+        def fake_sleep(s: float) -> None:
+            blocking.append(s)
+            if len(blocking) == 1:
+                step[0] = -0.03  # the wall clock steps back during the first grain
+                bus_thread = threading.Thread(
+                    target=loop.call_soon_threadsafe, args=(handled.append, "mocap")
+                )
+                bus_thread.start()
+                bus_thread.join()
+            real_sleep(s)
+
+        monkeypatch.setattr(clock_module.time, "sleep", fake_sleep)
+        monkeypatch.setattr(clock_module.time, "time", lambda: real_time() + step[0])
+        clock = SystemClock()
+        target = clock.time() + 0.02
+        await clock.sleep_until(target)
+        assert clock.time() >= target
+        assert handled == ["mocap"]
+
+    run(body())
+    assert len(blocking) >= 2, blocking  # slept apart twice: before and after the step
+    assert max(blocking) <= TIMER_GRAIN_S, blocking
 
 
 def test_periodic_ticks_on_absolute_times_do_not_drift() -> None:
