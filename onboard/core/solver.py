@@ -35,20 +35,21 @@ log = logging.getLogger(__name__)
 
 #: HPIPM's interior point (docs/results.md, "The RTI step's QP"). The ``robust``
 #: preset, whose residual checks and LQ fallback catch an ill-conditioned QP, but:
-#: - it stops at residuals of 1e-6 instead of 1e-8: one interior-point iteration
-#:   fewer (2 instead of 3) at the same u0 to 1e-7. An RTI step's own error is
-#:   four orders larger; ``speed_abs`` at 1e-7 already failed QPs on the yaw
-#:   rotation, this preset at 1e-8 none;
+#: - it stops at residuals of 1e-5 instead of 1e-8: on the MuJoCo plant's QPs 2
+#:   interior-point iterations in half the calls, u0 the same to 7e-6 (an RTI step's
+#:   own error is 3e-4 there), no QP failed in ten lockstep flights and both
+#:   kicks; ``speed_abs`` at 1e-7 already failed QPs on the yaw rotation, this
+#:   preset at 1e-8 none;
 #: - no iterative refinement of the corrector step (``itref_corr_max``; 4 in
 #:   ``robust``). Dropping the LQ fallback too (``lq_fact`` 0) failed hundreds of
 #:   QPs on the yaw rotation and the obstacle, so that stays.
 HPIPM_OPTIONS: dict[str, Any] = {
     "mode": "robust",
     "iter_max": 50,
-    "res_g_max": 1e-6,
-    "res_b_max": 1e-6,
-    "res_d_max": 1e-6,
-    "res_m_max": 1e-6,
+    "res_g_max": 1e-5,
+    "res_b_max": 1e-5,
+    "res_d_max": 1e-5,
+    "res_m_max": 1e-5,
     "itref_corr_max": 0,
 }
 
