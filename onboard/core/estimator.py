@@ -112,11 +112,8 @@ class LoadEstimate:
     n_samples: int
 
 
-@dataclass(frozen=True)
-class _Sample:
-    t: float
-    p: FloatArray
-    q: FloatArray
+#: One stored sample: p (3 floats, world ENU) then q (4 floats, unit, [w, x, y, z]).
+_Pose = tuple[float, float, float, float, float, float, float]
 
 
 @dataclass(frozen=True)
@@ -183,8 +180,10 @@ class LoadEstimator:
         self.min_samples = min_samples
         self.max_future_s = float(max_future_s)
         self.gate = gate
-        self._samples: list[_Sample] = []
+        # sorted by capture time; plain floats: a tick and every sample touch them, and
+        # numpy's per-call cost on 3- and 4-vectors exceeds the arithmetic
         self._times: list[float] = []
+        self._poses: list[_Pose] = []
         self._counters = dict.fromkeys(COUNTER_KEYS, 0)
         self._fit: _Fit | None = None
         self._fit_valid = False
@@ -202,18 +201,18 @@ class LoadEstimator:
         """
         try:
             t = float(t_sample_s)
-            p_arr = np.array(p, dtype=float).reshape(-1)
-            q_arr = np.array(q, dtype=float).reshape(-1)
+            pl = np.asarray(p, dtype=float).ravel().tolist()
+            ql = np.asarray(q, dtype=float).ravel().tolist()
         except (TypeError, ValueError, OverflowError):  # OverflowError: int beyond float
             return self._reject("malformed")
-        if p_arr.shape != (3,) or q_arr.shape != (4,):
+        if len(pl) != 3 or len(ql) != 4:
             return self._reject("malformed")
-        if not (math.isfinite(t) and np.all(np.isfinite(p_arr)) and np.all(np.isfinite(q_arr))):
+        if not (math.isfinite(t) and all(map(math.isfinite, pl + ql))):
             return self._reject("non_finite")
-        norm = float(np.linalg.norm(q_arr))
+        norm = math.hypot(*ql)
         if abs(norm - 1.0) > QUATERNION_NORM_TOLERANCE:
             return self._reject("bad_quaternion")
-        q_arr = q_arr / norm
+        ql = [x / norm for x in ql]
         if (
             t_receive_s is not None
             and math.isfinite(t_receive_s)
@@ -228,38 +227,37 @@ class LoadEstimator:
         for j in (k - 1, k):
             if 0 <= j < len(times) and abs(times[j] - t) <= DUPLICATE_TOLERANCE_S:
                 return self._reject("duplicate")
-        if times and self.gate is not None and self._jumped(k, t, p_arr, q_arr):
+        if times and self.gate is not None and self._jumped(k, t, pl, ql):
             return self._reject("jump")
         if times:
             # Hemisphere of the neighbour in time (the stored samples are continuous).
-            neighbour = self._samples[k - 1] if k > 0 else self._samples[0]
-            if float(neighbour.q @ q_arr) < 0.0:
-                q_arr = -q_arr
+            neighbour = self._poses[k - 1] if k > 0 else self._poses[0]
+            if sum(a * b for a, b in zip(neighbour[3:], ql, strict=True)) < 0.0:
+                ql = [-x for x in ql]
                 self._counters["sign_flip"] += 1
             if k < len(times):
                 self._counters["reordered"] += 1
         times.insert(k, t)
-        self._samples.insert(k, _Sample(t, p_arr, q_arr))
+        self._poses.insert(k, (pl[0], pl[1], pl[2], ql[0], ql[1], ql[2], ql[3]))
         self._prune()
         self._counters["accepted"] += 1
         self._fit_valid = False
         return True
 
-    def _jumped(self, k: int, t: float, p: FloatArray, q: FloatArray) -> bool:
+    def _jumped(self, k: int, t: float, p: list[float], q: list[float]) -> bool:
         """Whether the sample at insertion index ``k`` is out of reach of its nearest
         neighbour in time, when that one is recent enough to judge by."""
         assert self.gate is not None
         near = [j for j in (k - 1, k) if 0 <= j < len(self._times)]
-        ref = self._samples[min(near, key=lambda j: abs(self._times[j] - t))]
-        if abs(ref.t - t) > self.max_extrapolation_s:
+        j = min(near, key=lambda j: abs(self._times[j] - t))
+        if abs(self._times[j] - t) > self.max_extrapolation_s:
             return False
-        return not self.gate.reachable(
-            t - ref.t, ref.p.tolist(), ref.q.tolist(), p.tolist(), q.tolist()
-        )
+        ref = self._poses[j]
+        return not self.gate.reachable(t - self._times[j], ref[:3], ref[3:], p, q)
 
     def reset(self) -> None:
         """Forget every sample (counters are kept)."""
-        self._samples.clear()
+        self._poses.clear()
         self._times.clear()
         self._fit_valid = False
         self._fit = None
@@ -280,12 +278,12 @@ class LoadEstimator:
     def newest_position(self) -> FloatArray | None:
         """Position of the newest accepted sample as captured (no fit, no extrapolation),
         ``None`` before the first: where a load resting on the ground lies."""
-        return self._samples[-1].p.copy() if self._samples else None
+        return np.array(self._poses[-1][:3]) if self._poses else None
 
     @property
     def n_samples(self) -> int:
         """Samples currently in the window."""
-        return len(self._samples)
+        return len(self._poses)
 
     def stale(self, t_now: float, timeout_s: float) -> bool:
         """MoCap-timeout fault of docs/design.md §8.
@@ -334,7 +332,7 @@ class LoadEstimator:
         cut = bisect.bisect_left(self._times, self._times[-1] - self.window_s)
         if cut:
             del self._times[:cut]
-            del self._samples[:cut]
+            del self._poses[:cut]
 
     def _current_fit(self) -> _Fit | None:
         if not self._fit_valid:
@@ -343,23 +341,23 @@ class LoadEstimator:
         return self._fit
 
     def _compute_fit(self) -> _Fit | None:
-        n = len(self._samples)
+        n = len(self._poses)
         if n < self.min_samples:
             return None
-        newest = self._samples[-1]
-        q_ref_c = quat.conjugate(newest.q)
+        poses = np.array(self._poses)
+        t_new, q_new = self._times[-1], poses[-1, 3:7]
         # Time scaled by the window for conditioning: s = τ / window ∈ [−1, 0].
-        s = np.array([(x.t - newest.t) / self.window_s for x in self._samples])
+        s = (np.array(self._times) - t_new) / self.window_s
         deg = min(self.degree, n - 1)
         Y = np.empty((n, 6))
-        Y[:, 0:3] = [x.p for x in self._samples]
-        Y[:, 3:6] = quat.log_map(quat.multiply(q_ref_c, np.array([x.q for x in self._samples])))
+        Y[:, 0:3] = poses[:, 0:3]
+        Y[:, 3:6] = quat.log_map(quat.multiply(quat.conjugate(q_new), poses[:, 3:7]))
         coef = _polyfit(s, Y, deg)
         p0, v = coef[0, 0:3], coef[1, 0:3] / self.window_s
         phi0, w = coef[0, 3:6], coef[1, 3:6] / self.window_s
-        q = quat.normalize(quat.multiply(newest.q, quat.exp_map(phi0)))
+        q = quat.normalize(quat.multiply(q_new, quat.exp_map(phi0)))
         omega = w - 0.5 * quat.cross(phi0, w)
-        return _Fit(t=newest.t, p=p0, q=q, v=v, omega_body=omega, n=n)
+        return _Fit(t=t_new, p=p0, q=q, v=v, omega_body=omega, n=n)
 
 
 def _polyfit(s: FloatArray, Y: FloatArray, degree: int) -> FloatArray:
