@@ -262,12 +262,18 @@ class RobotPositions:
         sightings, the look-ahead longer by that age); None: < 2 known."""
         latest = self._latest(now_s)
         ids = sorted(latest)
-        best: Closest | None = None
-        for a, i in enumerate(ids):
-            for j in ids[a + 1 :]:
-                t = min(latest[i][0], latest[j][0])
-                (p_i, v_i), (p_j, v_j) = self._at(i, t), self._at(j, t)
-                gap = float(closing_gap(p_i - p_j, v_i - v_j, (now_s - t) + lookahead_s))
-                if best is None or gap < best.ahead_m:
-                    best = Closest(float(np.linalg.norm(p_i - p_j)), gap, t, i, j)
-        return best
+        pairs = [(i, j) for a, i in enumerate(ids) for j in ids[a + 1 :]]
+        if not pairs:
+            return None
+        times, dp, dv = [], [], []
+        for i, j in pairs:
+            t = min(latest[i][0], latest[j][0])
+            (p_i, v_i), (p_j, v_j) = self._at(i, t), self._at(j, t)
+            times.append(t)
+            dp.append(p_i - p_j)
+            dv.append(v_i - v_j)
+        # every pair in one call: numpy's cost per call is most of a pair's
+        gaps = closing_gap(np.array(dp), np.array(dv), now_s - np.array(times) + lookahead_s)
+        k = int(np.argmin(gaps))  # the first of equal gaps, in pair order
+        i, j = pairs[k]
+        return Closest(float(np.linalg.norm(dp[k])), float(gaps[k]), times[k], i, j)
