@@ -76,6 +76,11 @@ def test_bench_solver_writes_the_documented_keys(tmp_path: Path) -> None:
     assert cli.main(argv) == 0
     data = json.loads(out.read_text())
     assert set(data["distributed_step_ms"]) == {"3", "4"}
+    for n, primal in data["distributed_primal_ms_by_graph"]["ring"].items():
+        step = data["distributed_step_ms_by_graph"]["ring"][n]
+        # every primal step (16) is one RTI step and the local problem's work around it
+        assert primal["n"] == step["n"] > 0
+        assert primal["median"] >= step["median"] and primal["p90"] >= step["p90"]
     assert set(data["centralized_step_ms"]) == {"3", "4"}
     assert {"median", "p90"} <= set(data["ipopt_agent_ms"])
     assert data["horizon"] == 20

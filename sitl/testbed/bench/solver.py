@@ -13,7 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import replace
 from typing import Any
 
@@ -84,16 +84,33 @@ def circle_run(team: TeamConfig, controller: DistributedTeam | CentralizedTeam, 
     run_closed_loop(team, traj, plant, controller, ticks / team.controller.rate_hz)
 
 
+def timed(fn: Callable[[], FloatArray], times_s: list[float]) -> Callable[[], FloatArray]:
+    """``fn`` that appends the wall time of every call to ``times_s``."""
+
+    def call() -> FloatArray:
+        t0 = time.perf_counter()
+        out = fn()
+        times_s.append(time.perf_counter() - t0)
+        return out
+
+    return call
+
+
 def bench_distributed(
     n: int, graph: str, ticks: int, options: SolverOptions, keep: bool
-) -> tuple[dict[str, float], RecordingSolver]:
+) -> tuple[dict[str, float], dict[str, float], RecordingSolver]:
+    """Every agent's RTI steps, and its primal steps (16): the RTI step with the
+    bounds and ADMM terms the local problem builds around it, what the onboard
+    service times as its solve (``solve_ms``)."""
     team = cableless(regular_team(n, graph=GraphConfig(graph)))  # type: ignore[arg-type]
     ctl = DistributedTeam(team, options)
     recorders = [RecordingSolver(a.mpc.solver, keep and i == 0) for i, a in enumerate(ctl.agents)]
+    primal_s: list[float] = []
     for agent, rec in zip(ctl.agents, recorders, strict=True):
         agent.mpc.solver = rec  # type: ignore[assignment]
+        agent.primal = timed(agent.primal, primal_s)  # type: ignore[method-assign]
     circle_run(team, ctl, ticks)
-    return stats_ms([t for r in recorders for t in r.times_s]), recorders[0]
+    return stats_ms([t for r in recorders for t in r.times_s]), stats_ms(primal_s), recorders[0]
 
 
 def bench_centralized(n: int, ticks: int, options: SolverOptions) -> dict[str, float]:
@@ -148,13 +165,14 @@ def main(argv: Sequence[str]) -> int:
     base = regular_team(3)
 
     by_graph: dict[str, dict[str, dict[str, float]]] = {}
+    primal_by_graph: dict[str, dict[str, dict[str, float]]] = {}
     recorded: RecordingSolver | None = None
     for graph in graphs:
-        by_graph[graph] = {}
+        by_graph[graph], primal_by_graph[graph] = {}, {}
         for n in sizes:
             keep = recorded is None and n == min(sizes)
-            figures, rec = bench_distributed(n, graph, args.ticks, options, keep)
-            by_graph[graph][str(n)] = figures
+            figures, primal, rec = bench_distributed(n, graph, args.ticks, options, keep)
+            by_graph[graph][str(n)], primal_by_graph[graph][str(n)] = figures, primal
             if keep:
                 recorded = rec
     central = {str(n): bench_centralized(n, args.ticks, options) for n in sizes}
@@ -181,6 +199,7 @@ def main(argv: Sequence[str]) -> int:
         "qp_backend": chosen,
         "distributed_step_ms": by_graph[graphs[0]],
         "distributed_step_ms_by_graph": by_graph,
+        "distributed_primal_ms_by_graph": primal_by_graph,
         "centralized_step_ms": central,
         "ipopt_agent_ms": stats_ms(ipopt_times),
         "rti_u0_error": backends[chosen]["u0_error"],
@@ -205,6 +224,10 @@ def print_report(r: dict[str, Any], sizes: list[int], graphs: list[str]) -> None
     for n in sizes:
         cells = [r["distributed_step_ms_by_graph"][g][str(n)] for g in graphs]
         cells.append(r["centralized_step_ms"][str(n)])
+        print(f"{n:>4} " + " ".join(f"{c['median']:>9.3f} (p90 {c['p90']:>6.3f})" for c in cells))
+    print("One primal step (16): the RTI step with the local problem's bounds and ADMM terms")
+    for n in sizes:
+        cells = [r["distributed_primal_ms_by_graph"][g][str(n)] for g in graphs]
         print(f"{n:>4} " + " ".join(f"{c['median']:>9.3f} (p90 {c['p90']:>6.3f})" for c in cells))
     ratios = ", ".join(f"{g}: {v:.3f}" for g, v in r["scaling_ratio"].items())
     print(f"per-agent median N={max(sizes)} / N={min(sizes)}: {ratios}")
