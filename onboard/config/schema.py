@@ -259,7 +259,8 @@ class ControllerConfig:
     #: The autopilot holds each one until the next (1/rate_hz later) and lags
     #: it a little. The best lead shrinks with the period, about T/2 − 6.7 ms
     #: (lockstep MuJoCo, circle and spiral: 10 ms at 30 Hz, circle RMS 15 → 6 mm;
-    #: 3 ms at 50 Hz; 0 at 100 Hz, docs/results.md): set it with ``rate_hz`` [s].
+    #: 3 ms at 50 Hz; 0 at 100 Hz, docs/results.md): set it with ``rate_hz``
+    #: (``flycrane-sitl … --rate-hz`` does, for a team at this default) [s].
     setpoint_lead_s: NonNegative = 0.01
     #: Which controller flies the team: "distributed", the DNMPC of §III-B (local
     #: problems (16), ADMM (17) with the graph neighbours), or "centralized", the

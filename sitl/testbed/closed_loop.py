@@ -198,12 +198,39 @@ def make_controller(
     )
 
 
+#: What the autopilot's tracking lag takes off half a period in the best lead [s]
+#: (lockstep MuJoCo; the full stack at 100 Hz agrees, docs/results.md).
+LEAD_LAG_S = 0.0067
+
+
+def lead_for_rate(rate_hz: float) -> float:
+    """The setpoint lead that suits ``rate_hz`` (``controller.setpoint_lead_s``):
+    max(0, T/2 − 6.7 ms), 10 ms at 30 Hz, 3.3 ms at 50 Hz, 0 at 100 Hz [s]."""
+    return round(max(0.0, 0.5 / rate_hz - LEAD_LAG_S), 4)
+
+
 def with_controller(team: TeamConfig, **overrides: Any) -> TeamConfig:
     """``team`` with the controller keys given (None, 0 or "" leave a key as it is),
-    validated like a team file's (a bad value raises ``ConfigError`` naming the key)."""
+    validated like a team file's (a bad value raises ``ConfigError`` naming the key).
+
+    A new ``rate_hz`` brings its own ``setpoint_lead_s`` (:func:`lead_for_rate`) when
+    the team's lead is the one its own rate brings (the default 10 ms at 30 Hz) and no
+    lead is given: at 100 Hz the 30 Hz lead doubled the spiral's error on the full
+    stack. A team file that chose another lead keeps it.
+    """
     given = {k: v for k, v in overrides.items() if v}
     if not given:
         return team
+    c = team.controller
+    rate = given.get("rate_hz")
+    if (
+        isinstance(rate, int | float)
+        and rate > 0
+        and rate != c.rate_hz
+        and "setpoint_lead_s" not in overrides
+        and c.setpoint_lead_s == lead_for_rate(c.rate_hz)
+    ):
+        given["setpoint_lead_s"] = lead_for_rate(rate)
     ctl = dataclasses.replace(team.controller, **given)
     return dataclasses.replace(team, controller=ctl)
 
@@ -221,6 +248,18 @@ def on_off(text: str) -> bool:
     if text not in ("on", "off"):
         raise ValueError(f"expected on or off, got {text!r}")
     return text == "on"
+
+
+def add_rate_option(ap: argparse.ArgumentParser) -> None:
+    """``--rate-hz R`` (``args.rate_hz``: None when not given), the override that
+    :func:`with_controller` applies, the setpoint lead with it: one option for demo,
+    benches and mission."""
+    ap.add_argument(
+        "--rate-hz",
+        type=float,
+        help="override controller.rate_hz; a team at its rate's setpoint lead gets the new "
+        "rate's, max(0, T/2 - 6.7 ms)",
+    )
 
 
 def add_disturbance_option(ap: argparse.ArgumentParser) -> None:

@@ -104,7 +104,12 @@ from onboard.protocol import messages
 from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.bench.closed_loop import PAPER_OBSTACLE  # the paper's sphere (§IV-B2)
-from sitl.testbed.closed_loop import add_disturbance_option, with_controller, with_disturbance
+from sitl.testbed.closed_loop import (
+    add_disturbance_option,
+    add_rate_option,
+    with_controller,
+    with_disturbance,
+)
 from sitl.testbed.mission import FlightLog, FlightPlan, MissionError, Observer, fly_mission
 from sitl.testbed.stack import Stack
 
@@ -532,7 +537,7 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--compile", action="store_true", help="compile the OCP to C onboard")
     ap.add_argument("--team", metavar="FILE", help="fly this team file (default: the scenario's)")
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
-    ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
+    add_rate_option(ap)
     add_disturbance_option(ap)
     ap.add_argument(
         "--profile",

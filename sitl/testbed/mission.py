@@ -40,7 +40,7 @@ from onboard.protocol import keys, messages
 from onboard.protocol.truth import decode_truth
 from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
-from sitl.testbed.closed_loop import with_controller
+from sitl.testbed.closed_loop import add_rate_option, with_controller
 from sitl.testbed.stack import Stack
 
 FloatArray = NDArray[np.float64]
@@ -358,7 +358,7 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--workdir", help="keep logs and configs here (default: a temp dir)")
     ap.add_argument("--compile", action="store_true", help="compile the OCP to C onboard")
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
-    ap.add_argument("--rate-hz", type=float, help="override controller.rate_hz")
+    add_rate_option(ap)
     ap.add_argument("--json", metavar="PATH")
     ap.add_argument(
         "--profile", default="nominal", help="the simulator's realism profile (sitl.profile)"

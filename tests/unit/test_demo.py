@@ -5,6 +5,7 @@ stopped by :class:`sitl.testbed.stack.Stack` whatever happens)."""
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from typing import Any
 
@@ -13,12 +14,13 @@ import pytest
 
 from groundstation import report as gs_report
 from groundstation.flight import transfer_spec
-from onboard.config import TEAMS_DIR, load_team
+from onboard.config import TEAMS_DIR, ConfigError, load_team
 from onboard.core import quaternion as quat
 from onboard.core.reference import TrajectorySpec, make_trajectory
 from onboard.protocol import messages
 from onboard.protocol.truth import BodyState
 from sitl.testbed import demo
+from sitl.testbed.closed_loop import lead_for_rate, with_controller
 from sitl.testbed.mission import line_plan
 
 T0 = 1_700_000_000.0
@@ -287,3 +289,23 @@ def _landing_status(i: int, **kw: Any) -> messages.AgentStatus:
     return messages.AgentStatus(
         agent_id=i, mode="LANDING", t_s=T0, tick=1, deadline_policy="reuse_last", **kw
     )
+
+
+# --- overrides ----------------------------------------------------------------------------
+
+
+def test_a_new_rate_brings_its_setpoint_lead_unless_the_team_chose_its_own() -> None:
+    team = load_team(TEAMS_DIR / "paper3.toml")
+    assert team.controller.setpoint_lead_s == lead_for_rate(team.controller.rate_hz) == 0.01
+    leads = {r: with_controller(team, rate_hz=r).controller.setpoint_lead_s for r in (30, 50, 100)}
+    assert leads == {30: 0.01, 50: 0.0033, 100: 0.0}
+    assert with_controller(team, schedule="synchronous").controller.setpoint_lead_s == 0.01
+    # a lead given with the rate, or one the team file chose for its rate, stands
+    given = with_controller(team, rate_hz=100, setpoint_lead_s=0.002).controller
+    assert given.setpoint_lead_s == 0.002
+    chosen = dataclasses.replace(
+        team, controller=dataclasses.replace(team.controller, setpoint_lead_s=0.003)
+    )
+    assert with_controller(chosen, rate_hz=50).controller.setpoint_lead_s == 0.003
+    with pytest.raises(ConfigError, match="rate_hz"):
+        with_controller(team, rate_hz=-5.0)

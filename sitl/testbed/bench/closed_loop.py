@@ -34,6 +34,7 @@ from sitl.testbed.closed_loop import (
     ClosedLoopLog,
     Plant,
     add_disturbance_option,
+    add_rate_option,
     initial_plant_state,
     make_controller,
     metrics,
@@ -194,7 +195,7 @@ def main(argv: Sequence[str]) -> int:
     ap.add_argument("--team", help="team TOML file (overrides --agents/--graph)")
     ap.add_argument("--admm-iterations", type=int, default=0, help="override K")
     ap.add_argument("--schedule", choices=["synchronous", "pipelined"], help="override")
-    ap.add_argument("--rate-hz", type=float, default=0.0, help="override controller.rate_hz")
+    add_rate_option(ap)
     add_disturbance_option(ap)
     ap.add_argument("--duration", type=float, default=0.0, help="seconds (default: scenario)")
     ap.add_argument("--seed", type=int, default=0, help="the plant's and the profile's seed")
