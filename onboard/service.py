@@ -77,6 +77,9 @@ TICK_BUDGET = 0.9
 PLAN_PERIOD_S = 0.2
 #: Period of the event-loop lag probe [s].
 LAG_PROBE_S = 0.01
+#: Decimals of the consensus vectors in the tick log (1 µm, µm/s, µrad/s): writing
+#: JSON's 17 digits of the own and two neighbours' vectors took 0.2 ms a tick.
+LOG_DECIMALS = 6
 #: A ``layout_mismatch`` alert stays in status this long after the last such message [s].
 LAYOUT_ALERT_S = 5.0
 #: A robot position (a peer's status) older than this is not used by the formation
@@ -960,8 +963,10 @@ class OnboardService:
                 "robot_v": robot_m.v,
                 "alpha": robot_m.alpha,
                 "solve_ms": self.stats.solve_ms,
-                "z": self.agent.z,
-                "neighbours": {str(j): z for j, z in self.agent.z_neighbours.items()},
+                "z": None if self.agent.z is None else np.round(self.agent.z, LOG_DECIMALS),
+                "neighbours": {
+                    str(j): np.round(z, LOG_DECIMALS) for j, z in self.agent.z_neighbours.items()
+                },
                 "missing": list(self.exchange.stats.last_missing),
                 "missed_iterations": missed_iterations,
                 "iterations": self.stats.iterations,

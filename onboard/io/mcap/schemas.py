@@ -277,8 +277,8 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
                 "type": "number",
                 "description": "own plan's α minus the measured α, filtered: moves its α bounds",
             },
-            "z": {"type": "array", "description": "own consensus vector (H x n_z)"},
-            "neighbours": {"type": "object", "description": "neighbours' vectors used"},
+            "z": {"type": "array", "description": "own consensus vector (H x n_z), to 1e-6"},
+            "neighbours": {"type": "object", "description": "neighbours' vectors used, to 1e-6"},
             "missing": {"type": "array", "description": "neighbours missed in the last slot"},
             "iterations": {"type": "integer"},
             "qp_iterations": {
