@@ -188,22 +188,27 @@ def test_connect_telemetry_in_enu_and_vision_forwarding(start_sitl: Any) -> None
                 await autopilot.forward_vision(t_s, (0.0, 0.0, 0.0), (math.nan, 0.0, 0.0, 0.0))
             with pytest.raises(ValueError, match="t_s"):
                 await autopilot.forward_vision(math.inf, (0.0, 0.0, 0.0), quat.IDENTITY)
-            # stamped in the autopilot's clock (timesync): the fake reads the pose's age
+            # stamped in the autopilot's clock (timesync): the fake reads the pose's age.
+            # MAVSDK shifts the stamp once its first TIMESYNC answer is back, which on a
+            # busy machine takes longer than any fixed wait (0.1 s was not always): poses
+            # go out until one arrives in the fake's time base (a wrong base is off by
+            # hours to decades), for 5 s at most
             await wait_until(
                 lambda: sitl.call(lambda: endpoint.stats.timesync_requests) > 0, 5.0, "TIMESYNC"
             )
-            await asyncio.sleep(0.1)  # the answer reached MAVSDK
-            before = sitl.call(lambda: endpoint.stats.vision_age_s)
-            await autopilot.forward_vision(clock() - 0.05, (1.0, 2.0, 3.0), q)
-            await wait_until(
-                lambda: sitl.call(lambda: endpoint.stats.vision_age_s) != before,
-                2.0,
-                "a stamped pose",
-            )
-            age = sitl.call(lambda: endpoint.stats.vision_age_s)
-            # the capture time, not the arrival (>= 0.05 s less the clock sync's error),
-            # in the fake's time base (a wrong base is off by hours to decades); the
-            # transit on top is the machine's, not checked here (benchmarks time things)
+            deadline, age = time.monotonic() + 5.0, math.inf
+            while abs(age) > 3600.0:
+                assert time.monotonic() < deadline, f"no pose in the autopilot's time: {age}"
+                before = sitl.call(lambda: endpoint.stats.vision_age_s)
+                await autopilot.forward_vision(clock() - 0.05, (1.0, 2.0, 3.0), q)
+                await wait_until(
+                    lambda: sitl.call(lambda: endpoint.stats.vision_age_s) != before,  # noqa: B023
+                    2.0,
+                    "a stamped pose",
+                )
+                age = sitl.call(lambda: endpoint.stats.vision_age_s)
+            # the capture time, not the arrival (>= 0.05 s less the clock sync's error);
+            # the transit on top is the machine's, not checked here (benchmarks time things)
             assert 0.03 <= age <= 0.05 + 1.0, age
 
             # The fake PX4's battery, through MAVSDK: 0..100 % and the pack voltage
