@@ -834,21 +834,23 @@ def test_sleep_until_is_never_early_and_barely_late() -> None:
 def test_sleep_until_blocks_the_loop_one_grain_at_most_and_then_runs_what_arrived(
     monkeypatch: pytest.MonkeyPatch,
 ) -> None:
-    """The last millisecond is slept outside the loop (epoll's grain), never more, even
-    when the wall clock steps back 30 ms during it; a message a bus thread queued in
-    that time has reached its callback when the wait returns."""
+    """The last millisecond of a wait is slept outside the loop (epoll's grain), never
+    more: when the wall clock steps back 30 ms during that grain the wait goes back to
+    the loop's timer. A message a bus thread queued during the last grain has reached
+    its callback when the wait returns. The wall clock is scripted, so the path taken
+    does not depend on how late the machine wakes the loop."""
+    target = 1000.0
+    readings = iter([target - 0.02, target - 0.0005, target - 0.03, target - 0.0004])
     blocking: list[float] = []
-    step = [0.0]
     handled: list[str] = []
-    real_sleep, real_time = time.sleep, time.time
+    real_sleep = time.sleep
 
     async def body() -> None:
         loop = asyncio.get_running_loop()
 
         def fake_sleep(s: float) -> None:
             blocking.append(s)
-            if len(blocking) == 1:
-                step[0] = -0.03  # the wall clock steps back during the first grain
+            if len(blocking) == 2:  # a bus thread queues a message during the last grain
                 bus_thread = threading.Thread(
                     target=loop.call_soon_threadsafe, args=(handled.append, "mocap")
                 )
@@ -857,16 +859,15 @@ def test_sleep_until_blocks_the_loop_one_grain_at_most_and_then_runs_what_arrive
             real_sleep(s)
 
         monkeypatch.setattr(clock_module.time, "sleep", fake_sleep)
-        monkeypatch.setattr(clock_module.time, "time", lambda: real_time() + step[0])
-        clock = SystemClock()
-        target = clock.time() + 0.02
-        await clock.sleep_until(target)
-        assert clock.time() >= target
+        monkeypatch.setattr(clock_module.time, "time", lambda: next(readings, target + 1e-5))
+        await SystemClock().sleep_until(target)
+        monkeypatch.undo()
         assert handled == ["mocap"]
 
     run(body())
-    assert len(blocking) >= 2, blocking  # slept apart twice: before and after the step
-    assert max(blocking) <= TIMER_GRAIN_S, blocking
+    # 20 ms on the loop's timer, the grain, the step back: 30 ms on the timer, the grain
+    assert blocking == [pytest.approx(0.0005), pytest.approx(0.0004)]
+    assert max(blocking) <= TIMER_GRAIN_S
 
 
 def test_periodic_ticks_on_absolute_times_do_not_drift() -> None:
