@@ -227,7 +227,7 @@ def with_controller(team: TeamConfig, **overrides: Any) -> TeamConfig:
         isinstance(rate, int | float)
         and rate > 0
         and rate != c.rate_hz
-        and "setpoint_lead_s" not in overrides
+        and "setpoint_lead_s" not in given
         and c.setpoint_lead_s == lead_for_rate(c.rate_hz)
     ):
         given["setpoint_lead_s"] = lead_for_rate(rate)
