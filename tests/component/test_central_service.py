@@ -229,9 +229,9 @@ def test_centralized_team_tracks_a_line_with_one_plan_and_no_consensus_traffic()
     assert d.consensus_messages > 0  # the sniffer does hear consensus traffic when there is some
     # every agent solves the same problem: one plan. Not bit for bit: agent i starts its own
     # robot from the measurement and the others from its plan, which differ by rounding
-    # (plan spread 1.7e-11 m with HPIPM's residuals at 1e-8), and HPIPM stops at 1e-6
-    # (onboard.core.solver.HPIPM_OPTIONS), where it measured 4.9e-9 m. Agents that solved
-    # different problems would disagree by millimetres.
+    # (plan spread 1.7e-11 m with HPIPM's residuals at 1e-8, 4.9e-9 m at 1e-6), and HPIPM
+    # now stops at 1e-5 (onboard.core.solver.HPIPM_OPTIONS). Agents that solved different
+    # problems would disagree by millimetres.
     assert c.plan_spread <= 1e-7 and c.setpoint_spread_m <= 1e-7
     # the vehicle double reaches a setpoint one tick late (≤ 18 mm at the line's peak speed)
     for r in (c, d):
