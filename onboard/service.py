@@ -218,6 +218,8 @@ class OnboardService:
         self._started_s = 0.0
         self._prepared_s = 0.0
         self._timeline: list[float] = []
+        #: Thread CPU time of the last DNMPC tick's primal solves (solve_ms is their wall time).
+        self._solve_cpu_ms = 0.0
         self._logged_mode: Mode | None = None
         #: This drone's newest MoCap pose (``mocap/uav<i>``) and its arrival time.
         self._own_pose: tuple[float, messages.PoseSample] | None = None
@@ -804,7 +806,7 @@ class OnboardService:
         if start.entered:
             self.supervisor.consensus_expected(self._consensus, now)
         loop = asyncio.get_running_loop()
-        solve_s = 0.0
+        solve_s = solve_cpu_s = 0.0
         missed_iterations = 0
         timeline: list[float] = []  # per iteration: sent, heard everyone (s after tick start)
         pipelined = self._consensus and c.schedule == "pipelined"
@@ -816,6 +818,7 @@ class OnboardService:
             t0, cpu0 = time.perf_counter(), time.thread_time()
             z, _ = dnmpc.primal()
             solve_s += time.perf_counter() - t0
+            solve_cpu_s += time.thread_time() - cpu0
             self._blocked(cpu0)
             if not self._consensus:
                 continue  # nothing to exchange: every agent solves the same problem (8)
@@ -834,6 +837,7 @@ class OnboardService:
         ok = dnmpc.ok
         self.supervisor.solve_result(ok, ok, self.clock.time())
         self.stats.solve_ms = 1e3 * solve_s
+        self._solve_cpu_ms = 1e3 * solve_cpu_s
         self.stats.iterations = start.iterations
         self.stats.consensus_residual_m = self.agent.disagreement()
         lead = self.clock.time() - t_tick + c.setpoint_lead_s
@@ -963,6 +967,7 @@ class OnboardService:
                 "robot_v": robot_m.v,
                 "alpha": robot_m.alpha,
                 "solve_ms": self.stats.solve_ms,
+                "solve_cpu_ms": self._solve_cpu_ms,
                 "z": None if self.agent.z is None else np.round(self.agent.z, LOG_DECIMALS),
                 "neighbours": {
                     str(j): np.round(z, LOG_DECIMALS) for j, z in self.agent.z_neighbours.items()

@@ -45,7 +45,7 @@ Figures of a run (JSON ``report.json``; NaN is ``null``): the keys of
 ``solve_ms_per_iteration_p50``
     Median over the window's DNMPC statuses of ``solve_ms / admm_iterations``.
 ``tick_latency_ms_p50`` / ``_p99``, ``first_send_ms_p50``, ``cpu_ms_per_tick_p50`` / ``_p99``,
-``loop_lag_max_ms``, ``block_max_ms``, ``dnmpc_ticks``
+``solve_cpu_ms_per_iteration_p50``, ``loop_lag_max_ms``, ``block_max_ms``, ``dnmpc_ticks``
     From the agents' tick logs (``logs/``), the ticks that began in the window
     (:mod:`sitl.testbed.ticks`).
 
@@ -195,6 +195,7 @@ TABLE_KEYS = (
     "solve_ms_p50",
     "solve_ms_p99",
     "solve_ms_per_iteration_p50",
+    "solve_cpu_ms_per_iteration_p50",
     "deadline_miss_ratio",
     "tick_latency_ms_p50",
     "tick_latency_ms_p99",

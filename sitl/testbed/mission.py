@@ -157,6 +157,7 @@ class MissionResult:
     cpu_ms_per_tick_p50: float = float("nan")
     cpu_ms_per_tick_p99: float = float("nan")
     solve_ms_per_iteration_p50: float = float("nan")
+    solve_cpu_ms_per_iteration_p50: float = float("nan")
     deadline_miss_ratio: float = float("nan")
     #: Longest event-loop stall of any agent while it ran the DNMPC (wall time) [ms].
     loop_lag_max_ms: float = float("nan")

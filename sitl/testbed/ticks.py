@@ -15,6 +15,11 @@ JSON), over all agents' ``tick`` records, optionally only those of a time window
     Wall time of a tick's primal solves.
 ``solve_ms_per_iteration_p50``
     Wall time of the tick's primal solves divided by their number.
+``solve_cpu_ms_per_iteration_p50``
+    The same solves' CPU time (the agent's main thread) divided by their number:
+    below the wall time by what the operating system gave other processes and
+    threads meanwhile, so the two side by side tell a solve that ran slower from one
+    that waited for a core.
 ``deadline_miss_ratio``
     ADMM iterations in which a neighbour's vector missed its deadline, over all.
 ``loop_lag_max_ms``, ``block_max_ms``
@@ -43,6 +48,7 @@ TICK_KEYS = (
     "cpu_ms_per_tick_p99",
     "solve_ms_p50",
     "solve_ms_per_iteration_p50",
+    "solve_cpu_ms_per_iteration_p50",
     "deadline_miss_ratio",
     "loop_lag_max_ms",
     "block_max_ms",
@@ -63,6 +69,7 @@ def tick_figures(log_dir: Path, window: tuple[float, float] | None = None) -> di
     """The module's figures from every tick log in ``log_dir`` (only ticks whose start
     lies in ``window``, wall-clock seconds, when given)."""
     latency, first_send, cpu, solve, per_iteration, lag, block = [], [], [], [], [], [], []
+    cpu_per_iteration: list[float] = []
     missed = iterations = ticks = 0
     records = read_records(log_dir, topics=["tick"]) if log_dir.exists() else iter(())
     for rec in records:
@@ -79,6 +86,7 @@ def tick_figures(log_dir: Path, window: tuple[float, float] | None = None) -> di
         cpu.append(_number(r.get("cpu_ms")))
         solve.append(_number(r.get("solve_ms")))
         per_iteration.append(solve[-1] / n if n else math.nan)
+        cpu_per_iteration.append(_number(r.get("solve_cpu_ms")) / n if n else math.nan)
         lag.append(1e3 * _number(r.get("loop_lag_max_s")))
         block.append(1e3 * _number(r.get("block_max_s")))
     return {
@@ -89,6 +97,7 @@ def tick_figures(log_dir: Path, window: tuple[float, float] | None = None) -> di
         "cpu_ms_per_tick_p99": _pct(cpu, 99),
         "solve_ms_p50": _pct(solve, 50),
         "solve_ms_per_iteration_p50": _pct(per_iteration, 50),
+        "solve_cpu_ms_per_iteration_p50": _pct(cpu_per_iteration, 50),
         "deadline_miss_ratio": missed / iterations if iterations else math.nan,
         "loop_lag_max_ms": _pct(lag, 100),
         "block_max_ms": _pct(block, 100),

@@ -102,6 +102,8 @@ def test_pipelined_team_solves_once_per_tick_without_waiting_and_tracks_a_line()
         ticks = [r for topic, _, r in logs.rows if topic == "tick"]
         assert len(ticks) > 100
         assert all(r["iterations"] == 1 and len(r["timeline_s"]) == 2 for r in ticks)
+        # the solve's CPU time, beside its wall time (which also holds what it waited)
+        assert all(0.0 < r["solve_cpu_ms"] <= r["solve_ms"] + 0.01 for r in ticks)
         # both neighbours' vectors of the previous tick were there at every tick
         assert sum(r["missed_iterations"] for r in ticks[2:]) == 0
         assert all(set(r["neighbours"]) == {"0", "2"} for r in ticks[2:])

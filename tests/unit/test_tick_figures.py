@@ -29,6 +29,7 @@ def _row(latency_ms: float, cpu_ms: float | None, missed: int) -> dict[str, obje
         "timeline_s": [latency_ms / 4e3, latency_ms / 2e3],
         "cpu_ms": cpu_ms,
         "solve_ms": 6.0,
+        "solve_cpu_ms": 4.5,
         "iterations": 3,
         "missed_iterations": missed,
         "loop_lag_max_s": latency_ms / 1e4,
@@ -46,6 +47,7 @@ def test_figures_pool_every_agent_and_only_the_window(tmp_path: Path) -> None:
     assert f["first_send_ms_p50"] == pytest.approx(7.5)
     assert f["cpu_ms_per_tick_p50"] == pytest.approx(8.0)  # None (first tick) left out
     assert f["solve_ms_per_iteration_p50"] == pytest.approx(2.0)
+    assert f["solve_cpu_ms_per_iteration_p50"] == pytest.approx(1.5)
     assert f["deadline_miss_ratio"] == pytest.approx(4 / 12)
     assert f["loop_lag_max_ms"] == pytest.approx(5.0)
     assert f["block_max_ms"] == pytest.approx(2.0)

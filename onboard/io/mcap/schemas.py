@@ -289,6 +289,7 @@ TICK_TOPIC_SCHEMAS: dict[str, dict[str, Any]] = {
             "controller": {"type": "string"},
             "setpoint_sent": {"type": "boolean"},
             "solve_ms": {**_NUM, "description": "wall time of the tick's primal solves"},
+            "solve_cpu_ms": {**_NUM, "description": "thread CPU time of the same solves"},
             "started_s": {**_NUM, "description": "tick start k*T -> the loop runs the tick"},
             "prepared_s": {**_NUM, "description": "tick start -> inputs ready to solve"},
             "timeline_s": {
