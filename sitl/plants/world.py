@@ -322,9 +322,22 @@ def build_solo_mjcf(airframe: Airframe, *, timestep_s: float = 0.001) -> str:
     return "\n".join(out) + "\n"
 
 
-def _load_body(team: TeamConfig, position: FloatArray) -> list[str]:
+def plate_radius_m(team: TeamConfig) -> float:
+    """The simulated load's radius: a flat cylinder out to its farthest attachment point."""
     attach = np.array([b for r in team.robots for b in r.attach_points_m], dtype=float)
-    radius = max(0.05, float(np.max(np.linalg.norm(attach[:, :2], axis=1))))
+    return max(0.05, float(np.max(np.linalg.norm(attach[:, :2], axis=1))))
+
+
+def plate_lowest_z(team: TeamConfig, position: ArrayLike, attitude: ArrayLike) -> float:
+    """Height of the simulated load's lowest point, its centre at ``position`` and
+    turned by the quaternion ``attitude``: a tilted plate reaches lower with its rim."""
+    axis_z = float(quat.to_rotation_matrix(np.asarray(attitude, dtype=float))[2, 2])
+    rim = plate_radius_m(team) * math.sqrt(max(0.0, 1.0 - axis_z * axis_z))
+    return float(np.asarray(position, dtype=float)[2]) - PLATE_HALF_THICKNESS_M * abs(axis_z) - rim
+
+
+def _load_body(team: TeamConfig, position: FloatArray) -> list[str]:
+    radius = plate_radius_m(team)
     load = team.load
     lines = [
         f'    <body name="load" pos="{_fmt(position)}">',

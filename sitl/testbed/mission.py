@@ -38,6 +38,7 @@ from onboard.config import TEAMS_DIR, ConfigError, TeamConfig, dump_team_toml, l
 from onboard.core.reference import TrajectorySpec
 from onboard.protocol import keys, messages
 from onboard.protocol.truth import decode_truth
+from sitl.plants.world import plate_lowest_z
 from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.closed_loop import add_rate_option, with_controller
@@ -99,7 +100,8 @@ class FlightLog:
     landing: dict[str, Any] = field(default_factory=dict)
 
 
-#: The load has touched down once its lowest point is this close to its resting height [m].
+#: The load has touched down once its lowest point is this close to the ground it rests on
+#: (``load.initial_position_m``'s height) [m].
 TOUCHDOWN_TOLERANCE_M = 0.01
 #: A robot is down below this height [m].
 ROBOT_DOWN_M = 0.3
@@ -114,9 +116,12 @@ def landing_figures(
     """From the simulator's ground truth after ``land`` at ``land_s``: when and how fast the
     load touched down, whether it did before every robot, the lowest cable tension until
     then (the coordinated landing keeps the cables taut), and when the last robot was down."""
-    rest_z = team.load.initial_position_m[2] + TOUCHDOWN_TOLERANCE_M
+    touch_z = team.load.initial_position_m[2] + TOUCHDOWN_TOLERANCE_M
     after = [(t, b) for t, b in truth if t >= land_s and "load" in b]
-    touch = next(((t, b) for t, b in after if float(b["load"].p[2]) <= rest_z), None)
+    touch = next(
+        ((t, b) for t, b in after if plate_lowest_z(team, b["load"].p, b["load"].q) <= touch_z),
+        None,
+    )
     out: dict[str, Any] = {"touchdown_s": None, "touchdown_speed_mps": None}
     if touch is not None:
         t_touch, bodies = touch

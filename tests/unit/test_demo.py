@@ -226,28 +226,63 @@ def test_progress_load_error_follows_the_started_trajectories() -> None:
     assert "load error" in line and "no status yet" in line
 
 
+def _landing(
+    tilt_rad: float,
+) -> tuple[list[tuple[float, dict[str, BodyState]]], list[tuple[float, Any]], float]:
+    """The simulated plate (radius 0.5 m for paper3) comes down 1 cm per 0.1 s, tilted by
+    ``tilt_rad``, until its centre rests at the plate's half thickness, robots above
+    until 4 s; the cables carry 0.6 N until its lowest point is on the ground. Returns
+    truth, tensions and the time the lowest point came within 1 cm of the ground."""
+    from sitl.plants.world import PLATE_HALF_THICKNESS_M, plate_radius_m
+
+    radius = plate_radius_m(load_team(TEAMS_DIR / "paper3.toml"))
+    assert radius == pytest.approx(0.5, abs=1e-3)
+    q = quat.from_euler(tilt_rad, 0.0, 0.0)
+    drop = radius * math.sin(tilt_rad) + PLATE_HALF_THICKNESS_M * math.cos(tilt_rad)
+    truth, tensions, touch = [], [], math.nan
+    for k in range(60):
+        t = T0 + 0.1 * k
+        z = max(PLATE_HALF_THICKNESS_M, 0.305 - 0.01 * k)
+        lowest = z - drop
+        if lowest <= 0.01 and math.isnan(touch):
+            touch = t - T0
+        bodies = {"load": BodyState(np.array([0.0, 0.0, z]), q, np.array([0, 0, -0.1]))}
+        robot_z = 1.3 if k < 40 else 0.1
+        for i in range(3):
+            bodies[f"uav{i}"] = BodyState(np.array([float(i), 0.0, robot_z]), quat.IDENTITY)
+        truth.append((t, bodies))
+        tensions.append((t, np.full((3, 2), 0.6 if lowest > 1e-9 else 0.0)))
+    return truth, tensions, touch
+
+
 def test_landing_figures_from_ground_truth() -> None:
     """Touchdown time and speed, load first, the lowest tension until touchdown (the
     ground takes the load then: its zero tensions do not count), robots down."""
     from sitl.testbed.mission import landing_figures
 
     team = load_team(TEAMS_DIR / "paper3.toml")
-    level = quat.from_euler(0.0, 0.0, 0.0)
-    truth, tensions = [], []
-    for k in range(60):  # the load comes down 1 cm per 0.1 s from 0.305 m, robots above
-        t = T0 + 0.1 * k
-        z = max(0.0, 0.305 - 0.01 * k)
-        bodies = {"load": BodyState(np.array([0.0, 0.0, z]), level, np.array([0, 0, -0.1]))}
-        robot_z = 1.3 if k < 40 else 0.1
-        for i in range(3):
-            bodies[f"uav{i}"] = BodyState(np.array([float(i), 0.0, robot_z]), level)
-        truth.append((t, bodies))
-        tensions.append((t, np.full((3, 2), 0.6 if z > 0.01 else 0.0)))
+    truth, tensions, touch = _landing(0.0)
+    assert touch == pytest.approx(2.9)  # the plate's underside 1 cm up, its centre 2 cm
     f = landing_figures(team, truth, tensions, T0)
-    assert f["touchdown_s"] == pytest.approx(3.0) and f["touchdown_speed_mps"] == pytest.approx(0.1)
+    assert f["touchdown_s"] == pytest.approx(touch)
+    assert f["touchdown_speed_mps"] == pytest.approx(0.1)
     assert f["load_first"] is True and f["min_tension_n"] == pytest.approx(0.6)
     assert f["robots_down_s"] == pytest.approx(4.0)
     assert landing_figures(team, truth[:5], tensions[:5], T0)["touchdown_s"] is None
+
+
+def test_a_tilted_load_touches_down_with_its_rim() -> None:
+    """Tilted by 3°, the plate's rim reaches the ground 2.6 cm before its centre would
+    rest: that is the touchdown, and the tensions after it (the ground takes the rim)
+    are not counted as slack cables of a load in the air."""
+    from sitl.testbed.mission import landing_figures
+
+    team = load_team(TEAMS_DIR / "paper3.toml")
+    truth, tensions, touch = _landing(math.radians(3.0))
+    assert touch == pytest.approx(2.6)  # the centre still 4.5 cm up
+    f = landing_figures(team, truth, tensions, T0)
+    assert f["touchdown_s"] == pytest.approx(touch)
+    assert f["min_tension_n"] == pytest.approx(0.6)
 
 
 def test_a_together_row_needs_one_descent_shown_by_every_agent() -> None:
