@@ -97,7 +97,9 @@ class TickStats:
 
     ticks: int = 0
     late_ticks: int = 0
+    #: The last DNMPC tick's primal solves: wall time, and CPU time of the loop's thread.
     solve_ms: float = 0.0
+    solve_cpu_ms: float = 0.0
     iterations: int = 0
     #: Tick start → setpoint sent [s], last 1000 ticks.
     latency_s: list[float] = field(default_factory=list)
@@ -218,8 +220,6 @@ class OnboardService:
         self._started_s = 0.0
         self._prepared_s = 0.0
         self._timeline: list[float] = []
-        #: Thread CPU time of the last DNMPC tick's primal solves (solve_ms is their wall time).
-        self._solve_cpu_ms = 0.0
         self._logged_mode: Mode | None = None
         #: This drone's newest MoCap pose (``mocap/uav<i>``) and its arrival time.
         self._own_pose: tuple[float, messages.PoseSample] | None = None
@@ -837,7 +837,7 @@ class OnboardService:
         ok = dnmpc.ok
         self.supervisor.solve_result(ok, ok, self.clock.time())
         self.stats.solve_ms = 1e3 * solve_s
-        self._solve_cpu_ms = 1e3 * solve_cpu_s
+        self.stats.solve_cpu_ms = 1e3 * solve_cpu_s
         self.stats.iterations = start.iterations
         self.stats.consensus_residual_m = self.agent.disagreement()
         lead = self.clock.time() - t_tick + c.setpoint_lead_s
@@ -967,7 +967,7 @@ class OnboardService:
                 "robot_v": robot_m.v,
                 "alpha": robot_m.alpha,
                 "solve_ms": self.stats.solve_ms,
-                "solve_cpu_ms": self._solve_cpu_ms,
+                "solve_cpu_ms": self.stats.solve_cpu_ms,
                 "z": None if self.agent.z is None else np.round(self.agent.z, LOG_DECIMALS),
                 "neighbours": {
                     str(j): np.round(z, LOG_DECIMALS) for j, z in self.agent.z_neighbours.items()
