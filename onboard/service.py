@@ -818,8 +818,7 @@ class OnboardService:
             t0, cpu0 = time.perf_counter(), time.thread_time()
             z, _ = dnmpc.primal()
             solve_s += time.perf_counter() - t0
-            solve_cpu_s += time.thread_time() - cpu0
-            self._blocked(cpu0)
+            solve_cpu_s += self._blocked(cpu0)
             if not self._consensus:
                 continue  # nothing to exchange: every agent solves the same problem (8)
             self._send_consensus(tick, it, z, last=it == start.iterations - 1)
@@ -1021,9 +1020,12 @@ class OnboardService:
             log.log(level, "%s -> %s: %s", t.source.value, t.target.value, t.reason)
         self._logged_transition = history[-1]
 
-    def _blocked(self, cpu0_s: float) -> None:
-        """Account a section that ran without yielding to the loop (thread CPU time)."""
-        self.stats.block_max_s = max(self.stats.block_max_s, time.thread_time() - cpu0_s)
+    def _blocked(self, cpu0_s: float) -> float:
+        """Account a section that ran without yielding to the loop; returns its thread
+        CPU time [s] since ``cpu0_s``."""
+        cpu_s = time.thread_time() - cpu0_s
+        self.stats.block_max_s = max(self.stats.block_max_s, cpu_s)
+        return cpu_s
 
     # -- publications -----------------------------------------------------------
     async def _publish_loop(self, stop: asyncio.Event) -> None:
