@@ -328,11 +328,12 @@ def plate_radius_m(team: TeamConfig) -> float:
     return max(0.05, float(np.max(np.linalg.norm(attach[:, :2], axis=1))))
 
 
-def plate_lowest_z(team: TeamConfig, position: ArrayLike, attitude: ArrayLike) -> float:
-    """Height of the simulated load's lowest point, its centre at ``position`` and
-    turned by the quaternion ``attitude``: a tilted plate reaches lower with its rim."""
+def plate_lowest_z(radius_m: float, position: ArrayLike, attitude: ArrayLike) -> float:
+    """Height of the lowest point of the simulated load (radius ``radius_m``, from
+    :func:`plate_radius_m`), its centre at ``position`` and turned by the quaternion
+    ``attitude``: a tilted plate reaches lower with its rim."""
     axis_z = float(quat.to_rotation_matrix(np.asarray(attitude, dtype=float))[2, 2])
-    rim = plate_radius_m(team) * math.sqrt(max(0.0, 1.0 - axis_z * axis_z))
+    rim = radius_m * math.sqrt(max(0.0, 1.0 - axis_z * axis_z))
     return float(np.asarray(position, dtype=float)[2]) - PLATE_HALF_THICKNESS_M * abs(axis_z) - rim
 
 

@@ -38,7 +38,7 @@ from onboard.config import TEAMS_DIR, ConfigError, TeamConfig, dump_team_toml, l
 from onboard.core.reference import TrajectorySpec
 from onboard.protocol import keys, messages
 from onboard.protocol.truth import decode_truth
-from sitl.plants.world import plate_lowest_z
+from sitl.plants.world import plate_lowest_z, plate_radius_m
 from sitl.profile import drawn, parse_profile
 from sitl.testbed import ticks
 from sitl.testbed.closed_loop import add_rate_option, with_controller
@@ -117,9 +117,10 @@ def landing_figures(
     load touched down, whether it did before every robot, the lowest cable tension until
     then (the coordinated landing keeps the cables taut), and when the last robot was down."""
     touch_z = team.load.initial_position_m[2] + TOUCHDOWN_TOLERANCE_M
+    radius = plate_radius_m(team)
     after = [(t, b) for t, b in truth if t >= land_s and "load" in b]
     touch = next(
-        ((t, b) for t, b in after if plate_lowest_z(team, b["load"].p, b["load"].q) <= touch_z),
+        ((t, b) for t, b in after if plate_lowest_z(radius, b["load"].p, b["load"].q) <= touch_z),
         None,
     )
     out: dict[str, Any] = {"touchdown_s": None, "touchdown_speed_mps": None}
