@@ -815,10 +815,12 @@ class OnboardService:
                 neighbours, missing = self._pipelined_inputs(tick)
                 missed_iterations += 1 if missing else 0
                 dnmpc.dual(neighbours)
+            # the CPU interval nests inside the wall one (the wall clock is read before and
+            # after the CPU clock): a steal or interrupt between reads counts in both
             t0, cpu0 = time.perf_counter(), time.thread_time()
             z, _ = dnmpc.primal()
-            solve_s += time.perf_counter() - t0
             solve_cpu_s += self._blocked(cpu0)
+            solve_s += time.perf_counter() - t0
             if not self._consensus:
                 continue  # nothing to exchange: every agent solves the same problem (8)
             self._send_consensus(tick, it, z, last=it == start.iterations - 1)
